@@ -1,0 +1,311 @@
+//! Closed-form mesh initialization (paper eq. 11-14).
+//!
+//! For sparse points with inverse depths `rho` and the barycentric rows `B` of their
+//! pixel centres in the flat grid, the vertex inverse depths are
+//! `lambda* = (B^T B + w L_n^T L_n)^-1 B^T rho`, with `w = (w_lap * N_s / n)^2`,
+//! `w_lap = 0.5` (REFERENCE.md: the authors append `L_n` rows scaled by `w_lap N_s / n`).
+//!
+//! The normal matrix is solved with faer's sparse Cholesky. Its pattern lies inside that of
+//! `L_n^T L_n + I` (a face's vertices are mutual neighbours), so that pattern, the
+//! factorization's symbolic part, and the slots each face writes to are built once per
+//! grid and reused for every frame.
+
+use crate::{GeometryError, GridMesh, Intrinsics, SparsePoint};
+use faer::Side;
+use faer::linalg::solvers::SolveCore;
+use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::sparse::{SparseColMatRef, SymbolicSparseColMat};
+use faer::{Conj, Mat};
+use nalgebra::Vector3;
+
+/// The paper's Laplacian weight before scaling by `N_s / n`.
+pub const DEFAULT_LAPLACIAN_WEIGHT: f64 = 0.5;
+
+/// Reusable solver for one grid size and camera.
+#[derive(Debug, Clone)]
+pub struct InitSolver {
+    grid: GridMesh,
+    intrinsics: Intrinsics,
+    laplacian_weight: f64,
+    /// Lower-triangular CSC pattern of `L^T L + I`.
+    pattern: SymbolicSparseColMat<usize>,
+    /// Values of `L^T L` in that pattern.
+    ltl_values: Vec<f64>,
+    /// Per face, the value slots of its 3x3 block, `[p][q]` for row = max, col = min.
+    face_slots: Vec<[[usize; 3]; 3]>,
+    symbolic: SymbolicLlt<usize>,
+    rays: Vec<Vector3<f64>>,
+}
+
+/// The initialized mesh: per-vertex inverse depths and camera-frame vertices.
+#[derive(Debug, Clone)]
+pub struct InitResult {
+    /// Solved inverse depth per vertex, 1/m (after clamping, see [`InitSolver::solve`]).
+    pub inverse_depth_per_m: Vec<f64>,
+    /// Vertices in the camera frame, metres.
+    pub vertices_camera_m: Vec<Vector3<f64>>,
+    /// Number of vertices whose inverse depth had to be clamped.
+    pub clamped: usize,
+}
+
+impl InitSolver {
+    /// Builds the pattern and symbolic factorization for `grid` seen by `intrinsics`.
+    pub fn new(grid: GridMesh, intrinsics: Intrinsics) -> Result<Self, GeometryError> {
+        Self::with_weight(grid, intrinsics, DEFAULT_LAPLACIAN_WEIGHT)
+    }
+
+    pub fn with_weight(grid: GridMesh, intrinsics: Intrinsics, laplacian_weight: f64) -> Result<Self, GeometryError> {
+        intrinsics.validate()?;
+        let nv = grid.vertex_count();
+        // Dense-per-column accumulation of L^T L: (L^T L)_{ab} = sum_k L_ka L_kb.
+        let rows = grid.laplacian_rows();
+        let mut cols: Vec<Vec<(usize, f64)>> = vec![Vec::new(); nv];
+        for row in &rows {
+            for &(a, va) in row {
+                for &(b, vb) in row {
+                    if a >= b {
+                        cols[b].push((a, va * vb));
+                    }
+                }
+            }
+        }
+        let mut col_ptr = Vec::with_capacity(nv + 1);
+        let mut row_idx = Vec::new();
+        let mut ltl_values = Vec::new();
+        col_ptr.push(0usize);
+        for (j, col) in cols.iter_mut().enumerate() {
+            col.push((j, 0.0)); // the identity's diagonal keeps every column non-empty
+            col.sort_unstable_by_key(|e| e.0);
+            let mut last: Option<usize> = None;
+            for &(i, v) in col.iter() {
+                if last == Some(i) {
+                    if let Some(x) = ltl_values.last_mut() {
+                        *x += v;
+                    }
+                } else {
+                    row_idx.push(i);
+                    ltl_values.push(v);
+                    last = Some(i);
+                }
+            }
+            col_ptr.push(row_idx.len());
+        }
+        let slot = |r: usize, c: usize| -> Result<usize, GeometryError> {
+            let (r, c) = if r >= c { (r, c) } else { (c, r) };
+            let range = col_ptr[c]..col_ptr[c + 1];
+            row_idx[range.clone()]
+                .binary_search(&r)
+                .map(|k| range.start + k)
+                .map_err(|_| GeometryError::Solver(format!("entry ({r}, {c}) missing from the pattern")))
+        };
+        let mut face_slots = Vec::with_capacity(grid.faces.len());
+        for f in &grid.faces {
+            let mut s = [[0usize; 3]; 3];
+            for p in 0..3 {
+                for q in 0..3 {
+                    s[p][q] = slot(f[p] as usize, f[q] as usize)?;
+                }
+            }
+            face_slots.push(s);
+        }
+        let pattern = SymbolicSparseColMat::new_checked(nv, nv, col_ptr, None, row_idx);
+        let symbolic =
+            SymbolicLlt::try_new(pattern.as_ref(), Side::Lower).map_err(|e| GeometryError::Solver(format!("{e:?}")))?;
+        let rays = grid.rays(&intrinsics);
+        Ok(Self {
+            grid,
+            intrinsics,
+            laplacian_weight,
+            pattern,
+            ltl_values,
+            face_slots,
+            symbolic,
+            rays,
+        })
+    }
+
+    pub fn grid(&self) -> &GridMesh {
+        &self.grid
+    }
+
+    pub fn intrinsics(&self) -> &Intrinsics {
+        &self.intrinsics
+    }
+
+    /// Checks sparse points: non-empty, finite positive depths, inside the image.
+    pub fn validate_points(intrinsics: &Intrinsics, points: &[SparsePoint]) -> Result<(), GeometryError> {
+        if points.is_empty() {
+            return Err(GeometryError::NoSparsePoints);
+        }
+        for (index, p) in points.iter().enumerate() {
+            if !(p.depth_m.is_finite() && p.depth_m > 0.0) {
+                return Err(GeometryError::BadDepth {
+                    index,
+                    depth_m: p.depth_m,
+                });
+            }
+            if !(p.u.is_finite() && p.v.is_finite() && intrinsics.contains(p.u, p.v)) {
+                return Err(GeometryError::PointOutsideImage {
+                    index,
+                    u: p.u,
+                    v: p.v,
+                    width: intrinsics.width,
+                    height: intrinsics.height,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Solves eq. 14 for the given sparse points.
+    ///
+    /// Inverse depths below a tenth of the smallest measured inverse depth (vertices more
+    /// than 10x farther than the farthest measurement, or behind the camera) are clamped to
+    /// it; [`InitResult::clamped`] counts them.
+    pub fn solve(&self, points: &[SparsePoint]) -> Result<InitResult, GeometryError> {
+        Self::validate_points(&self.intrinsics, points)?;
+        let nv = self.grid.vertex_count();
+        let w = (self.laplacian_weight * points.len() as f64 / nv as f64).powi(2);
+        let mut values: Vec<f64> = self.ltl_values.iter().map(|v| v * w).collect();
+        let mut rhs = Mat::<f64>::zeros(nv, 1);
+        let mut min_rho = f64::INFINITY;
+        for p in points {
+            let loc = self.grid.locate(p.u, p.v);
+            let rho = 1.0 / p.depth_m;
+            min_rho = min_rho.min(rho);
+            let slots = &self.face_slots[loc.face];
+            for a in 0..3 {
+                rhs[(loc.vertices[a] as usize, 0)] += loc.weights[a] * rho;
+                for b in 0..3 {
+                    if loc.vertices[a] >= loc.vertices[b] {
+                        values[slots[a][b]] += loc.weights[a] * loc.weights[b];
+                    }
+                }
+            }
+        }
+        let mat = SparseColMatRef::new(self.pattern.as_ref(), &values);
+        let llt = Llt::try_new_with_symbolic(self.symbolic.clone(), mat, Side::Lower)
+            .map_err(|e| GeometryError::Solver(format!("{e:?}")))?;
+        llt.solve_in_place_with_conj(Conj::No, rhs.as_mut());
+        let floor = 0.1 * min_rho;
+        let mut clamped = 0;
+        let mut inverse_depth_per_m = Vec::with_capacity(nv);
+        for i in 0..nv {
+            let mut l = rhs[(i, 0)];
+            if !(l.is_finite() && l >= floor) {
+                l = floor;
+                clamped += 1;
+            }
+            inverse_depth_per_m.push(l);
+        }
+        let vertices_camera_m = self
+            .rays
+            .iter()
+            .zip(&inverse_depth_per_m)
+            .map(|(r, l)| r / *l)
+            .collect();
+        Ok(InitResult {
+            inverse_depth_per_m,
+            vertices_camera_m,
+            clamped,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{DMatrix, DVector};
+    use rand::{Rng, SeedableRng};
+
+    fn random_points(k: &Intrinsics, count: usize, seed: u64) -> Vec<SparsePoint> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..count)
+            .map(|_| {
+                let row = rng.random_range(0..k.height as usize);
+                let col = rng.random_range(0..k.width as usize);
+                let depth = 50.0 + 10.0 * (col as f64 / 7.0).sin() + rng.random_range(0.0..5.0);
+                SparsePoint::at_pixel(row, col, depth)
+            })
+            .collect()
+    }
+
+    /// Independent reference: a dense least-squares solve of the stacked system
+    /// `[B; sqrt(w) L_n] lambda = [rho; 0]` by SVD.
+    #[test]
+    fn matches_dense_stacked_least_squares() {
+        let k = Intrinsics::square(64, 64.0);
+        for (n, count) in [(6usize, 40usize), (9, 12), (5, 200)] {
+            let grid = GridMesh::new(n, 64, 64).expect("grid");
+            let solver = InitSolver::new(grid.clone(), k).expect("solver");
+            let pts = random_points(&k, count, n as u64);
+            let got = solver.solve(&pts).expect("solve");
+            let nv = n * n;
+            let scale = 0.5 * count as f64 / nv as f64;
+            let mut a = DMatrix::<f64>::zeros(count + nv, nv);
+            let mut b = DVector::<f64>::zeros(count + nv);
+            for (r, p) in pts.iter().enumerate() {
+                // Barycentric weights computed independently: solve the 2x2 system in the
+                // containing triangle by brute-force search over all faces.
+                let mut found = false;
+                for f in &grid.faces {
+                    let [p0, p1, p2] = f.map(|i| grid.pixels[i as usize]);
+                    let det = (p1[0] - p0[0]) * (p2[1] - p0[1]) - (p2[0] - p0[0]) * (p1[1] - p0[1]);
+                    let l1 = ((p.u - p0[0]) * (p2[1] - p0[1]) - (p2[0] - p0[0]) * (p.v - p0[1])) / det;
+                    let l2 = ((p1[0] - p0[0]) * (p.v - p0[1]) - (p.u - p0[0]) * (p1[1] - p0[1])) / det;
+                    let l0 = 1.0 - l1 - l2;
+                    if l0 >= -1e-12 && l1 >= -1e-12 && l2 >= -1e-12 {
+                        a[(r, f[0] as usize)] = l0;
+                        a[(r, f[1] as usize)] = l1;
+                        a[(r, f[2] as usize)] = l2;
+                        found = true;
+                        break;
+                    }
+                }
+                assert!(found);
+                b[r] = 1.0 / p.depth_m;
+            }
+            for (i, row) in grid.laplacian_rows().iter().enumerate() {
+                for &(j, v) in row {
+                    a[(count + i, j)] = scale * v;
+                }
+            }
+            let reference = a.svd(true, true).solve(&b, 1e-14).expect("svd solve");
+            for i in 0..nv {
+                let rel = (got.inverse_depth_per_m[i] - reference[i]).abs() / reference[i].abs();
+                assert!(rel < 1e-8, "n {n} vertex {i}: {} vs {}", got.inverse_depth_per_m[i], reference[i]);
+            }
+        }
+    }
+
+    #[test]
+    fn recovers_a_fronto_parallel_plane_exactly() {
+        // Inverse depth of a plane is affine in pixel coordinates, which barycentric
+        // interpolation reproduces and L_n annihilates only for constants; a constant
+        // depth is recovered exactly.
+        let k = Intrinsics::sensat_urban();
+        let solver = InitSolver::new(GridMesh::new(32, 512, 512).expect("grid"), k).expect("solver");
+        let pts: Vec<_> = random_points(&k, 1000, 3)
+            .into_iter()
+            .map(|p| SparsePoint { depth_m: 80.0, ..p })
+            .collect();
+        let r = solver.solve(&pts).expect("solve");
+        for v in &r.vertices_camera_m {
+            assert!((v.z - 80.0).abs() < 1e-8);
+        }
+        assert_eq!(r.clamped, 0);
+    }
+
+    #[test]
+    fn rejects_bad_input() {
+        let k = Intrinsics::sensat_urban();
+        let solver = InitSolver::new(GridMesh::new(8, 512, 512).expect("grid"), k).expect("solver");
+        assert_eq!(solver.solve(&[]).expect_err("empty"), GeometryError::NoSparsePoints);
+        let nan = [SparsePoint { u: 3.0, v: 3.0, depth_m: f64::NAN }];
+        assert!(matches!(solver.solve(&nan), Err(GeometryError::BadDepth { index: 0, .. })));
+        let neg = [SparsePoint { u: 3.0, v: 3.0, depth_m: -1.0 }];
+        assert!(matches!(solver.solve(&neg), Err(GeometryError::BadDepth { .. })));
+        let out = [SparsePoint { u: 600.0, v: 3.0, depth_m: 10.0 }];
+        assert!(matches!(solver.solve(&out), Err(GeometryError::PointOutsideImage { .. })));
+    }
+}
