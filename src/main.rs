@@ -1,1 +1,81 @@
-fn main() {}
+//! The `terrainmesh` command line.
+
+mod evaluate;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use terrainmesh_geometry::Intrinsics;
+
+#[derive(Parser, Debug)]
+#[command(name = "terrainmesh", version, about = "Metric-semantic terrain meshes from drone keyframes")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(clap::Args, Debug, Clone)]
+struct CameraArgs {
+    /// Focal length in pixels (fx = fy).
+    #[arg(long, default_value_t = 512.0)]
+    f: f64,
+    /// Principal point x (default: width / 2).
+    #[arg(long)]
+    cx: Option<f64>,
+    /// Principal point y (default: height / 2).
+    #[arg(long)]
+    cy: Option<f64>,
+    #[arg(long, default_value_t = 512)]
+    width: u32,
+    #[arg(long, default_value_t = 512)]
+    height: u32,
+}
+
+impl CameraArgs {
+    fn intrinsics(&self) -> Intrinsics {
+        Intrinsics {
+            fx: self.f,
+            fy: self.f,
+            cx: self.cx.unwrap_or(self.width as f64 / 2.0),
+            cy: self.cy.unwrap_or(self.height as f64 / 2.0),
+            width: self.width,
+            height: self.height,
+        }
+    }
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Evaluate SD-tri and Init (576/1024/2025 vertices) on one frame folder
+    /// (RGB.png, GT_Depth.png, SparseDepth.png[, GT_Semantics.png]).
+    EvalFrame {
+        dir: PathBuf,
+        /// Print one JSON object keyed by method.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        camera: CameraArgs,
+        /// Seed of the Chamfer surface samples.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::EvalFrame { dir, json, camera, seed } => {
+            evaluate::eval_frame(&evaluate::EvalFrameArgs {
+                dir: &dir,
+                intrinsics: camera.intrinsics(),
+                json,
+                seed,
+            })?;
+        }
+    }
+    Ok(())
+}

@@ -21,6 +21,7 @@ pub mod init;
 pub mod mesh;
 pub mod metrics;
 pub mod raster;
+pub mod reconstruct;
 pub mod sdtri;
 
 pub use camera::{Intrinsics, Pose};

@@ -1,0 +1,257 @@
+//! The TerrainMesh sequence layout (REFERENCE.md, Dataset layout), read and written by one
+//! loader so the authors' SensatUrban / WHU / STPLS3D sequences load too:
+//!
+//! ```text
+//! SEQ/Images/NNNN.png         RGB 8-bit
+//! SEQ/Depths/NNNN.png         16-bit, metres = value / 100, 0 = invalid
+//! SEQ/Pcds_{500,...}/NNNN.png sparse depth, same encoding
+//! SEQ/Semantics_5/NNNN.png    8-bit class ids 0-4 (optional)
+//! SEQ/poses.txt               `idx tx ty tz qx qy qz qw`, world_from_camera, TUM order
+//! SEQ/camera.json             intrinsics and provenance (terrainmesh's addition, optional)
+//! ```
+
+use crate::{DatasetError, io};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use terrainmesh_geometry::camera::parse_tum_poses;
+use terrainmesh_geometry::{DepthImage, Image, Intrinsics, Pose};
+
+pub const IMAGES: &str = "Images";
+pub const DEPTHS: &str = "Depths";
+pub const SEMANTICS: &str = "Semantics_5";
+pub const POSES: &str = "poses.txt";
+pub const CAMERA: &str = "camera.json";
+
+/// Folder name of the sparse depth images with `count` points.
+pub fn pcds_dir(count: usize) -> String {
+    format!("Pcds_{count}")
+}
+
+/// `camera.json`: intrinsics plus how the sequence was made.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SequenceInfo {
+    pub intrinsics: Intrinsics,
+    /// Free-form provenance: source, flight plan, noise model, seed.
+    #[serde(default)]
+    pub provenance: serde_json::Value,
+}
+
+/// One frame of a sequence.
+#[derive(Debug, Clone)]
+pub struct FrameEntry {
+    /// File stem shared by the frame's images (e.g. `0007`).
+    pub name: String,
+    pub world_from_camera: Pose,
+}
+
+/// A sequence on disk.
+#[derive(Debug, Clone)]
+pub struct Sequence {
+    pub root: PathBuf,
+    pub intrinsics: Intrinsics,
+    pub frames: Vec<FrameEntry>,
+    /// Available sparse point counts (`Pcds_N` folders), ascending.
+    pub sparse_counts: Vec<usize>,
+    pub provenance: serde_json::Value,
+}
+
+fn read_text(path: &Path) -> Result<String, DatasetError> {
+    std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))
+}
+
+impl Sequence {
+    /// Opens a sequence folder. Without `camera.json` the camera is taken as the paper's
+    /// (f = image width, principal point at the centre) unless `intrinsics` is given.
+    pub fn open(root: &Path, intrinsics: Option<Intrinsics>) -> Result<Self, DatasetError> {
+        let images = root.join(IMAGES);
+        if !images.is_dir() {
+            return Err(DatasetError::Layout(format!("{} has no {IMAGES}/ folder", root.display())));
+        }
+        let mut names: Vec<String> = std::fs::read_dir(&images)
+            .map_err(|e| DatasetError::io(&images, e))?
+            .filter_map(|e| e.ok())
+            .filter_map(|e| {
+                let p = e.path();
+                (p.extension().and_then(|x| x.to_str()) == Some("png"))
+                    .then(|| p.file_stem().and_then(|s| s.to_str()).map(str::to_string))
+                    .flatten()
+            })
+            .collect();
+        names.sort();
+        if names.is_empty() {
+            return Err(DatasetError::Layout(format!("{} holds no PNG images", images.display())));
+        }
+        let pose_path = if root.join(POSES).is_file() {
+            root.join(POSES)
+        } else {
+            let txts: Vec<PathBuf> = std::fs::read_dir(root)
+                .map_err(|e| DatasetError::io(root, e))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().and_then(|x| x.to_str()) == Some("txt"))
+                .collect();
+            match txts.as_slice() {
+                [one] => one.clone(),
+                _ => return Err(DatasetError::Layout(format!("{}: no {POSES} (and not exactly one .txt)", root.display()))),
+            }
+        };
+        let poses = parse_tum_poses(&read_text(&pose_path)?)?;
+        let mut frames = Vec::with_capacity(names.len());
+        for name in &names {
+            let key = name.trim_start_matches('0');
+            let pose = poses
+                .iter()
+                .find(|(idx, _)| idx == name || idx.trim_start_matches('0') == key)
+                .map(|(_, p)| *p)
+                .ok_or_else(|| DatasetError::Layout(format!("frame {name} has no pose in {}", pose_path.display())))?;
+            frames.push(FrameEntry {
+                name: name.clone(),
+                world_from_camera: pose,
+            });
+        }
+        let mut sparse_counts: Vec<usize> = std::fs::read_dir(root)
+            .map_err(|e| DatasetError::io(root, e))?
+            .filter_map(|e| e.ok())
+            .filter_map(|e| e.file_name().to_str()?.strip_prefix("Pcds_")?.parse().ok())
+            .collect();
+        sparse_counts.sort_unstable();
+        let (intr, provenance) = if root.join(CAMERA).is_file() {
+            let info: SequenceInfo = serde_json::from_str(&read_text(&root.join(CAMERA))?)
+                .map_err(|e| DatasetError::Layout(format!("{CAMERA}: {e}")))?;
+            (info.intrinsics, info.provenance)
+        } else {
+            let first = io::read_rgb(&images.join(format!("{}.png", names[0])))?;
+            (
+                Intrinsics {
+                    fx: first.width as f64,
+                    fy: first.width as f64,
+                    cx: first.width as f64 / 2.0,
+                    cy: first.height as f64 / 2.0,
+                    width: first.width,
+                    height: first.height,
+                },
+                serde_json::Value::Null,
+            )
+        };
+        let intrinsics = intrinsics.unwrap_or(intr);
+        intrinsics.validate()?;
+        Ok(Self {
+            root: root.to_path_buf(),
+            intrinsics,
+            frames,
+            sparse_counts,
+            provenance,
+        })
+    }
+
+    fn path(&self, dir: &str, i: usize) -> PathBuf {
+        self.root.join(dir).join(format!("{}.png", self.frames[i].name))
+    }
+
+    pub fn rgb(&self, i: usize) -> Result<Image<u8>, DatasetError> {
+        io::read_rgb(&self.path(IMAGES, i))
+    }
+
+    pub fn depth(&self, i: usize) -> Result<DepthImage, DatasetError> {
+        io::read_depth(&self.path(DEPTHS, i))
+    }
+
+    /// Sparse depth with `count` points, if that folder exists.
+    pub fn sparse(&self, i: usize, count: usize) -> Result<DepthImage, DatasetError> {
+        io::read_depth(&self.path(&pcds_dir(count), i))
+    }
+
+    /// Ground-truth labels, `None` when the sequence has no `Semantics_5/`.
+    pub fn semantics(&self, i: usize) -> Result<Option<Image<u8>>, DatasetError> {
+        let p = self.path(SEMANTICS, i);
+        if p.is_file() { io::read_labels(&p).map(Some) } else { Ok(None) }
+    }
+}
+
+/// The data of one rendered keyframe.
+#[derive(Debug, Clone)]
+pub struct FrameData {
+    pub rgb: Image<u8>,
+    pub depth_m: DepthImage,
+    pub labels: Option<Image<u8>>,
+    /// `(count, sparse depth image)` per point count.
+    pub sparse: Vec<(usize, DepthImage)>,
+    pub world_from_camera: Pose,
+}
+
+/// Writes a sequence frame by frame.
+#[derive(Debug)]
+pub struct SequenceWriter {
+    root: PathBuf,
+    poses: Vec<String>,
+    info: SequenceInfo,
+    count: usize,
+}
+
+impl SequenceWriter {
+    pub fn create(root: &Path, info: SequenceInfo) -> Result<Self, DatasetError> {
+        for d in [IMAGES, DEPTHS, SEMANTICS] {
+            std::fs::create_dir_all(root.join(d)).map_err(|e| DatasetError::io(root.join(d), e))?;
+        }
+        Ok(Self {
+            root: root.to_path_buf(),
+            poses: Vec::new(),
+            info,
+            count: 0,
+        })
+    }
+
+    /// Writes frame number `self.count` and returns its name.
+    pub fn write(&mut self, frame: &FrameData) -> Result<String, DatasetError> {
+        let name = format!("{:04}", self.count);
+        let file = format!("{name}.png");
+        io::write_rgb(&self.root.join(IMAGES).join(&file), &frame.rgb)?;
+        io::write_depth(&self.root.join(DEPTHS).join(&file), &frame.depth_m)?;
+        if let Some(l) = &frame.labels {
+            io::write_gray(&self.root.join(SEMANTICS).join(&file), l)?;
+        }
+        for (count, img) in &frame.sparse {
+            let dir = self.root.join(pcds_dir(*count));
+            std::fs::create_dir_all(&dir).map_err(|e| DatasetError::io(&dir, e))?;
+            io::write_depth(&dir.join(&file), img)?;
+        }
+        self.poses.push(frame.world_from_camera.to_tum_line(self.count));
+        self.count += 1;
+        Ok(name)
+    }
+
+    /// Writes the pose file and `camera.json`.
+    pub fn finish(self) -> Result<PathBuf, DatasetError> {
+        let poses = self.root.join(POSES);
+        std::fs::write(&poses, self.poses.join("\n") + "\n").map_err(|e| DatasetError::io(&poses, e))?;
+        let cam = self.root.join(CAMERA);
+        let json = serde_json::to_string_pretty(&self.info).map_err(|e| DatasetError::Layout(e.to_string()))?;
+        std::fs::write(&cam, json).map_err(|e| DatasetError::io(&cam, e))?;
+        Ok(self.root)
+    }
+}
+
+/// A one-frame folder shaped like `terrainmesh-demo`: `RGB.png`, `GT_Depth.png`,
+/// `SparseDepth.png`, optional `GT_Semantics.png`.
+#[derive(Debug, Clone)]
+pub struct SingleFrame {
+    pub rgb: Image<u8>,
+    pub depth_m: DepthImage,
+    pub sparse_m: DepthImage,
+    pub labels: Option<Image<u8>>,
+}
+
+impl SingleFrame {
+    pub fn open(dir: &Path) -> Result<Self, DatasetError> {
+        let sem = dir.join("GT_Semantics.png");
+        let frame = Self {
+            rgb: io::read_rgb(&dir.join("RGB.png"))?,
+            depth_m: io::read_depth(&dir.join("GT_Depth.png"))?,
+            sparse_m: io::read_depth(&dir.join("SparseDepth.png"))?,
+            labels: if sem.is_file() { Some(io::read_labels(&sem)?) } else { None },
+        };
+        if frame.depth_m.width != frame.rgb.width || frame.sparse_m.width != frame.rgb.width {
+            return Err(DatasetError::Layout("RGB, depth and sparse depth sizes differ".into()));
+        }
+        Ok(frame)
+    }
+}
