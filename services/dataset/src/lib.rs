@@ -2,14 +2,14 @@
 //! 2.5-D surfaces from LAS/LAZ point clouds or a procedural scene, planning drone flights
 //! and rendering keyframes (RGB, depth, semantics, feature-like sparse depth).
 
-//pub mod flight;
+pub mod flight;
 pub mod io;
 pub mod layout;
-//pub mod lidar;
-//pub mod procedural;
-//pub mod render;
-//pub mod sparse;
-//pub mod surface;
+pub mod lidar;
+pub mod procedural;
+pub mod render;
+pub mod sparse;
+pub mod surface;
 //pub mod viz;
 
 use std::path::PathBuf;

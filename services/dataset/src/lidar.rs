@@ -1,0 +1,274 @@
+//! LAS/LAZ point clouds to a 2.5-D surface (a DSM height grid).
+//!
+//! Each grid vertex takes the highest return within half a cell of it (noise classes 7
+//! and 18 and withheld points are dropped), with that return's colour and class. Isolated
+//! spikes (more than 5 m above every neighbour) are flattened, and cells without returns
+//! are filled from their neighbours up to three rings deep; larger gaps stay without data
+//! (no depth, like the 0 pixels of the paper's depth images).
+//!
+//! Coordinates are moved to a local ENU frame in metres: the origin is the centre of the
+//! cloud's xy bounds (z is kept absolute), and the linear unit is read from the file's WKT
+//! (`UNIT[...]` / `LENGTHUNIT[...]`, e.g. Autzen's feet) or given explicitly.
+//!
+//! LAS classes to TerrainMesh classes (REFERENCE.md has the SensatUrban map this mirrors):
+//!
+//! | LAS class | meaning | TerrainMesh |
+//! |---|---|---|
+//! | 2 | ground | 1 ground |
+//! | 3, 4, 5 | low / medium / high vegetation | 2 vegetation |
+//! | 6 | building | 3 building |
+//! | 11 | road surface | 4 road |
+//! | 17 | bridge deck | 4 road (SensatUrban: bridge -> road) |
+//! | 9 | water | 0 unknown (SensatUrban: water -> unknown) |
+//! | 0, 1, 64+ and others | never classified / unclassified / user | 0 unknown |
+
+use crate::DatasetError;
+use crate::surface::{Heightfield, Texture, UvMap};
+use std::path::Path;
+use terrainmesh_geometry::{Image, classes};
+
+/// TerrainMesh class of an ASPRS LAS class (table in the module docs).
+pub fn terrainmesh_class(las_class: u8) -> u8 {
+    match las_class {
+        2 => classes::GROUND,
+        3..=5 => classes::VEGETATION,
+        6 => classes::BUILDING,
+        11 | 17 => classes::ROAD,
+        _ => classes::UNKNOWN,
+    }
+}
+
+/// A point cloud in local metres.
+#[derive(Debug, Clone)]
+pub struct PointCloud {
+    /// `(x, y, z)` local metres.
+    pub xyz: Vec<[f64; 3]>,
+    pub rgb: Vec<[u8; 3]>,
+    /// ASPRS classes.
+    pub las_class: Vec<u8>,
+    /// Native-unit origin subtracted before scaling.
+    pub origin_native: [f64; 2],
+    /// Metres per native linear unit.
+    pub unit_m: f64,
+}
+
+/// The linear unit (metres per unit) of the last `UNIT`/`LENGTHUNIT` of a WKT string.
+pub fn wkt_linear_unit_m(wkt: &str) -> Option<f64> {
+    let mut best = None;
+    for key in ["LENGTHUNIT[", "UNIT["] {
+        let mut rest = wkt;
+        while let Some(pos) = rest.find(key) {
+            let after = &rest[pos + key.len()..];
+            // UNIT["name",factor ...]
+            let name_end = after.find("\",").map(|p| p + 2);
+            if let Some(start) = name_end {
+                let num: String = after[start..]
+                    .chars()
+                    .take_while(|c| c.is_ascii_digit() || *c == '.' || *c == 'e' || *c == 'E' || *c == '-')
+                    .collect();
+                let name = after[..start].to_ascii_lowercase();
+                let angular = name.contains("degree") || name.contains("radian") || name.contains("grad");
+                if let Ok(f) = num.parse::<f64>()
+                    && !angular
+                    && f > 0.0
+                {
+                    best = Some((wkt.len() - rest.len() + pos, f));
+                }
+            }
+            rest = &rest[pos + key.len()..];
+        }
+        if best.is_some() {
+            break;
+        }
+    }
+    best.map(|(_, f)| f)
+}
+
+/// Reads a LAS or LAZ file. `unit_m` overrides the unit found in the file.
+pub fn read_point_cloud(path: &Path, unit_m: Option<f64>) -> Result<PointCloud, DatasetError> {
+    let err = |reason: String| DatasetError::Las {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let mut reader = las::Reader::from_path(path).map_err(|e| err(e.to_string()))?;
+    let header = reader.header().clone();
+    let mut unit = unit_m;
+    if unit.is_none() {
+        for vlr in header.vlrs().iter().chain(header.evlrs()) {
+            let text = String::from_utf8_lossy(&vlr.data);
+            if (text.contains("PROJCS") || text.contains("PROJCRS"))
+                && let Some(u) = wkt_linear_unit_m(&text)
+            {
+                unit = Some(u);
+            }
+        }
+    }
+    let unit = unit.unwrap_or(1.0);
+    let b = header.bounds();
+    let origin = [(b.min.x + b.max.x) / 2.0, (b.min.y + b.max.y) / 2.0];
+    let data = reader.read_all().map_err(|e| err(e.to_string()))?;
+    let mut cloud = PointCloud {
+        xyz: Vec::with_capacity(data.len()),
+        rgb: Vec::with_capacity(data.len()),
+        las_class: Vec::with_capacity(data.len()),
+        origin_native: origin,
+        unit_m: unit,
+    };
+    let mut max_channel = 0u16;
+    let mut raw_rgb = Vec::with_capacity(data.len());
+    for p in data.points() {
+        let p = p.map_err(|e| err(e.to_string()))?;
+        let class: u8 = p.classification.into();
+        if class == 7 || class == 18 || p.is_withheld {
+            continue;
+        }
+        cloud
+            .xyz
+            .push([(p.x - origin[0]) * unit, (p.y - origin[1]) * unit, p.z * unit]);
+        let c = p.color.map(|c| [c.red, c.green, c.blue]).unwrap_or([128, 128, 128]);
+        max_channel = max_channel.max(c[0]).max(c[1]).max(c[2]);
+        raw_rgb.push(c);
+        cloud.las_class.push(class);
+    }
+    // LAS colours are nominally 16-bit; some writers store 8-bit values.
+    let shift = if max_channel > 255 { 8 } else { 0 };
+    cloud.rgb = raw_rgb.into_iter().map(|c| c.map(|v| (v >> shift) as u8)).collect();
+    if cloud.xyz.is_empty() {
+        return Err(err("no usable points".into()));
+    }
+    Ok(cloud)
+}
+
+/// Reads an ESRI world file (`A D B E C F`, one per line): native coordinates of pixel
+/// centres `x = A col + B row + C`, `y = D col + E row + F`.
+pub fn read_world_file(path: &Path) -> Result<[f64; 6], DatasetError> {
+    let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
+    let v: Vec<f64> = text.split_whitespace().filter_map(|s| s.parse().ok()).collect();
+    if v.len() != 6 {
+        return Err(DatasetError::Invalid(format!("{}: a world file has 6 numbers", path.display())));
+    }
+    Ok([v[0], v[1], v[2], v[3], v[4], v[5]])
+}
+
+/// The texture of an orthophoto with its world file, in the cloud's local frame.
+pub fn orthophoto_texture(image: Image<u8>, world: [f64; 6], cloud: &PointCloud) -> Result<Texture, DatasetError> {
+    let [a, d, b, e, c, f] = world;
+    let det = a * e - b * d;
+    if det.abs() < 1e-12 {
+        return Err(DatasetError::Invalid("world file transform is singular".into()));
+    }
+    // native = origin + local / unit; (col, row) = inv([a b; d e]) (native - (c, f)).
+    let (ia, ib, id, ie) = (e / det, -b / det, -d / det, a / det);
+    let s = 1.0 / cloud.unit_m;
+    let (ox, oy) = (cloud.origin_native[0] - c, cloud.origin_native[1] - f);
+    let (w, h) = (image.width as f64, image.height as f64);
+    // col = ia (ox + s x) + ib (oy + s y); u = (col + 0.5) / w.
+    let map = UvMap {
+        a: [ia * s / w, ib * s / w, (ia * ox + ib * oy + 0.5) / w],
+        b: [id * s / h, ie * s / h, (id * ox + ie * oy + 0.5) / h],
+    };
+    Ok(Texture { image, map })
+}
+
+/// Point density per square metre over the xy bounding box.
+pub fn density_per_m2(cloud: &PointCloud) -> f64 {
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for p in &cloud.xyz {
+        lo = [lo[0].min(p[0]), lo[1].min(p[1])];
+        hi = [hi[0].max(p[0]), hi[1].max(p[1])];
+    }
+    cloud.xyz.len() as f64 / ((hi[0] - lo[0]) * (hi[1] - lo[1])).max(1.0)
+}
+
+/// A DSM cell size suited to the density: about 1.5 points per cell, in 0.25 m steps.
+pub fn auto_cell_m(cloud: &PointCloud) -> f64 {
+    let c = 1.5 / density_per_m2(cloud).sqrt();
+    ((c / 0.25).round() * 0.25).clamp(0.25, 5.0)
+}
+
+/// Builds the DSM surface of a cloud (module docs).
+pub fn dsm(cloud: &PointCloud, cell_m: f64, source: &str) -> Heightfield {
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for p in &cloud.xyz {
+        lo = [lo[0].min(p[0]), lo[1].min(p[1])];
+        hi = [hi[0].max(p[0]), hi[1].max(p[1])];
+    }
+    let nx = ((hi[0] - lo[0]) / cell_m).floor() as usize + 1;
+    let ny = ((hi[1] - lo[1]) / cell_m).floor() as usize + 1;
+    let mut hf = Heightfield::new(lo[0], lo[1], cell_m, nx.max(2), ny.max(2), source);
+    for (i, p) in cloud.xyz.iter().enumerate() {
+        let c = (((p[0] - lo[0]) / cell_m).round() as usize).min(hf.nx - 1);
+        let r = (((p[1] - lo[1]) / cell_m).round() as usize).min(hf.ny - 1);
+        let k = hf.idx(r, c);
+        let z = p[2] as f32;
+        if !hf.height_m[k].is_finite() || z > hf.height_m[k] {
+            hf.height_m[k] = z;
+            hf.color[k] = cloud.rgb[i];
+            hf.class[k] = terrainmesh_class(cloud.las_class[i]);
+        }
+    }
+    // Spike removal.
+    let snapshot = hf.height_m.clone();
+    for r in 1..hf.ny - 1 {
+        for c in 1..hf.nx - 1 {
+            let k = hf.idx(r, c);
+            if !snapshot[k].is_finite() {
+                continue;
+            }
+            let mut top = f32::NEG_INFINITY;
+            for (dr, dc) in [(-1i64, -1i64), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)] {
+                let v = snapshot[hf.idx((r as i64 + dr) as usize, (c as i64 + dc) as usize)];
+                if v.is_finite() {
+                    top = top.max(v);
+                }
+            }
+            if top.is_finite() && snapshot[k] > top + 5.0 {
+                hf.height_m[k] = top;
+            }
+        }
+    }
+    hf.fill_holes(3);
+    hf
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wkt_units() {
+        let feet = r#"PROJCS["x",GEOGCS["g",UNIT["degree",0.0174532925199433]],PROJECTION["LCC"],UNIT["foot",0.3048,AUTHORITY["EPSG","9002"]]]"#;
+        assert_eq!(wkt_linear_unit_m(feet), Some(0.3048));
+        let metre = r#"PROJCRS["RGF93 / Lambert-93",BASEGEOGCRS["RGF93",ELLIPSOID["GRS 1980",6378137,298.25,LENGTHUNIT["metre",1]]],CS[Cartesian,2],LENGTHUNIT["metre",1]]"#;
+        assert_eq!(wkt_linear_unit_m(metre), Some(1.0));
+    }
+
+    #[test]
+    fn class_map() {
+        assert_eq!(terrainmesh_class(2), classes::GROUND);
+        assert_eq!(terrainmesh_class(5), classes::VEGETATION);
+        assert_eq!(terrainmesh_class(6), classes::BUILDING);
+        assert_eq!(terrainmesh_class(1), classes::UNKNOWN);
+        assert_eq!(terrainmesh_class(9), classes::UNKNOWN);
+    }
+
+    #[test]
+    fn world_file_maps_pixel_centres() {
+        let cloud = PointCloud {
+            xyz: vec![],
+            rgb: vec![],
+            las_class: vec![],
+            origin_native: [1000.0, 2000.0],
+            unit_m: 0.5,
+        };
+        // 1 unit per pixel, north-up: top-left pixel centre at (900, 2100).
+        let tex = orthophoto_texture(Image::filled(200, 100, 3, 0), [1.0, 0.0, 0.0, -1.0, 900.0, 2100.0], &cloud)
+            .expect("texture");
+        // Local (0, 0) = native (1000, 2000) = col 100, row 100 -> u = 100.5 / 200.
+        let uv = tex.map.uv(0.0, 0.0);
+        assert!((uv[0] - 100.5 / 200.0).abs() < 1e-6 && (uv[1] - 100.5 / 100.0).abs() < 1e-6);
+        // 10 m east = 20 native units = 20 columns.
+        let uv2 = tex.map.uv(10.0, 0.0);
+        assert!((uv2[0] - uv[0] - 20.0 / 200.0).abs() < 1e-6);
+    }
+}
