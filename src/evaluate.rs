@@ -122,6 +122,165 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
     Ok(result)
 }
 
+/// Arguments of `terrainmesh eval`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct EvalArgs {
+    /// Sequence folder in the TerrainMesh layout.
+    #[arg(long)]
+    pub dataset: std::path::PathBuf,
+    /// Methods: `sdtri`, `init` (grid from `--grid`) or `init_N` (N vertices).
+    #[arg(long, value_delimiter = ',', default_value = "sdtri,init")]
+    pub methods: Vec<String>,
+    /// Sparse point count (the `Pcds_N` folder).
+    #[arg(long, default_value_t = 1000)]
+    pub points: usize,
+    /// Grid vertices per side for `init`.
+    #[arg(long, default_value_t = 32)]
+    pub grid: usize,
+    /// Write the results as JSON here.
+    #[arg(long)]
+    pub json: Option<std::path::PathBuf>,
+    /// Write Fig. 8-style PNG figures into this folder.
+    #[arg(long)]
+    pub figures: Option<std::path::PathBuf>,
+    /// How many frames get a figure row.
+    #[arg(long, default_value_t = 6)]
+    pub figure_frames: usize,
+    /// Evaluate at most this many frames (default: all).
+    #[arg(long)]
+    pub max_frames: Option<usize>,
+    /// Seed of the Chamfer surface samples.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// Parses a method name.
+pub fn parse_method(name: &str, grid: usize) -> Result<Method> {
+    Ok(match name {
+        "sdtri" => Method::SdTri,
+        "init" => Method::Init { grid_n: grid },
+        other => match other.strip_prefix("init_").and_then(|n| n.parse::<usize>().ok()) {
+            Some(v) => {
+                let n = (v as f64).sqrt().round() as usize;
+                if n * n != v {
+                    bail!("init_{v}: the vertex count must be a square (576, 1024, 2025)");
+                }
+                Method::Init { grid_n: n }
+            }
+            None => bail!("unknown method `{other}` (expected sdtri, init or init_N)"),
+        },
+    })
+}
+
+/// `terrainmesh eval`: mean metrics over a sequence's frames, the table, JSON and figures.
+pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
+    use terrainmesh_dataset::viz;
+    let seq = Sequence::open(&a.dataset, None).with_context(|| format!("opening {}", a.dataset.display()))?;
+    check_points(&seq, a.points)?;
+    let methods: Vec<Method> = a.methods.iter().map(|m| parse_method(m, a.grid)).collect::<Result<_>>()?;
+    let k = seq.intrinsics;
+    let s = EvalSettings {
+        seed: a.seed,
+        ..Default::default()
+    };
+    let n_frames = a.max_frames.unwrap_or(usize::MAX).min(seq.frames.len());
+    let mut rec = Reconstructor::new();
+    let mut per_method: Vec<Vec<FrameMetrics>> = vec![Vec::new(); methods.len()];
+    let mut skipped = Vec::new();
+    let mut figure_rows = Vec::new();
+    if let Some(dir) = &a.figures {
+        std::fs::create_dir_all(dir)?;
+    }
+    let pb = crate::progress::bar(n_frames, "evaluating");
+    for i in 0..n_frames {
+        pb.set_position(i as u64);
+        let gt = seq.depth(i)?;
+        let points = sparse_points(&seq.sparse(i, a.points)?);
+        let gts = match GroundTruthSamples::new(&k, &gt, &s) {
+            Ok(g) => g,
+            Err(e) => {
+                skipped.push(format!("{}: {e}", seq.frames[i].name));
+                continue;
+            }
+        };
+        let mut rasters = Vec::new();
+        let mut results = Vec::new();
+        for method in &methods {
+            let r = rec
+                .run(*method, &k, &points)
+                .map_err(anyhow::Error::from)
+                .and_then(|mesh| eval_mesh(&k, &mesh, &gt, &gts, &s));
+            match r {
+                Ok(v) => results.push(v),
+                Err(e) => {
+                    skipped.push(format!("{} {}: {e}", seq.frames[i].name, method.name()));
+                    break;
+                }
+            }
+        }
+        if results.len() != methods.len() {
+            continue;
+        }
+        for (m, (metrics, raster)) in results.into_iter().enumerate() {
+            per_method[m].push(metrics);
+            rasters.push(raster);
+        }
+        if a.figures.is_some() && figure_rows.len() < a.figure_frames {
+            let rgb = seq.rgb(i)?;
+            let range = viz::depth_range(&gt);
+            let sparse_panel = viz::draw_points(&rgb, &points, range);
+            let mut panels: Vec<(String, terrainmesh_geometry::Image<u8>)> =
+                vec![("RGB".into(), rgb), (format!("{} POINTS", points.len()), sparse_panel)];
+            for (m, r) in methods.iter().zip(&rasters) {
+                panels.push((m.name().to_uppercase(), viz::colorize_depth(&r.depth_image(), range)));
+            }
+            panels.push(("GROUND TRUTH".into(), viz::colorize_depth(&gt, range)));
+            let refs: Vec<(&str, &terrainmesh_geometry::Image<u8>)> = panels.iter().map(|(t, im)| (t.as_str(), im)).collect();
+            figure_rows.push(viz::panel_row(&refs));
+        }
+    }
+    pb.finish_and_clear();
+    let evaluated = per_method.first().map(|v| v.len()).unwrap_or(0);
+    if evaluated == 0 {
+        bail!("no frame could be evaluated: {}", skipped.join("; "));
+    }
+    let mut out = Map::new();
+    println!(
+        "{}: {} frames, {} points, camera f = {}",
+        a.dataset.display(),
+        evaluated,
+        a.points,
+        k.fx
+    );
+    println!("{}", table_header());
+    for (method, all) in methods.iter().zip(&per_method) {
+        let mean = FrameMetrics::mean(all);
+        println!("{}", table_row(&method.name(), &mean));
+        out.insert(method.name(), metrics_json(&mean));
+    }
+    for s in &skipped {
+        eprintln!("skipped {s}");
+    }
+    out.insert("frames".into(), json!(evaluated));
+    out.insert("points".into(), json!(a.points));
+    out.insert("dataset".into(), json!(a.dataset.display().to_string()));
+    out.insert("skipped".into(), json!(skipped));
+    let result = Value::Object(out);
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_string_pretty(&result)?)?;
+    }
+    if let Some(dir) = &a.figures {
+        for (i, row) in figure_rows.iter().enumerate() {
+            terrainmesh_dataset::io::write_rgb(&dir.join(format!("frame_{i:02}.png")), row)?;
+        }
+        let fig = viz::stack_rows(&figure_rows);
+        let path = dir.join(format!("fig8_{}pts.png", a.points));
+        terrainmesh_dataset::io::write_rgb(&path, &fig)?;
+        eprintln!("figure: {}", path.display());
+    }
+    Ok(result)
+}
+
 /// Which sparse point folder to use for `points` in a sequence.
 pub fn check_points(seq: &Sequence, points: usize) -> Result<()> {
     if !seq.sparse_counts.contains(&points) {

@@ -1,6 +1,9 @@
 //! The `terrainmesh` command line.
 
+mod bench;
 mod evaluate;
+mod progress;
+mod render_cmd;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -59,6 +62,28 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Evaluate methods over a sequence: the paper-style table, JSON and figures.
+    Eval(evaluate::EvalArgs),
+    /// Datasets: render drone flights into the TerrainMesh layout.
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
+    },
+    /// Single-threaded micro-benchmarks (median of repeated runs).
+    Bench {
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        /// Repetitions per measurement.
+        #[arg(long, default_value_t = 30)]
+        repeats: usize,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum DatasetCommand {
+    /// Render a flight over a LAS/LAZ surface or the procedural scene.
+    Render(render_cmd::RenderArgs),
 }
 
 fn main() -> Result<()> {
@@ -76,6 +101,13 @@ fn main() -> Result<()> {
                 seed,
             })?;
         }
+        Command::Eval(args) => {
+            evaluate::eval_dataset(&args)?;
+        }
+        Command::Dataset {
+            command: DatasetCommand::Render(args),
+        } => render_cmd::run(&args)?,
+        Command::Bench { json, repeats } => bench::run(json, repeats)?,
     }
     Ok(())
 }

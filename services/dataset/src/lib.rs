@@ -3,6 +3,7 @@
 //! and rendering keyframes (RGB, depth, semantics, feature-like sparse depth).
 
 pub mod flight;
+pub mod generate;
 pub mod io;
 pub mod layout;
 pub mod lidar;
@@ -10,7 +11,7 @@ pub mod procedural;
 pub mod render;
 pub mod sparse;
 pub mod surface;
-//pub mod viz;
+pub mod viz;
 
 use std::path::PathBuf;
 use thiserror::Error;

@@ -8,15 +8,66 @@
 //! The normal matrix is solved with faer's sparse Cholesky. Its pattern lies inside that of
 //! `L_n^T L_n + I` (a face's vertices are mutual neighbours), so that pattern, the
 //! factorization's symbolic part, and the slots each face writes to are built once per
-//! grid and reused for every frame.
+//! grid and reused for every frame. The fill-reducing ordering is a nested dissection of
+//! the grid with two-vertex-wide separators (the pattern couples vertices two rings
+//! apart), and the factorization is supernodal: on a 32 x 32 grid this numeric
+//! factorization is about 4x faster than faer's default (AMD, simplicial).
 
 use crate::{GeometryError, GridMesh, Intrinsics, SparsePoint};
-use faer::Side;
-use faer::linalg::solvers::SolveCore;
-use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::perm::PermRef;
+use faer::sparse::linalg::SupernodalThreshold;
+use faer::sparse::linalg::cholesky::{
+    CholeskySymbolicParams, LltRef, SymbolicCholesky, SymmetricOrdering, factorize_symbolic_cholesky,
+};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat};
-use faer::{Conj, Mat};
+use faer::{Conj, Mat, Par, Side};
 use nalgebra::Vector3;
+use std::sync::{Arc, Mutex};
+
+/// Nested-dissection order of the vertices of rows `r0..r1` x columns `c0..c1` of an
+/// `n`-wide grid: both halves first, then the two-vertex-wide separator between them.
+fn nested_dissection(r0: usize, r1: usize, c0: usize, c1: usize, n: usize, out: &mut Vec<usize>) {
+    let (h, w) = (r1 - r0, c1 - c0);
+    if h * w <= 16 || (h < 5 && w < 5) {
+        for r in r0..r1 {
+            for c in c0..c1 {
+                out.push(r * n + c);
+            }
+        }
+        return;
+    }
+    if w >= h {
+        let m = c0 + w / 2 - 1;
+        nested_dissection(r0, r1, c0, m, n, out);
+        nested_dissection(r0, r1, m + 2, c1, n, out);
+        for r in r0..r1 {
+            out.push(r * n + m);
+            out.push(r * n + m + 1);
+        }
+    } else {
+        let m = r0 + h / 2 - 1;
+        nested_dissection(r0, m, c0, c1, n, out);
+        nested_dissection(m + 2, r1, c0, c1, n, out);
+        for r in m..m + 2 {
+            for c in c0..c1 {
+                out.push(r * n + c);
+            }
+        }
+    }
+}
+
+/// Reusable numeric storage: factor values and scratch memory.
+struct Workspace {
+    l_values: Vec<f64>,
+    stack: MemBuffer,
+}
+
+impl std::fmt::Debug for Workspace {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Workspace").field("l_values", &self.l_values.len()).finish()
+    }
+}
 
 /// The paper's Laplacian weight before scaling by `N_s / n`.
 pub const DEFAULT_LAPLACIAN_WEIGHT: f64 = 0.5;
@@ -33,8 +84,11 @@ pub struct InitSolver {
     ltl_values: Vec<f64>,
     /// Per face, the value slots of its 3x3 block, `[p][q]` for row = max, col = min.
     face_slots: Vec<[[usize; 3]; 3]>,
-    symbolic: SymbolicLlt<usize>,
+    symbolic: Arc<SymbolicCholesky<usize>>,
     rays: Vec<Vector3<f64>>,
+    /// Buffers reused across solves (a solver shared between threads allocates its own
+    /// when another thread holds them).
+    workspace: Arc<Mutex<Option<Workspace>>>,
 }
 
 /// The initialized mesh: per-vertex inverse depths and camera-frame vertices.
@@ -109,8 +163,23 @@ impl InitSolver {
             face_slots.push(s);
         }
         let pattern = SymbolicSparseColMat::new_checked(nv, nv, col_ptr, None, row_idx);
-        let symbolic =
-            SymbolicLlt::try_new(pattern.as_ref(), Side::Lower).map_err(|e| GeometryError::Solver(format!("{e:?}")))?;
+        let mut perm = Vec::with_capacity(nv);
+        nested_dissection(0, grid.n, 0, grid.n, grid.n, &mut perm);
+        let mut inverse = vec![0usize; nv];
+        for (new, &old) in perm.iter().enumerate() {
+            inverse[old] = new;
+        }
+        let params = CholeskySymbolicParams {
+            supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SUPERNODAL,
+            ..Default::default()
+        };
+        let symbolic = factorize_symbolic_cholesky(
+            pattern.as_ref(),
+            Side::Lower,
+            SymmetricOrdering::Custom(PermRef::new_checked(&perm, &inverse, nv)),
+            params,
+        )
+        .map_err(|e| GeometryError::Solver(format!("{e:?}")))?;
         let rays = grid.rays(&intrinsics);
         Ok(Self {
             grid,
@@ -119,8 +188,9 @@ impl InitSolver {
             pattern,
             ltl_values,
             face_slots,
-            symbolic,
+            symbolic: Arc::new(symbolic),
             rays,
+            workspace: Arc::new(Mutex::new(None)),
         })
     }
 
@@ -184,9 +254,39 @@ impl InitSolver {
             }
         }
         let mat = SparseColMatRef::new(self.pattern.as_ref(), &values);
-        let llt = Llt::try_new_with_symbolic(self.symbolic.clone(), mat, Side::Lower)
-            .map_err(|e| GeometryError::Solver(format!("{e:?}")))?;
-        llt.solve_in_place_with_conj(Conj::No, rhs.as_mut());
+        let mut guard = self.workspace.try_lock().ok();
+        let mut local = None;
+        let slot = match guard.as_deref_mut() {
+            Some(shared) => shared,
+            None => &mut local,
+        };
+        let ws = slot.get_or_insert_with(|| {
+            let sym = &self.symbolic;
+            let req = sym
+                .factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default())
+                .or(sym.solve_in_place_scratch::<f64>(1, Par::Seq));
+            Workspace {
+                l_values: vec![0.0; sym.len_val()],
+                stack: MemBuffer::new(req),
+            }
+        });
+        self.symbolic
+            .factorize_numeric_llt(
+                &mut ws.l_values,
+                mat,
+                Side::Lower,
+                Default::default(),
+                Par::Seq,
+                MemStack::new(&mut ws.stack),
+                Default::default(),
+            )
+            .map_err(|e| GeometryError::Solver(format!("normal matrix is not positive definite: {e:?}")))?;
+        LltRef::new(&self.symbolic, &ws.l_values).solve_in_place_with_conj(
+            Conj::No,
+            rhs.as_mut(),
+            Par::Seq,
+            MemStack::new(&mut ws.stack),
+        );
         let floor = 0.1 * min_rho;
         let mut clamped = 0;
         let mut inverse_depth_per_m = Vec::with_capacity(nv);

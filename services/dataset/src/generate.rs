@@ -1,0 +1,145 @@
+//! Rendering whole flights into the TerrainMesh layout.
+
+use crate::flight::{FlightPlan, plan};
+use crate::layout::{FrameData, SequenceInfo, SequenceWriter};
+use crate::lidar::{auto_cell_m, dsm, orthophoto_texture, read_point_cloud, read_world_file};
+use crate::procedural::{SceneParams, procedural_scene};
+use crate::render::render_view;
+use crate::sparse::{NoiseModel, sparse_sets};
+use crate::surface::Heightfield;
+use crate::{DatasetError, io};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use terrainmesh_geometry::{Intrinsics, Pose};
+
+/// Where a flight's surface comes from.
+#[derive(Debug, Clone)]
+pub enum SurfaceSource {
+    Procedural(SceneParams),
+    Las {
+        path: PathBuf,
+        /// Orthophoto with a world file beside it (`.wld`, `.jgw`, `.pgw` or `.tfw`).
+        ortho: Option<PathBuf>,
+        /// Metres per native unit (default: from the file's WKT).
+        unit_m: Option<f64>,
+        /// DSM cell size (default: from the point density).
+        cell_m: Option<f64>,
+    },
+}
+
+/// The world file beside an image.
+pub fn world_file_for(image: &Path) -> Option<PathBuf> {
+    ["wld", "jgw", "pgw", "tfw", "jpgw", "pngw"]
+        .iter()
+        .map(|ext| image.with_extension(ext))
+        .find(|p| p.is_file())
+}
+
+/// Builds the surface of a source.
+pub fn build_surface(source: &SurfaceSource) -> Result<Heightfield, DatasetError> {
+    match source {
+        SurfaceSource::Procedural(p) => Ok(procedural_scene(p)),
+        SurfaceSource::Las {
+            path,
+            ortho,
+            unit_m,
+            cell_m,
+        } => {
+            let cloud = read_point_cloud(path, *unit_m)?;
+            let cell = cell_m.unwrap_or_else(|| auto_cell_m(&cloud));
+            let mut hf = dsm(&cloud, cell, &path.display().to_string());
+            if let Some(img_path) = ortho {
+                let wld = world_file_for(img_path)
+                    .ok_or_else(|| DatasetError::Invalid(format!("{}: no world file beside it", img_path.display())))?;
+                let image = io::read_rgb(img_path)?;
+                hf.texture = Some(orthophoto_texture(image, read_world_file(&wld)?, &cloud)?);
+            }
+            Ok(hf)
+        }
+    }
+}
+
+/// How to render a flight.
+#[derive(Debug, Clone)]
+pub struct RenderSettings {
+    pub intrinsics: Intrinsics,
+    pub plan: FlightPlan,
+    /// Sparse point counts, e.g. 500, 1000, 2000, 4000.
+    pub counts: Vec<usize>,
+    pub noise: NoiseModel,
+    pub seed: u64,
+}
+
+/// One rendered keyframe.
+pub fn render_frame(hf: &Heightfield, s: &RenderSettings, pose: &Pose, index: usize) -> FrameData {
+    let view = render_view(hf, &s.intrinsics, pose);
+    let k = &s.intrinsics;
+    let sets = sparse_sets(&view.rgb, &view.depth_m, &s.counts, s.noise, s.seed.wrapping_add(index as u64));
+    FrameData {
+        sparse: sets
+            .into_iter()
+            .map(|(n, pts)| (n, io::sparse_image(k.width, k.height, &pts)))
+            .collect(),
+        rgb: view.rgb,
+        depth_m: view.depth_m,
+        labels: Some(view.labels),
+        world_from_camera: *pose,
+    }
+}
+
+/// The poses of the flight over the surface.
+pub fn flight_poses(hf: &Heightfield, s: &RenderSettings) -> Vec<Pose> {
+    let (_, median, _) = hf.height_stats();
+    plan(&s.plan, &s.intrinsics, hf.extent(), median)
+}
+
+/// Summary of a rendered sequence.
+#[derive(Debug, Clone)]
+pub struct RenderSummary {
+    pub root: PathBuf,
+    pub frames: usize,
+    /// Mean fraction of pixels with ground-truth depth.
+    pub mean_valid_fraction: f64,
+}
+
+/// Renders every keyframe of the flight into `out` (the TerrainMesh layout), calling
+/// `progress(done, total)` after each.
+pub fn render_sequence(
+    hf: &Heightfield,
+    s: &RenderSettings,
+    out: &Path,
+    source_description: &str,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<RenderSummary, DatasetError> {
+    let poses = flight_poses(hf, s);
+    let info = SequenceInfo {
+        intrinsics: s.intrinsics,
+        provenance: json!({
+            "source": source_description,
+            "surface": {
+                "cell_m": hf.cell_m,
+                "extent_m": hf.extent(),
+                "textured": hf.texture.is_some(),
+            },
+            "flight": s.plan,
+            "noise": s.noise,
+            "seed": s.seed,
+            "sparse_counts": s.counts,
+            "world_frame": "local ENU (x east, y north, z up), metres",
+        }),
+    };
+    let mut writer = SequenceWriter::create(out, info)?;
+    let mut valid = 0.0;
+    for (i, pose) in poses.iter().enumerate() {
+        let frame = render_frame(hf, s, pose, i);
+        valid += frame.depth_m.valid_fraction();
+        writer.write(&frame)?;
+        progress(i + 1, poses.len());
+    }
+    let root = writer.finish()?;
+    Ok(RenderSummary {
+        root,
+        frames: poses.len(),
+        mean_valid_fraction: valid / poses.len().max(1) as f64,
+    })
+}

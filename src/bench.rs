@@ -1,0 +1,102 @@
+//! `terrainmesh bench`: single-threaded micro-benchmarks on a procedural keyframe.
+
+use anyhow::{Context, Result};
+use serde_json::json;
+use std::time::Instant;
+use terrainmesh_dataset::flight::FlightPlan;
+use terrainmesh_dataset::generate::{RenderSettings, flight_poses, render_frame};
+use terrainmesh_dataset::io::sparse_points;
+use terrainmesh_dataset::procedural::{SceneParams, procedural_scene};
+use terrainmesh_dataset::sparse::NoiseModel;
+use terrainmesh_geometry::edt::edt_of_sparse_depth;
+use terrainmesh_geometry::metrics::point_metrics;
+use terrainmesh_geometry::raster::{Raster, rasterize_into};
+use terrainmesh_geometry::sdtri::sdtri_mesh;
+use terrainmesh_geometry::{GridMesh, InitSolver, Intrinsics, TriMesh};
+
+/// Median wall time of `f` over `repeats` runs (after one warm-up), milliseconds.
+fn median_ms(repeats: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut t: Vec<f64> = (0..repeats.max(1))
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_unstable_by(f64::total_cmp);
+    t[t.len() / 2]
+}
+
+pub fn run(json_out: bool, repeats: usize) -> Result<()> {
+    let k = Intrinsics::sensat_urban();
+    let hf = procedural_scene(&SceneParams {
+        size_m: 240.0,
+        cell_m: 0.25,
+        seed: 1,
+    });
+    let settings = RenderSettings {
+        intrinsics: k,
+        plan: FlightPlan {
+            frames: 3,
+            ..Default::default()
+        },
+        counts: vec![1000],
+        noise: NoiseModel::Slam,
+        seed: 1,
+    };
+    let pose = flight_poses(&hf, &settings)[1];
+    let frame = render_frame(&hf, &settings, &pose, 1);
+    let sparse = &frame.sparse[0].1;
+    let points = sparse_points(sparse);
+    let solver = InitSolver::new(GridMesh::new(32, k.width, k.height)?, k)?;
+    let init_ms = median_ms(repeats, || {
+        std::hint::black_box(solver.solve(&points).ok());
+    });
+    let init = solver.solve(&points).context("init")?;
+    let mesh = TriMesh::new(init.vertices_camera_m.clone(), solver.grid().faces.clone());
+    let mut raster = Raster::new(k.width, k.height);
+    let raster_ms = median_ms(repeats, || {
+        raster.clear();
+        rasterize_into(&k, &mesh.vertices, &mesh.faces, &mut raster);
+    });
+    let edt_ms = median_ms(repeats, || {
+        std::hint::black_box(edt_of_sparse_depth(sparse));
+    });
+    let sdtri_ms = median_ms(repeats, || {
+        std::hint::black_box(sdtri_mesh(&k, &points).ok());
+    });
+    let mut rng = rand_chacha_rng(3);
+    let p = mesh.sample_surface(10_000, &mut rng)?;
+    let gt_mesh = terrainmesh_geometry::metrics::pseudo_gt_mesh(&k, &frame.depth_m, 1);
+    let q = gt_mesh.sample_surface(10_000, &mut rng)?;
+    let chamfer_ms = median_ms(repeats, || {
+        std::hint::black_box(point_metrics(&p, &q, 0.5).ok());
+    });
+    let result = json!({
+        "init_ms": init_ms,
+        "raster_ms": raster_ms,
+        "edt_ms": edt_ms,
+        "sdtri_ms": sdtri_ms,
+        "chamfer_ms": chamfer_ms,
+        "points": points.len(),
+        "grid_vertices": solver.grid().vertex_count(),
+        "repeats": repeats,
+        "threads": 1,
+    });
+    if json_out {
+        println!("{}", serde_json::to_string_pretty(&result)?);
+    } else {
+        println!("init_ms    {init_ms:8.3}  (n = 1024, {} points, assemble + factor + solve)", points.len());
+        println!("raster_ms  {raster_ms:8.3}  (512x512 depth, 1024-vertex mesh)");
+        println!("edt_ms     {edt_ms:8.3}  (512x512)");
+        println!("sdtri_ms   {sdtri_ms:8.3}  ({} points)", points.len());
+        println!("chamfer_ms {chamfer_ms:8.3}  (10,000 vs 10,000, both directions, k-d trees)");
+    }
+    Ok(())
+}
+
+fn rand_chacha_rng(seed: u64) -> rand_chacha::ChaCha8Rng {
+    use rand::SeedableRng;
+    rand_chacha::ChaCha8Rng::seed_from_u64(seed)
+}

@@ -1,0 +1,139 @@
+//! `terrainmesh dataset render`.
+
+use crate::progress;
+use anyhow::{Context, Result, bail};
+use std::path::PathBuf;
+use terrainmesh_dataset::flight::FlightPlan;
+use terrainmesh_dataset::generate::{RenderSettings, SurfaceSource, build_surface, render_sequence};
+use terrainmesh_dataset::procedural::SceneParams;
+use terrainmesh_dataset::sparse::NoiseModel;
+use terrainmesh_geometry::Intrinsics;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct RenderArgs {
+    /// LAS/LAZ point cloud to fly over (otherwise `--scene procedural`).
+    #[arg(long)]
+    pub las: Option<PathBuf>,
+    /// Orthophoto draped over the LiDAR surface (world file beside it).
+    #[arg(long)]
+    pub ortho: Option<PathBuf>,
+    /// Built-in scene when no `--las` is given.
+    #[arg(long, default_value = "procedural")]
+    pub scene: String,
+    /// Side of the procedural scene, metres.
+    #[arg(long, default_value_t = 400.0)]
+    pub scene_size_m: f64,
+    /// Output sequence folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 100)]
+    pub frames: usize,
+    #[arg(long, default_value_t = 100.0)]
+    pub altitude_m: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Sparse depth noise: `none` (exact) or `slam`.
+    #[arg(long, default_value = "none")]
+    pub noise: NoiseModel,
+    /// Sparse point counts.
+    #[arg(long, value_delimiter = ',', default_value = "500,1000,2000,4000")]
+    pub points: Vec<usize>,
+    /// Lane direction, degrees counter-clockwise from east.
+    #[arg(long, default_value_t = 0.0)]
+    pub heading_deg: f64,
+    /// Camera tilt from nadir, degrees.
+    #[arg(long, default_value_t = 0.0)]
+    pub pitch_deg: f64,
+    /// Overlap of neighbouring lanes, 0..1.
+    #[arg(long, default_value_t = 0.6)]
+    pub side_overlap: f64,
+    /// DSM / scene grid spacing, metres (LiDAR default: from the point density).
+    #[arg(long)]
+    pub cell_m: Option<f64>,
+    /// Metres per LAS unit (default: from the file's WKT).
+    #[arg(long)]
+    pub unit_m: Option<f64>,
+    /// Image size (square) and focal length, pixels.
+    #[arg(long, default_value_t = 512)]
+    pub size: u32,
+    #[arg(long, default_value_t = 512.0)]
+    pub focal: f64,
+}
+
+impl RenderArgs {
+    pub fn source(&self) -> Result<SurfaceSource> {
+        Ok(match &self.las {
+            Some(path) => SurfaceSource::Las {
+                path: path.clone(),
+                ortho: self.ortho.clone(),
+                unit_m: self.unit_m,
+                cell_m: self.cell_m,
+            },
+            None => {
+                if self.scene != "procedural" {
+                    bail!("unknown scene `{}` (the built-in scene is `procedural`)", self.scene);
+                }
+                SurfaceSource::Procedural(SceneParams {
+                    size_m: self.scene_size_m,
+                    cell_m: self.cell_m.unwrap_or(0.25),
+                    seed: self.seed,
+                })
+            }
+        })
+    }
+
+    pub fn settings(&self) -> RenderSettings {
+        RenderSettings {
+            intrinsics: Intrinsics::square(self.size, self.focal),
+            plan: FlightPlan {
+                altitude_m: self.altitude_m,
+                side_overlap: self.side_overlap,
+                heading_deg: self.heading_deg,
+                pitch_deg: self.pitch_deg,
+                frames: self.frames,
+                seed: self.seed,
+                ..Default::default()
+            },
+            counts: self.points.clone(),
+            noise: self.noise,
+            seed: self.seed,
+        }
+    }
+}
+
+pub fn run(a: &RenderArgs) -> Result<()> {
+    let source = a.source()?;
+    let t = std::time::Instant::now();
+    let hf = build_surface(&source).context("building the surface")?;
+    let (x0, y0, x1, y1) = hf.extent();
+    let (lo, med, hi) = hf.height_stats();
+    eprintln!(
+        "surface: {} ({}x{} vertices, {:.2} m cells, {:.0} x {:.0} m, heights {:.1}..{:.1} m, median {:.1}) in {:.1} s",
+        hf.source,
+        hf.nx,
+        hf.ny,
+        hf.cell_m,
+        x1 - x0,
+        y1 - y0,
+        lo,
+        hi,
+        med,
+        t.elapsed().as_secs_f64()
+    );
+    let settings = a.settings();
+    let pb = progress::bar(a.frames, "rendering");
+    let desc = match &a.las {
+        Some(p) => format!("las {}{}", p.display(), a.ortho.as_ref().map(|o| format!(" + ortho {}", o.display())).unwrap_or_default()),
+        None => format!("procedural seed {} size {} m", a.seed, a.scene_size_m),
+    };
+    let summary = render_sequence(&hf, &settings, &a.out, &desc, |done, _| pb.set_position(done as u64))?;
+    pb.finish_and_clear();
+    println!(
+        "wrote {} frames to {} (mean valid depth {:.1} %) in {:.1} s",
+        summary.frames,
+        summary.root.display(),
+        100.0 * summary.mean_valid_fraction,
+        t.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
