@@ -23,6 +23,14 @@ pub struct FlightPlan {
     pub jitter_altitude: f64,
     pub jitter_deg: f64,
     pub seed: u64,
+    /// Keyframes are only placed where at least this fraction of the nadir footprint has
+    /// surface data (real LiDAR tiles are rarely rectangles).
+    #[serde(default = "default_min_coverage")]
+    pub min_coverage: f64,
+}
+
+fn default_min_coverage() -> f64 {
+    0.95
 }
 
 impl Default for FlightPlan {
@@ -37,6 +45,7 @@ impl Default for FlightPlan {
             jitter_altitude: 0.05,
             jitter_deg: 2.0,
             seed: 0,
+            min_coverage: default_min_coverage(),
         }
     }
 }
@@ -54,8 +63,17 @@ pub fn camera_rotation(heading: Vector3<f64>, pitch: f64) -> Matrix3<f64> {
 
 /// Plans the keyframe poses over the rectangle `(xmin, ymin, xmax, ymax)` at
 /// `ground_z_m + altitude`. Lanes are spaced so neighbouring nadir footprints overlap by
-/// `side_overlap`; lanes alternate direction.
-pub fn plan(plan: &FlightPlan, k: &Intrinsics, area: (f64, f64, f64, f64), ground_z_m: f64) -> Vec<Pose> {
+/// `side_overlap` and alternate direction. `coverage(x, y, side_m)` gives the fraction of a
+/// square footprint centred at `(x, y)` that has surface data: keyframes are spread evenly
+/// over the parts of the path where it reaches `min_coverage` (over the whole path when no
+/// part does).
+pub fn plan(
+    plan: &FlightPlan,
+    k: &Intrinsics,
+    area: (f64, f64, f64, f64),
+    ground_z_m: f64,
+    coverage: &dyn Fn(f64, f64, f64) -> f64,
+) -> Vec<Pose> {
     let (xmin, ymin, xmax, ymax) = area;
     let centre = Vector3::new((xmin + xmax) / 2.0, (ymin + ymax) / 2.0, 0.0);
     let psi = plan.heading_deg.to_radians();
@@ -73,29 +91,40 @@ pub fn plan(plan: &FlightPlan, k: &Intrinsics, area: (f64, f64, f64, f64), groun
     }
     let footprint = plan.altitude_m * k.width as f64 / k.fx;
     let spacing = (footprint * (1.0 - plan.side_overlap.clamp(0.0, 0.95))).max(1.0);
-    // Keep the footprints inside the area where it is large enough.
-    let margin_a = (footprint / 2.0).min((a1 - a0) / 4.0);
-    let margin_b = (footprint / 2.0).min((b1 - b0) / 4.0);
-    let (a0, a1, b0, b1) = (a0 + margin_a, a1 - margin_a, b0 + margin_b, b1 - margin_b);
+    // Lanes start half a lane spacing in from the edges.
+    let inset = (spacing / 2.0).min((b1 - b0) / 2.0);
+    let (b0, b1) = (b0 + inset, b1 - inset);
     let lanes = (((b1 - b0) / spacing).ceil() as usize + 1).max(1);
-    let lane_len = (a1 - a0).max(0.0);
     let lane_gap = if lanes > 1 { (b1 - b0) / (lanes - 1) as f64 } else { 0.0 };
-    let total = lane_len * lanes as f64 + lane_gap * (lanes - 1) as f64;
+    // Path samples every metre along each lane (serpentine).
+    let step = 1.0;
+    let per_lane = ((a1 - a0) / step).floor() as usize + 1;
+    let mut samples: Vec<(Vector3<f64>, Vector3<f64>)> = Vec::with_capacity(lanes * per_lane);
+    for lane in 0..lanes {
+        let b = b0 + lane as f64 * lane_gap;
+        for j in 0..per_lane {
+            let forward = lane % 2 == 0;
+            let t = j as f64 * step;
+            let a = if forward { a0 + t } else { a1 - t };
+            samples.push((centre + along * a + across * b, if forward { along } else { -along }));
+        }
+    }
+    let mut keep: Vec<usize> = (0..samples.len())
+        .filter(|&i| coverage(samples[i].0.x, samples[i].0.y, footprint) >= plan.min_coverage)
+        .collect();
+    if keep.is_empty() {
+        keep = (0..samples.len()).collect();
+    }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(plan.seed);
     let n = plan.frames.max(1);
     let mut poses = Vec::with_capacity(n);
     for i in 0..n {
-        // Arc length along the serpentine; frames on the lane changes are moved onto the
-        // end of the lane.
-        let s = if n == 1 { total / 2.0 } else { total * i as f64 / (n - 1) as f64 };
-        let period = lane_len + lane_gap;
-        let lane = ((s / period.max(1e-9)).floor() as usize).min(lanes - 1);
-        let within = (s - lane as f64 * period).min(lane_len);
-        let forward = lane % 2 == 0;
-        let a = if forward { a0 + within } else { a1 - within };
-        let b = b0 + lane as f64 * lane_gap;
-        let heading = if forward { along } else { -along };
-        let mut p = centre + along * a + across * b;
+        let pick = if n == 1 {
+            keep[keep.len() / 2]
+        } else {
+            keep[((keep.len() - 1) as f64 * i as f64 / (n - 1) as f64).round() as usize]
+        };
+        let (mut p, heading) = samples[pick];
         p.x += rng.random_range(-1.0..=1.0) * plan.jitter_m;
         p.y += rng.random_range(-1.0..=1.0) * plan.jitter_m;
         p.z = ground_z_m + plan.altitude_m * (1.0 + rng.random_range(-1.0..=1.0) * plan.jitter_altitude);
@@ -107,7 +136,7 @@ pub fn plan(plan: &FlightPlan, k: &Intrinsics, area: (f64, f64, f64, f64), groun
         );
         let pitch = plan.pitch_deg.to_radians() + rng.random_range(-1.0..=1.0) * plan.jitter_deg.to_radians();
         let mut rot = camera_rotation(h, pitch);
-        // Small roll about the optical axis direction of travel.
+        // Small roll about the optical axis.
         let roll = rng.random_range(-1.0..=1.0) * plan.jitter_deg.to_radians();
         rot *= nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), roll).into_inner();
         poses.push(Pose::from_axes(p, rot));
@@ -137,14 +166,30 @@ mod tests {
             frames: 120,
             ..Default::default()
         };
-        let poses = plan(&fp, &k, (0.0, 0.0, 350.0, 370.0), 10.0);
+        let full = |_: f64, _: f64, _: f64| 1.0;
+        let poses = plan(&fp, &k, (0.0, 0.0, 350.0, 370.0), 10.0, &full);
         assert_eq!(poses.len(), 120);
         for p in &poses {
             let t = p.translation_m;
             assert!(t.x > -5.0 && t.x < 355.0 && t.y > -5.0 && t.y < 375.0);
             assert!((t.z - 110.0).abs() <= 5.0 + 1e-9);
         }
-        let again = plan(&fp, &k, (0.0, 0.0, 350.0, 370.0), 10.0);
+        let again = plan(&fp, &k, (0.0, 0.0, 350.0, 370.0), 10.0, &full);
         assert_eq!(poses, again);
+    }
+
+    #[test]
+    fn keyframes_avoid_areas_without_data() {
+        let k = Intrinsics::sensat_urban();
+        let fp = FlightPlan {
+            frames: 50,
+            jitter_m: 0.0,
+            ..Default::default()
+        };
+        // Data only where x + y > 350 (a triangle, like the France tile).
+        let tri = |x: f64, y: f64, _: f64| if x + y > 350.0 { 1.0 } else { 0.0 };
+        for p in plan(&fp, &k, (0.0, 0.0, 350.0, 370.0), 0.0, &tri) {
+            assert!(p.translation_m.x + p.translation_m.y > 350.0);
+        }
     }
 }

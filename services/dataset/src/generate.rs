@@ -90,7 +90,7 @@ pub fn render_frame(hf: &Heightfield, s: &RenderSettings, pose: &Pose, index: us
 /// The poses of the flight over the surface.
 pub fn flight_poses(hf: &Heightfield, s: &RenderSettings) -> Vec<Pose> {
     let (_, median, _) = hf.height_stats();
-    plan(&s.plan, &s.intrinsics, hf.extent(), median)
+    plan(&s.plan, &s.intrinsics, hf.extent(), median, &hf.coverage_fn())
 }
 
 /// Summary of a rendered sequence.

@@ -80,7 +80,7 @@ pub fn render_view(hf: &Heightfield, k: &Intrinsics, world_from_camera: &Pose) -
     let cam: Vec<_> = mesh.vertices.iter().map(|p| rot * (p - t)).collect();
     rasterize_into(k, &cam, &mesh.faces, &mut raster);
     let rgb = match (&hf.texture, &mesh.uvs) {
-        (Some(tex), Some(uvs)) => raster.texture_image(&mesh.faces, uvs, &tex.image, BACKGROUND),
+        (Some(tex), Some(uvs)) => raster.texture_image(&mesh.faces, uvs, &tex.image, mesh.colors.as_deref(), BACKGROUND),
         _ => raster.color_image(&mesh.faces, mesh.colors.as_deref().unwrap_or(&[]), BACKGROUND),
     };
     let labels = raster.label_image(&mesh.faces, mesh.class_scores.as_deref().unwrap_or(&[]));

@@ -180,6 +180,33 @@ impl Heightfield {
         }
     }
 
+    /// A function giving the fraction of a square of side `side_m` centred at `(x, y)`
+    /// that has data (an integral image over the valid vertices).
+    pub fn coverage_fn(&self) -> impl Fn(f64, f64, f64) -> f64 + '_ {
+        let (nx, ny) = (self.nx, self.ny);
+        let mut integral = vec![0u32; (nx + 1) * (ny + 1)];
+        for r in 0..ny {
+            let mut row = 0u32;
+            for c in 0..nx {
+                row += self.height_m[self.idx(r, c)].is_finite() as u32;
+                integral[(r + 1) * (nx + 1) + c + 1] = integral[r * (nx + 1) + c + 1] + row;
+            }
+        }
+        move |x: f64, y: f64, side_m: f64| {
+            let half = side_m / 2.0;
+            let to_c = |v: f64| ((v - self.x0) / self.cell_m).round();
+            let to_r = |v: f64| ((v - self.y0) / self.cell_m).round();
+            let (c0, c1) = (to_c(x - half), to_c(x + half));
+            let (r0, r1) = (to_r(y - half), to_r(y + half));
+            let total = ((c1 - c0 + 1.0) * (r1 - r0 + 1.0)).max(1.0);
+            let cc = |v: f64| v.clamp(0.0, nx as f64) as usize;
+            let rr = |v: f64| v.clamp(0.0, ny as f64) as usize;
+            let (a0, a1, b0, b1) = (cc(c0), cc(c1 + 1.0), rr(r0), rr(r1 + 1.0));
+            let at = |r: usize, c: usize| integral[r * (nx + 1) + c] as f64;
+            (at(b1, a1) - at(b0, a1) - at(b1, a0) + at(b0, a0)) / total
+        }
+    }
+
     /// Fills cells without data from their valid neighbours (mean), `iterations` rings deep.
     /// Larger gaps stay without data.
     pub fn fill_holes(&mut self, iterations: usize) {

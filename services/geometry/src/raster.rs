@@ -130,16 +130,39 @@ impl Raster {
     }
 
     /// RGB image from per-vertex texture coordinates (0..1, v down) and an RGB texture,
-    /// sampled bilinearly with edge clamping; uncovered pixels get `background`.
-    pub fn texture_image(&self, faces: &[[u32; 3]], uvs: &[[f32; 2]], texture: &Image<u8>, background: [u8; 3]) -> Image<u8> {
+    /// sampled bilinearly. Where the coordinates leave the texture, the per-vertex
+    /// `fallback` colours are interpolated instead (edge-clamped texture without them).
+    /// Uncovered pixels get `background`.
+    pub fn texture_image(
+        &self,
+        faces: &[[u32; 3]],
+        uvs: &[[f32; 2]],
+        texture: &Image<u8>,
+        fallback: Option<&[[u8; 3]]>,
+        background: [u8; 3],
+    ) -> Image<u8> {
         let interp = self.interpolate(faces, uvs, [f32::NAN; 2]);
         let mut data = Vec::with_capacity(interp.len() * 3);
-        for (uv, &f) in interp.iter().zip(&self.face) {
+        for (i, (uv, &f)) in interp.iter().zip(&self.face).enumerate() {
             if f == NO_FACE {
                 data.extend_from_slice(&background);
                 continue;
             }
-            data.extend_from_slice(&sample_bilinear(texture, uv[0], uv[1]));
+            let inside = (0.0..=1.0).contains(&uv[0]) && (0.0..=1.0).contains(&uv[1]);
+            match fallback {
+                Some(colors) if !inside => {
+                    let tri = faces[f as usize];
+                    let b = self.bary[i];
+                    let mut c = [0.0f32; 3];
+                    for k in 0..3 {
+                        for d in 0..3 {
+                            c[d] += b[k] * colors[tri[k] as usize][d] as f32;
+                        }
+                    }
+                    data.extend(c.map(|x| x.round().clamp(0.0, 255.0) as u8));
+                }
+                _ => data.extend_from_slice(&sample_bilinear(texture, uv[0], uv[1])),
+            }
         }
         Image {
             width: self.width,
