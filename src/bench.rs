@@ -87,7 +87,10 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
     if json_out {
         println!("{}", serde_json::to_string_pretty(&result)?);
     } else {
-        println!("init_ms    {init_ms:8.3}  (n = 1024, {} points, assemble + factor + solve)", points.len());
+        println!(
+            "init_ms    {init_ms:8.3}  (n = 1024, {} points, assemble + factor + solve)",
+            points.len()
+        );
         println!("raster_ms  {raster_ms:8.3}  (512x512 depth, 1024-vertex mesh)");
         println!("edt_ms     {edt_ms:8.3}  (512x512)");
         println!("sdtri_ms   {sdtri_ms:8.3}  ({} points)", points.len());

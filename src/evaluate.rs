@@ -3,9 +3,11 @@
 use anyhow::{Context, Result, bail};
 use serde_json::{Map, Value, json};
 use std::path::Path;
-use terrainmesh_dataset::layout::{Sequence, SingleFrame};
 use terrainmesh_dataset::io::sparse_points;
-use terrainmesh_geometry::metrics::{EvalSettings, FrameMetrics, GroundTruthSamples, evaluate_mesh};
+use terrainmesh_dataset::layout::{Sequence, SingleFrame};
+use terrainmesh_geometry::metrics::{
+    EvalSettings, FrameMetrics, GroundTruthSamples, evaluate_mesh,
+};
 use terrainmesh_geometry::raster::Raster;
 use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
 use terrainmesh_geometry::{DepthImage, Intrinsics, TriMesh};
@@ -48,7 +50,18 @@ pub fn table_row(name: &str, m: &FrameMetrics) -> String {
 pub fn table_header() -> String {
     format!(
         "{:<12} {:>8} {:>8} {:>8} {:>8} {:>10} {:>8} {:>8} {:>7} {:>7} {:>7} {:>7}",
-        "method", "l2/AbsD", "RMSE", "AbsRel", "SqRel", "l3/Cham", "Acc", "Comp", "Prec", "Recall", "F", "cover"
+        "method",
+        "l2/AbsD",
+        "RMSE",
+        "AbsRel",
+        "SqRel",
+        "l3/Cham",
+        "Acc",
+        "Comp",
+        "Prec",
+        "Recall",
+        "F",
+        "cover"
     )
 }
 
@@ -73,7 +86,8 @@ pub struct EvalFrameArgs<'a> {
 /// `eval-frame DIR`: SD-tri and Init at 576 / 1024 / 2025 vertices on one frame, plus the
 /// authors' refined mesh when the folder has `refined_mesh/refine_depth.obj`.
 pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
-    let frame = SingleFrame::open(a.dir).with_context(|| format!("reading the frame in {}", a.dir.display()))?;
+    let frame = SingleFrame::open(a.dir)
+        .with_context(|| format!("reading the frame in {}", a.dir.display()))?;
     let k = a.intrinsics;
     if frame.rgb.width != k.width || frame.rgb.height != k.height {
         bail!(
@@ -93,7 +107,12 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
     let mut rec = Reconstructor::new();
     let mut out = Map::new();
     let mut rows = Vec::new();
-    for method in [Method::SdTri, Method::Init { grid_n: 24 }, Method::Init { grid_n: 32 }, Method::Init { grid_n: 45 }] {
+    for method in [
+        Method::SdTri,
+        Method::Init { grid_n: 24 },
+        Method::Init { grid_n: 32 },
+        Method::Init { grid_n: 45 },
+    ] {
         let mesh = rec.run(method, &k, &points)?;
         let (m, _) = eval_mesh(&k, &mesh, &frame.depth_m, &gts, &s)?;
         rows.push(table_row(&method.name(), &m));
@@ -159,7 +178,10 @@ pub fn parse_method(name: &str, grid: usize) -> Result<Method> {
     Ok(match name {
         "sdtri" => Method::SdTri,
         "init" => Method::Init { grid_n: grid },
-        other => match other.strip_prefix("init_").and_then(|n| n.parse::<usize>().ok()) {
+        other => match other
+            .strip_prefix("init_")
+            .and_then(|n| n.parse::<usize>().ok())
+        {
             Some(v) => {
                 let n = (v as f64).sqrt().round() as usize;
                 if n * n != v {
@@ -175,9 +197,14 @@ pub fn parse_method(name: &str, grid: usize) -> Result<Method> {
 /// `terrainmesh eval`: mean metrics over a sequence's frames, the table, JSON and figures.
 pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     use terrainmesh_dataset::viz;
-    let seq = Sequence::open(&a.dataset, None).with_context(|| format!("opening {}", a.dataset.display()))?;
+    let seq = Sequence::open(&a.dataset, None)
+        .with_context(|| format!("opening {}", a.dataset.display()))?;
     check_points(&seq, a.points)?;
-    let methods: Vec<Method> = a.methods.iter().map(|m| parse_method(m, a.grid)).collect::<Result<_>>()?;
+    let methods: Vec<Method> = a
+        .methods
+        .iter()
+        .map(|m| parse_method(m, a.grid))
+        .collect::<Result<_>>()?;
     let k = seq.intrinsics;
     let s = EvalSettings {
         seed: a.seed,
@@ -229,13 +256,19 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
             let rgb = seq.rgb(i)?;
             let range = viz::depth_range(&gt);
             let sparse_panel = viz::draw_points(&rgb, &points, range);
-            let mut panels: Vec<(String, terrainmesh_geometry::Image<u8>)> =
-                vec![("RGB".into(), rgb), (format!("{} POINTS", points.len()), sparse_panel)];
+            let mut panels: Vec<(String, terrainmesh_geometry::Image<u8>)> = vec![
+                ("RGB".into(), rgb),
+                (format!("{} POINTS", points.len()), sparse_panel),
+            ];
             for (m, r) in methods.iter().zip(&rasters) {
-                panels.push((m.name().to_uppercase(), viz::colorize_depth(&r.depth_image(), range)));
+                panels.push((
+                    m.name().to_uppercase(),
+                    viz::colorize_depth(&r.depth_image(), range),
+                ));
             }
             panels.push(("GROUND TRUTH".into(), viz::colorize_depth(&gt, range)));
-            let refs: Vec<(&str, &terrainmesh_geometry::Image<u8>)> = panels.iter().map(|(t, im)| (t.as_str(), im)).collect();
+            let refs: Vec<(&str, &terrainmesh_geometry::Image<u8>)> =
+                panels.iter().map(|(t, im)| (t.as_str(), im)).collect();
             figure_rows.push(viz::panel_row(&refs));
         }
     }

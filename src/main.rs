@@ -1,6 +1,7 @@
 //! The `terrainmesh` command line.
 
 mod bench;
+mod demo;
 mod evaluate;
 mod progress;
 mod render_cmd;
@@ -11,7 +12,11 @@ use std::path::PathBuf;
 use terrainmesh_geometry::Intrinsics;
 
 #[derive(Parser, Debug)]
-#[command(name = "terrainmesh", version, about = "Metric-semantic terrain meshes from drone keyframes")]
+#[command(
+    name = "terrainmesh",
+    version,
+    about = "Metric-semantic terrain meshes from drone keyframes"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -49,6 +54,9 @@ impl CameraArgs {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Render a procedural drone flight, reconstruct and evaluate every keyframe, and
+    /// write figures (needs no external data).
+    Demo(demo::DemoArgs),
     /// Evaluate SD-tri and Init (576/1024/2025 vertices) on one frame folder
     /// (RGB.png, GT_Depth.png, SparseDepth.png[, GT_Semantics.png]).
     EvalFrame {
@@ -88,12 +96,19 @@ enum DatasetCommand {
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
     match cli.command {
-        Command::EvalFrame { dir, json, camera, seed } => {
+        Command::EvalFrame {
+            dir,
+            json,
+            camera,
+            seed,
+        } => {
             evaluate::eval_frame(&evaluate::EvalFrameArgs {
                 dir: &dir,
                 intrinsics: camera.intrinsics(),
@@ -101,6 +116,7 @@ fn main() -> Result<()> {
                 seed,
             })?;
         }
+        Command::Demo(args) => demo::run(&args)?,
         Command::Eval(args) => {
             evaluate::eval_dataset(&args)?;
         }

@@ -5,7 +5,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 /// A progress bar over `len` items with a message; hidden when stderr is not a terminal
 /// unless `TERRAINMESH_PROGRESS=1`.
 pub fn bar(len: usize, message: &str) -> ProgressBar {
-    let pb = if std::io::IsTerminal::is_terminal(&std::io::stderr()) || std::env::var_os("TERRAINMESH_PROGRESS").is_some() {
+    let pb = if std::io::IsTerminal::is_terminal(&std::io::stderr())
+        || std::env::var_os("TERRAINMESH_PROGRESS").is_some()
+    {
         ProgressBar::new(len as u64)
     } else {
         ProgressBar::hidden()

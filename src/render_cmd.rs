@@ -4,7 +4,9 @@ use crate::progress;
 use anyhow::{Context, Result, bail};
 use std::path::PathBuf;
 use terrainmesh_dataset::flight::FlightPlan;
-use terrainmesh_dataset::generate::{RenderSettings, SurfaceSource, build_surface, render_sequence};
+use terrainmesh_dataset::generate::{
+    RenderSettings, SurfaceSource, build_surface, render_sequence,
+};
 use terrainmesh_dataset::procedural::SceneParams;
 use terrainmesh_dataset::sparse::NoiseModel;
 use terrainmesh_geometry::Intrinsics;
@@ -71,7 +73,10 @@ impl RenderArgs {
             },
             None => {
                 if self.scene != "procedural" {
-                    bail!("unknown scene `{}` (the built-in scene is `procedural`)", self.scene);
+                    bail!(
+                        "unknown scene `{}` (the built-in scene is `procedural`)",
+                        self.scene
+                    );
                 }
                 SurfaceSource::Procedural(SceneParams {
                     size_m: self.scene_size_m,
@@ -123,10 +128,19 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     let settings = a.settings();
     let pb = progress::bar(a.frames, "rendering");
     let desc = match &a.las {
-        Some(p) => format!("las {}{}", p.display(), a.ortho.as_ref().map(|o| format!(" + ortho {}", o.display())).unwrap_or_default()),
+        Some(p) => format!(
+            "las {}{}",
+            p.display(),
+            a.ortho
+                .as_ref()
+                .map(|o| format!(" + ortho {}", o.display()))
+                .unwrap_or_default()
+        ),
         None => format!("procedural seed {} size {} m", a.seed, a.scene_size_m),
     };
-    let summary = render_sequence(&hf, &settings, &a.out, &desc, |done, _| pb.set_position(done as u64))?;
+    let summary = render_sequence(&hf, &settings, &a.out, &desc, |done, _| {
+        pb.set_position(done as u64)
+    })?;
     pb.finish_and_clear();
     println!(
         "wrote {} frames to {} (mean valid depth {:.1} %) in {:.1} s",

@@ -81,7 +81,12 @@ pub fn plan(
     let across = Vector3::new(-psi.sin(), psi.cos(), 0.0);
     // Extent of the rectangle in the rotated frame.
     let corners = [(xmin, ymin), (xmax, ymin), (xmin, ymax), (xmax, ymax)];
-    let (mut a0, mut a1, mut b0, mut b1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    let (mut a0, mut a1, mut b0, mut b1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
     for (x, y) in corners {
         let d = Vector3::new(x, y, 0.0) - centre;
         a0 = a0.min(d.dot(&along));
@@ -95,7 +100,11 @@ pub fn plan(
     let inset = (spacing / 2.0).min((b1 - b0) / 2.0);
     let (b0, b1) = (b0 + inset, b1 - inset);
     let lanes = (((b1 - b0) / spacing).ceil() as usize + 1).max(1);
-    let lane_gap = if lanes > 1 { (b1 - b0) / (lanes - 1) as f64 } else { 0.0 };
+    let lane_gap = if lanes > 1 {
+        (b1 - b0) / (lanes - 1) as f64
+    } else {
+        0.0
+    };
     // Path samples every metre along each lane (serpentine).
     let step = 1.0;
     let per_lane = ((a1 - a0) / step).floor() as usize + 1;
@@ -106,7 +115,10 @@ pub fn plan(
             let forward = lane % 2 == 0;
             let t = j as f64 * step;
             let a = if forward { a0 + t } else { a1 - t };
-            samples.push((centre + along * a + across * b, if forward { along } else { -along }));
+            samples.push((
+                centre + along * a + across * b,
+                if forward { along } else { -along },
+            ));
         }
     }
     let mut keep: Vec<usize> = (0..samples.len())
@@ -127,14 +139,16 @@ pub fn plan(
         let (mut p, heading) = samples[pick];
         p.x += rng.random_range(-1.0..=1.0) * plan.jitter_m;
         p.y += rng.random_range(-1.0..=1.0) * plan.jitter_m;
-        p.z = ground_z_m + plan.altitude_m * (1.0 + rng.random_range(-1.0..=1.0) * plan.jitter_altitude);
+        p.z = ground_z_m
+            + plan.altitude_m * (1.0 + rng.random_range(-1.0..=1.0) * plan.jitter_altitude);
         let yaw = rng.random_range(-1.0..=1.0) * plan.jitter_deg.to_radians();
         let h = Vector3::new(
             heading.x * yaw.cos() - heading.y * yaw.sin(),
             heading.x * yaw.sin() + heading.y * yaw.cos(),
             0.0,
         );
-        let pitch = plan.pitch_deg.to_radians() + rng.random_range(-1.0..=1.0) * plan.jitter_deg.to_radians();
+        let pitch = plan.pitch_deg.to_radians()
+            + rng.random_range(-1.0..=1.0) * plan.jitter_deg.to_radians();
         let mut rot = camera_rotation(h, pitch);
         // Small roll about the optical axis.
         let roll = rng.random_range(-1.0..=1.0) * plan.jitter_deg.to_radians();

@@ -49,8 +49,12 @@ pub fn build_surface(source: &SurfaceSource) -> Result<Heightfield, DatasetError
             let cell = cell_m.unwrap_or_else(|| auto_cell_m(&cloud));
             let mut hf = dsm(&cloud, cell, &path.display().to_string());
             if let Some(img_path) = ortho {
-                let wld = world_file_for(img_path)
-                    .ok_or_else(|| DatasetError::Invalid(format!("{}: no world file beside it", img_path.display())))?;
+                let wld = world_file_for(img_path).ok_or_else(|| {
+                    DatasetError::Invalid(format!(
+                        "{}: no world file beside it",
+                        img_path.display()
+                    ))
+                })?;
                 let image = io::read_rgb(img_path)?;
                 hf.texture = Some(orthophoto_texture(image, read_world_file(&wld)?, &cloud)?);
             }
@@ -74,7 +78,13 @@ pub struct RenderSettings {
 pub fn render_frame(hf: &Heightfield, s: &RenderSettings, pose: &Pose, index: usize) -> FrameData {
     let view = render_view(hf, &s.intrinsics, pose);
     let k = &s.intrinsics;
-    let sets = sparse_sets(&view.rgb, &view.depth_m, &s.counts, s.noise, s.seed.wrapping_add(index as u64));
+    let sets = sparse_sets(
+        &view.rgb,
+        &view.depth_m,
+        &s.counts,
+        s.noise,
+        s.seed.wrapping_add(index as u64),
+    );
     FrameData {
         sparse: sets
             .into_iter()
@@ -90,7 +100,13 @@ pub fn render_frame(hf: &Heightfield, s: &RenderSettings, pose: &Pose, index: us
 /// The poses of the flight over the surface.
 pub fn flight_poses(hf: &Heightfield, s: &RenderSettings) -> Vec<Pose> {
     let (_, median, _) = hf.height_stats();
-    plan(&s.plan, &s.intrinsics, hf.extent(), median, &hf.coverage_fn())
+    plan(
+        &s.plan,
+        &s.intrinsics,
+        hf.extent(),
+        median,
+        &hf.coverage_fn(),
+    )
 }
 
 /// Summary of a rendered sequence.

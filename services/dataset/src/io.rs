@@ -33,9 +33,11 @@ pub fn read_rgb(path: &Path) -> Result<Image<u8>, DatasetError> {
 /// Writes an RGB8 image as PNG.
 pub fn write_rgb(path: &Path, img: &Image<u8>) -> Result<(), DatasetError> {
     let buf: ImageBuffer<Rgb<u8>, Vec<u8>> =
-        ImageBuffer::from_raw(img.width, img.height, img.data.clone()).ok_or_else(|| DatasetError::Image {
-            path: path.to_path_buf(),
-            reason: "buffer size does not match the image size".into(),
+        ImageBuffer::from_raw(img.width, img.height, img.data.clone()).ok_or_else(|| {
+            DatasetError::Image {
+                path: path.to_path_buf(),
+                reason: "buffer size does not match the image size".into(),
+            }
         })?;
     buf.save(path).map_err(|e| save_err(path, e))
 }
@@ -43,15 +45,25 @@ pub fn write_rgb(path: &Path, img: &Image<u8>) -> Result<(), DatasetError> {
 /// Reads a 16-bit depth PNG into metres (0 stays invalid).
 pub fn read_depth(path: &Path) -> Result<DepthImage, DatasetError> {
     let img = open(path)?;
-    if !matches!(img.color(), image::ColorType::L16 | image::ColorType::La16 | image::ColorType::Rgb16) {
+    if !matches!(
+        img.color(),
+        image::ColorType::L16 | image::ColorType::La16 | image::ColorType::Rgb16
+    ) {
         return Err(DatasetError::Image {
             path: path.to_path_buf(),
-            reason: format!("depth PNG must be 16-bit grayscale, found {:?}", img.color()),
+            reason: format!(
+                "depth PNG must be 16-bit grayscale, found {:?}",
+                img.color()
+            ),
         });
     }
     let img = img.to_luma16();
     let (w, h) = img.dimensions();
-    let data = img.into_raw().into_iter().map(|v| (v as f64 / DEPTH_PNG_SCALE) as f32).collect();
+    let data = img
+        .into_raw()
+        .into_iter()
+        .map(|v| (v as f64 / DEPTH_PNG_SCALE) as f32)
+        .collect();
     Ok(Image::from_vec(w, h, 1, data)?)
 }
 
@@ -61,16 +73,22 @@ pub fn encode_depth(d: f32) -> u16 {
         return 0;
     }
     let v = (d as f64 * DEPTH_PNG_SCALE).round();
-    if v >= 1.0 && v <= u16::MAX as f64 { v as u16 } else { 0 }
+    if v >= 1.0 && v <= u16::MAX as f64 {
+        v as u16
+    } else {
+        0
+    }
 }
 
 /// Writes a depth image (metres) as a 16-bit PNG.
 pub fn write_depth(path: &Path, depth: &DepthImage) -> Result<(), DatasetError> {
     let data: Vec<u16> = depth.data.iter().map(|d| encode_depth(*d)).collect();
     let buf: ImageBuffer<Luma<u16>, Vec<u16>> =
-        ImageBuffer::from_raw(depth.width, depth.height, data).ok_or_else(|| DatasetError::Image {
-            path: path.to_path_buf(),
-            reason: "buffer size does not match the image size".into(),
+        ImageBuffer::from_raw(depth.width, depth.height, data).ok_or_else(|| {
+            DatasetError::Image {
+                path: path.to_path_buf(),
+                reason: "buffer size does not match the image size".into(),
+            }
         })?;
     buf.save(path).map_err(|e| save_err(path, e))
 }
@@ -85,9 +103,11 @@ pub fn read_labels(path: &Path) -> Result<Image<u8>, DatasetError> {
 /// Writes an 8-bit single-channel image.
 pub fn write_gray(path: &Path, img: &Image<u8>) -> Result<(), DatasetError> {
     let buf: ImageBuffer<Luma<u8>, Vec<u8>> =
-        ImageBuffer::from_raw(img.width, img.height, img.data.clone()).ok_or_else(|| DatasetError::Image {
-            path: path.to_path_buf(),
-            reason: "buffer size does not match the image size".into(),
+        ImageBuffer::from_raw(img.width, img.height, img.data.clone()).ok_or_else(|| {
+            DatasetError::Image {
+                path: path.to_path_buf(),
+                reason: "buffer size does not match the image size".into(),
+            }
         })?;
     buf.save(path).map_err(|e| save_err(path, e))
 }

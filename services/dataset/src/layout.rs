@@ -65,7 +65,10 @@ impl Sequence {
     pub fn open(root: &Path, intrinsics: Option<Intrinsics>) -> Result<Self, DatasetError> {
         let images = root.join(IMAGES);
         if !images.is_dir() {
-            return Err(DatasetError::Layout(format!("{} has no {IMAGES}/ folder", root.display())));
+            return Err(DatasetError::Layout(format!(
+                "{} has no {IMAGES}/ folder",
+                root.display()
+            )));
         }
         let mut names: Vec<String> = std::fs::read_dir(&images)
             .map_err(|e| DatasetError::io(&images, e))?
@@ -79,7 +82,10 @@ impl Sequence {
             .collect();
         names.sort();
         if names.is_empty() {
-            return Err(DatasetError::Layout(format!("{} holds no PNG images", images.display())));
+            return Err(DatasetError::Layout(format!(
+                "{} holds no PNG images",
+                images.display()
+            )));
         }
         let pose_path = if root.join(POSES).is_file() {
             root.join(POSES)
@@ -91,7 +97,12 @@ impl Sequence {
                 .collect();
             match txts.as_slice() {
                 [one] => one.clone(),
-                _ => return Err(DatasetError::Layout(format!("{}: no {POSES} (and not exactly one .txt)", root.display()))),
+                _ => {
+                    return Err(DatasetError::Layout(format!(
+                        "{}: no {POSES} (and not exactly one .txt)",
+                        root.display()
+                    )));
+                }
             }
         };
         let poses = parse_tum_poses(&read_text(&pose_path)?)?;
@@ -102,7 +113,12 @@ impl Sequence {
                 .iter()
                 .find(|(idx, _)| idx == name || idx.trim_start_matches('0') == key)
                 .map(|(_, p)| *p)
-                .ok_or_else(|| DatasetError::Layout(format!("frame {name} has no pose in {}", pose_path.display())))?;
+                .ok_or_else(|| {
+                    DatasetError::Layout(format!(
+                        "frame {name} has no pose in {}",
+                        pose_path.display()
+                    ))
+                })?;
             frames.push(FrameEntry {
                 name: name.clone(),
                 world_from_camera: pose,
@@ -144,7 +160,9 @@ impl Sequence {
     }
 
     fn path(&self, dir: &str, i: usize) -> PathBuf {
-        self.root.join(dir).join(format!("{}.png", self.frames[i].name))
+        self.root
+            .join(dir)
+            .join(format!("{}.png", self.frames[i].name))
     }
 
     pub fn rgb(&self, i: usize) -> Result<Image<u8>, DatasetError> {
@@ -163,7 +181,11 @@ impl Sequence {
     /// Ground-truth labels, `None` when the sequence has no `Semantics_5/`.
     pub fn semantics(&self, i: usize) -> Result<Option<Image<u8>>, DatasetError> {
         let p = self.path(SEMANTICS, i);
-        if p.is_file() { io::read_labels(&p).map(Some) } else { Ok(None) }
+        if p.is_file() {
+            io::read_labels(&p).map(Some)
+        } else {
+            Ok(None)
+        }
     }
 }
 
@@ -214,7 +236,8 @@ impl SequenceWriter {
             std::fs::create_dir_all(&dir).map_err(|e| DatasetError::io(&dir, e))?;
             io::write_depth(&dir.join(&file), img)?;
         }
-        self.poses.push(frame.world_from_camera.to_tum_line(self.count));
+        self.poses
+            .push(frame.world_from_camera.to_tum_line(self.count));
         self.count += 1;
         Ok(name)
     }
@@ -222,9 +245,11 @@ impl SequenceWriter {
     /// Writes the pose file and `camera.json`.
     pub fn finish(self) -> Result<PathBuf, DatasetError> {
         let poses = self.root.join(POSES);
-        std::fs::write(&poses, self.poses.join("\n") + "\n").map_err(|e| DatasetError::io(&poses, e))?;
+        std::fs::write(&poses, self.poses.join("\n") + "\n")
+            .map_err(|e| DatasetError::io(&poses, e))?;
         let cam = self.root.join(CAMERA);
-        let json = serde_json::to_string_pretty(&self.info).map_err(|e| DatasetError::Layout(e.to_string()))?;
+        let json = serde_json::to_string_pretty(&self.info)
+            .map_err(|e| DatasetError::Layout(e.to_string()))?;
         std::fs::write(&cam, json).map_err(|e| DatasetError::io(&cam, e))?;
         Ok(self.root)
     }
@@ -247,11 +272,92 @@ impl SingleFrame {
             rgb: io::read_rgb(&dir.join("RGB.png"))?,
             depth_m: io::read_depth(&dir.join("GT_Depth.png"))?,
             sparse_m: io::read_depth(&dir.join("SparseDepth.png"))?,
-            labels: if sem.is_file() { Some(io::read_labels(&sem)?) } else { None },
+            labels: if sem.is_file() {
+                Some(io::read_labels(&sem)?)
+            } else {
+                None
+            },
         };
         if frame.depth_m.width != frame.rgb.width || frame.sparse_m.width != frame.rgb.width {
-            return Err(DatasetError::Layout("RGB, depth and sparse depth sizes differ".into()));
+            return Err(DatasetError::Layout(
+                "RGB, depth and sparse depth sizes differ".into(),
+            ));
         }
         Ok(frame)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::generate::{RenderSettings, flight_poses, render_frame};
+    use crate::procedural::{SceneParams, procedural_scene};
+    use crate::sparse::NoiseModel;
+    use terrainmesh_geometry::Intrinsics;
+
+    #[test]
+    fn sequence_round_trip() {
+        let root = std::env::temp_dir().join(format!("terrainmesh-layout-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let hf = procedural_scene(&SceneParams {
+            size_m: 160.0,
+            cell_m: 0.5,
+            seed: 2,
+        });
+        let k = Intrinsics::square(128, 128.0);
+        let s = RenderSettings {
+            intrinsics: k,
+            plan: crate::flight::FlightPlan {
+                frames: 3,
+                altitude_m: 60.0,
+                ..Default::default()
+            },
+            counts: vec![50, 100],
+            noise: NoiseModel::Slam,
+            seed: 4,
+        };
+        let info = SequenceInfo {
+            intrinsics: k,
+            provenance: serde_json::json!({"test": true}),
+        };
+        let mut w = SequenceWriter::create(&root, info).expect("create");
+        let mut written = Vec::new();
+        for (i, pose) in flight_poses(&hf, &s).iter().enumerate() {
+            let f = render_frame(&hf, &s, pose, i);
+            w.write(&f).expect("write");
+            written.push(f);
+        }
+        w.finish().expect("finish");
+        let seq = Sequence::open(&root, None).expect("open");
+        assert_eq!(seq.intrinsics, k);
+        assert_eq!(seq.sparse_counts, vec![50, 100]);
+        assert_eq!(seq.frames.len(), 3);
+        for (i, f) in written.iter().enumerate() {
+            assert_eq!(seq.rgb(i).expect("rgb"), f.rgb);
+            assert_eq!(seq.semantics(i).expect("sem").as_ref(), f.labels.as_ref());
+            let d = seq.depth(i).expect("depth");
+            for (a, b) in d.data.iter().zip(&f.depth_m.data) {
+                // 1 cm encoding.
+                assert!((a - b).abs() <= 0.005 + 1e-4, "{a} vs {b}");
+            }
+            let sp = seq.sparse(i, 100).expect("sparse");
+            assert_eq!(sp.data.iter().filter(|v| **v > 0.0).count(), 100);
+            let p = seq.frames[i].world_from_camera;
+            assert!((p.translation_m - f.world_from_camera.translation_m).norm() < 1e-5);
+            assert!(p.rotation.angle_to(&f.world_from_camera.rotation) < 1e-7);
+        }
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn missing_pose_is_a_layout_error() {
+        let root = std::env::temp_dir().join(format!("terrainmesh-layout-bad-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(root.join(IMAGES)).expect("mkdir");
+        io::write_rgb(&root.join(IMAGES).join("0000.png"), &Image::filled(4, 4, 3, 9)).expect("png");
+        std::fs::write(root.join(POSES), "# no frames\n").expect("poses");
+        let err = Sequence::open(&root, None).expect_err("no pose");
+        assert!(err.to_string().contains("has no pose"), "{err}");
+        let _ = std::fs::remove_dir_all(&root);
     }
 }

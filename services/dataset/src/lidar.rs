@@ -64,10 +64,13 @@ pub fn wkt_linear_unit_m(wkt: &str) -> Option<f64> {
             if let Some(start) = name_end {
                 let num: String = after[start..]
                     .chars()
-                    .take_while(|c| c.is_ascii_digit() || *c == '.' || *c == 'e' || *c == 'E' || *c == '-')
+                    .take_while(|c| {
+                        c.is_ascii_digit() || *c == '.' || *c == 'e' || *c == 'E' || *c == '-'
+                    })
                     .collect();
                 let name = after[..start].to_ascii_lowercase();
-                let angular = name.contains("degree") || name.contains("radian") || name.contains("grad");
+                let angular =
+                    name.contains("degree") || name.contains("radian") || name.contains("grad");
                 if let Ok(f) = num.parse::<f64>()
                     && !angular
                     && f > 0.0
@@ -122,17 +125,25 @@ pub fn read_point_cloud(path: &Path, unit_m: Option<f64>) -> Result<PointCloud, 
         if class == 7 || class == 18 || p.is_withheld {
             continue;
         }
-        cloud
-            .xyz
-            .push([(p.x - origin[0]) * unit, (p.y - origin[1]) * unit, p.z * unit]);
-        let c = p.color.map(|c| [c.red, c.green, c.blue]).unwrap_or([128, 128, 128]);
+        cloud.xyz.push([
+            (p.x - origin[0]) * unit,
+            (p.y - origin[1]) * unit,
+            p.z * unit,
+        ]);
+        let c = p
+            .color
+            .map(|c| [c.red, c.green, c.blue])
+            .unwrap_or([128, 128, 128]);
         max_channel = max_channel.max(c[0]).max(c[1]).max(c[2]);
         raw_rgb.push(c);
         cloud.las_class.push(class);
     }
     // LAS colours are nominally 16-bit; some writers store 8-bit values.
     let shift = if max_channel > 255 { 8 } else { 0 };
-    cloud.rgb = raw_rgb.into_iter().map(|c| c.map(|v| (v >> shift) as u8)).collect();
+    cloud.rgb = raw_rgb
+        .into_iter()
+        .map(|c| c.map(|v| (v >> shift) as u8))
+        .collect();
     if cloud.xyz.is_empty() {
         return Err(err("no usable points".into()));
     }
@@ -143,19 +154,31 @@ pub fn read_point_cloud(path: &Path, unit_m: Option<f64>) -> Result<PointCloud, 
 /// centres `x = A col + B row + C`, `y = D col + E row + F`.
 pub fn read_world_file(path: &Path) -> Result<[f64; 6], DatasetError> {
     let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
-    let v: Vec<f64> = text.split_whitespace().filter_map(|s| s.parse().ok()).collect();
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .filter_map(|s| s.parse().ok())
+        .collect();
     if v.len() != 6 {
-        return Err(DatasetError::Invalid(format!("{}: a world file has 6 numbers", path.display())));
+        return Err(DatasetError::Invalid(format!(
+            "{}: a world file has 6 numbers",
+            path.display()
+        )));
     }
     Ok([v[0], v[1], v[2], v[3], v[4], v[5]])
 }
 
 /// The texture of an orthophoto with its world file, in the cloud's local frame.
-pub fn orthophoto_texture(image: Image<u8>, world: [f64; 6], cloud: &PointCloud) -> Result<Texture, DatasetError> {
+pub fn orthophoto_texture(
+    image: Image<u8>,
+    world: [f64; 6],
+    cloud: &PointCloud,
+) -> Result<Texture, DatasetError> {
     let [a, d, b, e, c, f] = world;
     let det = a * e - b * d;
     if det.abs() < 1e-12 {
-        return Err(DatasetError::Invalid("world file transform is singular".into()));
+        return Err(DatasetError::Invalid(
+            "world file transform is singular".into(),
+        ));
     }
     // native = origin + local / unit; (col, row) = inv([a b; d e]) (native - (c, f)).
     let (ia, ib, id, ie) = (e / det, -b / det, -d / det, a / det);
@@ -216,7 +239,16 @@ pub fn dsm(cloud: &PointCloud, cell_m: f64, source: &str) -> Heightfield {
                 continue;
             }
             let mut top = f32::NEG_INFINITY;
-            for (dr, dc) in [(-1i64, -1i64), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)] {
+            for (dr, dc) in [
+                (-1i64, -1i64),
+                (-1, 0),
+                (-1, 1),
+                (0, -1),
+                (0, 1),
+                (1, -1),
+                (1, 0),
+                (1, 1),
+            ] {
                 let v = snapshot[hf.idx((r as i64 + dr) as usize, (c as i64 + dc) as usize)];
                 if v.is_finite() {
                     top = top.max(v);
@@ -262,8 +294,12 @@ mod tests {
             unit_m: 0.5,
         };
         // 1 unit per pixel, north-up: top-left pixel centre at (900, 2100).
-        let tex = orthophoto_texture(Image::filled(200, 100, 3, 0), [1.0, 0.0, 0.0, -1.0, 900.0, 2100.0], &cloud)
-            .expect("texture");
+        let tex = orthophoto_texture(
+            Image::filled(200, 100, 3, 0),
+            [1.0, 0.0, 0.0, -1.0, 900.0, 2100.0],
+            &cloud,
+        )
+        .expect("texture");
         // Local (0, 0) = native (1000, 2000) = col 100, row 100 -> u = 100.5 / 200.
         let uv = tex.map.uv(0.0, 0.0);
         assert!((uv[0] - 100.5 / 200.0).abs() < 1e-6 && (uv[1] - 100.5 / 100.0).abs() < 1e-6);

@@ -29,7 +29,9 @@ impl Default for SceneParams {
 }
 
 fn hash(ix: i64, iy: i64, seed: u64) -> f64 {
-    let mut h = (ix as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (iy as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F) ^ seed;
+    let mut h = (ix as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (iy as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
+        ^ seed;
     h ^= h >> 33;
     h = h.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
     h ^= h >> 33;
@@ -123,9 +125,18 @@ pub fn procedural_scene(p: &SceneParams) -> Heightfield {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(p.seed);
     let seed = p.seed;
     let size = p.size_m;
-    let mut hf = Heightfield::new(-size / 2.0, -size / 2.0, p.cell_m, n, n, format!("procedural seed {seed} size {size} m"));
+    let mut hf = Heightfield::new(
+        -size / 2.0,
+        -size / 2.0,
+        p.cell_m,
+        n,
+        n,
+        format!("procedural seed {seed} size {size} m"),
+    );
     let terrain = |x: f64, y: f64| {
-        12.0 * value_noise(x, y, 160.0, seed ^ 1) + 4.0 * value_noise(x, y, 55.0, seed ^ 2) + 0.8 * value_noise(x, y, 14.0, seed ^ 3)
+        12.0 * value_noise(x, y, 160.0, seed ^ 1)
+            + 4.0 * value_noise(x, y, 55.0, seed ^ 2)
+            + 0.8 * value_noise(x, y, 14.0, seed ^ 3)
     };
     // Roads: a few straight roads across the scene.
     let mut roads = Vec::new();
@@ -139,7 +150,11 @@ pub fn procedural_scene(p: &SceneParams) -> Heightfield {
             half_width: rng.random_range(3.5..6.5),
         });
     }
-    let near_road = |x: f64, y: f64, margin: f64| roads.iter().any(|r| r.coords(x, y).0.abs() < r.half_width + margin);
+    let near_road = |x: f64, y: f64, margin: f64| {
+        roads
+            .iter()
+            .any(|r| r.coords(x, y).0.abs() < r.half_width + margin)
+    };
     // Ground and roads.
     for r in 0..n {
         for c in 0..n {
@@ -225,7 +240,9 @@ pub fn procedural_scene(p: &SceneParams) -> Heightfield {
                     x.abs() < size / 2.0 - 2.0
                         && y.abs() < size / 2.0 - 2.0
                         && !near_road(x, y, 4.0)
-                        && !buildings.iter().any(|o| o.parts.iter().any(|q| q.contains(x, y, 4.0)))
+                        && !buildings
+                            .iter()
+                            .any(|o| o.parts.iter().any(|q| q.contains(x, y, 4.0)))
                 })
             })
         });
@@ -238,9 +255,23 @@ pub fn procedural_scene(p: &SceneParams) -> Heightfield {
             _ => Roof::Hip,
         };
         let tall = rng.random::<f64>() < 0.2;
-        let wall_m = if tall { rng.random_range(15.0..35.0) } else { rng.random_range(3.5..12.0) };
-        let palette_flat = [[150.0, 150.0, 150.0], [95.0, 95.0, 100.0], [185.0, 180.0, 170.0], [60.0, 62.0, 66.0]];
-        let palette_pitched = [[165.0, 75.0, 55.0], [75.0, 80.0, 92.0], [120.0, 85.0, 65.0], [140.0, 60.0, 50.0]];
+        let wall_m = if tall {
+            rng.random_range(15.0..35.0)
+        } else {
+            rng.random_range(3.5..12.0)
+        };
+        let palette_flat = [
+            [150.0, 150.0, 150.0],
+            [95.0, 95.0, 100.0],
+            [185.0, 180.0, 170.0],
+            [60.0, 62.0, 66.0],
+        ];
+        let palette_pitched = [
+            [165.0, 75.0, 55.0],
+            [75.0, 80.0, 92.0],
+            [120.0, 85.0, 65.0],
+            [140.0, 60.0, 50.0],
+        ];
         let color = if roof == Roof::Flat {
             palette_flat[rng.random_range(0..palette_flat.len())]
         } else {
@@ -255,7 +286,11 @@ pub fn procedural_scene(p: &SceneParams) -> Heightfield {
         });
     }
     for (bi, b) in buildings.iter().enumerate() {
-        let base = b.parts.iter().map(|q| terrain(q.cx, q.cy)).fold(f64::INFINITY, f64::min);
+        let base = b
+            .parts
+            .iter()
+            .map(|q| terrain(q.cx, q.cy))
+            .fold(f64::INFINITY, f64::min);
         for part in &b.parts {
             let rad = part.radius() + 1.0;
             let c0 = ((part.cx - rad - hf.x0) / p.cell_m).floor().max(0.0) as usize;
@@ -274,15 +309,30 @@ pub fn procedural_scene(p: &SceneParams) -> Heightfield {
                     let fine = hash(c as i64, r as i64, seed ^ 99 ^ bi as u64) - 0.5;
                     let (roof_h, tex) = match b.roof {
                         Roof::Flat => {
-                            let parapet = if to_long_edge.min(to_short_edge) < 0.4 { 0.6 } else { 0.0 };
+                            let parapet = if to_long_edge.min(to_short_edge) < 0.4 {
+                                0.6
+                            } else {
+                                0.0
+                            };
                             // A roof unit (HVAC box) near the centre of the main part.
-                            let unit = if a.abs() < 1.5 && (s - part.half_short * 0.3).abs() < 1.0 { 1.4 } else { 0.0 };
-                            let tex = if parapet > 0.0 { 1.15 } else if unit > 0.0 { 0.8 } else { 1.0 };
+                            let unit = if a.abs() < 1.5 && (s - part.half_short * 0.3).abs() < 1.0 {
+                                1.4
+                            } else {
+                                0.0
+                            };
+                            let tex = if parapet > 0.0 {
+                                1.15
+                            } else if unit > 0.0 {
+                                0.8
+                            } else {
+                                1.0
+                            };
                             (parapet + unit, tex)
                         }
                         Roof::Gable => {
                             let h = b.slope * to_long_edge;
-                            let shingles = 0.92 + 0.08 * ((to_long_edge / 0.35).fract() < 0.5) as i32 as f64;
+                            let shingles =
+                                0.92 + 0.08 * ((to_long_edge / 0.35).fract() < 0.5) as i32 as f64;
                             // The two slopes are lit differently.
                             (h, shingles * if s > 0.0 { 1.08 } else { 0.85 })
                         }
@@ -314,14 +364,23 @@ pub fn procedural_scene(p: &SceneParams) -> Heightfield {
     let mut trees: Vec<(f64, f64, f64, f64, [f64; 3])> = Vec::new();
     let clusters = (size * size / 9000.0) as usize + 2;
     for _ in 0..clusters {
-        let (cx, cy) = (rng.random_range(-0.5..0.5) * size, rng.random_range(-0.5..0.5) * size);
+        let (cx, cy) = (
+            rng.random_range(-0.5..0.5) * size,
+            rng.random_range(-0.5..0.5) * size,
+        );
         let spread = rng.random_range(8.0..30.0);
         for _ in 0..rng.random_range(4..35) {
             let u1: f64 = rng.random::<f64>().max(1e-9);
             let u2: f64 = rng.random();
             let rr = spread * (-2.0 * u1.ln()).sqrt();
             let th = 2.0 * std::f64::consts::PI * u2;
-            trees.push((cx + rr * th.cos(), cy + rr * th.sin(), rng.random_range(2.0..6.0), rng.random_range(6.0..20.0), [0.0; 3]));
+            trees.push((
+                cx + rr * th.cos(),
+                cy + rr * th.sin(),
+                rng.random_range(2.0..6.0),
+                rng.random_range(6.0..20.0),
+                [0.0; 3],
+            ));
         }
     }
     for road in roads.iter().take(2) {
@@ -332,18 +391,33 @@ pub fn procedural_scene(p: &SceneParams) -> Heightfield {
                 let x = road.px + road.dx * t - road.dy * side * sgn;
                 let y = road.py + road.dy * t + road.dx * side * sgn;
                 if x.abs() < size / 2.0 && y.abs() < size / 2.0 {
-                    trees.push((x, y, rng.random_range(2.0..3.5), rng.random_range(7.0..12.0), [0.0; 3]));
+                    trees.push((
+                        x,
+                        y,
+                        rng.random_range(2.0..3.5),
+                        rng.random_range(7.0..12.0),
+                        [0.0; 3],
+                    ));
                 }
             }
             t += rng.random_range(10.0..16.0);
         }
     }
-    let greens = [[45.0, 85.0, 40.0], [60.0, 100.0, 45.0], [35.0, 70.0, 38.0], [80.0, 105.0, 50.0]];
+    let greens = [
+        [45.0, 85.0, 40.0],
+        [60.0, 100.0, 45.0],
+        [35.0, 70.0, 38.0],
+        [80.0, 105.0, 50.0],
+    ];
     for (ti, tree) in trees.iter_mut().enumerate() {
         tree.4 = greens[ti % greens.len()];
     }
     for (ti, &(tx, ty, radius, height, color)) in trees.iter().enumerate() {
-        if near_road(tx, ty, 0.5) || buildings.iter().any(|b| b.parts.iter().any(|q| q.contains(tx, ty, radius * 0.5))) {
+        if near_road(tx, ty, 0.5)
+            || buildings
+                .iter()
+                .any(|b| b.parts.iter().any(|q| q.contains(tx, ty, radius * 0.5)))
+        {
             continue;
         }
         let ground = terrain(tx, ty);
@@ -369,7 +443,11 @@ pub fn procedural_scene(p: &SceneParams) -> Heightfield {
                     hf.height_m[k] = z;
                     let fine = hash(c as i64, r as i64, seed ^ 55) - 0.5;
                     // Sunlit top, darker rim.
-                    hf.color[k] = shade(color, 0.65 + 0.5 * (1.0 - d2) * (0.6 + 0.4 * clump), 22.0 * fine);
+                    hf.color[k] = shade(
+                        color,
+                        0.65 + 0.5 * (1.0 - d2) * (0.6 + 0.4 * clump),
+                        22.0 * fine,
+                    );
                     hf.class[k] = classes::VEGETATION;
                 }
             }
@@ -397,8 +475,16 @@ mod tests {
         for &c in &a.class {
             counts[c as usize] += 1;
         }
-        for c in [classes::GROUND, classes::VEGETATION, classes::BUILDING, classes::ROAD] {
-            assert!(counts[c as usize] > a.class.len() / 100, "class {c}: {counts:?}");
+        for c in [
+            classes::GROUND,
+            classes::VEGETATION,
+            classes::BUILDING,
+            classes::ROAD,
+        ] {
+            assert!(
+                counts[c as usize] > a.class.len() / 100,
+                "class {c}: {counts:?}"
+            );
         }
         assert!(a.height_m.iter().all(|h| h.is_finite()));
         // Buildings stand well above the terrain.

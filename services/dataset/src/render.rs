@@ -21,11 +21,20 @@ pub struct RenderedView {
 /// Vertex-index window `(r0, r1, c0, c1)` of the heightfield that the camera can see:
 /// the frustum between the planes of the lowest and highest surface point, projected to
 /// the ground grid. `None` when the camera sees none of the grid.
-pub fn visible_window(hf: &Heightfield, k: &Intrinsics, pose: &Pose) -> Option<(usize, usize, usize, usize)> {
+pub fn visible_window(
+    hf: &Heightfield,
+    k: &Intrinsics,
+    pose: &Pose,
+) -> Option<(usize, usize, usize, usize)> {
     let (zmin, _, zmax) = hf.height_stats();
     let (xmin, ymin, xmax, ymax) = hf.extent();
     let c = pose.translation_m;
-    let corners = [(0.0, 0.0), (k.width as f64, 0.0), (0.0, k.height as f64), (k.width as f64, k.height as f64)];
+    let corners = [
+        (0.0, 0.0),
+        (k.width as f64, 0.0),
+        (0.0, k.height as f64),
+        (k.width as f64, k.height as f64),
+    ];
     let mut lo = (f64::INFINITY, f64::INFINITY);
     let mut hi = (f64::NEG_INFINITY, f64::NEG_INFINITY);
     let mut unbounded = false;
@@ -80,8 +89,18 @@ pub fn render_view(hf: &Heightfield, k: &Intrinsics, world_from_camera: &Pose) -
     let cam: Vec<_> = mesh.vertices.iter().map(|p| rot * (p - t)).collect();
     rasterize_into(k, &cam, &mesh.faces, &mut raster);
     let rgb = match (&hf.texture, &mesh.uvs) {
-        (Some(tex), Some(uvs)) => raster.texture_image(&mesh.faces, uvs, &tex.image, mesh.colors.as_deref(), BACKGROUND),
-        _ => raster.color_image(&mesh.faces, mesh.colors.as_deref().unwrap_or(&[]), BACKGROUND),
+        (Some(tex), Some(uvs)) => raster.texture_image(
+            &mesh.faces,
+            uvs,
+            &tex.image,
+            mesh.colors.as_deref(),
+            BACKGROUND,
+        ),
+        _ => raster.color_image(
+            &mesh.faces,
+            mesh.colors.as_deref().unwrap_or(&[]),
+            BACKGROUND,
+        ),
     };
     let labels = raster.label_image(&mesh.faces, mesh.class_scores.as_deref().unwrap_or(&[]));
     RenderedView {

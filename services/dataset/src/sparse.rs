@@ -33,7 +33,9 @@ impl std::str::FromStr for NoiseModel {
         match s {
             "none" => Ok(Self::None),
             "slam" => Ok(Self::Slam),
-            other => Err(format!("unknown noise model `{other}` (expected none or slam)")),
+            other => Err(format!(
+                "unknown noise model `{other}` (expected none or slam)"
+            )),
         }
     }
 }
@@ -62,7 +64,9 @@ pub fn noisy_depth(model: NoiseModel, d: f64, pixel: usize, seed: u64) -> f64 {
     match model {
         NoiseModel::None => d,
         NoiseModel::Slam => {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ pixel as u64);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+                seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ pixel as u64,
+            );
             let noisy = if rng.random::<f64>() < SLAM_OUTLIER_FRACTION {
                 let mag = rng.random_range(0.1..0.3);
                 let sign = if rng.random::<bool>() { 1.0 } else { -1.0 };
@@ -84,14 +88,18 @@ pub fn corner_response(rgb: &Image<u8>) -> Vec<f32> {
         .chunks_exact(3)
         .map(|p| 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32)
         .collect();
-    let at = |r: isize, c: isize| gray[(r.clamp(0, h as isize - 1) as usize) * w + c.clamp(0, w as isize - 1) as usize];
+    let at = |r: isize, c: isize| {
+        gray[(r.clamp(0, h as isize - 1) as usize) * w + c.clamp(0, w as isize - 1) as usize]
+    };
     let mut ixx = vec![0f32; w * h];
     let mut iyy = vec![0f32; w * h];
     let mut ixy = vec![0f32; w * h];
     for r in 0..h as isize {
         for c in 0..w as isize {
-            let gx = (at(r - 1, c + 1) + 2.0 * at(r, c + 1) + at(r + 1, c + 1)) - (at(r - 1, c - 1) + 2.0 * at(r, c - 1) + at(r + 1, c - 1));
-            let gy = (at(r + 1, c - 1) + 2.0 * at(r + 1, c) + at(r + 1, c + 1)) - (at(r - 1, c - 1) + 2.0 * at(r - 1, c) + at(r - 1, c + 1));
+            let gx = (at(r - 1, c + 1) + 2.0 * at(r, c + 1) + at(r + 1, c + 1))
+                - (at(r - 1, c - 1) + 2.0 * at(r, c - 1) + at(r + 1, c - 1));
+            let gy = (at(r + 1, c - 1) + 2.0 * at(r + 1, c) + at(r + 1, c + 1))
+                - (at(r - 1, c - 1) + 2.0 * at(r - 1, c) + at(r - 1, c + 1));
             let i = r as usize * w + c as usize;
             ixx[i] = gx * gx;
             iyy[i] = gy * gy;
@@ -131,7 +139,12 @@ pub fn corner_response(rgb: &Image<u8>) -> Vec<f32> {
 }
 
 /// Keypoint pixels (row-major indices) in selection order, at most `max_count`.
-pub fn select_keypoints(rgb: &Image<u8>, depth: &DepthImage, max_count: usize, seed: u64) -> Vec<usize> {
+pub fn select_keypoints(
+    rgb: &Image<u8>,
+    depth: &DepthImage,
+    max_count: usize,
+    seed: u64,
+) -> Vec<usize> {
     let w = rgb.width as usize;
     let h = rgb.height as usize;
     let resp = corner_response(rgb);
@@ -169,7 +182,10 @@ pub fn select_keypoints(rgb: &Image<u8>, depth: &DepthImage, max_count: usize, s
     let mut order = Vec::with_capacity(max_count);
     let mut round = 0;
     loop {
-        let mut this_round: Vec<(f32, usize)> = buckets.iter().filter_map(|b| b.get(round).copied()).collect();
+        let mut this_round: Vec<(f32, usize)> = buckets
+            .iter()
+            .filter_map(|b| b.get(round).copied())
+            .collect();
         if this_round.is_empty() || order.len() >= max_count {
             break;
         }
@@ -207,9 +223,18 @@ pub fn sparse_sets(
     let w = depth.width as usize;
     let all: Vec<SparsePoint> = order
         .iter()
-        .map(|&i| SparsePoint::at_pixel(i / w, i % w, noisy_depth(model, depth.data[i] as f64, i, seed)))
+        .map(|&i| {
+            SparsePoint::at_pixel(
+                i / w,
+                i % w,
+                noisy_depth(model, depth.data[i] as f64, i, seed),
+            )
+        })
         .collect();
-    counts.iter().map(|&n| (n, all[..n.min(all.len())].to_vec())).collect()
+    counts
+        .iter()
+        .map(|&n| (n, all[..n.min(all.len())].to_vec()))
+        .collect()
 }
 
 #[cfg(test)]
@@ -220,7 +245,11 @@ mod tests {
         let mut data = Vec::new();
         for r in 0..size {
             for c in 0..size {
-                let v = if ((r / cell) + (c / cell)) % 2 == 0 { 30 } else { 220 };
+                let v = if ((r / cell) + (c / cell)) % 2 == 0 {
+                    30
+                } else {
+                    220
+                };
                 data.extend_from_slice(&[v, v, v]);
             }
         }
@@ -249,12 +278,23 @@ mod tests {
     fn slam_noise_has_the_stated_scale() {
         let n = 20000;
         let d = 80.0;
-        let errs: Vec<f64> = (0..n).map(|i| noisy_depth(NoiseModel::Slam, d, i, 3) - d).collect();
+        let errs: Vec<f64> = (0..n)
+            .map(|i| noisy_depth(NoiseModel::Slam, d, i, 3) - d)
+            .collect();
         let inliers: Vec<f64> = errs.iter().copied().filter(|e| e.abs() < 0.1 * d).collect();
         let sd = (inliers.iter().map(|e| e * e).sum::<f64>() / inliers.len() as f64).sqrt();
-        assert!((sd - slam_sigma_m(d)).abs() < 0.05 * slam_sigma_m(d), "sd {sd}");
+        assert!(
+            (sd - slam_sigma_m(d)).abs() < 0.05 * slam_sigma_m(d),
+            "sd {sd}"
+        );
         let outliers = errs.iter().filter(|e| e.abs() >= 0.1 * d).count() as f64 / n as f64;
-        assert!((outliers - SLAM_OUTLIER_FRACTION).abs() < 0.005, "{outliers}");
-        assert_eq!(noisy_depth(NoiseModel::Slam, d, 17, 3), noisy_depth(NoiseModel::Slam, d, 17, 3));
+        assert!(
+            (outliers - SLAM_OUTLIER_FRACTION).abs() < 0.005,
+            "{outliers}"
+        );
+        assert_eq!(
+            noisy_depth(NoiseModel::Slam, d, 17, 3),
+            noisy_depth(NoiseModel::Slam, d, 17, 3)
+        );
     }
 }

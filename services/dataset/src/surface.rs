@@ -3,8 +3,8 @@
 //! LiDAR DSM and the procedural scene are built as one of these, and keyframes are
 //! rendered from it.
 
-use terrainmesh_geometry::{Image, TriMesh, classes};
 use nalgebra::Vector3;
+use terrainmesh_geometry::{Image, TriMesh, classes};
 
 /// Affine map from local world metres `(x, y)` to texture coordinates `(u, v)` in 0..1.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -50,7 +50,14 @@ pub struct Heightfield {
 }
 
 impl Heightfield {
-    pub fn new(x0: f64, y0: f64, cell_m: f64, nx: usize, ny: usize, source: impl Into<String>) -> Self {
+    pub fn new(
+        x0: f64,
+        y0: f64,
+        cell_m: f64,
+        nx: usize,
+        ny: usize,
+        source: impl Into<String>,
+    ) -> Self {
         Self {
             x0,
             y0,
@@ -91,7 +98,12 @@ impl Heightfield {
 
     /// Min, median and max of the valid heights.
     pub fn height_stats(&self) -> (f64, f64, f64) {
-        let mut h: Vec<f32> = self.height_m.iter().copied().filter(|v| v.is_finite()).collect();
+        let mut h: Vec<f32> = self
+            .height_m
+            .iter()
+            .copied()
+            .filter(|v| v.is_finite())
+            .collect();
         if h.is_empty() {
             return (0.0, 0.0, 0.0);
         }
@@ -110,7 +122,8 @@ impl Heightfield {
         let r = (fr.floor() as usize).min(self.ny - 2);
         let (tx, ty) = (fc - c as f64, fr - r as f64);
         let h = |rr, cc| self.height_m[self.idx(rr, cc)] as f64;
-        let v = (1.0 - ty) * ((1.0 - tx) * h(r, c) + tx * h(r, c + 1)) + ty * ((1.0 - tx) * h(r + 1, c) + tx * h(r + 1, c + 1));
+        let v = (1.0 - ty) * ((1.0 - tx) * h(r, c) + tx * h(r, c + 1))
+            + ty * ((1.0 - tx) * h(r + 1, c) + tx * h(r + 1, c + 1));
         v.is_finite().then_some(v)
     }
 
@@ -150,7 +163,12 @@ impl Heightfield {
                 let d = cc + 1;
                 // Split along the diagonal with the smaller height difference (keeps roof
                 // ridges and wall edges sharp).
-                let (va, vb, vc, vd) = (valid(r, c), valid(r, c + 1), valid(r + 1, c), valid(r + 1, c + 1));
+                let (va, vb, vc, vd) = (
+                    valid(r, c),
+                    valid(r, c + 1),
+                    valid(r + 1, c),
+                    valid(r + 1, c + 1),
+                );
                 let h = |rr, cc2| self.height_m[self.idx(rr, cc2)];
                 let ad = (h(r, c) - h(r + 1, c + 1)).abs();
                 let bc = (h(r, c + 1) - h(r + 1, c)).abs();
@@ -221,7 +239,16 @@ impl Heightfield {
                     }
                     let (mut sum, mut n) = (0.0f32, 0u32);
                     let mut best: Option<usize> = None;
-                    for (dr, dc) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1), (-1, -1), (1, 1), (-1, 1), (1, -1)] {
+                    for (dr, dc) in [
+                        (-1i64, 0i64),
+                        (1, 0),
+                        (0, -1),
+                        (0, 1),
+                        (-1, -1),
+                        (1, 1),
+                        (-1, 1),
+                        (1, -1),
+                    ] {
                         let (rr, cc) = (r as i64 + dr, c as i64 + dc);
                         if rr < 0 || cc < 0 || rr >= self.ny as i64 || cc >= self.nx as i64 {
                             continue;

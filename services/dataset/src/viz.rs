@@ -5,15 +5,26 @@ use terrainmesh_geometry::{DepthImage, Image, SparsePoint, classes};
 /// The Turbo colour map (polynomial approximation), `t` in 0..1.
 pub fn turbo(t: f64) -> [u8; 3] {
     let t = t.clamp(0.0, 1.0);
-    let r = 0.13572138 + t * (4.61539260 + t * (-42.66032258 + t * (132.13108234 + t * (-152.94239396 + t * 59.28637943))));
-    let g = 0.09140261 + t * (2.19418839 + t * (4.84296658 + t * (-14.18503333 + t * (4.27729857 + t * 2.82956604))));
-    let b = 0.10667330 + t * (12.64194608 + t * (-60.58204836 + t * (110.36276771 + t * (-89.90310912 + t * 27.34824973))));
+    let r = 0.13572138
+        + t * (4.61539260
+            + t * (-42.66032258 + t * (132.13108234 + t * (-152.94239396 + t * 59.28637943))));
+    let g = 0.09140261
+        + t * (2.19418839
+            + t * (4.84296658 + t * (-14.18503333 + t * (4.27729857 + t * 2.82956604))));
+    let b = 0.10667330
+        + t * (12.64194608
+            + t * (-60.58204836 + t * (110.36276771 + t * (-89.90310912 + t * 27.34824973))));
     [r, g, b].map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
 }
 
 /// The 2nd and 98th percentile of the valid depths: a shared colour range.
 pub fn depth_range(depth: &DepthImage) -> (f64, f64) {
-    let mut v: Vec<f32> = depth.data.iter().copied().filter(|d| *d > 0.0 && d.is_finite()).collect();
+    let mut v: Vec<f32> = depth
+        .data
+        .iter()
+        .copied()
+        .filter(|d| *d > 0.0 && d.is_finite())
+        .collect();
     if v.is_empty() {
         return (0.0, 1.0);
     }
@@ -162,7 +173,8 @@ pub fn panel_row(panels: &[(&str, &Image<u8>)]) -> Image<u8> {
     let gap = 6u32;
     let caption = 24u32;
     let h = panels.iter().map(|p| p.1.height).max().unwrap_or(0) + caption;
-    let w = panels.iter().map(|p| p.1.width).sum::<u32>() + gap * (panels.len().saturating_sub(1) as u32);
+    let w = panels.iter().map(|p| p.1.width).sum::<u32>()
+        + gap * (panels.len().saturating_sub(1) as u32);
     let mut out = Image::filled(w.max(1), h.max(1), 3, 255u8);
     let mut x0 = 0;
     for (title, img) in panels {
@@ -170,7 +182,11 @@ pub fn panel_row(panels: &[(&str, &Image<u8>)]) -> Image<u8> {
         for r in 0..img.height {
             for c in 0..img.width {
                 let src = img.pixel(r, c);
-                let px: [u8; 3] = if img.channels == 1 { [src[0]; 3] } else { [src[0], src[1], src[2]] };
+                let px: [u8; 3] = if img.channels == 1 {
+                    [src[0]; 3]
+                } else {
+                    [src[0], src[1], src[2]]
+                };
                 let i = (((r + caption) * w + x0 + c) * 3) as usize;
                 out.data[i..i + 3].copy_from_slice(&px);
             }

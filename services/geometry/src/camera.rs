@@ -111,7 +111,10 @@ impl Pose {
     pub fn from_tum(t: [f64; 3], q_xyzw: [f64; 4]) -> Result<Self, GeometryError> {
         let [x, y, z, w] = q_xyzw;
         let norm = (x * x + y * y + z * z + w * w).sqrt();
-        if !norm.is_finite() || (norm - 1.0).abs() > QUATERNION_NORM_TOLERANCE || t.iter().any(|v| !v.is_finite()) {
+        if !norm.is_finite()
+            || (norm - 1.0).abs() > QUATERNION_NORM_TOLERANCE
+            || t.iter().any(|v| !v.is_finite())
+        {
             return Err(GeometryError::NonUnitQuaternion { x, y, z, w, norm });
         }
         Ok(Self {
@@ -121,7 +124,10 @@ impl Pose {
     }
 
     /// From a rotation matrix whose columns are the camera axes in world coordinates.
-    pub fn from_axes(translation_m: Vector3<f64>, world_from_camera_rotation: Matrix3<f64>) -> Self {
+    pub fn from_axes(
+        translation_m: Vector3<f64>,
+        world_from_camera_rotation: Matrix3<f64>,
+    ) -> Self {
         let rot = nalgebra::Rotation3::from_matrix(&world_from_camera_rotation);
         Self {
             translation_m,
@@ -162,7 +168,10 @@ impl Pose {
     pub fn to_tum_line(&self, idx: usize) -> String {
         let t = self.translation_m;
         let [x, y, z, w] = self.quaternion_xyzw();
-        format!("{idx} {:.6} {:.6} {:.6} {:.9} {:.9} {:.9} {:.9}", t.x, t.y, t.z, x, y, z, w)
+        format!(
+            "{idx} {:.6} {:.6} {:.6} {:.9} {:.9} {:.9} {:.9}",
+            t.x, t.y, t.z, x, y, z, w
+        )
     }
 }
 
@@ -179,7 +188,10 @@ pub fn parse_tum_poses(text: &str) -> Result<Vec<(String, Pose)>, GeometryError>
         if fields.len() != 8 {
             return Err(GeometryError::BadPoseLine {
                 line: i + 1,
-                reason: format!("expected 8 fields `idx tx ty tz qx qy qz qw`, got {}", fields.len()),
+                reason: format!(
+                    "expected 8 fields `idx tx ty tz qx qy qz qw`, got {}",
+                    fields.len()
+                ),
             });
         }
         let mut v = [0.0f64; 7];
@@ -215,8 +227,11 @@ mod tests {
 
     #[test]
     fn pose_round_trip_and_tum() {
-        let pose = Pose::from_tum([1.0, -2.0, 100.0], [0.0, 0.7071067811865476, 0.0, 0.7071067811865476])
-            .expect("unit");
+        let pose = Pose::from_tum(
+            [1.0, -2.0, 100.0],
+            [0.0, 0.7071067811865476, 0.0, 0.7071067811865476],
+        )
+        .expect("unit");
         let p = Vector3::new(3.0, 4.0, 5.0);
         let back = pose.camera_from_world(&pose.world_from_camera(&p));
         assert!((back - p).norm() < 1e-12);

@@ -20,7 +20,8 @@ fn dt_1d(f: &[f64], d: &mut [f64], v: &mut [usize], z: &mut [f64]) {
         let mut s;
         loop {
             let p = v[k];
-            s = ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64)) / (2.0 * q as f64 - 2.0 * p as f64);
+            s = ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64))
+                / (2.0 * q as f64 - 2.0 * p as f64);
             if s <= z[k] && k > 0 {
                 k -= 1;
             } else {
@@ -84,10 +85,17 @@ pub fn squared_edt(seeds: &[bool], width: usize, height: usize) -> Vec<f64> {
 /// Euclidean distance (pixels) to the nearest valid pixel of a sparse depth image
 /// (valid = depth > 0).
 pub fn edt_of_sparse_depth(sparse_depth_m: &Image<f32>) -> Image<f32> {
-    let seeds: Vec<bool> = sparse_depth_m.data.iter().map(|d| *d > 0.0 && d.is_finite()).collect();
+    let seeds: Vec<bool> = sparse_depth_m
+        .data
+        .iter()
+        .map(|d| *d > 0.0 && d.is_finite())
+        .collect();
     let w = sparse_depth_m.width as usize;
     let h = sparse_depth_m.height as usize;
-    let data = squared_edt(&seeds, w, h).iter().map(|d| d.sqrt() as f32).collect();
+    let data = squared_edt(&seeds, w, h)
+        .iter()
+        .map(|d| d.sqrt() as f32)
+        .collect();
     Image {
         width: sparse_depth_m.width,
         height: sparse_depth_m.height,
@@ -104,7 +112,13 @@ mod tests {
     #[test]
     fn matches_brute_force() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
-        for &(w, h, count) in &[(37usize, 23usize, 5usize), (64, 64, 60), (1, 17, 2), (40, 1, 3), (30, 30, 1)] {
+        for &(w, h, count) in &[
+            (37usize, 23usize, 5usize),
+            (64, 64, 60),
+            (1, 17, 2),
+            (40, 1, 3),
+            (30, 30, 1),
+        ] {
             let mut seeds = vec![false; w * h];
             let mut pts = Vec::new();
             for _ in 0..count {
@@ -127,6 +141,10 @@ mod tests {
 
     #[test]
     fn no_seeds_is_infinite() {
-        assert!(squared_edt(&[false; 12], 4, 3).iter().all(|d| d.is_infinite()));
+        assert!(
+            squared_edt(&[false; 12], 4, 3)
+                .iter()
+                .all(|d| d.is_infinite())
+        );
     }
 }

@@ -141,7 +141,11 @@ impl GridMesh {
 
     /// Camera-frame vertices for per-vertex depths (camera z, metres).
     pub fn vertices_from_depths(&self, k: &Intrinsics, depth_m: &[f64]) -> Vec<Vector3<f64>> {
-        self.rays(k).iter().zip(depth_m).map(|(r, d)| r * *d).collect()
+        self.rays(k)
+            .iter()
+            .zip(depth_m)
+            .map(|(r, d)| r * *d)
+            .collect()
     }
 
     /// Rows of the uniform degree-normalized Laplacian `L_n = I - G^-1 A`, as
@@ -166,7 +170,8 @@ impl GridMesh {
             .iter()
             .enumerate()
             .map(|(i, nb)| {
-                let mean = nb.iter().map(|&j| values[j as usize]).sum::<Vector3<f64>>() / nb.len() as f64;
+                let mean =
+                    nb.iter().map(|&j| values[j as usize]).sum::<Vector3<f64>>() / nb.len() as f64;
                 values[i] - mean
             })
             .collect()
@@ -206,7 +211,13 @@ mod tests {
     #[test]
     fn locate_reproduces_position() {
         let g = GridMesh::new(24, 512, 512).expect("grid");
-        for &(u, v) in &[(0.5, 0.5), (255.5, 17.5), (511.5, 511.5), (100.0, 400.25), (-1.0, 512.9)] {
+        for &(u, v) in &[
+            (0.5, 0.5),
+            (255.5, 17.5),
+            (511.5, 511.5),
+            (100.0, 400.25),
+            (-1.0, 512.9),
+        ] {
             let loc = g.locate(u, v);
             let (mut pu, mut pv, mut sum) = (0.0, 0.0, 0.0);
             for k in 0..3 {

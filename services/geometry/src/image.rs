@@ -23,7 +23,12 @@ impl<T: Copy> Image<T> {
     }
 
     /// Wraps a buffer, checking its length.
-    pub fn from_vec(width: u32, height: u32, channels: u32, data: Vec<T>) -> Result<Self, GeometryError> {
+    pub fn from_vec(
+        width: u32,
+        height: u32,
+        channels: u32,
+        data: Vec<T>,
+    ) -> Result<Self, GeometryError> {
         let expected = (width as usize) * (height as usize) * (channels as usize);
         if data.len() != expected {
             return Err(GeometryError::BadImageSize {
@@ -71,7 +76,11 @@ impl DepthImage {
 
     /// Fraction of pixels with a valid depth.
     pub fn valid_fraction(&self) -> f64 {
-        let valid = self.data.iter().filter(|d| **d > 0.0 && d.is_finite()).count();
+        let valid = self
+            .data
+            .iter()
+            .filter(|d| **d > 0.0 && d.is_finite())
+            .count();
         valid as f64 / self.data.len().max(1) as f64
     }
 }

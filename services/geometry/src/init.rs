@@ -18,7 +18,8 @@ use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::perm::PermRef;
 use faer::sparse::linalg::SupernodalThreshold;
 use faer::sparse::linalg::cholesky::{
-    CholeskySymbolicParams, LltRef, SymbolicCholesky, SymmetricOrdering, factorize_symbolic_cholesky,
+    CholeskySymbolicParams, LltRef, SymbolicCholesky, SymmetricOrdering,
+    factorize_symbolic_cholesky,
 };
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat};
 use faer::{Conj, Mat, Par, Side};
@@ -65,7 +66,9 @@ struct Workspace {
 
 impl std::fmt::Debug for Workspace {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Workspace").field("l_values", &self.l_values.len()).finish()
+        f.debug_struct("Workspace")
+            .field("l_values", &self.l_values.len())
+            .finish()
     }
 }
 
@@ -108,7 +111,11 @@ impl InitSolver {
         Self::with_weight(grid, intrinsics, DEFAULT_LAPLACIAN_WEIGHT)
     }
 
-    pub fn with_weight(grid: GridMesh, intrinsics: Intrinsics, laplacian_weight: f64) -> Result<Self, GeometryError> {
+    pub fn with_weight(
+        grid: GridMesh,
+        intrinsics: Intrinsics,
+        laplacian_weight: f64,
+    ) -> Result<Self, GeometryError> {
         intrinsics.validate()?;
         let nv = grid.vertex_count();
         // Dense-per-column accumulation of L^T L: (L^T L)_{ab} = sum_k L_ka L_kb.
@@ -150,7 +157,9 @@ impl InitSolver {
             row_idx[range.clone()]
                 .binary_search(&r)
                 .map(|k| range.start + k)
-                .map_err(|_| GeometryError::Solver(format!("entry ({r}, {c}) missing from the pattern")))
+                .map_err(|_| {
+                    GeometryError::Solver(format!("entry ({r}, {c}) missing from the pattern"))
+                })
         };
         let mut face_slots = Vec::with_capacity(grid.faces.len());
         for f in &grid.faces {
@@ -203,7 +212,10 @@ impl InitSolver {
     }
 
     /// Checks sparse points: non-empty, finite positive depths, inside the image.
-    pub fn validate_points(intrinsics: &Intrinsics, points: &[SparsePoint]) -> Result<(), GeometryError> {
+    pub fn validate_points(
+        intrinsics: &Intrinsics,
+        points: &[SparsePoint],
+    ) -> Result<(), GeometryError> {
         if points.is_empty() {
             return Err(GeometryError::NoSparsePoints);
         }
@@ -280,7 +292,9 @@ impl InitSolver {
                 MemStack::new(&mut ws.stack),
                 Default::default(),
             )
-            .map_err(|e| GeometryError::Solver(format!("normal matrix is not positive definite: {e:?}")))?;
+            .map_err(|e| {
+                GeometryError::Solver(format!("normal matrix is not positive definite: {e:?}"))
+            })?;
         LltRef::new(&self.symbolic, &ws.l_values).solve_in_place_with_conj(
             Conj::No,
             rhs.as_mut(),
@@ -351,8 +365,10 @@ mod tests {
                 for f in &grid.faces {
                     let [p0, p1, p2] = f.map(|i| grid.pixels[i as usize]);
                     let det = (p1[0] - p0[0]) * (p2[1] - p0[1]) - (p2[0] - p0[0]) * (p1[1] - p0[1]);
-                    let l1 = ((p.u - p0[0]) * (p2[1] - p0[1]) - (p2[0] - p0[0]) * (p.v - p0[1])) / det;
-                    let l2 = ((p1[0] - p0[0]) * (p.v - p0[1]) - (p.u - p0[0]) * (p1[1] - p0[1])) / det;
+                    let l1 =
+                        ((p.u - p0[0]) * (p2[1] - p0[1]) - (p2[0] - p0[0]) * (p.v - p0[1])) / det;
+                    let l2 =
+                        ((p1[0] - p0[0]) * (p.v - p0[1]) - (p.u - p0[0]) * (p1[1] - p0[1])) / det;
                     let l0 = 1.0 - l1 - l2;
                     if l0 >= -1e-12 && l1 >= -1e-12 && l2 >= -1e-12 {
                         a[(r, f[0] as usize)] = l0;
@@ -373,7 +389,12 @@ mod tests {
             let reference = a.svd(true, true).solve(&b, 1e-14).expect("svd solve");
             for i in 0..nv {
                 let rel = (got.inverse_depth_per_m[i] - reference[i]).abs() / reference[i].abs();
-                assert!(rel < 1e-8, "n {n} vertex {i}: {} vs {}", got.inverse_depth_per_m[i], reference[i]);
+                assert!(
+                    rel < 1e-8,
+                    "n {n} vertex {i}: {} vs {}",
+                    got.inverse_depth_per_m[i],
+                    reference[i]
+                );
             }
         }
     }
@@ -384,7 +405,8 @@ mod tests {
         // interpolation reproduces and L_n annihilates only for constants; a constant
         // depth is recovered exactly.
         let k = Intrinsics::sensat_urban();
-        let solver = InitSolver::new(GridMesh::new(32, 512, 512).expect("grid"), k).expect("solver");
+        let solver =
+            InitSolver::new(GridMesh::new(32, 512, 512).expect("grid"), k).expect("solver");
         let pts: Vec<_> = random_points(&k, 1000, 3)
             .into_iter()
             .map(|p| SparsePoint { depth_m: 80.0, ..p })
@@ -400,12 +422,36 @@ mod tests {
     fn rejects_bad_input() {
         let k = Intrinsics::sensat_urban();
         let solver = InitSolver::new(GridMesh::new(8, 512, 512).expect("grid"), k).expect("solver");
-        assert_eq!(solver.solve(&[]).expect_err("empty"), GeometryError::NoSparsePoints);
-        let nan = [SparsePoint { u: 3.0, v: 3.0, depth_m: f64::NAN }];
-        assert!(matches!(solver.solve(&nan), Err(GeometryError::BadDepth { index: 0, .. })));
-        let neg = [SparsePoint { u: 3.0, v: 3.0, depth_m: -1.0 }];
-        assert!(matches!(solver.solve(&neg), Err(GeometryError::BadDepth { .. })));
-        let out = [SparsePoint { u: 600.0, v: 3.0, depth_m: 10.0 }];
-        assert!(matches!(solver.solve(&out), Err(GeometryError::PointOutsideImage { .. })));
+        assert_eq!(
+            solver.solve(&[]).expect_err("empty"),
+            GeometryError::NoSparsePoints
+        );
+        let nan = [SparsePoint {
+            u: 3.0,
+            v: 3.0,
+            depth_m: f64::NAN,
+        }];
+        assert!(matches!(
+            solver.solve(&nan),
+            Err(GeometryError::BadDepth { index: 0, .. })
+        ));
+        let neg = [SparsePoint {
+            u: 3.0,
+            v: 3.0,
+            depth_m: -1.0,
+        }];
+        assert!(matches!(
+            solver.solve(&neg),
+            Err(GeometryError::BadDepth { .. })
+        ));
+        let out = [SparsePoint {
+            u: 600.0,
+            v: 3.0,
+            depth_m: 10.0,
+        }];
+        assert!(matches!(
+            solver.solve(&out),
+            Err(GeometryError::PointOutsideImage { .. })
+        ));
     }
 }

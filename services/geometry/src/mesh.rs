@@ -46,12 +46,20 @@ impl TriMesh {
     /// Axis-aligned bounds `(min, max)`; `None` for a mesh without vertices.
     pub fn bounds(&self) -> Option<(Vector3<f64>, Vector3<f64>)> {
         let first = *self.vertices.first()?;
-        Some(self.vertices.iter().fold((first, first), |(lo, hi), v| (lo.inf(v), hi.sup(v))))
+        Some(
+            self.vertices
+                .iter()
+                .fold((first, first), |(lo, hi), v| (lo.inf(v), hi.sup(v))),
+        )
     }
 
     /// Draws `count` points uniformly over the surface (area-weighted face choice, then a
     /// uniform point in the face). Degenerate meshes give an error.
-    pub fn sample_surface<R: Rng>(&self, count: usize, rng: &mut R) -> Result<Vec<[f64; 3]>, GeometryError> {
+    pub fn sample_surface<R: Rng>(
+        &self,
+        count: usize,
+        rng: &mut R,
+    ) -> Result<Vec<[f64; 3]>, GeometryError> {
         let areas = self.face_areas();
         let mut cumulative = Vec::with_capacity(areas.len());
         let mut total = 0.0;
@@ -124,7 +132,10 @@ impl TriMesh {
                 Some("v") => {
                     let xyz: Vec<f64> = it.take(3).filter_map(|s| s.parse().ok()).collect();
                     if xyz.len() != 3 || xyz.iter().any(|v| !v.is_finite()) {
-                        return Err(GeometryError::Mismatch("obj", format!("line {}: bad vertex", ln + 1)));
+                        return Err(GeometryError::Mismatch(
+                            "obj",
+                            format!("line {}: bad vertex", ln + 1),
+                        ));
                     }
                     vertices.push(Vector3::new(xyz[0], xyz[1], xyz[2]));
                 }
@@ -132,12 +143,22 @@ impl TriMesh {
                     let mut idx = Vec::new();
                     for tok in it {
                         let first = tok.split('/').next().unwrap_or("");
-                        let i: i64 = first
-                            .parse()
-                            .map_err(|_| GeometryError::Mismatch("obj", format!("line {}: bad face index", ln + 1)))?;
-                        let i = if i < 0 { vertices.len() as i64 + i } else { i - 1 };
+                        let i: i64 = first.parse().map_err(|_| {
+                            GeometryError::Mismatch(
+                                "obj",
+                                format!("line {}: bad face index", ln + 1),
+                            )
+                        })?;
+                        let i = if i < 0 {
+                            vertices.len() as i64 + i
+                        } else {
+                            i - 1
+                        };
                         if i < 0 || i as usize >= vertices.len() {
-                            return Err(GeometryError::Mismatch("obj", format!("line {}: index out of range", ln + 1)));
+                            return Err(GeometryError::Mismatch(
+                                "obj",
+                                format!("line {}: index out of range", ln + 1),
+                            ));
                         }
                         idx.push(i as u32);
                     }
@@ -177,13 +198,20 @@ mod tests {
         let s = m.sample_surface(30000, &mut rng).expect("samples");
         let left = s.iter().filter(|p| p[0] < 1.0).count() as f64 / s.len() as f64;
         assert!((left - 1.0 / 3.0).abs() < 0.01, "{left}");
-        assert!(s.iter().all(|p| p[0] >= 0.0 && p[0] <= 3.0 && p[1] >= 0.0 && p[1] <= 1.0));
+        assert!(
+            s.iter()
+                .all(|p| p[0] >= 0.0 && p[0] <= 3.0 && p[1] >= 0.0 && p[1] <= 1.0)
+        );
     }
 
     #[test]
     fn obj_round_trip() {
         let m = TriMesh::new(
-            vec![Vector3::new(0.0, 0.0, 1.0), Vector3::new(1.0, 0.0, 1.0), Vector3::new(0.0, 1.0, 2.0)],
+            vec![
+                Vector3::new(0.0, 0.0, 1.0),
+                Vector3::new(1.0, 0.0, 1.0),
+                Vector3::new(0.0, 1.0, 2.0),
+            ],
             vec![[0, 1, 2]],
         );
         let back = TriMesh::from_obj(&m.to_obj()).expect("parse");

@@ -38,7 +38,10 @@ pub fn depth_metrics(pred: &DepthImage, gt: &DepthImage) -> Result<DepthMetrics,
     if pred.width != gt.width || pred.height != gt.height {
         return Err(GeometryError::Mismatch(
             "depth",
-            format!("{}x{} vs {}x{}", pred.width, pred.height, gt.width, gt.height),
+            format!(
+                "{}x{} vs {}x{}",
+                pred.width, pred.height, gt.width, gt.height
+            ),
         ));
     }
     let (mut n, mut gt_valid) = (0usize, 0usize);
@@ -60,7 +63,9 @@ pub fn depth_metrics(pred: &DepthImage, gt: &DepthImage) -> Result<DepthMetrics,
         sqrel += e * e / g;
     }
     if n == 0 {
-        return Err(GeometryError::EmptyMesh("no pixel is valid in both depth images"));
+        return Err(GeometryError::EmptyMesh(
+            "no pixel is valid in both depth images",
+        ));
     }
     let nf = n as f64;
     Ok(DepthMetrics {
@@ -111,7 +116,11 @@ pub fn nearest_squared_distances(from: &[[f64; 3]], to: &PointIndex) -> Vec<f64>
 
 /// Chamfer, accuracy, completeness, precision, recall and F-score between the predicted
 /// samples `p` and the ground-truth samples `q`.
-pub fn point_metrics(p: &[[f64; 3]], q: &[[f64; 3]], threshold_m: f64) -> Result<PointMetrics, GeometryError> {
+pub fn point_metrics(
+    p: &[[f64; 3]],
+    q: &[[f64; 3]],
+    threshold_m: f64,
+) -> Result<PointMetrics, GeometryError> {
     if p.is_empty() || q.is_empty() {
         return Err(GeometryError::EmptyMesh("point set is empty"));
     }
@@ -261,7 +270,11 @@ pub struct GroundTruthSamples {
 }
 
 impl GroundTruthSamples {
-    pub fn new(k: &Intrinsics, gt: &DepthImage, settings: &EvalSettings) -> Result<Self, GeometryError> {
+    pub fn new(
+        k: &Intrinsics,
+        gt: &DepthImage,
+        settings: &EvalSettings,
+    ) -> Result<Self, GeometryError> {
         let mesh = pseudo_gt_mesh(k, gt, settings.gt_stride);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(settings.seed ^ 0x9e37_79b9_7f4a_7c15);
         Ok(Self {
@@ -289,7 +302,10 @@ pub fn evaluate_mesh(
 
 /// Per-class intersection over union of two label images; `None` for a class absent from
 /// both. Pixels labelled unknown in the ground truth are ignored.
-pub fn class_iou(pred: &Image<u8>, gt: &Image<u8>) -> Result<[Option<f64>; classes::COUNT], GeometryError> {
+pub fn class_iou(
+    pred: &Image<u8>,
+    gt: &Image<u8>,
+) -> Result<[Option<f64>; classes::COUNT], GeometryError> {
     if pred.data.len() != gt.data.len() {
         return Err(GeometryError::Mismatch("label", "different sizes".into()));
     }
@@ -369,7 +385,9 @@ mod tests {
     fn kd_tree_matches_brute_force() {
         use rand::Rng;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
-        let pts: Vec<[f64; 3]> = (0..2000).map(|_| [rng.random(), rng.random(), rng.random::<f64>() * 0.1]).collect();
+        let pts: Vec<[f64; 3]> = (0..2000)
+            .map(|_| [rng.random(), rng.random(), rng.random::<f64>() * 0.1])
+            .collect();
         let idx = PointIndex::new(&pts);
         for _ in 0..200 {
             let q: [f64; 3] = [rng.random(), rng.random(), rng.random()];
@@ -385,7 +403,12 @@ mod tests {
     fn mesh_of_its_own_depth_scores_perfectly() {
         let k = Intrinsics::square(64, 64.0);
         let plane = |u: f64, v: f64| k.unproject(u, v, 30.0 + 0.05 * u);
-        let corners: Vec<Vector3<f64>> = vec![plane(0.0, 0.0), plane(64.0, 0.0), plane(0.0, 64.0), plane(64.0, 64.0)];
+        let corners: Vec<Vector3<f64>> = vec![
+            plane(0.0, 0.0),
+            plane(64.0, 0.0),
+            plane(0.0, 64.0),
+            plane(64.0, 64.0),
+        ];
         // The mesh spans exactly the image, so its own rendered depth is a perfect target.
         let mesh = TriMesh::new(corners, vec![[0, 1, 3], [0, 3, 2]]);
         let gt = crate::raster::rasterize(&k, &mesh).depth_image();

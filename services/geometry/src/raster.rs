@@ -64,7 +64,12 @@ impl Raster {
     }
 
     /// Interpolates a per-vertex `f32` attribute of dimension `D`; uncovered pixels get `fill`.
-    pub fn interpolate<const D: usize>(&self, faces: &[[u32; 3]], attr: &[[f32; D]], fill: [f32; D]) -> Vec<[f32; D]> {
+    pub fn interpolate<const D: usize>(
+        &self,
+        faces: &[[u32; 3]],
+        attr: &[[f32; D]],
+        fill: [f32; D],
+    ) -> Vec<[f32; D]> {
         self.face
             .iter()
             .zip(&self.bary)
@@ -114,7 +119,12 @@ impl Raster {
     }
 
     /// RGB image from per-vertex colours; uncovered pixels get `background`.
-    pub fn color_image(&self, faces: &[[u32; 3]], colors: &[[u8; 3]], background: [u8; 3]) -> Image<u8> {
+    pub fn color_image(
+        &self,
+        faces: &[[u32; 3]],
+        colors: &[[u8; 3]],
+        background: [u8; 3],
+    ) -> Image<u8> {
         let attr: Vec<[f32; 3]> = colors.iter().map(|c| c.map(|x| x as f32)).collect();
         let interp = self.interpolate(faces, &attr, background.map(|x| x as f32));
         let data = interp
@@ -186,7 +196,10 @@ pub fn sample_bilinear(texture: &Image<u8>, u: f32, v: f32) -> [u8; 3] {
     let fx = x - x0 as f32;
     let fy = y - y0 as f32;
     let ch = texture.channels as usize;
-    let at = |xx: u32, yy: u32, k: usize| texture.data[(yy as usize * texture.width as usize + xx as usize) * ch + k.min(ch - 1)] as f32;
+    let at = |xx: u32, yy: u32, k: usize| {
+        texture.data[(yy as usize * texture.width as usize + xx as usize) * ch + k.min(ch - 1)]
+            as f32
+    };
     let mut out = [0u8; 3];
     for k in 0..3 {
         let top = at(x0, y0, k) * (1.0 - fx) + at(x1, y0, k) * fx;
@@ -197,7 +210,12 @@ pub fn sample_bilinear(texture: &Image<u8>, u: f32, v: f32) -> [u8; 3] {
 }
 
 /// Rasterizes camera-frame triangles into `out` (z-tested against what is already there).
-pub fn rasterize_into(k: &Intrinsics, vertices_camera_m: &[Vector3<f64>], faces: &[[u32; 3]], out: &mut Raster) {
+pub fn rasterize_into(
+    k: &Intrinsics,
+    vertices_camera_m: &[Vector3<f64>],
+    faces: &[[u32; 3]],
+    out: &mut Raster,
+) {
     // Project once per vertex: (u, v, 1/z); NaN marks vertices that cannot be drawn.
     let projected: Vec<[f64; 3]> = vertices_camera_m
         .iter()
@@ -215,7 +233,12 @@ pub fn rasterize_into(k: &Intrinsics, vertices_camera_m: &[Vector3<f64>], faces:
 
 /// Rasterizes triangles whose vertices are already projected to `(u, v, 1/z)`.
 /// Face ids written to the buffer are `face_offset + index`.
-pub fn rasterize_projected(projected: &[[f64; 3]], faces: &[[u32; 3]], face_offset: u32, out: &mut Raster) {
+pub fn rasterize_projected(
+    projected: &[[f64; 3]],
+    faces: &[[u32; 3]],
+    face_offset: u32,
+    out: &mut Raster,
+) {
     let w = out.width as i64;
     let h = out.height as i64;
     for (fi, f) in faces.iter().enumerate() {
@@ -242,8 +265,12 @@ pub fn rasterize_projected(projected: &[[f64; 3]], faces: &[[u32; 3]], face_offs
         }
         let inv_area = 1.0 / area;
         // Barycentric b_i = E_i(p) / area with E_i affine in (px, py).
-        let e0 = |px: f64, py: f64| ((p2[0] - p1[0]) * (py - p1[1]) - (p2[1] - p1[1]) * (px - p1[0])) * inv_area;
-        let e1 = |px: f64, py: f64| ((p0[0] - p2[0]) * (py - p2[1]) - (p0[1] - p2[1]) * (px - p2[0])) * inv_area;
+        let e0 = |px: f64, py: f64| {
+            ((p2[0] - p1[0]) * (py - p1[1]) - (p2[1] - p1[1]) * (px - p1[0])) * inv_area
+        };
+        let e1 = |px: f64, py: f64| {
+            ((p0[0] - p2[0]) * (py - p2[1]) - (p0[1] - p2[1]) * (px - p2[0])) * inv_area
+        };
         let d0 = -(p2[1] - p1[1]) * inv_area;
         let d1 = -(p0[1] - p2[1]) * inv_area;
         let face_id = face_offset + fi as u32;
@@ -302,7 +329,12 @@ mod tests {
             let ray = k.ray(u, v);
             ray * (d / n.dot(&ray))
         };
-        let corners = [at(-10.0, -10.0), at(140.0, -10.0), at(-10.0, 140.0), at(140.0, 140.0)];
+        let corners = [
+            at(-10.0, -10.0),
+            at(140.0, -10.0),
+            at(-10.0, 140.0),
+            at(140.0, 140.0),
+        ];
         let mesh = TriMesh::new(corners.to_vec(), vec![[0, 1, 3], [0, 3, 2]]);
         let r = rasterize(&k, &mesh);
         assert_eq!(r.coverage(), 1.0);
@@ -323,16 +355,29 @@ mod tests {
     fn edge_on_triangle_draws_nothing_and_no_nans() {
         let k = Intrinsics::square(64, 64.0);
         // A triangle in the plane x = 0 containing the optical axis: seen exactly edge-on.
-        let edge_on = [Vector3::new(0.0, -5.0, 10.0), Vector3::new(0.0, 5.0, 10.0), Vector3::new(0.0, 0.0, 30.0)];
+        let edge_on = [
+            Vector3::new(0.0, -5.0, 10.0),
+            Vector3::new(0.0, 5.0, 10.0),
+            Vector3::new(0.0, 0.0, 30.0),
+        ];
         // A small fronto-parallel triangle behind it.
-        let back = [Vector3::new(-3.0, -3.0, 40.0), Vector3::new(3.0, -3.0, 40.0), Vector3::new(0.0, 3.0, 40.0)];
+        let back = [
+            Vector3::new(-3.0, -3.0, 40.0),
+            Vector3::new(3.0, -3.0, 40.0),
+            Vector3::new(0.0, 3.0, 40.0),
+        ];
         let mut v = edge_on.to_vec();
         v.extend_from_slice(&back);
         let mesh = TriMesh::new(v, vec![[0, 1, 2], [3, 4, 5]]);
         let r = rasterize(&k, &mesh);
         assert!(r.depth_m.iter().all(|d| d.is_finite()));
         assert!(r.face.iter().all(|f| *f == NO_FACE || *f == 1));
-        assert!(r.depth_m.iter().filter(|d| **d > 0.0).all(|d| (*d - 40.0).abs() < 1e-4));
+        assert!(
+            r.depth_m
+                .iter()
+                .filter(|d| **d > 0.0)
+                .all(|d| (*d - 40.0).abs() < 1e-4)
+        );
         assert!(r.coverage() > 0.0);
     }
 
@@ -359,7 +404,9 @@ mod tests {
         }
         let labels = r.label_image(&faces, &scores);
         assert!(labels.data.iter().all(|l| *l == classes::BUILDING));
-        let colors: Vec<[u8; 3]> = (0..8).map(|i| if i < 4 { [0, 0, 0] } else { [200, 100, 50] }).collect();
+        let colors: Vec<[u8; 3]> = (0..8)
+            .map(|i| if i < 4 { [0, 0, 0] } else { [200, 100, 50] })
+            .collect();
         let img = r.color_image(&faces, &colors, [0, 0, 0]);
         assert_eq!(img.pixel(5, 5), &[200, 100, 50]);
     }

@@ -1,7 +1,10 @@
 //! The per-frame reconstruction methods that need no learned model.
 
-use crate::{GeometryError, GridMesh, InitSolver, Intrinsics, SparsePoint, TriMesh, sdtri::sdtri_mesh};
+use crate::{
+    GeometryError, GridMesh, InitSolver, Intrinsics, SparsePoint, TriMesh, sdtri::sdtri_mesh,
+};
 use std::collections::HashMap;
+use std::collections::hash_map::Entry;
 
 /// A reconstruction method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -36,24 +39,37 @@ impl Reconstructor {
 
     /// The solver for a grid size and camera, built on first use.
     pub fn solver(&mut self, grid_n: usize, k: &Intrinsics) -> Result<&InitSolver, GeometryError> {
-        let key = (grid_n, [k.fx, k.fy, k.cx, k.cy].map(f64::to_bits), k.width, k.height);
-        if !self.solvers.contains_key(&key) {
-            let solver = InitSolver::new(GridMesh::new(grid_n, k.width, k.height)?, *k)?;
-            self.solvers.insert(key, solver);
+        let key = (
+            grid_n,
+            [k.fx, k.fy, k.cx, k.cy].map(f64::to_bits),
+            k.width,
+            k.height,
+        );
+        match self.solvers.entry(key) {
+            Entry::Occupied(e) => Ok(e.into_mut()),
+            Entry::Vacant(v) => {
+                let solver = InitSolver::new(GridMesh::new(grid_n, k.width, k.height)?, *k)?;
+                Ok(v.insert(solver))
+            }
         }
-        self.solvers
-            .get(&key)
-            .ok_or_else(|| GeometryError::Solver("solver cache".into()))
     }
 
     /// Runs `method` on one frame's sparse points; the mesh is in the camera frame, metres.
-    pub fn run(&mut self, method: Method, k: &Intrinsics, points: &[SparsePoint]) -> Result<TriMesh, GeometryError> {
+    pub fn run(
+        &mut self,
+        method: Method,
+        k: &Intrinsics,
+        points: &[SparsePoint],
+    ) -> Result<TriMesh, GeometryError> {
         match method {
             Method::SdTri => sdtri_mesh(k, points),
             Method::Init { grid_n } => {
                 let solver = self.solver(grid_n, k)?;
                 let r = solver.solve(points)?;
-                Ok(TriMesh::new(r.vertices_camera_m, solver.grid().faces.clone()))
+                Ok(TriMesh::new(
+                    r.vertices_camera_m,
+                    solver.grid().faces.clone(),
+                ))
             }
         }
     }

@@ -61,10 +61,20 @@ mod tests {
         let k = Intrinsics::sensat_urban();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         let pts: Vec<SparsePoint> = (0..300)
-            .map(|_| SparsePoint::at_pixel(rng.random_range(0..512), rng.random_range(0..512), rng.random_range(50.0..90.0)))
+            .map(|_| {
+                SparsePoint::at_pixel(
+                    rng.random_range(0..512),
+                    rng.random_range(0..512),
+                    rng.random_range(50.0..90.0),
+                )
+            })
             .collect();
         let mesh = sdtri_mesh(&k, &pts).expect("mesh");
-        let pix: Vec<(f64, f64)> = mesh.vertices.iter().map(|v| k.project(v).expect("front")).collect();
+        let pix: Vec<(f64, f64)> = mesh
+            .vertices
+            .iter()
+            .map(|v| k.project(v).expect("front"))
+            .collect();
         let mut distinct: Vec<(i64, i64)> = pts.iter().map(|p| (p.u as i64, p.v as i64)).collect();
         distinct.sort_unstable();
         distinct.dedup();
@@ -97,7 +107,9 @@ mod tests {
     #[test]
     fn collinear_points_are_an_error() {
         let k = Intrinsics::sensat_urban();
-        let pts: Vec<_> = (0..5).map(|i| SparsePoint::at_pixel(10, 10 + i, 5.0)).collect();
+        let pts: Vec<_> = (0..5)
+            .map(|i| SparsePoint::at_pixel(10, 10 + i, 5.0))
+            .collect();
         assert!(sdtri_mesh(&k, &pts).is_err());
     }
 }

@@ -1,0 +1,59 @@
+//! `terrainmesh demo`: the whole offline pipeline on the built-in procedural scene.
+//!
+//! Renders a drone flight over the procedural scene (SLAM-like sparse depth), reconstructs
+//! every keyframe with SD-tri and the closed-form initialization, and prints the
+//! paper-style table and the figure paths. Needs nothing but this repository.
+
+use crate::evaluate::{EvalArgs, eval_dataset};
+use crate::render_cmd::{RenderArgs, run as render};
+use anyhow::Result;
+use std::path::PathBuf;
+use terrainmesh_dataset::sparse::NoiseModel;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct DemoArgs {
+    /// Output folder.
+    #[arg(long, default_value = "out/demo")]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 24)]
+    pub frames: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn run(a: &DemoArgs) -> Result<()> {
+    let seq = a.out.join("procedural-slam");
+    render(&RenderArgs {
+        las: None,
+        ortho: None,
+        scene: "procedural".into(),
+        scene_size_m: 300.0,
+        out: seq.clone(),
+        frames: a.frames,
+        altitude_m: 100.0,
+        seed: a.seed,
+        noise: NoiseModel::Slam,
+        points: vec![500, 1000, 2000, 4000],
+        heading_deg: 0.0,
+        pitch_deg: 0.0,
+        side_overlap: 0.6,
+        cell_m: None,
+        unit_m: None,
+        size: 512,
+        focal: 512.0,
+    })?;
+    let figures = a.out.join("figures");
+    eval_dataset(&EvalArgs {
+        dataset: seq,
+        methods: vec!["sdtri".into(), "init".into()],
+        points: 1000,
+        grid: 32,
+        json: Some(a.out.join("eval_1000pts.json")),
+        figures: Some(figures.clone()),
+        figure_frames: 4,
+        max_frames: None,
+        seed: 0,
+    })?;
+    println!("figures in {}", figures.display());
+    Ok(())
+}
