@@ -215,6 +215,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     let mut per_method: Vec<Vec<FrameMetrics>> = vec![Vec::new(); methods.len()];
     let mut skipped = Vec::new();
     let mut figure_rows = Vec::new();
+    let mut per_frame = Vec::new();
     if let Some(dir) = &a.figures {
         std::fs::create_dir_all(dir)?;
     }
@@ -248,10 +249,14 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         if results.len() != methods.len() {
             continue;
         }
+        let mut frame_json = Map::new();
+        frame_json.insert("frame".into(), json!(seq.frames[i].name));
         for (m, (metrics, raster)) in results.into_iter().enumerate() {
+            frame_json.insert(methods[m].name(), metrics_json(&metrics));
             per_method[m].push(metrics);
             rasters.push(raster);
         }
+        per_frame.push(Value::Object(frame_json));
         if a.figures.is_some() && figure_rows.len() < a.figure_frames {
             let rgb = seq.rgb(i)?;
             let range = viz::depth_range(&gt);
@@ -298,6 +303,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     out.insert("points".into(), json!(a.points));
     out.insert("dataset".into(), json!(a.dataset.display().to_string()));
     out.insert("skipped".into(), json!(skipped));
+    out.insert("per_frame".into(), Value::Array(per_frame));
     let result = Value::Object(out);
     if let Some(p) = &a.json {
         std::fs::write(p, serde_json::to_string_pretty(&result)?)?;

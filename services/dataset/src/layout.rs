@@ -351,10 +351,15 @@ mod tests {
 
     #[test]
     fn missing_pose_is_a_layout_error() {
-        let root = std::env::temp_dir().join(format!("terrainmesh-layout-bad-{}", std::process::id()));
+        let root =
+            std::env::temp_dir().join(format!("terrainmesh-layout-bad-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
         std::fs::create_dir_all(root.join(IMAGES)).expect("mkdir");
-        io::write_rgb(&root.join(IMAGES).join("0000.png"), &Image::filled(4, 4, 3, 9)).expect("png");
+        io::write_rgb(
+            &root.join(IMAGES).join("0000.png"),
+            &Image::filled(4, 4, 3, 9),
+        )
+        .expect("png");
         std::fs::write(root.join(POSES), "# no frames\n").expect("poses");
         let err = Sequence::open(&root, None).expect_err("no pose");
         assert!(err.to_string().contains("has no pose"), "{err}");

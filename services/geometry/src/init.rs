@@ -241,9 +241,12 @@ impl InitSolver {
 
     /// Solves eq. 14 for the given sparse points.
     ///
-    /// Inverse depths below a tenth of the smallest measured inverse depth (vertices more
-    /// than 10x farther than the farthest measurement, or behind the camera) are clamped to
-    /// it; [`InitResult::clamped`] counts them.
+    /// Solved vertex depths are clamped to `[d_min / 2, 2 d_max]` of the measured depths
+    /// (in inverse depth: `[rho_min / 2, 2 rho_max]`). With few points the Laplacian weight
+    /// `(0.5 N_s / n)^2` is weak and a vertex whose only constraint is a point near its
+    /// opposite edge can overshoot far past every measurement (seen: 514 m from points at
+    /// 80-110 m with 500 SLAM points), and such huge triangles dominate area-weighted
+    /// samples. [`InitResult::clamped`] counts the clamped vertices.
     pub fn solve(&self, points: &[SparsePoint]) -> Result<InitResult, GeometryError> {
         Self::validate_points(&self.intrinsics, points)?;
         let nv = self.grid.vertex_count();
@@ -251,10 +254,12 @@ impl InitSolver {
         let mut values: Vec<f64> = self.ltl_values.iter().map(|v| v * w).collect();
         let mut rhs = Mat::<f64>::zeros(nv, 1);
         let mut min_rho = f64::INFINITY;
+        let mut max_rho = 0.0f64;
         for p in points {
             let loc = self.grid.locate(p.u, p.v);
             let rho = 1.0 / p.depth_m;
             min_rho = min_rho.min(rho);
+            max_rho = max_rho.max(rho);
             let slots = &self.face_slots[loc.face];
             for a in 0..3 {
                 rhs[(loc.vertices[a] as usize, 0)] += loc.weights[a] * rho;
@@ -301,15 +306,17 @@ impl InitSolver {
             Par::Seq,
             MemStack::new(&mut ws.stack),
         );
-        let floor = 0.1 * min_rho;
+        let (floor, ceiling) = (0.5 * min_rho, 2.0 * max_rho);
         let mut clamped = 0;
         let mut inverse_depth_per_m = Vec::with_capacity(nv);
         for i in 0..nv {
-            let mut l = rhs[(i, 0)];
-            if !(l.is_finite() && l >= floor) {
-                l = floor;
-                clamped += 1;
-            }
+            let solved = rhs[(i, 0)];
+            let l = if solved.is_finite() {
+                solved.clamp(floor, ceiling)
+            } else {
+                floor
+            };
+            clamped += (l != solved) as usize;
             inverse_depth_per_m.push(l);
         }
         let vertices_camera_m = self
@@ -416,6 +423,35 @@ mod tests {
             assert!((v.z - 80.0).abs() < 1e-8);
         }
         assert_eq!(r.clamped, 0);
+    }
+
+    #[test]
+    fn vertex_depths_stay_within_the_clamp() {
+        let k = Intrinsics::sensat_urban();
+        let solver =
+            InitSolver::new(GridMesh::new(32, 512, 512).expect("grid"), k).expect("solver");
+        // Few, noisy points: the weak Laplacian lets unclamped vertices overshoot.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let pts: Vec<SparsePoint> = (0..60)
+            .map(|_| {
+                SparsePoint::at_pixel(
+                    rng.random_range(0..512),
+                    rng.random_range(0..512),
+                    rng.random_range(40.0..160.0),
+                )
+            })
+            .collect();
+        let (dmin, dmax) = pts.iter().fold((f64::INFINITY, 0.0f64), |(a, b), p| {
+            (a.min(p.depth_m), b.max(p.depth_m))
+        });
+        let r = solver.solve(&pts).expect("solve");
+        for v in &r.vertices_camera_m {
+            assert!(
+                v.z >= dmin / 2.0 - 1e-9 && v.z <= 2.0 * dmax + 1e-9,
+                "depth {}",
+                v.z
+            );
+        }
     }
 
     #[test]
