@@ -53,31 +53,48 @@ fn dt_1d(f: &[f64], d: &mut [f64], v: &mut [usize], z: &mut [f64]) {
 
 /// Squared Euclidean distance (pixels^2) from every pixel to the nearest `true` pixel of
 /// `seeds` (row-major, `width` x `height`). Without seeds every value is `f64::INFINITY`.
+///
+/// The first (vertical) pass of a binary image only needs the distance to the nearest seed
+/// in the same column, found with two linear scans; the second (horizontal) pass is the
+/// lower envelope of parabolas.
 pub fn squared_edt(seeds: &[bool], width: usize, height: usize) -> Vec<f64> {
-    let mut grid: Vec<f64> = seeds.iter().map(|s| if *s { 0.0 } else { INF }).collect();
     if !seeds.iter().any(|s| *s) {
         return vec![f64::INFINITY; width * height];
     }
-    let m = width.max(height);
-    let mut f = vec![0.0; m];
-    let mut d = vec![0.0; m];
-    let mut v = vec![0usize; m];
-    let mut z = vec![0.0; m + 1];
-    // Columns.
-    for c in 0..width {
-        for r in 0..height {
-            f[r] = grid[r * width + c];
-        }
-        dt_1d(&f[..height], &mut d[..height], &mut v, &mut z);
-        for r in 0..height {
-            grid[r * width + c] = d[r];
+    // Vertical pass, row by row so memory is read sequentially: distance (in rows) to the
+    // nearest seed above, then below.
+    let far = (width + height) as f64;
+    let mut up = vec![far; width * height];
+    for r in 0..height {
+        for c in 0..width {
+            let i = r * width + c;
+            up[i] = if seeds[i] {
+                0.0
+            } else if r > 0 {
+                up[i - width] + 1.0
+            } else {
+                far
+            };
         }
     }
-    // Rows.
+    let mut grid = vec![0.0f64; width * height];
+    let mut below = vec![far; width];
+    for r in (0..height).rev() {
+        for c in 0..width {
+            let i = r * width + c;
+            below[c] = if seeds[i] { 0.0 } else { below[c] + 1.0 };
+            let d = up[i].min(below[c]);
+            grid[i] = if d >= far { INF } else { d * d };
+        }
+    }
+    // Horizontal pass.
+    let mut d = vec![0.0; width];
+    let mut v = vec![0usize; width];
+    let mut z = vec![0.0; width + 1];
     for r in 0..height {
-        f[..width].copy_from_slice(&grid[r * width..(r + 1) * width]);
-        dt_1d(&f[..width], &mut d[..width], &mut v, &mut z);
-        grid[r * width..(r + 1) * width].copy_from_slice(&d[..width]);
+        let row = &mut grid[r * width..(r + 1) * width];
+        dt_1d(row, &mut d, &mut v, &mut z);
+        row.copy_from_slice(&d);
     }
     grid
 }

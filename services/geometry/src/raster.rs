@@ -274,30 +274,51 @@ pub fn rasterize_projected(
         let d0 = -(p2[1] - p1[1]) * inv_area;
         let d1 = -(p0[1] - p2[1]) * inv_area;
         let face_id = face_offset + fi as u32;
+        // Each barycentric is affine along a row: b_k(c) = b_k(c0) + (c - c0) d_k. The
+        // covered span of a row is where all three are >= 0, found in closed form.
+        let d2 = -d0 - d1;
         for r in r0..=r1 {
             let py = r as f64 + 0.5;
             let px0 = c0 as f64 + 0.5;
-            let mut b0 = e0(px0, py);
-            let mut b1 = e1(px0, py);
+            let s0 = e0(px0, py);
+            let s1 = e1(px0, py);
+            let s2 = 1.0 - s0 - s1;
+            let (mut lo, mut hi) = (0.0f64, (c1 - c0) as f64);
+            for (s, dk) in [(s0, d0), (s1, d1), (s2, d2)] {
+                // s + t dk >= -eps for t in [lo, hi].
+                let eps = 1e-12;
+                if dk > 0.0 {
+                    lo = lo.max(((-eps - s) / dk).ceil());
+                } else if dk < 0.0 {
+                    hi = hi.min(((-eps - s) / dk).floor());
+                } else if s < -eps {
+                    hi = -1.0;
+                }
+            }
+            if lo > hi {
+                continue;
+            }
             let row = (r * w) as usize;
-            for c in c0..=c1 {
+            let (t0, t1) = (lo as i64, hi as i64);
+            let mut b0 = s0 + t0 as f64 * d0;
+            let mut b1 = s1 + t0 as f64 * d1;
+            let depth = &mut out.depth_m[row + (c0 + t0) as usize..=row + (c0 + t1) as usize];
+            for (j, cur) in depth.iter_mut().enumerate() {
                 let b2 = 1.0 - b0 - b1;
-                if b0 >= -1e-12 && b1 >= -1e-12 && b2 >= -1e-12 {
-                    let iz = b0 * p0[2] + b1 * p1[2] + b2 * p2[2];
-                    if iz > 0.0 {
-                        let z = (1.0 / iz) as f32;
-                        let idx = row + c as usize;
-                        let cur = out.depth_m[idx];
-                        if cur == 0.0 || z < cur {
-                            out.depth_m[idx] = z;
-                            out.face[idx] = face_id;
-                            let s = 1.0 / iz;
-                            out.bary[idx] = [
-                                (b0 * p0[2] * s) as f32,
-                                (b1 * p1[2] * s) as f32,
-                                (b2 * p2[2] * s) as f32,
-                            ];
-                        }
+                let iz = b0 * p0[2] + b1 * p1[2] + b2 * p2[2];
+                // Guard the rounding at span ends.
+                if b0 >= -1e-9 && b1 >= -1e-9 && b2 >= -1e-9 && iz > 0.0 {
+                    let z = (1.0 / iz) as f32;
+                    if *cur == 0.0 || z < *cur {
+                        *cur = z;
+                        let idx = row + (c0 + t0) as usize + j;
+                        out.face[idx] = face_id;
+                        let s = 1.0 / iz;
+                        out.bary[idx] = [
+                            (b0 * p0[2] * s) as f32,
+                            (b1 * p1[2] * s) as f32,
+                            (b2 * p2[2] * s) as f32,
+                        ];
                     }
                 }
                 b0 += d0;
