@@ -218,10 +218,13 @@ mod tests {
     use super::*;
 
     #[test]
-    fn turbo_ends() {
-        // Turbo runs from dark blue-violet to dark red.
-        let lo = turbo(0.0);
-        let hi = turbo(1.0);
-        assert!(lo[2] > lo[0] && hi[0] > hi[2]);
+    fn turbo_runs_blue_green_red() {
+        // Turbo: blue at the low end, green in the middle, red at the high end.
+        let [r, g, b] = turbo(0.1);
+        assert!(b > r && b > g);
+        let [r, g, b] = turbo(0.5);
+        assert!(g > r && g > b);
+        let [r, g, b] = turbo(0.9);
+        assert!(r > g && r > b);
     }
 }
