@@ -229,7 +229,12 @@ mod tests {
     fn pose_round_trip_and_tum() {
         let pose = Pose::from_tum(
             [1.0, -2.0, 100.0],
-            [0.0, 0.7071067811865476, 0.0, 0.7071067811865476],
+            [
+                0.0,
+                std::f64::consts::FRAC_1_SQRT_2,
+                0.0,
+                std::f64::consts::FRAC_1_SQRT_2,
+            ],
         )
         .expect("unit");
         let p = Vector3::new(3.0, 4.0, 5.0);
