@@ -23,6 +23,20 @@ fn save_err(path: &Path, e: image::ImageError) -> DatasetError {
     }
 }
 
+/// Saves a raw buffer as an image of pixel type `P` (format from the extension).
+fn save<P>(path: &Path, width: u32, height: u32, data: Vec<P::Subpixel>) -> Result<(), DatasetError>
+where
+    P: image::Pixel + image::PixelWithColorType,
+    [P::Subpixel]: image::EncodableLayout,
+{
+    let buf: ImageBuffer<P, Vec<P::Subpixel>> = ImageBuffer::from_raw(width, height, data)
+        .ok_or_else(|| DatasetError::Image {
+            path: path.to_path_buf(),
+            reason: "buffer size does not match the image size".into(),
+        })?;
+    buf.save(path).map_err(|e| save_err(path, e))
+}
+
 /// Reads an RGB image (any PNG/JPEG colour type is converted to RGB8).
 pub fn read_rgb(path: &Path) -> Result<Image<u8>, DatasetError> {
     let img = open(path)?.to_rgb8();
@@ -32,14 +46,7 @@ pub fn read_rgb(path: &Path) -> Result<Image<u8>, DatasetError> {
 
 /// Writes an RGB8 image as PNG.
 pub fn write_rgb(path: &Path, img: &Image<u8>) -> Result<(), DatasetError> {
-    let buf: ImageBuffer<Rgb<u8>, Vec<u8>> =
-        ImageBuffer::from_raw(img.width, img.height, img.data.clone()).ok_or_else(|| {
-            DatasetError::Image {
-                path: path.to_path_buf(),
-                reason: "buffer size does not match the image size".into(),
-            }
-        })?;
-    buf.save(path).map_err(|e| save_err(path, e))
+    save::<Rgb<u8>>(path, img.width, img.height, img.data.clone())
 }
 
 /// Reads a 16-bit depth PNG into metres (0 stays invalid).
@@ -83,14 +90,7 @@ pub fn encode_depth(d: f32) -> u16 {
 /// Writes a depth image (metres) as a 16-bit PNG.
 pub fn write_depth(path: &Path, depth: &DepthImage) -> Result<(), DatasetError> {
     let data: Vec<u16> = depth.data.iter().map(|d| encode_depth(*d)).collect();
-    let buf: ImageBuffer<Luma<u16>, Vec<u16>> =
-        ImageBuffer::from_raw(depth.width, depth.height, data).ok_or_else(|| {
-            DatasetError::Image {
-                path: path.to_path_buf(),
-                reason: "buffer size does not match the image size".into(),
-            }
-        })?;
-    buf.save(path).map_err(|e| save_err(path, e))
+    save::<Luma<u16>>(path, depth.width, depth.height, data)
 }
 
 /// Reads an 8-bit label image (class ids).
@@ -102,14 +102,7 @@ pub fn read_labels(path: &Path) -> Result<Image<u8>, DatasetError> {
 
 /// Writes an 8-bit single-channel image.
 pub fn write_gray(path: &Path, img: &Image<u8>) -> Result<(), DatasetError> {
-    let buf: ImageBuffer<Luma<u8>, Vec<u8>> =
-        ImageBuffer::from_raw(img.width, img.height, img.data.clone()).ok_or_else(|| {
-            DatasetError::Image {
-                path: path.to_path_buf(),
-                reason: "buffer size does not match the image size".into(),
-            }
-        })?;
-    buf.save(path).map_err(|e| save_err(path, e))
+    save::<Luma<u8>>(path, img.width, img.height, img.data.clone())
 }
 
 /// The valid pixels of a sparse depth image as points at pixel centres, row-major order.
