@@ -18,6 +18,7 @@ pub mod error;
 pub mod grid;
 pub mod image;
 pub mod init;
+pub mod keyframe;
 pub mod mesh;
 pub mod metrics;
 pub mod raster;

@@ -1,0 +1,789 @@
+//! Conversions between wire messages and domain types. Decoding validates everything a
+//! service relies on and reports the first problem as a [`WireError`] with the protocol's
+//! [`ErrorCode`] and a reason that names the field.
+
+use crate::keys::valid_id;
+use crate::pb::{self, ErrorCode};
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use prost::Message;
+use terrainmesh_geometry::camera::QUATERNION_NORM_TOLERANCE;
+use terrainmesh_geometry::keyframe::{ImageData, Keyframe, KeyframeId, LocalMesh, StageTiming};
+use terrainmesh_geometry::{Image, Intrinsics, Pose, SparsePoint, TriMesh, classes};
+
+/// A message that cannot be accepted: the protocol error code and a readable reason.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{}: {reason}", code.as_str_name())]
+pub struct WireError {
+    pub code: ErrorCode,
+    pub reason: String,
+}
+
+impl WireError {
+    pub fn new(code: ErrorCode, reason: impl Into<String>) -> Self {
+        Self {
+            code,
+            reason: reason.into(),
+        }
+    }
+
+    /// A short label for metrics (`malformed`, `bad_depth`, ...).
+    pub fn label(&self) -> &'static str {
+        code_label(self.code)
+    }
+}
+
+/// A short snake_case label of an error code.
+pub fn code_label(code: ErrorCode) -> &'static str {
+    match code {
+        ErrorCode::Unspecified => "unspecified",
+        ErrorCode::Malformed => "malformed",
+        ErrorCode::MissingField => "missing_field",
+        ErrorCode::BadId => "bad_id",
+        ErrorCode::BadIntrinsics => "bad_intrinsics",
+        ErrorCode::NonUnitQuaternion => "non_unit_quaternion",
+        ErrorCode::BadImage => "bad_image",
+        ErrorCode::WrongImageSize => "wrong_image_size",
+        ErrorCode::NoKeypoints => "no_keypoints",
+        ErrorCode::BadDepth => "bad_depth",
+        ErrorCode::KeypointOutsideImage => "keypoint_outside_image",
+        ErrorCode::KeypointArraysMismatch => "keypoint_arrays_mismatch",
+        ErrorCode::Duplicate => "duplicate",
+        ErrorCode::Overloaded => "overloaded",
+        ErrorCode::ReconstructionFailed => "reconstruction_failed",
+    }
+}
+
+fn missing(field: &str) -> WireError {
+    WireError::new(ErrorCode::MissingField, format!("`{field}` is required"))
+}
+
+fn malformed(what: &str, e: prost::DecodeError) -> WireError {
+    WireError::new(
+        ErrorCode::Malformed,
+        format!("not a valid {what} message: {e}"),
+    )
+}
+
+// ---------- intrinsics and pose ----------
+
+pub fn intrinsics_to_wire(k: &Intrinsics) -> pb::Intrinsics {
+    pb::Intrinsics {
+        fx: k.fx,
+        fy: k.fy,
+        cx: k.cx,
+        cy: k.cy,
+        width: k.width,
+        height: k.height,
+    }
+}
+
+pub fn intrinsics_from_wire(
+    k: Option<&pb::Intrinsics>,
+    field: &str,
+) -> Result<Intrinsics, WireError> {
+    let k = k.ok_or_else(|| missing(field))?;
+    let out = Intrinsics {
+        fx: k.fx,
+        fy: k.fy,
+        cx: k.cx,
+        cy: k.cy,
+        width: k.width,
+        height: k.height,
+    };
+    out.validate()
+        .map_err(|e| WireError::new(ErrorCode::BadIntrinsics, format!("`{field}`: {e}")))?;
+    if !(out.cx.abs() < 1e6 && out.cy.abs() < 1e6) {
+        return Err(WireError::new(
+            ErrorCode::BadIntrinsics,
+            format!("`{field}`: principal point is implausible"),
+        ));
+    }
+    Ok(out)
+}
+
+pub fn pose_to_wire(p: &Pose) -> pb::Pose {
+    let [qx, qy, qz, qw] = p.quaternion_xyzw();
+    pb::Pose {
+        tx_m: p.translation_m.x,
+        ty_m: p.translation_m.y,
+        tz_m: p.translation_m.z,
+        qx,
+        qy,
+        qz,
+        qw,
+    }
+}
+
+pub fn pose_from_wire(p: Option<&pb::Pose>, field: &str) -> Result<Pose, WireError> {
+    let p = p.ok_or_else(|| missing(field))?;
+    let t = [p.tx_m, p.ty_m, p.tz_m];
+    if t.iter().any(|v| !v.is_finite()) {
+        return Err(WireError::new(
+            ErrorCode::NonUnitQuaternion,
+            format!("`{field}`: translation is not finite ({:?})", t),
+        ));
+    }
+    let (x, y, z, w) = (p.qx, p.qy, p.qz, p.qw);
+    let norm = (x * x + y * y + z * z + w * w).sqrt();
+    if !norm.is_finite() || (norm - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
+        return Err(WireError::new(
+            ErrorCode::NonUnitQuaternion,
+            format!(
+                "`{field}`: quaternion (x {x}, y {y}, z {z}, w {w}) has norm {norm}, expected 1 within {QUATERNION_NORM_TOLERANCE}"
+            ),
+        ));
+    }
+    Ok(Pose {
+        translation_m: Vector3::from(t),
+        rotation: UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
+    })
+}
+
+// ---------- images ----------
+
+/// The pixel size of an image without decoding its pixels.
+pub fn image_dimensions(img: &ImageData) -> Result<(u32, u32), WireError> {
+    match img {
+        ImageData::Rgb8(i) => Ok((i.width, i.height)),
+        ImageData::Png(b) | ImageData::Jpeg(b) => image::ImageReader::new(std::io::Cursor::new(b))
+            .with_guessed_format()
+            .map_err(|e| WireError::new(ErrorCode::BadImage, format!("`image`: {e}")))?
+            .into_dimensions()
+            .map_err(|e| {
+                WireError::new(
+                    ErrorCode::BadImage,
+                    format!("`image`: cannot read the header: {e}"),
+                )
+            }),
+    }
+}
+
+/// Decodes an image to 8-bit RGB.
+pub fn decode_image(img: &ImageData) -> Result<Image<u8>, WireError> {
+    match img {
+        ImageData::Rgb8(i) => Ok(i.clone()),
+        ImageData::Png(b) | ImageData::Jpeg(b) => {
+            let rgb = image::load_from_memory(b)
+                .map_err(|e| WireError::new(ErrorCode::BadImage, format!("`image`: {e}")))?
+                .to_rgb8();
+            let (w, h) = rgb.dimensions();
+            Image::from_vec(w, h, 3, rgb.into_raw())
+                .map_err(|e| WireError::new(ErrorCode::BadImage, e.to_string()))
+        }
+    }
+}
+
+/// Encodes an RGB image as PNG bytes.
+pub fn encode_png(img: &Image<u8>) -> Result<Vec<u8>, WireError> {
+    let mut out = Vec::new();
+    image::write_buffer_with_format(
+        &mut std::io::Cursor::new(&mut out),
+        &img.data,
+        img.width,
+        img.height,
+        image::ExtendedColorType::Rgb8,
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| WireError::new(ErrorCode::BadImage, e.to_string()))?;
+    Ok(out)
+}
+
+fn image_to_wire(img: &ImageData) -> pb::Image {
+    pb::Image {
+        data: Some(match img {
+            ImageData::Png(b) => pb::image::Data::Png(b.clone()),
+            ImageData::Jpeg(b) => pb::image::Data::Jpeg(b.clone()),
+            ImageData::Rgb8(i) => pb::image::Data::Raw(pb::RawRgb8 {
+                width: i.width,
+                height: i.height,
+                rgb: i.data.clone(),
+            }),
+        }),
+    }
+}
+
+fn image_from_wire(img: Option<pb::Image>) -> Result<ImageData, WireError> {
+    match img.and_then(|i| i.data) {
+        None => Err(missing("image")),
+        Some(pb::image::Data::Png(b)) => Ok(ImageData::Png(b)),
+        Some(pb::image::Data::Jpeg(b)) => Ok(ImageData::Jpeg(b)),
+        Some(pb::image::Data::Raw(r)) => {
+            let expected = r.width as usize * r.height as usize * 3;
+            if r.rgb.len() != expected {
+                return Err(WireError::new(
+                    ErrorCode::WrongImageSize,
+                    format!(
+                        "`image.raw.rgb` has {} bytes, {}x{} RGB needs {expected}",
+                        r.rgb.len(),
+                        r.width,
+                        r.height
+                    ),
+                ));
+            }
+            Image::from_vec(r.width, r.height, 3, r.rgb)
+                .map(ImageData::Rgb8)
+                .map_err(|e| WireError::new(ErrorCode::WrongImageSize, e.to_string()))
+        }
+    }
+}
+
+// ---------- keyframes ----------
+
+pub fn keyframe_to_wire(kf: &Keyframe) -> pb::Keyframe {
+    pb::Keyframe {
+        map_id: kf.id.map_id.clone(),
+        drone_id: kf.id.drone_id.clone(),
+        drone_seq: kf.id.drone_seq,
+        capture_time_ns: kf.capture_time_ns,
+        intrinsics: Some(intrinsics_to_wire(&kf.intrinsics)),
+        world_from_camera: Some(pose_to_wire(&kf.world_from_camera)),
+        image: Some(image_to_wire(&kf.image)),
+        keypoints: Some(pb::Keypoints {
+            u_px: kf.keypoints.iter().map(|p| p.u as f32).collect(),
+            v_px: kf.keypoints.iter().map(|p| p.v as f32).collect(),
+            depth_m: kf.keypoints.iter().map(|p| p.depth_m as f32).collect(),
+            sigma_m: kf
+                .sigma_m
+                .as_ref()
+                .map(|s| s.iter().map(|x| *x as f32).collect())
+                .unwrap_or_default(),
+        }),
+    }
+}
+
+pub fn encode_keyframe(kf: &Keyframe) -> Vec<u8> {
+    keyframe_to_wire(kf).encode_to_vec()
+}
+
+/// Validates a wire keyframe into the domain type (every check of DEVELOPERS.md, bad input).
+pub fn keyframe_from_wire(m: pb::Keyframe) -> Result<Keyframe, WireError> {
+    for (name, v) in [("map_id", &m.map_id), ("drone_id", &m.drone_id)] {
+        if !valid_id(v) {
+            return Err(WireError::new(
+                ErrorCode::BadId,
+                format!("`{name}` {v:?} must match [A-Za-z0-9_-]{{1,64}}"),
+            ));
+        }
+    }
+    let intrinsics = intrinsics_from_wire(m.intrinsics.as_ref(), "intrinsics")?;
+    let world_from_camera = pose_from_wire(m.world_from_camera.as_ref(), "world_from_camera")?;
+    let image = image_from_wire(m.image)?;
+    let (w, h) = image_dimensions(&image)?;
+    if (w, h) != (intrinsics.width, intrinsics.height) {
+        return Err(WireError::new(
+            ErrorCode::WrongImageSize,
+            format!(
+                "`image` is {w}x{h} but `intrinsics` say {}x{}",
+                intrinsics.width, intrinsics.height
+            ),
+        ));
+    }
+    let kp = m.keypoints.ok_or_else(|| missing("keypoints"))?;
+    let n = kp.depth_m.len();
+    if kp.u_px.len() != n || kp.v_px.len() != n || !(kp.sigma_m.is_empty() || kp.sigma_m.len() == n)
+    {
+        return Err(WireError::new(
+            ErrorCode::KeypointArraysMismatch,
+            format!(
+                "`keypoints` arrays differ: u_px {}, v_px {}, depth_m {}, sigma_m {} (empty or equal)",
+                kp.u_px.len(),
+                kp.v_px.len(),
+                n,
+                kp.sigma_m.len()
+            ),
+        ));
+    }
+    if n == 0 {
+        return Err(WireError::new(
+            ErrorCode::NoKeypoints,
+            "`keypoints` is empty: at least one is needed",
+        ));
+    }
+    let mut keypoints = Vec::with_capacity(n);
+    for i in 0..n {
+        let (u, v, d) = (kp.u_px[i] as f64, kp.v_px[i] as f64, kp.depth_m[i] as f64);
+        if !(d.is_finite() && d > 0.0) {
+            return Err(WireError::new(
+                ErrorCode::BadDepth,
+                format!("`keypoints.depth_m[{i}]` = {d}: must be finite and > 0"),
+            ));
+        }
+        if !(u.is_finite() && v.is_finite() && intrinsics.contains(u, v)) {
+            return Err(WireError::new(
+                ErrorCode::KeypointOutsideImage,
+                format!(
+                    "`keypoints[{i}]` at ({u}, {v}) is outside the {}x{} image",
+                    intrinsics.width, intrinsics.height
+                ),
+            ));
+        }
+        keypoints.push(SparsePoint { u, v, depth_m: d });
+    }
+    let sigma_m = if kp.sigma_m.is_empty() {
+        None
+    } else {
+        if let Some((i, s)) = kp
+            .sigma_m
+            .iter()
+            .enumerate()
+            .find(|(_, s)| !(s.is_finite() && **s >= 0.0))
+        {
+            return Err(WireError::new(
+                ErrorCode::BadDepth,
+                format!("`keypoints.sigma_m[{i}]` = {s}: must be finite and >= 0"),
+            ));
+        }
+        Some(kp.sigma_m.iter().map(|s| *s as f64).collect())
+    };
+    Ok(Keyframe {
+        id: KeyframeId {
+            map_id: m.map_id,
+            drone_id: m.drone_id,
+            drone_seq: m.drone_seq,
+        },
+        capture_time_ns: m.capture_time_ns,
+        intrinsics,
+        world_from_camera,
+        image,
+        keypoints,
+        sigma_m,
+    })
+}
+
+/// Decodes and validates keyframe bytes.
+pub fn decode_keyframe(bytes: &[u8]) -> Result<Keyframe, WireError> {
+    keyframe_from_wire(pb::Keyframe::decode(bytes).map_err(|e| malformed("Keyframe", e))?)
+}
+
+// ---------- replies and requests ----------
+
+/// The reply to a drone.
+pub fn encode_keyframe_reply(id: &KeyframeId, result: &Result<u64, WireError>) -> Vec<u8> {
+    let (accepted, code, reason, map_seq) = match result {
+        Ok(seq) => (true, ErrorCode::Unspecified, String::new(), *seq),
+        Err(e) => (false, e.code, e.reason.clone(), 0),
+    };
+    pb::KeyframeReply {
+        accepted,
+        code: code as i32,
+        reason,
+        map_seq,
+        map_id: id.map_id.clone(),
+        drone_id: id.drone_id.clone(),
+        drone_seq: id.drone_seq,
+    }
+    .encode_to_vec()
+}
+
+/// A drone's view of the reply: `Ok(map_seq)` or the rejection.
+pub fn decode_keyframe_reply(bytes: &[u8]) -> Result<Result<u64, WireError>, WireError> {
+    let r = pb::KeyframeReply::decode(bytes).map_err(|e| malformed("KeyframeReply", e))?;
+    Ok(if r.accepted {
+        Ok(r.map_seq)
+    } else {
+        Err(WireError::new(
+            ErrorCode::try_from(r.code).unwrap_or(ErrorCode::Unspecified),
+            r.reason,
+        ))
+    })
+}
+
+/// A reconstruction job as it travels to a worker.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReconstructJob {
+    pub keyframe: Keyframe,
+    pub map_seq: u64,
+    pub attempt: u32,
+}
+
+pub fn encode_request(job: &ReconstructJob) -> Vec<u8> {
+    pb::ReconstructRequest {
+        keyframe: Some(keyframe_to_wire(&job.keyframe)),
+        map_seq: job.map_seq,
+        attempt: job.attempt,
+    }
+    .encode_to_vec()
+}
+
+pub fn decode_request(bytes: &[u8]) -> Result<ReconstructJob, WireError> {
+    let r =
+        pb::ReconstructRequest::decode(bytes).map_err(|e| malformed("ReconstructRequest", e))?;
+    Ok(ReconstructJob {
+        keyframe: keyframe_from_wire(r.keyframe.ok_or_else(|| missing("keyframe"))?)?,
+        map_seq: r.map_seq,
+        attempt: r.attempt,
+    })
+}
+
+pub fn encode_reconstruct_reply(worker_id: &str, result: &Result<(), String>) -> Vec<u8> {
+    pb::ReconstructReply {
+        ok: result.is_ok(),
+        reason: result.as_ref().err().cloned().unwrap_or_default(),
+        worker_id: worker_id.to_string(),
+    }
+    .encode_to_vec()
+}
+
+pub fn decode_reconstruct_reply(bytes: &[u8]) -> Result<Result<(), String>, WireError> {
+    let r = pb::ReconstructReply::decode(bytes).map_err(|e| malformed("ReconstructReply", e))?;
+    Ok(if r.ok { Ok(()) } else { Err(r.reason) })
+}
+
+// ---------- meshes ----------
+
+/// What arrives on a mesh key.
+#[derive(Debug, Clone, PartialEq)]
+pub enum MeshResult {
+    Mesh(Box<LocalMesh>),
+    Failure {
+        map_id: String,
+        map_seq: u64,
+        code: ErrorCode,
+        reason: String,
+    },
+}
+
+impl MeshResult {
+    pub fn map_id(&self) -> &str {
+        match self {
+            MeshResult::Mesh(m) => &m.id.map_id,
+            MeshResult::Failure { map_id, .. } => map_id,
+        }
+    }
+    pub fn map_seq(&self) -> u64 {
+        match self {
+            MeshResult::Mesh(m) => m.map_seq,
+            MeshResult::Failure { map_seq, .. } => *map_seq,
+        }
+    }
+}
+
+pub fn local_mesh_to_wire(m: &LocalMesh) -> pb::LocalMesh {
+    let mesh = &m.mesh_camera_m;
+    pb::LocalMesh {
+        map_id: m.id.map_id.clone(),
+        drone_id: m.id.drone_id.clone(),
+        drone_seq: m.id.drone_seq,
+        map_seq: m.map_seq,
+        capture_time_ns: m.capture_time_ns,
+        world_from_camera: Some(pose_to_wire(&m.world_from_camera)),
+        grid_n: m.grid_n,
+        vertices_camera_m: mesh
+            .vertices
+            .iter()
+            .flat_map(|v| [v.x as f32, v.y as f32, v.z as f32])
+            .collect(),
+        faces: mesh.faces.iter().flatten().copied().collect(),
+        class_scores: mesh
+            .class_scores
+            .as_ref()
+            .map(|s| s.iter().flatten().copied().collect())
+            .unwrap_or_default(),
+        colors_rgb8: mesh
+            .colors
+            .as_ref()
+            .map(|c| c.iter().flatten().copied().collect())
+            .unwrap_or_default(),
+        timings: m
+            .timings
+            .iter()
+            .map(|t| pb::StageTiming {
+                stage: t.stage.clone(),
+                duration_ms: t.duration_ms,
+            })
+            .collect(),
+        method: m.method.clone(),
+        worker_id: m.worker_id.clone(),
+    }
+}
+
+pub fn local_mesh_from_wire(m: pb::LocalMesh) -> Result<LocalMesh, WireError> {
+    let bad = |reason: String| WireError::new(ErrorCode::Malformed, reason);
+    if !valid_id(&m.map_id) || !valid_id(&m.drone_id) {
+        return Err(WireError::new(
+            ErrorCode::BadId,
+            "`map_id` / `drone_id` invalid",
+        ));
+    }
+    let world_from_camera = pose_from_wire(m.world_from_camera.as_ref(), "world_from_camera")?;
+    if m.vertices_camera_m.len() % 3 != 0 || m.faces.len() % 3 != 0 {
+        return Err(bad(
+            "`vertices_camera_m` and `faces` need three values per element".into(),
+        ));
+    }
+    let nv = m.vertices_camera_m.len() / 3;
+    if let Some(i) = m.vertices_camera_m.iter().position(|v| !v.is_finite()) {
+        return Err(bad(format!("`vertices_camera_m[{i}]` is not finite")));
+    }
+    if let Some(i) = m.faces.iter().position(|f| *f as usize >= nv) {
+        return Err(bad(format!(
+            "`faces[{i}]` = {} indexes past {nv} vertices",
+            m.faces[i]
+        )));
+    }
+    let vertices = m
+        .vertices_camera_m
+        .chunks_exact(3)
+        .map(|c| Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64))
+        .collect();
+    let faces = m
+        .faces
+        .chunks_exact(3)
+        .map(|c| [c[0], c[1], c[2]])
+        .collect();
+    let mut mesh = TriMesh::new(vertices, faces);
+    if !m.class_scores.is_empty() {
+        if m.class_scores.len() != nv * classes::COUNT {
+            return Err(bad(format!(
+                "`class_scores` needs {} values per vertex",
+                classes::COUNT
+            )));
+        }
+        mesh.class_scores = Some(
+            m.class_scores
+                .chunks_exact(classes::COUNT)
+                .map(|c| {
+                    let mut s = [0.0f32; classes::COUNT];
+                    s.copy_from_slice(c);
+                    s
+                })
+                .collect(),
+        );
+    }
+    if !m.colors_rgb8.is_empty() {
+        if m.colors_rgb8.len() != nv * 3 {
+            return Err(bad("`colors_rgb8` needs 3 bytes per vertex".into()));
+        }
+        mesh.colors = Some(
+            m.colors_rgb8
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect(),
+        );
+    }
+    Ok(LocalMesh {
+        id: KeyframeId {
+            map_id: m.map_id,
+            drone_id: m.drone_id,
+            drone_seq: m.drone_seq,
+        },
+        map_seq: m.map_seq,
+        capture_time_ns: m.capture_time_ns,
+        world_from_camera,
+        grid_n: m.grid_n,
+        mesh_camera_m: mesh,
+        timings: m
+            .timings
+            .into_iter()
+            .map(|t| StageTiming {
+                stage: t.stage,
+                duration_ms: t.duration_ms,
+            })
+            .collect(),
+        method: m.method,
+        worker_id: m.worker_id,
+    })
+}
+
+pub fn encode_mesh_result(r: &MeshResult) -> Vec<u8> {
+    let result = match r {
+        MeshResult::Mesh(m) => pb::mesh_result::Result::Mesh(local_mesh_to_wire(m)),
+        MeshResult::Failure {
+            map_id,
+            map_seq,
+            code,
+            reason,
+        } => pb::mesh_result::Result::Failure(pb::MeshFailure {
+            map_id: map_id.clone(),
+            map_seq: *map_seq,
+            code: *code as i32,
+            reason: reason.clone(),
+        }),
+    };
+    pb::MeshResult {
+        result: Some(result),
+    }
+    .encode_to_vec()
+}
+
+pub fn decode_mesh_result(bytes: &[u8]) -> Result<MeshResult, WireError> {
+    let r = pb::MeshResult::decode(bytes).map_err(|e| malformed("MeshResult", e))?;
+    match r.result.ok_or_else(|| missing("result"))? {
+        pb::mesh_result::Result::Mesh(m) => {
+            Ok(MeshResult::Mesh(Box::new(local_mesh_from_wire(m)?)))
+        }
+        pb::mesh_result::Result::Failure(f) => {
+            if !valid_id(&f.map_id) {
+                return Err(WireError::new(ErrorCode::BadId, "`map_id` invalid"));
+            }
+            Ok(MeshResult::Failure {
+                map_id: f.map_id,
+                map_seq: f.map_seq,
+                code: ErrorCode::try_from(f.code).unwrap_or(ErrorCode::Unspecified),
+                reason: f.reason,
+            })
+        }
+    }
+}
+
+/// A map-update notice.
+pub fn encode_map_update(
+    map_id: &str,
+    version: u64,
+    keyframes: u64,
+    vertices: u64,
+    faces: u64,
+) -> Vec<u8> {
+    pb::MapUpdate {
+        map_id: map_id.to_string(),
+        version,
+        keyframes,
+        vertices,
+        faces,
+    }
+    .encode_to_vec()
+}
+
+pub fn decode_map_update(bytes: &[u8]) -> Result<pb::MapUpdate, WireError> {
+    pb::MapUpdate::decode(bytes).map_err(|e| malformed("MapUpdate", e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> Keyframe {
+        Keyframe {
+            id: KeyframeId {
+                map_id: "m".into(),
+                drone_id: "d1".into(),
+                drone_seq: 4,
+            },
+            capture_time_ns: 17,
+            intrinsics: Intrinsics::square(8, 8.0),
+            world_from_camera: Pose::identity(),
+            image: ImageData::Rgb8(Image::filled(8, 8, 3, 100)),
+            keypoints: vec![
+                SparsePoint {
+                    u: 1.5,
+                    v: 2.5,
+                    depth_m: 10.0,
+                },
+                SparsePoint {
+                    u: 7.5,
+                    v: 0.5,
+                    depth_m: 11.0,
+                },
+            ],
+            sigma_m: Some(vec![0.5, 0.25]),
+        }
+    }
+
+    #[test]
+    fn keyframe_round_trip() {
+        let kf = sample();
+        assert_eq!(decode_keyframe(&encode_keyframe(&kf)).expect("decode"), kf);
+        let png = ImageData::Png(encode_png(&Image::filled(8, 8, 3, 7)).expect("png"));
+        let kf2 = Keyframe {
+            image: png,
+            ..sample()
+        };
+        let back = decode_keyframe(&encode_keyframe(&kf2)).expect("decode");
+        assert_eq!(
+            decode_image(&back.image).expect("img"),
+            Image::filled(8, 8, 3, 7)
+        );
+    }
+
+    fn code_of(m: pb::Keyframe) -> ErrorCode {
+        keyframe_from_wire(m).expect_err("must be rejected").code
+    }
+
+    #[test]
+    fn bad_input_gets_specific_codes() {
+        assert_eq!(
+            decode_keyframe(&[0xff, 0xff, 0xff])
+                .expect_err("garbage")
+                .code,
+            ErrorCode::Malformed
+        );
+        let good = keyframe_to_wire(&sample());
+        let mut m = good.clone();
+        m.keypoints.as_mut().expect("kp").depth_m[1] = f32::NAN;
+        assert_eq!(code_of(m), ErrorCode::BadDepth);
+        let mut m = good.clone();
+        m.keypoints.as_mut().expect("kp").depth_m[0] = -3.0;
+        assert_eq!(code_of(m), ErrorCode::BadDepth);
+        let mut m = good.clone();
+        m.keypoints = Some(pb::Keypoints::default());
+        assert_eq!(code_of(m), ErrorCode::NoKeypoints);
+        let mut m = good.clone();
+        m.keypoints.as_mut().expect("kp").u_px[0] = 8.0;
+        assert_eq!(code_of(m), ErrorCode::KeypointOutsideImage);
+        let mut m = good.clone();
+        m.keypoints.as_mut().expect("kp").v_px.pop();
+        assert_eq!(code_of(m), ErrorCode::KeypointArraysMismatch);
+        let mut m = good.clone();
+        m.intrinsics.as_mut().expect("k").width = 16;
+        assert_eq!(code_of(m), ErrorCode::WrongImageSize);
+        let mut m = good.clone();
+        m.world_from_camera.as_mut().expect("pose").qw = 2.0;
+        assert_eq!(code_of(m), ErrorCode::NonUnitQuaternion);
+        let mut m = good.clone();
+        m.world_from_camera = None;
+        assert_eq!(code_of(m), ErrorCode::MissingField);
+        let mut m = good.clone();
+        m.map_id = "a/b".into();
+        assert_eq!(code_of(m), ErrorCode::BadId);
+        let mut m = good.clone();
+        m.intrinsics.as_mut().expect("k").fx = f64::NAN;
+        assert_eq!(code_of(m), ErrorCode::BadIntrinsics);
+        let mut m = good;
+        m.image = Some(pb::Image {
+            data: Some(pb::image::Data::Png(vec![1, 2, 3])),
+        });
+        assert_eq!(code_of(m), ErrorCode::BadImage);
+    }
+
+    #[test]
+    fn mesh_result_round_trip() {
+        let mut mesh = TriMesh::new(
+            vec![
+                Vector3::new(0.0, 0.0, 1.0),
+                Vector3::new(1.0, 0.0, 1.0),
+                Vector3::new(0.0, 1.0, 1.0),
+            ],
+            vec![[0, 1, 2]],
+        );
+        mesh.colors = Some(vec![[1, 2, 3], [4, 5, 6], [7, 8, 9]]);
+        let lm = LocalMesh {
+            id: sample().id,
+            map_seq: 9,
+            capture_time_ns: 1,
+            world_from_camera: Pose::identity(),
+            grid_n: 0,
+            mesh_camera_m: mesh,
+            timings: vec![StageTiming {
+                stage: "init".into(),
+                duration_ms: 0.5,
+            }],
+            method: "sdtri".into(),
+            worker_id: "w".into(),
+        };
+        let r = MeshResult::Mesh(Box::new(lm));
+        assert_eq!(
+            decode_mesh_result(&encode_mesh_result(&r)).expect("decode"),
+            r
+        );
+        let f = MeshResult::Failure {
+            map_id: "m".into(),
+            map_seq: 3,
+            code: ErrorCode::ReconstructionFailed,
+            reason: "x".into(),
+        };
+        assert_eq!(
+            decode_mesh_result(&encode_mesh_result(&f)).expect("decode"),
+            f
+        );
+    }
+}

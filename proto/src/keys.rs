@@ -1,0 +1,72 @@
+//! Every zenoh key expression terrainmesh uses, with its payload.
+//!
+//! Map and drone ids are restricted to `[A-Za-z0-9_-]{1,64}`, so they never contain key
+//! expression syntax.
+
+/// Prefix of all keys (schema version 1).
+pub const ROOT: &str = "terrainmesh/v1";
+
+/// Drones send a keyframe with a zenoh `get` on this key; the query payload is a protobuf
+/// `Keyframe`, the reply payload a `KeyframeReply` (accepted with its map sequence number, or
+/// rejected with an `ErrorCode` and a reason).
+pub fn keyframe(map_id: &str, drone_id: &str) -> String {
+    format!("{ROOT}/keyframes/{map_id}/{drone_id}")
+}
+
+/// Ingest's queryable for every keyframe key (payloads as [`keyframe`]).
+pub const KEYFRAMES_ALL: &str = "terrainmesh/v1/keyframes/*/*";
+
+/// Liveliness token a reconstruction worker holds while it is alive (no payload).
+pub fn worker_token(worker_id: &str) -> String {
+    format!("{ROOT}/workers/{worker_id}")
+}
+
+/// All worker liveliness tokens (ingest subscribes to learn the live workers).
+pub const WORKERS_ALL: &str = "terrainmesh/v1/workers/*";
+
+/// A worker's own queryable: query payload `ReconstructRequest`, reply payload
+/// `ReconstructReply` (sent after the worker published the `MeshResult`).
+pub fn worker_queue(worker_id: &str) -> String {
+    format!("{ROOT}/work/{worker_id}")
+}
+
+/// Published by workers (a `LocalMesh`) and by ingest (a `MeshFailure` for a keyframe that
+/// no worker could reconstruct): payload `MeshResult`.
+pub fn mesh(map_id: &str, map_seq: u64) -> String {
+    format!("{ROOT}/meshes/{map_id}/{map_seq}")
+}
+
+/// The merger's subscription to every mesh result (payloads as [`mesh`]).
+pub const MESHES_ALL: &str = "terrainmesh/v1/meshes/*/*";
+
+/// Published by the merger after each change of a map: payload `MapUpdate`.
+pub fn map_updates(map_id: &str) -> String {
+    format!("{ROOT}/maps/{map_id}/updates")
+}
+
+/// Last component of a worker token key: the worker id.
+pub fn worker_id_of_token(key: &str) -> Option<&str> {
+    key.strip_prefix(ROOT)?.strip_prefix("/workers/")
+}
+
+/// Whether an id may be used in keys.
+pub fn valid_id(id: &str) -> bool {
+    !id.is_empty()
+        && id.len() <= 64
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_and_ids() {
+        assert_eq!(keyframe("m1", "d-2"), "terrainmesh/v1/keyframes/m1/d-2");
+        assert_eq!(worker_id_of_token(&worker_token("abc")), Some("abc"));
+        assert!(valid_id("drone_7-a"));
+        assert!(!valid_id("a/b") && !valid_id("") && !valid_id("*") && !valid_id(&"x".repeat(65)));
+    }
+}
