@@ -15,10 +15,12 @@
 pub mod camera;
 pub mod edt;
 pub mod error;
+pub mod gltf;
 pub mod grid;
 pub mod image;
 pub mod init;
 pub mod keyframe;
+pub mod merge;
 pub mod mesh;
 pub mod metrics;
 pub mod raster;

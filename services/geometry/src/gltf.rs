@@ -1,0 +1,233 @@
+//! Binary glTF 2.0 (GLB) export of world-frame meshes.
+//!
+//! World convention: vertex data stay in the map's local ENU frame (x east, y north, z up,
+//! metres); the root node carries the rotation of -90 degrees about x that turns ENU z-up
+//! into glTF's y-up (glTF x = east, y = up, z = -north). Attributes: `POSITION` (f32),
+//! `NORMAL` (f32, unit, area-weighted per vertex), `COLOR_0` (normalized u8 RGBA, when the
+//! mesh has colours), `u32` indices. The bytes are a pure function of the mesh: the JSON is
+//! written with sorted keys and the buffers in a fixed order.
+
+use crate::{GeometryError, TriMesh};
+use nalgebra::Vector3;
+use serde_json::{Value, json};
+
+const GLB_MAGIC: u32 = 0x4654_6C67;
+const CHUNK_JSON: u32 = 0x4E4F_534A;
+const CHUNK_BIN: u32 = 0x004E_4942;
+const ARRAY_BUFFER: u32 = 34962;
+const ELEMENT_ARRAY_BUFFER: u32 = 34963;
+const FLOAT: u32 = 5126;
+const UNSIGNED_BYTE: u32 = 5121;
+const UNSIGNED_INT: u32 = 5125;
+
+/// Area-weighted unit vertex normals (faces' winding gives the direction); vertices on no
+/// face, or only on degenerate ones, get +z.
+pub fn vertex_normals(mesh: &TriMesh) -> Vec<Vector3<f64>> {
+    let mut n = vec![Vector3::zeros(); mesh.vertices.len()];
+    for f in &mesh.faces {
+        let [a, b, c] = f.map(|i| mesh.vertices[i as usize]);
+        let fn_ = (b - a).cross(&(c - a));
+        for &i in f {
+            n[i as usize] += fn_;
+        }
+    }
+    n.into_iter()
+        .map(|v| {
+            let len = v.norm();
+            if len > 1e-12 && len.is_finite() {
+                v / len
+            } else {
+                Vector3::z()
+            }
+        })
+        .collect()
+}
+
+fn push_aligned(bin: &mut Vec<u8>, bytes: &[u8]) -> (usize, usize) {
+    while bin.len() % 4 != 0 {
+        bin.push(0);
+    }
+    let offset = bin.len();
+    bin.extend_from_slice(bytes);
+    (offset, bytes.len())
+}
+
+/// Encodes a world-frame mesh (ENU, metres) as GLB bytes.
+pub fn mesh_to_glb(mesh: &TriMesh, name: &str) -> Result<Vec<u8>, GeometryError> {
+    if mesh.vertices.is_empty() || mesh.faces.is_empty() {
+        return Err(GeometryError::EmptyMesh(
+            "a glTF mesh needs at least one face",
+        ));
+    }
+    if let Some(f) = mesh
+        .faces
+        .iter()
+        .find(|f| f.iter().any(|&i| i as usize >= mesh.vertices.len()))
+    {
+        return Err(GeometryError::Mismatch(
+            "mesh",
+            format!("face {f:?} indexes past the vertices"),
+        ));
+    }
+    let mut bin = Vec::new();
+    let mut views = Vec::new();
+    let mut accessors = Vec::new();
+    let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+    let mut pos = Vec::with_capacity(mesh.vertices.len() * 12);
+    for v in &mesh.vertices {
+        let p = [v.x as f32, v.y as f32, v.z as f32];
+        if p.iter().any(|x| !x.is_finite()) {
+            return Err(GeometryError::Mismatch(
+                "mesh",
+                "a vertex is not finite in f32".into(),
+            ));
+        }
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+            pos.extend_from_slice(&p[k].to_le_bytes());
+        }
+    }
+    let n = mesh.vertices.len();
+    let mut attribute = |bin: &mut Vec<u8>,
+                         bytes: &[u8],
+                         component: u32,
+                         kind: &str,
+                         normalized: bool,
+                         minmax: Option<([f32; 3], [f32; 3])>| {
+        let (offset, len) = push_aligned(bin, bytes);
+        views.push(
+            json!({"buffer": 0, "byteOffset": offset, "byteLength": len, "target": ARRAY_BUFFER}),
+        );
+        let mut acc = json!({"bufferView": views.len() - 1, "componentType": component, "count": n, "type": kind});
+        if normalized {
+            acc["normalized"] = json!(true);
+        }
+        if let Some((lo, hi)) = minmax {
+            acc["min"] = json!(lo);
+            acc["max"] = json!(hi);
+        }
+        accessors.push(acc);
+        accessors.len() - 1
+    };
+    let position = attribute(&mut bin, &pos, FLOAT, "VEC3", false, Some((lo, hi)));
+    let normals: Vec<u8> = vertex_normals(mesh)
+        .iter()
+        .flat_map(|v| {
+            let v32 = Vector3::new(v.x as f32, v.y as f32, v.z as f32).normalize();
+            [v32.x, v32.y, v32.z].into_iter().flat_map(f32::to_le_bytes)
+        })
+        .collect();
+    let normal = attribute(&mut bin, &normals, FLOAT, "VEC3", false, None);
+    let mut attributes = json!({"POSITION": position, "NORMAL": normal});
+    if let Some(colors) = &mesh.colors {
+        if colors.len() != n {
+            return Err(GeometryError::Mismatch(
+                "mesh",
+                "one colour per vertex expected".into(),
+            ));
+        }
+        let rgba: Vec<u8> = colors
+            .iter()
+            .flat_map(|c| [c[0], c[1], c[2], 255])
+            .collect();
+        attributes["COLOR_0"] = json!(attribute(
+            &mut bin,
+            &rgba,
+            UNSIGNED_BYTE,
+            "VEC4",
+            true,
+            None
+        ));
+    }
+    let idx: Vec<u8> = mesh
+        .faces
+        .iter()
+        .flatten()
+        .flat_map(|i| i.to_le_bytes())
+        .collect();
+    let (offset, len) = push_aligned(&mut bin, &idx);
+    views.push(json!({"buffer": 0, "byteOffset": offset, "byteLength": len, "target": ELEMENT_ARRAY_BUFFER}));
+    accessors.push(json!({"bufferView": views.len() - 1, "componentType": UNSIGNED_INT, "count": mesh.faces.len() * 3, "type": "SCALAR"}));
+    let indices = accessors.len() - 1;
+    while bin.len() % 4 != 0 {
+        bin.push(0);
+    }
+    let half = std::f32::consts::FRAC_1_SQRT_2;
+    let doc: Value = json!({
+        "asset": {"version": "2.0", "generator": "terrainmesh"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"name": name, "mesh": 0, "rotation": [-half, 0.0, 0.0, half]}],
+        "meshes": [{"name": name, "primitives": [{"attributes": attributes, "indices": indices, "mode": 4}]}],
+        "accessors": accessors,
+        "bufferViews": views,
+        "buffers": [{"byteLength": bin.len()}],
+    });
+    let mut json_bytes =
+        serde_json::to_vec(&doc).map_err(|e| GeometryError::Mismatch("gltf", e.to_string()))?;
+    while json_bytes.len() % 4 != 0 {
+        json_bytes.push(b' ');
+    }
+    let total = 12 + 8 + json_bytes.len() + 8 + bin.len();
+    let total = u32::try_from(total)
+        .map_err(|_| GeometryError::Mismatch("gltf", "mesh too large for GLB".into()))?;
+    let mut out = Vec::with_capacity(total as usize);
+    out.extend_from_slice(&GLB_MAGIC.to_le_bytes());
+    out.extend_from_slice(&2u32.to_le_bytes());
+    out.extend_from_slice(&total.to_le_bytes());
+    out.extend_from_slice(&(json_bytes.len() as u32).to_le_bytes());
+    out.extend_from_slice(&CHUNK_JSON.to_le_bytes());
+    out.extend_from_slice(&json_bytes);
+    out.extend_from_slice(&(bin.len() as u32).to_le_bytes());
+    out.extend_from_slice(&CHUNK_BIN.to_le_bytes());
+    out.extend_from_slice(&bin);
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn quad() -> TriMesh {
+        let mut m = TriMesh::new(
+            vec![
+                Vector3::new(0.0, 0.0, 1.0),
+                Vector3::new(1.0, 0.0, 1.0),
+                Vector3::new(0.0, 1.0, 1.0),
+                Vector3::new(1.0, 1.0, 2.0),
+            ],
+            vec![[0, 1, 3], [0, 3, 2]],
+        );
+        m.colors = Some(vec![[10, 20, 30]; 4]);
+        m
+    }
+
+    #[test]
+    fn glb_structure_and_determinism() {
+        let a = mesh_to_glb(&quad(), "t").expect("glb");
+        let b = mesh_to_glb(&quad(), "t").expect("glb");
+        assert_eq!(a, b);
+        assert_eq!(&a[0..4], b"glTF");
+        assert_eq!(
+            u32::from_le_bytes([a[8], a[9], a[10], a[11]]) as usize,
+            a.len()
+        );
+        assert_eq!(a.len() % 4, 0);
+        let json_len = u32::from_le_bytes([a[12], a[13], a[14], a[15]]) as usize;
+        let doc: Value = serde_json::from_slice(&a[20..20 + json_len]).expect("json");
+        assert_eq!(doc["accessors"][0]["count"], 4);
+        assert_eq!(doc["accessors"][0]["max"][2], 2.0);
+        assert!(mesh_to_glb(&TriMesh::default(), "e").is_err());
+    }
+
+    #[test]
+    fn normals_follow_winding() {
+        let n = vertex_normals(&quad());
+        // Counter-clockwise seen from +z: normals point to +z (tilted by the raised corner).
+        assert!(
+            n.iter()
+                .all(|v| v.z > 0.5 && (v.norm() - 1.0).abs() < 1e-12)
+        );
+    }
+}
