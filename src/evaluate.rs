@@ -104,7 +104,7 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
         ..Default::default()
     };
     let gts = GroundTruthSamples::new(&k, &frame.depth_m, &s)?;
-    let mut rec = Reconstructor::new();
+    let rec = Reconstructor::new();
     let mut out = Map::new();
     let mut rows = Vec::new();
     for method in [
@@ -211,7 +211,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         ..Default::default()
     };
     let n_frames = a.max_frames.unwrap_or(usize::MAX).min(seq.frames.len());
-    let mut rec = Reconstructor::new();
+    let rec = Reconstructor::new();
     let mut per_method: Vec<Vec<FrameMetrics>> = vec![Vec::new(); methods.len()];
     let mut skipped = Vec::new();
     let mut figure_rows = Vec::new();

@@ -4,7 +4,7 @@ use crate::{
     GeometryError, GridMesh, InitSolver, Intrinsics, SparsePoint, TriMesh, sdtri::sdtri_mesh,
 };
 use std::collections::HashMap;
-use std::collections::hash_map::Entry;
+use std::sync::{Arc, Mutex};
 
 /// A reconstruction method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -25,11 +25,14 @@ impl Method {
     }
 }
 
+/// Grid size and camera (focal lengths and principal point as bits, image size).
+type SolverKey = (usize, [u64; 4], u32, u32);
+
 /// Caches one [`InitSolver`] per grid size and camera, so the symbolic factorization is
-/// made once and reused for every frame.
+/// made once and reused for every frame. Shareable between threads.
 #[derive(Debug, Default)]
 pub struct Reconstructor {
-    solvers: HashMap<(usize, [u64; 4], u32, u32), InitSolver>,
+    solvers: Mutex<HashMap<SolverKey, Arc<InitSolver>>>,
 }
 
 impl Reconstructor {
@@ -38,25 +41,29 @@ impl Reconstructor {
     }
 
     /// The solver for a grid size and camera, built on first use.
-    pub fn solver(&mut self, grid_n: usize, k: &Intrinsics) -> Result<&InitSolver, GeometryError> {
+    pub fn solver(&self, grid_n: usize, k: &Intrinsics) -> Result<Arc<InitSolver>, GeometryError> {
         let key = (
             grid_n,
             [k.fx, k.fy, k.cx, k.cy].map(f64::to_bits),
             k.width,
             k.height,
         );
-        match self.solvers.entry(key) {
-            Entry::Occupied(e) => Ok(e.into_mut()),
-            Entry::Vacant(v) => {
-                let solver = InitSolver::new(GridMesh::new(grid_n, k.width, k.height)?, *k)?;
-                Ok(v.insert(solver))
-            }
+        // The cache only ever gains complete entries, so a poisoned lock is still valid.
+        let mut map = self.solvers.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(s) = map.get(&key) {
+            return Ok(s.clone());
         }
+        let solver = Arc::new(InitSolver::new(
+            GridMesh::new(grid_n, k.width, k.height)?,
+            *k,
+        )?);
+        map.insert(key, solver.clone());
+        Ok(solver)
     }
 
     /// Runs `method` on one frame's sparse points; the mesh is in the camera frame, metres.
     pub fn run(
-        &mut self,
+        &self,
         method: Method,
         k: &Intrinsics,
         points: &[SparsePoint],

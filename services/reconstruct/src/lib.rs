@@ -1,1 +1,180 @@
+//! The reconstruction worker: stateless, run as many as needed. It announces itself with a
+//! liveliness token, serves reconstruction requests on its own queryable, runs the stage
+//! pipeline, publishes the `LocalMesh` (or a `MeshFailure` for a keyframe that cannot be
+//! reconstructed), then answers the request.
 
+pub mod pipeline;
+
+use pipeline::Pipeline;
+use std::sync::Arc;
+use terrainmesh_geometry::keyframe::LocalMesh;
+use terrainmesh_geometry::reconstruct::Method;
+use terrainmesh_proto::codec::{self, MeshResult};
+use terrainmesh_proto::{ErrorCode, keys};
+use terrainmesh_runtime::{Metrics, Shutdown};
+use tokio::sync::Semaphore;
+use tracing::{Instrument, info, warn};
+
+/// Worker settings.
+#[derive(Debug, Clone)]
+pub struct ReconstructConfig {
+    /// Stable id (default: the zenoh session id).
+    pub worker_id: Option<String>,
+    /// Mesh method of the pipeline's init stage.
+    pub method: Method,
+    /// Keyframes reconstructed at once (each on a blocking thread).
+    pub concurrency: usize,
+    pub metrics: Metrics,
+}
+
+impl Default for ReconstructConfig {
+    fn default() -> Self {
+        Self {
+            worker_id: None,
+            method: Method::Init { grid_n: 32 },
+            concurrency: 1,
+            metrics: Metrics::new(),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReconstructError {
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+}
+
+fn z(e: impl std::fmt::Display) -> ReconstructError {
+    ReconstructError::Zenoh(e.to_string())
+}
+
+/// Runs the worker until `shutdown`.
+pub async fn run(
+    config: ReconstructConfig,
+    session: zenoh::Session,
+    mut shutdown: Shutdown,
+) -> Result<(), ReconstructError> {
+    let worker_id = config
+        .worker_id
+        .clone()
+        .unwrap_or_else(|| session.zid().to_string());
+    let queryable = session
+        .declare_queryable(keys::worker_queue(&worker_id))
+        .await
+        .map_err(z)?;
+    let token = session
+        .liveliness()
+        .declare_token(keys::worker_token(&worker_id))
+        .await
+        .map_err(z)?;
+    info!(worker = %worker_id, method = %config.method.name(), "reconstruction worker ready");
+    let pipeline = Arc::new(Pipeline::standard(config.method));
+    let permits = Arc::new(Semaphore::new(config.concurrency.max(1)));
+    loop {
+        let query = tokio::select! {
+            _ = shutdown.wait() => break,
+            q = queryable.recv_async() => match q {
+                Ok(q) => q,
+                Err(_) => break,
+            },
+        };
+        let Ok(permit) = permits.clone().acquire_owned().await else {
+            break;
+        };
+        let (session, pipeline, metrics, worker_id) = (
+            session.clone(),
+            pipeline.clone(),
+            config.metrics.clone(),
+            worker_id.clone(),
+        );
+        tokio::spawn(async move {
+            let _permit = permit;
+            let result = handle(
+                &session,
+                &pipeline,
+                &metrics,
+                &worker_id,
+                query.payload().map(|p| p.to_bytes().to_vec()),
+            )
+            .await;
+            let reply = codec::encode_reconstruct_reply(&worker_id, &result);
+            if let Err(e) = query.reply(query.key_expr().clone(), reply).await {
+                warn!(worker = %worker_id, "reply failed: {e}");
+            }
+        });
+    }
+    drop(token);
+    info!(worker = %worker_id, "reconstruction worker stopped");
+    Ok(())
+}
+
+/// One request: decode, reconstruct, publish. `Ok` once a result (mesh or final failure)
+/// was published; `Err` when ingest should try again elsewhere.
+async fn handle(
+    session: &zenoh::Session,
+    pipeline: &Arc<Pipeline>,
+    metrics: &Metrics,
+    worker_id: &str,
+    payload: Option<Vec<u8>>,
+) -> Result<(), String> {
+    let payload = payload.ok_or("request without payload")?;
+    let job = codec::decode_request(&payload).map_err(|e| e.to_string())?;
+    let kf = job.keyframe;
+    let span = tracing::info_span!("keyframe", map = %kf.id.map_id, drone = %kf.id.drone_id, drone_seq = kf.id.drone_seq, map_seq = job.map_seq, worker = %worker_id);
+    async move {
+        let t = std::time::Instant::now();
+        let p = pipeline.clone();
+        let kf2 = kf.clone();
+        let out = tokio::task::spawn_blocking(move || p.run(&kf2))
+            .await
+            .map_err(|e| format!("worker thread: {e}"))?;
+        let result = match out {
+            Ok((mesh, grid_n, method, timings)) => {
+                metrics
+                    .reconstruction_seconds
+                    .observe(t.elapsed().as_secs_f64());
+                metrics
+                    .reconstructed
+                    .get_or_create(&terrainmesh_runtime::metrics::WorkerLabel {
+                        worker: worker_id.to_string(),
+                    })
+                    .inc();
+                MeshResult::Mesh(Box::new(LocalMesh {
+                    id: kf.id.clone(),
+                    map_seq: job.map_seq,
+                    capture_time_ns: kf.capture_time_ns,
+                    world_from_camera: kf.world_from_camera,
+                    grid_n,
+                    mesh_camera_m: mesh,
+                    timings,
+                    method,
+                    worker_id: worker_id.to_string(),
+                }))
+            }
+            Err(e) => {
+                metrics.reconstruction_failures.inc();
+                warn!("reconstruction failed: {e}");
+                MeshResult::Failure {
+                    map_id: kf.id.map_id.clone(),
+                    map_seq: job.map_seq,
+                    code: ErrorCode::ReconstructionFailed,
+                    reason: e.to_string(),
+                }
+            }
+        };
+        session
+            .put(
+                keys::mesh(&kf.id.map_id, job.map_seq),
+                codec::encode_mesh_result(&result),
+            )
+            .await
+            .map_err(|e| format!("publishing the mesh: {e}"))?;
+        tracing::debug!(
+            ms = t.elapsed().as_secs_f64() * 1e3,
+            "keyframe reconstructed"
+        );
+        Ok(())
+    }
+    .instrument(span)
+    .await
+}

@@ -1,1 +1,127 @@
+//! What every terrainmesh service shares: zenoh session configuration, cooperative
+//! shutdown, and the Prometheus metrics registry.
 
+pub mod metrics;
+
+use std::time::Duration;
+use tokio::sync::watch;
+
+pub use metrics::Metrics;
+
+/// Errors of the runtime helpers.
+#[derive(Debug, thiserror::Error)]
+pub enum RuntimeError {
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    #[error("no free TCP port on loopback: {0}")]
+    Port(#[from] std::io::Error),
+}
+
+/// How a service joins the zenoh network.
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+pub struct ZenohConfig {
+    /// `peer`, `client` or `router`.
+    pub mode: String,
+    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to.
+    pub connect: Vec<String>,
+}
+
+impl ZenohConfig {
+    /// A router listening on `endpoint` (multicast scouting off).
+    pub fn router(endpoint: &str) -> Self {
+        Self {
+            mode: "router".into(),
+            listen: vec![endpoint.into()],
+            connect: vec![],
+        }
+    }
+
+    /// A client of the router at `endpoint` (multicast scouting off).
+    pub fn client(endpoint: &str) -> Self {
+        Self {
+            mode: "client".into(),
+            listen: vec![],
+            connect: vec![endpoint.into()],
+        }
+    }
+
+    /// The zenoh configuration: mode, endpoints, multicast scouting disabled (terrainmesh
+    /// never discovers peers by multicast; endpoints are explicit).
+    pub fn to_zenoh(&self) -> Result<zenoh::Config, RuntimeError> {
+        let z = |e: Box<dyn std::error::Error + Send + Sync>| RuntimeError::Zenoh(e.to_string());
+        let mut c = zenoh::Config::default();
+        let json = |v: &Vec<String>| serde_json::to_string(v).unwrap_or_else(|_| "[]".into());
+        c.insert_json5("mode", &format!("\"{}\"", self.mode))
+            .map_err(z)?;
+        c.insert_json5("scouting/multicast/enabled", "false")
+            .map_err(z)?;
+        c.insert_json5("listen/endpoints", &json(&self.listen))
+            .map_err(z)?;
+        c.insert_json5("connect/endpoints", &json(&self.connect))
+            .map_err(z)?;
+        // Keep retrying a router that is not up yet instead of failing at start.
+        c.insert_json5("connect/timeout_ms", "-1").map_err(z)?;
+        Ok(c)
+    }
+
+    /// Opens a session.
+    pub async fn open(&self) -> Result<zenoh::Session, RuntimeError> {
+        zenoh::open(self.to_zenoh()?)
+            .await
+            .map_err(|e| RuntimeError::Zenoh(e.to_string()))
+    }
+}
+
+/// A free TCP port on 127.0.0.1 (the OS picks it: bind port 0, read it, release it).
+pub fn free_loopback_port() -> Result<u16, RuntimeError> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0")?;
+    Ok(l.local_addr()?.port())
+}
+
+/// The sending half of a shutdown signal.
+#[derive(Debug, Clone)]
+pub struct ShutdownTrigger(watch::Sender<bool>);
+
+/// A cloneable shutdown signal that services select on.
+#[derive(Debug, Clone)]
+pub struct Shutdown(watch::Receiver<bool>);
+
+/// A new trigger and its signal.
+pub fn shutdown_pair() -> (ShutdownTrigger, Shutdown) {
+    let (tx, rx) = watch::channel(false);
+    (ShutdownTrigger(tx), Shutdown(rx))
+}
+
+impl ShutdownTrigger {
+    pub fn trigger(&self) {
+        let _ = self.0.send(true);
+    }
+}
+
+impl Shutdown {
+    /// Resolves once shutdown was triggered (or its trigger dropped).
+    pub async fn wait(&mut self) {
+        while !*self.0.borrow() {
+            if self.0.changed().await.is_err() {
+                return;
+            }
+        }
+    }
+
+    pub fn is_triggered(&self) -> bool {
+        *self.0.borrow()
+    }
+}
+
+/// `tokio::time::timeout` with a readable error.
+pub async fn within<T>(
+    d: Duration,
+    what: &str,
+    f: impl std::future::Future<Output = T>,
+) -> Result<T, String> {
+    tokio::time::timeout(d, f)
+        .await
+        .map_err(|_| format!("{what}: timed out after {d:?}"))
+}

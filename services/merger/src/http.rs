@@ -1,0 +1,159 @@
+//! The merger's HTTP API (axum):
+//!
+//! | route | answer |
+//! |---|---|
+//! | `GET /maps` | JSON list: id, version, keyframes, vertices, faces, bounds, pending, failed, strategy |
+//! | `GET /maps/{map}/mesh.glb` | the merged map (GLB); `ETag` from the version, `If-None-Match` gives 304; unknown map 404 with a JSON error |
+//! | `GET /maps/{map}/frames` | JSON list of applied keyframes: map_seq, drone, drone_seq, worker, method, sizes (or the failure) |
+//! | `GET /maps/{map}/frames/{seq}/mesh.glb` | one keyframe's world-frame local mesh |
+//! | `GET /healthz` | `ok` |
+//! | `GET /metrics` | Prometheus text |
+
+use crate::Maps;
+use axum::extract::{Path, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::{Json, Router};
+use serde_json::json;
+use terrainmesh_geometry::gltf::mesh_to_glb;
+use terrainmesh_runtime::Metrics;
+
+#[derive(Clone, Debug)]
+pub struct AppState {
+    pub maps: Maps,
+    pub metrics: Metrics,
+}
+
+fn error(status: StatusCode, message: String) -> Response {
+    (status, Json(json!({"error": message}))).into_response()
+}
+
+fn glb_response(bytes: Vec<u8>, etag: Option<String>) -> Response {
+    let mut h = HeaderMap::new();
+    h.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("model/gltf-binary"),
+    );
+    if let Some(tag) = etag.and_then(|t| HeaderValue::from_str(&t).ok()) {
+        h.insert(header::ETAG, tag);
+    }
+    (StatusCode::OK, h, bytes).into_response()
+}
+
+async fn list(State(s): State<AppState>) -> Response {
+    let maps = s.maps.read().await;
+    let list: Vec<_> = maps
+        .values()
+        .map(|m| {
+            let mesh = m.mesh();
+            let bounds = mesh
+                .bounds()
+                .map(|(lo, hi)| json!({"min_m": [lo.x, lo.y, lo.z], "max_m": [hi.x, hi.y, hi.z]}));
+            json!({
+                "id": m.id,
+                "version": m.version,
+                "keyframes": m.keyframes(),
+                "vertices": mesh.vertices.len(),
+                "faces": mesh.faces.len(),
+                "bounds": bounds,
+                "pending": m.pending.len(),
+                "failed": m.frames.len() - m.keyframes(),
+                "next_seq": m.next_seq,
+                "strategy": m.strategy.name(),
+                "frame": "local ENU (x east, y north, z up), metres",
+            })
+        })
+        .collect();
+    Json(json!(list)).into_response()
+}
+
+async fn map_glb(
+    State(s): State<AppState>,
+    Path(map): Path<String>,
+    headers: HeaderMap,
+) -> Response {
+    let mut maps = s.maps.write().await;
+    let Some(m) = maps.get_mut(&map) else {
+        return error(StatusCode::NOT_FOUND, format!("no map `{map}`"));
+    };
+    let etag = format!("\"{}-{}\"", m.id, m.version);
+    if headers
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+        == Some(etag.as_str())
+    {
+        return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response();
+    }
+    match m.glb() {
+        Ok(bytes) => glb_response(bytes, Some(etag)),
+        Err(e) => error(
+            StatusCode::NOT_FOUND,
+            format!("map `{map}` has no mesh yet: {e}"),
+        ),
+    }
+}
+
+async fn frame_glb(State(s): State<AppState>, Path((map, seq)): Path<(String, u64)>) -> Response {
+    let maps = s.maps.read().await;
+    let Some(m) = maps.get(&map) else {
+        return error(StatusCode::NOT_FOUND, format!("no map `{map}`"));
+    };
+    match m.frames.get(&seq) {
+        Some(crate::state::Applied::Mesh(f)) => {
+            match mesh_to_glb(&f.mesh_world_m, &format!("{map}-{seq}")) {
+                Ok(b) => glb_response(b, None),
+                Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+            }
+        }
+        Some(crate::state::Applied::Failed { reason }) => error(
+            StatusCode::NOT_FOUND,
+            format!("keyframe {seq} of `{map}` failed: {reason}"),
+        ),
+        None => error(
+            StatusCode::NOT_FOUND,
+            format!("map `{map}` has no keyframe {seq} (yet)"),
+        ),
+    }
+}
+
+async fn frames(State(s): State<AppState>, Path(map): Path<String>) -> Response {
+    let maps = s.maps.read().await;
+    let Some(m) = maps.get(&map) else {
+        return error(StatusCode::NOT_FOUND, format!("no map `{map}`"));
+    };
+    let list: Vec<_> = m
+        .frames
+        .iter()
+        .map(|(seq, f)| match f {
+            crate::state::Applied::Mesh(r) => json!({
+                "map_seq": seq, "drone_id": r.drone_id, "drone_seq": r.drone_seq, "worker_id": r.worker_id,
+                "method": r.method, "vertices": r.mesh_world_m.vertices.len(), "faces": r.mesh_world_m.faces.len(),
+            }),
+            crate::state::Applied::Failed { reason } => json!({"map_seq": seq, "failed": reason}),
+        })
+        .collect();
+    Json(json!(list)).into_response()
+}
+
+async fn metrics(State(s): State<AppState>) -> Response {
+    (
+        [(
+            header::CONTENT_TYPE,
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+        )],
+        s.metrics.render(),
+    )
+        .into_response()
+}
+
+pub fn router(state: AppState) -> Router {
+    Router::new()
+        .route("/maps", get(list))
+        .route("/maps/{map}/mesh.glb", get(map_glb))
+        .route("/maps/{map}/frames", get(frames))
+        .route("/maps/{map}/frames/{seq}/mesh.glb", get(frame_glb))
+        .route("/healthz", get(|| async { "ok" }))
+        .route("/metrics", get(metrics))
+        .with_state(state)
+}

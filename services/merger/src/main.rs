@@ -1,0 +1,34 @@
+//! `terrainmesh-merger [ROUTER_ENDPOINT] [HTTP_ADDR] [STATE_DIR]`: the map merger alone.
+
+use anyhow::Result;
+
+#[tokio::main]
+async fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+    let mut args = std::env::args().skip(1);
+    let connect = args.next().unwrap_or_else(|| "tcp/127.0.0.1:7447".into());
+    let http_addr = args
+        .next()
+        .unwrap_or_else(|| "127.0.0.1:8080".into())
+        .parse()?;
+    let state_dir = args.next().map(Into::into);
+    let session = terrainmesh_runtime::ZenohConfig::client(&connect)
+        .open()
+        .await?;
+    let (trigger, shutdown) = terrainmesh_runtime::shutdown_pair();
+    tokio::spawn(async move {
+        let _ = tokio::signal::ctrl_c().await;
+        trigger.trigger();
+    });
+    let config = terrainmesh_merger::MergerConfig {
+        http_addr,
+        state_dir,
+        metrics: terrainmesh_runtime::Metrics::new(),
+    };
+    terrainmesh_merger::run(config, session, shutdown).await?;
+    Ok(())
+}

@@ -1,0 +1,144 @@
+//! All services in one process: an in-process zenoh router on loopback (multicast scouting
+//! off) and ingest, reconstruction workers and the merger (with HTTP), each with its own
+//! zenoh session connected to the router over TCP.
+
+use anyhow::{Context, Result};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use terrainmesh_geometry::reconstruct::Method;
+use terrainmesh_runtime::{
+    Metrics, Shutdown, ShutdownTrigger, ZenohConfig, free_loopback_port, shutdown_pair,
+};
+use tokio::task::JoinHandle;
+
+/// What to start.
+#[derive(Debug, Clone)]
+pub struct SystemConfig {
+    /// Router endpoint to listen on (default: a free loopback port).
+    pub router_endpoint: Option<String>,
+    /// HTTP address of the merger (port 0: a free port).
+    pub http_addr: SocketAddr,
+    pub state_dir: Option<PathBuf>,
+    pub workers: usize,
+    pub method: Method,
+    pub ingest: terrainmesh_ingest::IngestConfig,
+    pub metrics: Metrics,
+}
+
+impl Default for SystemConfig {
+    fn default() -> Self {
+        let metrics = Metrics::new();
+        Self {
+            router_endpoint: None,
+            http_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
+            state_dir: None,
+            workers: 2,
+            method: Method::Init { grid_n: 32 },
+            ingest: terrainmesh_ingest::IngestConfig {
+                metrics: metrics.clone(),
+                ..Default::default()
+            },
+            metrics,
+        }
+    }
+}
+
+/// A started system.
+#[derive(Debug)]
+pub struct System {
+    /// Endpoint drones (and more workers) connect to.
+    pub router_endpoint: String,
+    /// Where the HTTP API listens.
+    pub http_addr: SocketAddr,
+    pub metrics: Metrics,
+    trigger: ShutdownTrigger,
+    shutdown: Shutdown,
+    tasks: Vec<JoinHandle<()>>,
+    router: zenoh::Session,
+}
+
+impl System {
+    /// Starts the router and every service; returns once HTTP is bound.
+    pub async fn start(config: SystemConfig) -> Result<Self> {
+        let endpoint = match &config.router_endpoint {
+            Some(e) => e.clone(),
+            None => format!("tcp/127.0.0.1:{}", free_loopback_port()?),
+        };
+        let router = ZenohConfig::router(&endpoint)
+            .open()
+            .await
+            .context("starting the zenoh router")?;
+        let (trigger, shutdown) = shutdown_pair();
+        let mut tasks = Vec::new();
+        let client = ZenohConfig::client(&endpoint);
+        // Merger first, so no mesh result is published before it subscribes.
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let merger_session = client.open().await?;
+        let merger_config = terrainmesh_merger::MergerConfig {
+            http_addr: config.http_addr,
+            state_dir: config.state_dir.clone(),
+            metrics: config.metrics.clone(),
+        };
+        let sd = shutdown.clone();
+        tasks.push(tokio::spawn(async move {
+            if let Err(e) =
+                terrainmesh_merger::run_with(merger_config, merger_session.clone(), sd, Some(tx))
+                    .await
+            {
+                tracing::error!("merger: {e}");
+            }
+            let _ = merger_session.close().await;
+        }));
+        let http_addr = rx
+            .await
+            .context("the merger did not start its HTTP server")?;
+        for i in 0..config.workers {
+            let session = client.open().await?;
+            let wc = terrainmesh_reconstruct::ReconstructConfig {
+                worker_id: Some(format!("worker-{i}")),
+                method: config.method,
+                concurrency: 1,
+                metrics: config.metrics.clone(),
+            };
+            let sd = shutdown.clone();
+            tasks.push(tokio::spawn(async move {
+                if let Err(e) = terrainmesh_reconstruct::run(wc, session.clone(), sd).await {
+                    tracing::error!("worker: {e}");
+                }
+                let _ = session.close().await;
+            }));
+        }
+        let session = client.open().await?;
+        let ic = config.ingest.clone();
+        let sd = shutdown.clone();
+        tasks.push(tokio::spawn(async move {
+            if let Err(e) = terrainmesh_ingest::run(ic, session.clone(), sd).await {
+                tracing::error!("ingest: {e}");
+            }
+            let _ = session.close().await;
+        }));
+        Ok(Self {
+            router_endpoint: endpoint,
+            http_addr,
+            metrics: config.metrics,
+            trigger,
+            shutdown,
+            tasks,
+            router,
+        })
+    }
+
+    /// A shutdown signal that fires when the system stops.
+    pub fn shutdown_signal(&self) -> Shutdown {
+        self.shutdown.clone()
+    }
+
+    /// Stops every service and the router.
+    pub async fn stop(self) {
+        self.trigger.trigger();
+        for t in self.tasks {
+            let _ = t.await;
+        }
+        let _ = self.router.close().await;
+    }
+}

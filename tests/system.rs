@@ -1,0 +1,448 @@
+//! All three services and HTTP in one process, each service with its own zenoh session over
+//! TCP loopback (multicast scouting off, free ports), fed by two drones flying a procedural
+//! scene.
+
+mod common;
+
+use std::collections::BTreeSet;
+use std::time::Duration;
+use terrainmesh::drone::{Drone, keyframe_from_frame};
+use terrainmesh::system::{System, SystemConfig};
+use terrainmesh_dataset::flight::FlightPlan;
+use terrainmesh_dataset::generate::{RenderSettings, flight_poses, render_frame};
+use terrainmesh_dataset::procedural::{SceneParams, procedural_scene};
+use terrainmesh_dataset::sparse::NoiseModel;
+use terrainmesh_geometry::Intrinsics;
+use terrainmesh_geometry::keyframe::Keyframe;
+use terrainmesh_proto::ErrorCode;
+use terrainmesh_runtime::ZenohConfig;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+const T: Duration = Duration::from_secs(60);
+
+async fn within<F: std::future::IntoFuture>(what: &str, f: F) -> F::Output {
+    tokio::time::timeout(T, f.into_future())
+        .await
+        .unwrap_or_else(|_| panic!("{what}: timed out after {T:?}"))
+}
+
+/// Minimal HTTP/1.1 GET: (status, headers, body).
+async fn http_get(addr: std::net::SocketAddr, path: &str, extra: &str) -> (u16, String, Vec<u8>) {
+    let mut s = within("connect", tokio::net::TcpStream::connect(addr))
+        .await
+        .expect("connect");
+    let req = format!("GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n{extra}\r\n");
+    within("write", s.write_all(req.as_bytes()))
+        .await
+        .expect("write");
+    let mut buf = Vec::new();
+    within("read", s.read_to_end(&mut buf)).await.expect("read");
+    let split = buf
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("header end");
+    let head = String::from_utf8_lossy(&buf[..split]).to_string();
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .expect("status");
+    (status, head, buf[split + 4..].to_vec())
+}
+
+async fn get_json(addr: std::net::SocketAddr, path: &str) -> serde_json::Value {
+    let (status, _, body) = http_get(addr, path, "").await;
+    assert_eq!(status, 200, "{path}: {}", String::from_utf8_lossy(&body));
+    serde_json::from_slice(&body).expect("json")
+}
+
+/// Keyframes of two drones over one procedural scene (lanes east-west and north-south).
+fn flights(per_drone: usize) -> (Vec<Keyframe>, (f64, f64, f64, f64)) {
+    let hf = procedural_scene(&SceneParams {
+        size_m: 260.0,
+        cell_m: 0.5,
+        seed: 21,
+    });
+    let k = Intrinsics::sensat_urban();
+    let mut all = Vec::new();
+    for (d, heading) in [("drone-a", 0.0), ("drone-b", 90.0)] {
+        let s = RenderSettings {
+            intrinsics: k,
+            plan: FlightPlan {
+                frames: per_drone,
+                heading_deg: heading,
+                seed: 3,
+                ..Default::default()
+            },
+            counts: vec![1000],
+            noise: NoiseModel::Slam,
+            seed: 3,
+        };
+        for (i, pose) in flight_poses(&hf, &s).iter().enumerate() {
+            let f = render_frame(&hf, &s, pose, i);
+            all.push(keyframe_from_frame(&f, k, i as u64, "valley", d).expect("keyframe"));
+        }
+    }
+    // Interleave the drones: a0 b0 a1 b1 ...
+    let (a, b) = all.split_at(per_drone);
+    let inter = a
+        .iter()
+        .zip(b)
+        .flat_map(|(x, y)| [x.clone(), y.clone()])
+        .collect();
+    (inter, hf.extent())
+}
+
+async fn start(workers: usize) -> System {
+    within(
+        "start",
+        System::start(SystemConfig {
+            workers,
+            ..Default::default()
+        }),
+    )
+    .await
+    .expect("system")
+}
+
+async fn drone(sys: &System, id: &str) -> Drone {
+    let s = within(
+        "drone session",
+        ZenohConfig::client(&sys.router_endpoint).open(),
+    )
+    .await
+    .expect("session");
+    Drone::new(s, "valley", id)
+}
+
+/// Waits until the map has applied `n` keyframes.
+async fn wait_for_keyframes(sys: &System, map: &str, n: u64) -> serde_json::Value {
+    within("map completion", async {
+        loop {
+            let maps = get_json(sys.http_addr, "/maps").await;
+            if let Some(m) = maps
+                .as_array()
+                .and_then(|a| a.iter().find(|m| m["id"] == map))
+                && m["next_seq"].as_u64() == Some(n)
+            {
+                return m.clone();
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    })
+    .await
+}
+
+/// Waits for ingest to see `n` live workers (liveliness reaches it asynchronously).
+async fn wait_for_workers(sys: &System, n: usize) {
+    within("workers", async {
+        while !sys
+            .metrics
+            .render()
+            .contains(&format!("terrainmesh_workers_live {n}"))
+        {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    })
+    .await
+}
+
+async fn run_flight(
+    workers: usize,
+    kfs: &[Keyframe],
+) -> (Vec<u8>, serde_json::Value, serde_json::Value, String) {
+    let sys = start(workers).await;
+    wait_for_workers(&sys, workers).await;
+    let a = drone(&sys, "drone-a").await;
+    let b = drone(&sys, "drone-b").await;
+    let mut accepted = BTreeSet::new();
+    for kf in kfs {
+        let d = if kf.id.drone_id == "drone-a" { &a } else { &b };
+        let r = within("send", d.send(kf)).await.expect("send");
+        let seq = r.unwrap_or_else(|e| panic!("rejected: {e}"));
+        assert!(accepted.insert(seq), "map_seq {seq} assigned twice");
+    }
+    let map = wait_for_keyframes(&sys, "valley", kfs.len() as u64).await;
+    let (status, head, glb) = http_get(sys.http_addr, "/maps/valley/mesh.glb", "").await;
+    assert_eq!(status, 200);
+    let etag = head
+        .lines()
+        .find_map(|l| {
+            l.to_ascii_lowercase()
+                .starts_with("etag:")
+                .then(|| l[5..].trim().to_string())
+        })
+        .expect("etag");
+    let (status, _, _) = http_get(
+        sys.http_addr,
+        "/maps/valley/mesh.glb",
+        &format!("If-None-Match: {etag}\r\n"),
+    )
+    .await;
+    assert_eq!(status, 304);
+    let frames = get_json(sys.http_addr, "/maps/valley/frames").await;
+    let (status, _, one) = http_get(sys.http_addr, "/maps/valley/frames/0/mesh.glb", "").await;
+    assert_eq!(status, 200);
+    assert!(one.starts_with(b"glTF"));
+    let (status, _, body) = http_get(sys.http_addr, "/maps/nowhere/mesh.glb", "").await;
+    assert_eq!(status, 404);
+    assert!(String::from_utf8_lossy(&body).contains("error"));
+    let (status, _, metrics) = http_get(sys.http_addr, "/metrics", "").await;
+    assert_eq!(status, 200);
+    let metrics = String::from_utf8_lossy(&metrics).to_string();
+    let (status, _, _) = http_get(sys.http_addr, "/healthz", "").await;
+    assert_eq!(status, 200);
+    within("close a", a.session.close()).await.ok();
+    within("close b", b.session.close()).await.ok();
+    within("stop", sys.stop()).await;
+    (glb, map, frames, metrics)
+}
+
+fn save_glb(name: &str, bytes: &[u8]) {
+    // .ci/run validates these with the Khronos glTF validator.
+    if let Some(dir) = std::env::var_os("TERRAINMESH_GLB_OUT") {
+        let dir = std::path::PathBuf::from(dir);
+        std::fs::create_dir_all(&dir).expect("glb dir");
+        std::fs::write(dir.join(name), bytes).expect("write glb");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_drones_two_workers_one_map_and_one_worker_gives_the_same_bytes() {
+    let per_drone = 20;
+    let (kfs, extent) = flights(per_drone);
+    let (glb, map, frames, metrics) = run_flight(2, &kfs).await;
+    save_glb("procedural-two-workers.glb", &glb);
+    // Every accepted keyframe is in the map exactly once.
+    let frames = frames.as_array().expect("frames");
+    assert_eq!(frames.len(), 2 * per_drone);
+    let ids: BTreeSet<(String, u64)> = frames
+        .iter()
+        .map(|f| {
+            (
+                f["drone_id"].as_str().expect("drone").to_string(),
+                f["drone_seq"].as_u64().expect("seq"),
+            )
+        })
+        .collect();
+    assert_eq!(ids.len(), 2 * per_drone);
+    let workers: BTreeSet<&str> = frames
+        .iter()
+        .filter_map(|f| f["worker_id"].as_str())
+        .collect();
+    assert_eq!(
+        workers.len(),
+        2,
+        "both workers must have worked: {workers:?}"
+    );
+    assert!(
+        metrics.contains("terrainmesh_keyframes_accepted_total 40"),
+        "{metrics}"
+    );
+    // Parse the GLB independently and check it against the flight.
+    let doc = gltf::Gltf::from_slice(&glb).expect("gltf parse");
+    let blob = doc.blob.clone().expect("binary chunk");
+    let mesh = doc.meshes().next().expect("mesh");
+    let prim = mesh.primitives().next().expect("primitive");
+    let reader = prim.reader(|_| Some(&blob));
+    let positions: Vec<[f32; 3]> = reader.read_positions().expect("positions").collect();
+    assert_eq!(positions.len(), 2 * per_drone * 1024);
+    assert_eq!(map["vertices"].as_u64(), Some(positions.len() as u64));
+    let indices: Vec<u32> = reader.read_indices().expect("indices").into_u32().collect();
+    assert_eq!(indices.len(), 2 * per_drone * 2 * 31 * 31 * 3);
+    let (x0, y0, x1, y1) = extent;
+    for p in &positions {
+        // World frame (ENU): inside the scene (plus the overhang of border frames) and
+        // near the ground, far below the 100 m flight altitude.
+        assert!(
+            p[0] as f64 > x0 - 60.0
+                && (p[0] as f64) < x1 + 60.0
+                && p[1] as f64 > y0 - 60.0
+                && (p[1] as f64) < y1 + 60.0,
+            "{p:?}"
+        );
+        assert!(p[2] > -60.0 && p[2] < 90.0, "height {}", p[2]);
+    }
+    // The same keyframes through one worker: byte-identical map.
+    let (glb1, _, frames1, _) = run_flight(1, &kfs).await;
+    let workers1: BTreeSet<&str> = frames1
+        .as_array()
+        .expect("frames")
+        .iter()
+        .filter_map(|f| f["worker_id"].as_str())
+        .collect();
+    assert_eq!(workers1.len(), 1);
+    assert!(glb1 == glb, "GLB differs between 1 and 2 workers");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_gets_specific_rejections_and_hurts_nothing() {
+    let (kfs, _) = flights(2);
+    let sys = start(1).await;
+    wait_for_workers(&sys, 1).await;
+    let a = drone(&sys, "drone-a").await;
+    let good = |i: usize| {
+        let mut k = kfs[2 * i].clone();
+        k.id.drone_seq = 100 + i as u64;
+        k
+    };
+    assert_eq!(
+        within("send", a.send(&good(0)))
+            .await
+            .expect("send")
+            .expect("accepted"),
+        0
+    );
+    let code = |r: anyhow::Result<Result<u64, terrainmesh_proto::WireError>>| {
+        r.expect("answer").expect_err("rejected").code
+    };
+    assert_eq!(
+        code(within("send", a.send_bytes(vec![0xde, 0xad, 0xbe, 0xef])).await),
+        ErrorCode::Malformed
+    );
+    let mut k = good(1);
+    k.keypoints[3].depth_m = f64::NAN;
+    assert_eq!(code(within("send", a.send(&k)).await), ErrorCode::BadDepth);
+    let mut k = good(1);
+    k.keypoints.clear();
+    assert_eq!(
+        code(within("send", a.send(&k)).await),
+        ErrorCode::NoKeypoints
+    );
+    let mut k = good(1);
+    k.keypoints[0].u = 700.0;
+    assert_eq!(
+        code(within("send", a.send(&k)).await),
+        ErrorCode::KeypointOutsideImage
+    );
+    let mut k = good(1);
+    k.intrinsics.width = 640;
+    assert_eq!(
+        code(within("send", a.send(&k)).await),
+        ErrorCode::WrongImageSize
+    );
+    let mut k = good(1);
+    let mut wire = terrainmesh_proto::codec::keyframe_to_wire(&k);
+    if let Some(p) = wire.world_from_camera.as_mut() {
+        p.qw += 0.5;
+        p.qx += 0.5;
+    }
+    let bytes = prost::Message::encode_to_vec(&wire);
+    assert_eq!(
+        code(within("send", a.send_bytes(bytes)).await),
+        ErrorCode::NonUnitQuaternion
+    );
+    // A keyframe sent on another drone's key.
+    k.id.drone_id = "drone-z".into();
+    assert_eq!(code(within("send", a.send(&k)).await), ErrorCode::BadId);
+    // The others are unaffected; a retried keyframe keeps its sequence number.
+    assert_eq!(
+        within("send", a.send(&good(1)))
+            .await
+            .expect("send")
+            .expect("accepted"),
+        1
+    );
+    assert_eq!(
+        within("send", a.send(&good(1)))
+            .await
+            .expect("send")
+            .expect("accepted again"),
+        1
+    );
+    let map = wait_for_keyframes(&sys, "valley", 2).await;
+    assert_eq!(map["keyframes"], 2);
+    let metrics = sys.metrics.render();
+    for reason in [
+        "malformed",
+        "bad_depth",
+        "no_keypoints",
+        "keypoint_outside_image",
+        "wrong_image_size",
+        "non_unit_quaternion",
+        "bad_id",
+    ] {
+        assert!(
+            metrics.contains(&format!(
+                "terrainmesh_keyframes_rejected_total{{reason=\"{reason}\"}} 1"
+            )),
+            "{reason}: {metrics}"
+        );
+    }
+    within("close", a.session.close()).await.ok();
+    within("stop", sys.stop()).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn keyframes_of_a_dying_worker_are_redispatched() {
+    let (kfs, _) = flights(4);
+    let sys = start(1).await;
+    wait_for_workers(&sys, 1).await;
+    // A worker that takes jobs and dies without answering. Its id sorts first, so ingest
+    // gives it the first jobs.
+    let fake = within(
+        "fake session",
+        ZenohConfig::client(&sys.router_endpoint).open(),
+    )
+    .await
+    .expect("session");
+    let id = "a-doomed-worker";
+    let q = within(
+        "queryable",
+        fake.declare_queryable(terrainmesh_proto::keys::worker_queue(id)),
+    )
+    .await
+    .expect("queryable");
+    let token = within(
+        "token",
+        fake.liveliness()
+            .declare_token(terrainmesh_proto::keys::worker_token(id)),
+    )
+    .await
+    .expect("token");
+    wait_for_workers(&sys, 2).await;
+    let a = drone(&sys, "drone-a").await;
+    let b = drone(&sys, "drone-b").await;
+    for kf in &kfs {
+        let d = if kf.id.drone_id == "drone-a" { &a } else { &b };
+        within("send", d.send(kf))
+            .await
+            .expect("send")
+            .expect("accepted");
+    }
+    // It receives its share of jobs, then its session closes while it holds them.
+    let mut held = Vec::new();
+    for _ in 0..2 {
+        held.push(
+            within("fake receives", q.recv_async())
+                .await
+                .expect("query"),
+        );
+    }
+    drop(token);
+    drop(held);
+    within("fake close", fake.close()).await.expect("close");
+    let map = wait_for_keyframes(&sys, "valley", kfs.len() as u64).await;
+    assert_eq!(map["keyframes"].as_u64(), Some(kfs.len() as u64));
+    let frames = get_json(sys.http_addr, "/maps/valley/frames").await;
+    let frames = frames.as_array().expect("frames");
+    let ids: BTreeSet<(String, u64)> = frames
+        .iter()
+        .map(|f| {
+            (
+                f["drone_id"].as_str().expect("drone").to_string(),
+                f["drone_seq"].as_u64().expect("seq"),
+            )
+        })
+        .collect();
+    assert_eq!(ids.len(), kfs.len(), "every keyframe exactly once");
+    assert!(frames.iter().all(|f| f["worker_id"] == "worker-0"));
+    assert!(
+        sys.metrics
+            .render()
+            .contains("terrainmesh_dispatch_retries_total 2")
+    );
+    within("close", a.session.close()).await.ok();
+    within("close", b.session.close()).await.ok();
+    within("stop", sys.stop()).await;
+}
