@@ -3,6 +3,7 @@
 mod bench;
 mod demo;
 mod evaluate;
+mod live;
 mod progress;
 mod render_cmd;
 
@@ -54,9 +55,30 @@ impl CameraArgs {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Render a procedural drone flight, reconstruct and evaluate every keyframe, and
-    /// write figures (needs no external data).
-    Demo(demo::DemoArgs),
+    /// The live demo: all services in this process plus two drones flying a procedural
+    /// scene (or `--las` data) into map `demo`, served at http://HTTP/maps/demo/mesh.glb.
+    Demo(live::DemoArgs),
+    /// Every service in this process (zenoh router, ingest, workers, merger, HTTP).
+    Run(live::RunArgs),
+    /// A drone replaying a recorded sequence into a running system; prints rejections.
+    Replay(live::ReplayArgs),
+    /// One service on its own, connected to a zenoh router.
+    Service {
+        #[command(subcommand)]
+        command: live::ServiceCommand,
+    },
+    /// End-to-end keyframes per second of the in-process system.
+    BenchSystem {
+        /// Worker counts to measure.
+        #[arg(long, value_delimiter = ',', default_value = "1,2")]
+        workers: Vec<usize>,
+        /// Keyframes per drone (two drones).
+        #[arg(long, default_value_t = 30)]
+        frames: usize,
+    },
+    /// Offline: render a procedural flight, reconstruct and evaluate every keyframe, write
+    /// figures (needs no external data).
+    OfflineDemo(demo::DemoArgs),
     /// Evaluate SD-tri and Init (576/1024/2025 vertices) on one frame folder
     /// (RGB.png, GT_Depth.png, SparseDepth.png[, GT_Semantics.png]).
     EvalFrame {
@@ -94,6 +116,12 @@ enum DatasetCommand {
     Render(render_cmd::RenderArgs),
 }
 
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?)
+}
+
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -116,7 +144,14 @@ fn main() -> Result<()> {
                 seed,
             })?;
         }
-        Command::Demo(args) => demo::run(&args)?,
+        Command::OfflineDemo(args) => demo::run(&args)?,
+        Command::Demo(args) => runtime()?.block_on(live::demo(&args))?,
+        Command::Run(args) => runtime()?.block_on(live::run(&args))?,
+        Command::Replay(args) => runtime()?.block_on(live::replay(&args))?,
+        Command::Service { command } => runtime()?.block_on(live::service(&command))?,
+        Command::BenchSystem { workers, frames } => {
+            runtime()?.block_on(live::bench_system(&workers, frames))?
+        }
         Command::Eval(args) => {
             evaluate::eval_dataset(&args)?;
         }

@@ -58,11 +58,20 @@ async fn get_json(addr: std::net::SocketAddr, path: &str) -> serde_json::Value {
 
 /// Keyframes of two drones over one procedural scene (lanes east-west and north-south).
 fn flights(per_drone: usize) -> (Vec<Keyframe>, (f64, f64, f64, f64)) {
-    let hf = procedural_scene(&SceneParams {
-        size_m: 260.0,
-        cell_m: 0.5,
-        seed: 21,
-    });
+    flights_over(
+        &procedural_scene(&SceneParams {
+            size_m: 260.0,
+            cell_m: 0.5,
+            seed: 21,
+        }),
+        per_drone,
+    )
+}
+
+fn flights_over(
+    hf: &terrainmesh_dataset::surface::Heightfield,
+    per_drone: usize,
+) -> (Vec<Keyframe>, (f64, f64, f64, f64)) {
     let k = Intrinsics::sensat_urban();
     let mut all = Vec::new();
     for (d, heading) in [("drone-a", 0.0), ("drone-b", 90.0)] {
@@ -78,8 +87,8 @@ fn flights(per_drone: usize) -> (Vec<Keyframe>, (f64, f64, f64, f64)) {
             noise: NoiseModel::Slam,
             seed: 3,
         };
-        for (i, pose) in flight_poses(&hf, &s).iter().enumerate() {
-            let f = render_frame(&hf, &s, pose, i);
+        for (i, pose) in flight_poses(hf, &s).iter().enumerate() {
+            let f = render_frame(hf, &s, pose, i);
             all.push(keyframe_from_frame(&f, k, i as u64, "valley", d).expect("keyframe"));
         }
     }
@@ -184,6 +193,7 @@ async fn run_flight(
     let (status, _, one) = http_get(sys.http_addr, "/maps/valley/frames/0/mesh.glb", "").await;
     assert_eq!(status, 200);
     assert!(one.starts_with(b"glTF"));
+    save_glb(&format!("frame-{workers}-workers.glb"), &one);
     let (status, _, body) = http_get(sys.http_addr, "/maps/nowhere/mesh.glb", "").await;
     assert_eq!(status, 404);
     assert!(String::from_utf8_lossy(&body).contains("error"));
@@ -273,6 +283,61 @@ async fn two_drones_two_workers_one_map_and_one_worker_gives_the_same_bytes() {
         .collect();
     assert_eq!(workers1.len(), 1);
     assert!(glb1 == glb, "GLB differs between 1 and 2 workers");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_drones_fly_the_autzen_lidar() {
+    let Some(dir) = common::real_data("autzen", "two_drones_fly_the_autzen_lidar") else {
+        return;
+    };
+    let hf = terrainmesh_dataset::generate::build_surface(
+        &terrainmesh_dataset::generate::SurfaceSource::Las {
+            path: dir.join("autzen_trim.laz"),
+            ortho: Some(dir.join("autzen.jpg")),
+            unit_m: None,
+            cell_m: None,
+        },
+    )
+    .expect("surface");
+    let (lo, _, hi) = hf.height_stats();
+    let per_drone = 10;
+    let (kfs, (x0, y0, x1, y1)) = flights_over(&hf, per_drone);
+    let (glb, map, frames, _) = run_flight(2, &kfs).await;
+    save_glb("autzen-two-workers.glb", &glb);
+    assert_eq!(frames.as_array().map(|f| f.len()), Some(2 * per_drone));
+    assert_eq!(map["keyframes"].as_u64(), Some(2 * per_drone as u64));
+    let doc = gltf::Gltf::from_slice(&glb).expect("gltf parse");
+    let blob = doc.blob.clone().expect("binary chunk");
+    let prim = doc
+        .meshes()
+        .next()
+        .expect("mesh")
+        .primitives()
+        .next()
+        .expect("primitive");
+    let positions: Vec<[f32; 3]> = prim
+        .reader(|_| Some(&blob))
+        .read_positions()
+        .expect("positions")
+        .collect();
+    assert_eq!(positions.len(), 2 * per_drone * 1024);
+    // Mostly over the LiDAR tile, at its heights (SLAM noise and the grid overhang aside).
+    let inside = positions
+        .iter()
+        .filter(|p| {
+            (p[0] as f64) > x0 - 20.0
+                && (p[0] as f64) < x1 + 20.0
+                && (p[1] as f64) > y0 - 20.0
+                && (p[1] as f64) < y1 + 20.0
+                && (p[2] as f64) > lo - 20.0
+                && (p[2] as f64) < hi + 20.0
+        })
+        .count();
+    assert!(
+        inside as f64 > 0.95 * positions.len() as f64,
+        "{inside} of {}",
+        positions.len()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -1,0 +1,415 @@
+//! `terrainmesh run`, `replay`, `demo`, `service` and `bench-system`: the live pipeline.
+
+use crate::progress;
+use anyhow::{Result, bail};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use terrainmesh::drone::{Drone, keyframe_from_frame, keyframe_from_sequence};
+use terrainmesh::system::{System, SystemConfig};
+use terrainmesh_dataset::flight::FlightPlan;
+use terrainmesh_dataset::generate::{
+    RenderSettings, SurfaceSource, build_surface, flight_poses, render_frame,
+};
+use terrainmesh_dataset::layout::Sequence;
+use terrainmesh_dataset::procedural::SceneParams;
+use terrainmesh_dataset::sparse::NoiseModel;
+use terrainmesh_geometry::Intrinsics;
+use terrainmesh_geometry::keyframe::Keyframe;
+use terrainmesh_geometry::reconstruct::Method;
+use terrainmesh_runtime::{Metrics, ZenohConfig};
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct RunArgs {
+    /// HTTP address of the map server.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub http: SocketAddr,
+    /// Folder where the merger keeps every mesh result (replayed at start).
+    #[arg(long)]
+    pub state: Option<PathBuf>,
+    /// Reconstruction workers in this process.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// zenoh router endpoint to listen on (drones connect here).
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    pub listen: String,
+    /// Mesh method: `init` (32 x 32 grid), `init_N` or `sdtri`.
+    #[arg(long, default_value = "init")]
+    pub method: String,
+}
+
+impl RunArgs {
+    pub fn config(&self) -> Result<SystemConfig> {
+        let metrics = Metrics::new();
+        Ok(SystemConfig {
+            router_endpoint: Some(self.listen.clone()),
+            http_addr: self.http,
+            state_dir: self.state.clone(),
+            workers: self.workers,
+            method: crate::evaluate::parse_method(&self.method, 32)?,
+            ingest: terrainmesh_ingest::IngestConfig {
+                metrics: metrics.clone(),
+                ..Default::default()
+            },
+            metrics,
+        })
+    }
+}
+
+async fn ctrl_c() {
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+/// `terrainmesh run`: every service in this process until Ctrl-C.
+pub async fn run(a: &RunArgs) -> Result<()> {
+    let sys = System::start(a.config()?).await?;
+    println!(
+        "terrainmesh running: zenoh {} | http://{}/maps",
+        sys.router_endpoint, sys.http_addr
+    );
+    ctrl_c().await;
+    sys.stop().await;
+    Ok(())
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct ReplayArgs {
+    /// Sequence folder (TerrainMesh layout).
+    pub dataset: PathBuf,
+    #[arg(long)]
+    pub map: String,
+    #[arg(long)]
+    pub drone: String,
+    /// Keyframes per second (0: as fast as ingest answers).
+    #[arg(long, default_value_t = 2.0)]
+    pub rate: f64,
+    /// zenoh router to connect to.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    pub connect: String,
+    /// Which sparse point set to send.
+    #[arg(long, default_value_t = 1000)]
+    pub points: usize,
+}
+
+/// Sends keyframes, printing every rejection; returns (accepted, rejected).
+async fn fly(
+    drone: &Drone,
+    kfs: impl Iterator<Item = Result<Keyframe>>,
+    rate: f64,
+) -> Result<(usize, usize)> {
+    let period = if rate > 0.0 {
+        Duration::from_secs_f64(1.0 / rate)
+    } else {
+        Duration::ZERO
+    };
+    let (mut ok, mut bad) = (0, 0);
+    for kf in kfs {
+        let kf = kf?;
+        let t = Instant::now();
+        match drone.send(&kf).await? {
+            Ok(seq) => {
+                ok += 1;
+                tracing::debug!(drone = %drone.drone_id, drone_seq = kf.id.drone_seq, map_seq = seq, "accepted");
+            }
+            Err(e) => {
+                bad += 1;
+                println!(
+                    "{} keyframe {} rejected: {e}",
+                    drone.drone_id, kf.id.drone_seq
+                );
+            }
+        }
+        if let Some(rest) = period.checked_sub(t.elapsed()) {
+            tokio::time::sleep(rest).await;
+        }
+    }
+    Ok((ok, bad))
+}
+
+/// `terrainmesh replay`: a drone publishing a recorded sequence.
+pub async fn replay(a: &ReplayArgs) -> Result<()> {
+    let seq = Sequence::open(&a.dataset, None)?;
+    let session = ZenohConfig::client(&a.connect).open().await?;
+    let drone = Drone::new(session.clone(), &a.map, &a.drone);
+    let n = seq.frames.len();
+    let (ok, bad) = fly(
+        &drone,
+        (0..n).map(|i| keyframe_from_sequence(&seq, i, a.points, &a.map, &a.drone)),
+        a.rate,
+    )
+    .await?;
+    println!("{}: {ok} keyframes accepted, {bad} rejected", a.drone);
+    let _ = session.close().await;
+    Ok(())
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct DemoArgs {
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub http: SocketAddr,
+    /// LAS/LAZ point cloud to fly over instead of the procedural scene.
+    #[arg(long)]
+    pub las: Option<PathBuf>,
+    /// Orthophoto for `--las` (world file beside it).
+    #[arg(long)]
+    pub ortho: Option<PathBuf>,
+    /// Keyframes per drone.
+    #[arg(long, default_value_t = 30)]
+    pub frames: usize,
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Keyframes per second per drone.
+    #[arg(long, default_value_t = 4.0)]
+    pub rate: f64,
+    /// zenoh router endpoint.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    pub listen: String,
+    /// Exit after the flights instead of serving until Ctrl-C.
+    #[arg(long)]
+    pub exit: bool,
+}
+
+/// Renders each drone's flight (keyframes are made on the fly, as a drone would).
+fn drone_flights(
+    source: &SurfaceSource,
+    frames: usize,
+    map: &str,
+) -> Result<Vec<(String, Vec<Keyframe>)>> {
+    let hf = build_surface(source)?;
+    let k = Intrinsics::sensat_urban();
+    let mut out = Vec::new();
+    for (d, heading, seed) in [("drone-a", 0.0, 1u64), ("drone-b", 90.0, 2)] {
+        let s = RenderSettings {
+            intrinsics: k,
+            plan: FlightPlan {
+                frames,
+                heading_deg: heading,
+                seed,
+                ..Default::default()
+            },
+            counts: vec![1000],
+            noise: NoiseModel::Slam,
+            seed,
+        };
+        let kfs = flight_poses(&hf, &s)
+            .iter()
+            .enumerate()
+            .map(|(i, pose)| {
+                keyframe_from_frame(&render_frame(&hf, &s, pose, i), k, i as u64, map, d)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        out.push((d.to_string(), kfs));
+    }
+    Ok(out)
+}
+
+/// `terrainmesh demo`: `run` plus two drones flying into map `demo`.
+pub async fn demo(a: &DemoArgs) -> Result<()> {
+    let source = match &a.las {
+        Some(p) => SurfaceSource::Las {
+            path: p.clone(),
+            ortho: a.ortho.clone(),
+            unit_m: None,
+            cell_m: None,
+        },
+        None => SurfaceSource::Procedural(SceneParams {
+            size_m: 300.0,
+            cell_m: 0.25,
+            seed: 0,
+        }),
+    };
+    let run = RunArgs {
+        http: a.http,
+        state: None,
+        workers: a.workers,
+        listen: a.listen.clone(),
+        method: "init".into(),
+    };
+    let sys = System::start(run.config()?).await?;
+    println!(
+        "terrainmesh demo: zenoh {} | map http://{}/maps/demo/mesh.glb | list http://{}/maps",
+        sys.router_endpoint, sys.http_addr, sys.http_addr
+    );
+    let flights = tokio::task::spawn_blocking({
+        let (source, frames) = (source.clone(), a.frames);
+        move || drone_flights(&source, frames, "demo")
+    })
+    .await??;
+    let pb = progress::bar(flights.iter().map(|f| f.1.len()).sum(), "flying");
+    let mut tasks = Vec::new();
+    for (d, kfs) in flights {
+        let session = ZenohConfig::client(&sys.router_endpoint).open().await?;
+        let drone = Drone::new(session, "demo", &d);
+        let (pb, rate) = (pb.clone(), a.rate);
+        tasks.push(tokio::spawn(async move {
+            let r = fly(
+                &drone,
+                kfs.into_iter().map(|k| {
+                    pb.inc(1);
+                    Ok(k)
+                }),
+                rate,
+            )
+            .await;
+            let _ = drone.session.close().await;
+            r
+        }));
+    }
+    let mut accepted = 0;
+    for t in tasks {
+        accepted += t.await??.0;
+    }
+    pb.finish_and_clear();
+    println!(
+        "{accepted} keyframes accepted; map at http://{}/maps/demo/mesh.glb",
+        sys.http_addr
+    );
+    if !a.exit {
+        println!("serving until Ctrl-C");
+        ctrl_c().await;
+    } else {
+        // Give the workers time to finish what was accepted.
+        let deadline = Instant::now() + Duration::from_secs(120);
+        while Instant::now() < deadline
+            && !sys.metrics.render().contains(&format!(
+                "terrainmesh_map_version{{map=\"demo\"}} {accepted}"
+            ))
+        {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+    sys.stop().await;
+    Ok(())
+}
+
+#[derive(clap::Subcommand, Debug, Clone)]
+pub enum ServiceCommand {
+    /// Keyframe ingest.
+    Ingest {
+        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+        connect: String,
+    },
+    /// One reconstruction worker.
+    Reconstruct {
+        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+        connect: String,
+        #[arg(long)]
+        id: Option<String>,
+        #[arg(long, default_value = "init")]
+        method: String,
+    },
+    /// The map merger and its HTTP API.
+    Merger {
+        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+        connect: String,
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        http: SocketAddr,
+        #[arg(long)]
+        state: Option<PathBuf>,
+    },
+}
+
+/// `terrainmesh service ...`: one service, connected to a zenoh router.
+pub async fn service(c: &ServiceCommand) -> Result<()> {
+    let (trigger, shutdown) = terrainmesh_runtime::shutdown_pair();
+    tokio::spawn(async move {
+        ctrl_c().await;
+        trigger.trigger();
+    });
+    match c {
+        ServiceCommand::Ingest { connect } => {
+            let s = ZenohConfig::client(connect).open().await?;
+            terrainmesh_ingest::run(Default::default(), s, shutdown).await?;
+        }
+        ServiceCommand::Reconstruct {
+            connect,
+            id,
+            method,
+        } => {
+            let s = ZenohConfig::client(connect).open().await?;
+            let config = terrainmesh_reconstruct::ReconstructConfig {
+                worker_id: id.clone(),
+                method: crate::evaluate::parse_method(method, 32)?,
+                ..Default::default()
+            };
+            terrainmesh_reconstruct::run(config, s, shutdown).await?;
+        }
+        ServiceCommand::Merger {
+            connect,
+            http,
+            state,
+        } => {
+            let s = ZenohConfig::client(connect).open().await?;
+            let config = terrainmesh_merger::MergerConfig {
+                http_addr: *http,
+                state_dir: state.clone(),
+                metrics: Metrics::new(),
+            };
+            terrainmesh_merger::run(config, s, shutdown).await?;
+        }
+    }
+    Ok(())
+}
+
+/// `terrainmesh bench-system`: end-to-end keyframes per second.
+pub async fn bench_system(workers: &[usize], frames: usize) -> Result<()> {
+    let flights = tokio::task::spawn_blocking(move || {
+        drone_flights(
+            &SurfaceSource::Procedural(SceneParams {
+                size_m: 300.0,
+                cell_m: 0.25,
+                seed: 0,
+            }),
+            frames,
+            "bench",
+        )
+    })
+    .await??;
+    let total: usize = flights.iter().map(|f| f.1.len()).sum();
+    for &w in workers {
+        let sys = System::start(SystemConfig {
+            workers: w,
+            method: Method::Init { grid_n: 32 },
+            ..Default::default()
+        })
+        .await?;
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while !sys
+            .metrics
+            .render()
+            .contains(&format!("terrainmesh_workers_live {w}"))
+        {
+            if Instant::now() > deadline {
+                bail!("workers did not come up");
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        let start = Instant::now();
+        let mut tasks = Vec::new();
+        for (d, kfs) in flights.clone() {
+            let session = ZenohConfig::client(&sys.router_endpoint).open().await?;
+            let drone = Drone::new(session, "bench", &d);
+            tasks.push(tokio::spawn(async move {
+                fly(&drone, kfs.into_iter().map(Ok), 0.0).await
+            }));
+        }
+        for t in tasks {
+            t.await??;
+        }
+        let want = format!("terrainmesh_map_version{{map=\"bench\"}} {total}");
+        let deadline = Instant::now() + Duration::from_secs(600);
+        while !sys.metrics.render().contains(&want) {
+            if Instant::now() > deadline {
+                bail!("the map did not complete");
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        let secs = start.elapsed().as_secs_f64();
+        println!(
+            "workers {w}: {total} keyframes (512x512 PNG, 1000 points, init 1024) in {secs:.2} s = {:.1} keyframes/s end to end",
+            total as f64 / secs
+        );
+        sys.stop().await;
+    }
+    Ok(())
+}
