@@ -109,7 +109,10 @@ impl System {
             }));
         }
         let session = client.open().await?;
-        let ic = config.ingest.clone();
+        let mut ic = config.ingest.clone();
+        if ic.state_dir.is_none() {
+            ic.state_dir = config.state_dir.clone();
+        }
         let sd = shutdown.clone();
         tasks.push(tokio::spawn(async move {
             if let Err(e) = terrainmesh_ingest::run(ic, session.clone(), sd).await {

@@ -511,3 +511,66 @@ async fn keyframes_of_a_dying_worker_are_redispatched() {
     within("close", b.session.close()).await.ok();
     within("stop", sys.stop()).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restart_keeps_the_map_and_the_sequence_numbers() {
+    let (kfs, _) = flights(4);
+    let state = common::temp_dir("restart-state");
+    let config = || SystemConfig {
+        workers: 1,
+        state_dir: Some(state.clone()),
+        ..Default::default()
+    };
+    let sys = within("start", System::start(config()))
+        .await
+        .expect("system");
+    wait_for_workers(&sys, 1).await;
+    let a = drone(&sys, "drone-a").await;
+    let b = drone(&sys, "drone-b").await;
+    for kf in &kfs[..6] {
+        let d = if kf.id.drone_id == "drone-a" { &a } else { &b };
+        within("send", d.send(kf))
+            .await
+            .expect("send")
+            .expect("accepted");
+    }
+    wait_for_keyframes(&sys, "valley", 6).await;
+    let (_, _, glb_before) = http_get(sys.http_addr, "/maps/valley/mesh.glb", "").await;
+    within("close", a.session.close()).await.ok();
+    within("close", b.session.close()).await.ok();
+    within("stop", sys.stop()).await;
+
+    let sys = within("restart", System::start(config()))
+        .await
+        .expect("system");
+    let map = wait_for_keyframes(&sys, "valley", 6).await;
+    assert_eq!(map["keyframes"], 6);
+    let (_, _, glb_after) = http_get(sys.http_addr, "/maps/valley/mesh.glb", "").await;
+    assert!(glb_before == glb_after, "the replayed map differs");
+    wait_for_workers(&sys, 1).await;
+    let a = drone(&sys, "drone-a").await;
+    let b = drone(&sys, "drone-b").await;
+    // An old keyframe keeps its number; new ones continue the sequence.
+    let old = within("send", a.send(&kfs[0]))
+        .await
+        .expect("send")
+        .expect("accepted");
+    assert_eq!(old, 0);
+    let mut seqs = Vec::new();
+    for kf in &kfs[6..] {
+        let d = if kf.id.drone_id == "drone-a" { &a } else { &b };
+        seqs.push(
+            within("send", d.send(kf))
+                .await
+                .expect("send")
+                .expect("accepted"),
+        );
+    }
+    assert_eq!(seqs, vec![6, 7]);
+    let map = wait_for_keyframes(&sys, "valley", 8).await;
+    assert_eq!(map["keyframes"], 8);
+    within("close", a.session.close()).await.ok();
+    within("close", b.session.close()).await.ok();
+    within("stop", sys.stop()).await;
+    let _ = std::fs::remove_dir_all(&state);
+}

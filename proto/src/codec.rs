@@ -50,6 +50,7 @@ pub fn code_label(code: ErrorCode) -> &'static str {
         ErrorCode::Duplicate => "duplicate",
         ErrorCode::Overloaded => "overloaded",
         ErrorCode::ReconstructionFailed => "reconstruction_failed",
+        ErrorCode::Internal => "internal",
     }
 }
 

@@ -16,6 +16,13 @@
 //! A keyframe sent again with the same (map, drone, drone_seq) is acknowledged with the
 //! sequence number it already has (a drone retrying after a lost reply creates no
 //! duplicate).
+//!
+//! Durability: with a state folder, ingest writes every accepted keyframe to
+//! `STATE/ingest/{map}/pending/{map_seq}.pb` and appends `drone drone_seq map_seq` to
+//! `STATE/ingest/{map}/accepted.log` *before* it acknowledges; the pending file is removed
+//! once its result is published. At start the log restores the sequence counters and the
+//! duplicate table, and pending keyframes go back into the queue, so a restart loses
+//! nothing that was acknowledged.
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -34,6 +41,8 @@ pub struct IngestConfig {
     pub dispatch_timeout: Duration,
     pub max_attempts: u32,
     pub max_in_flight_per_worker: usize,
+    /// Where accepted keyframes are kept until their result is published.
+    pub state_dir: Option<std::path::PathBuf>,
     pub metrics: Metrics,
 }
 
@@ -44,6 +53,7 @@ impl Default for IngestConfig {
             dispatch_timeout: Duration::from_secs(30),
             max_attempts: 4,
             max_in_flight_per_worker: 2,
+            state_dir: None,
             metrics: Metrics::new(),
         }
     }
@@ -81,9 +91,105 @@ struct State {
 
 struct Shared {
     config: IngestConfig,
+    journal: Option<Journal>,
     state: Mutex<State>,
     wake: Notify,
     session: zenoh::Session,
+}
+
+/// The on-disk journal of accepted keyframes (module docs).
+#[derive(Debug, Clone)]
+struct Journal {
+    root: std::path::PathBuf,
+}
+
+impl Journal {
+    fn map_dir(&self, map: &str) -> std::path::PathBuf {
+        self.root.join("ingest").join(map)
+    }
+
+    fn pending(&self, map: &str, seq: u64) -> std::path::PathBuf {
+        self.map_dir(map)
+            .join("pending")
+            .join(format!("{seq:010}.pb"))
+    }
+
+    fn accept(&self, job: &ReconstructJob) -> std::io::Result<()> {
+        use std::io::Write;
+        let id = &job.keyframe.id;
+        let dir = self.map_dir(&id.map_id);
+        std::fs::create_dir_all(dir.join("pending"))?;
+        let path = self.pending(&id.map_id, job.map_seq);
+        let tmp = path.with_extension("tmp");
+        std::fs::write(&tmp, codec::encode_request(job))?;
+        std::fs::rename(&tmp, &path)?;
+        let mut log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(dir.join("accepted.log"))?;
+        writeln!(log, "{} {} {}", id.drone_id, id.drone_seq, job.map_seq)?;
+        log.sync_data()
+    }
+
+    fn done(&self, map: &str, seq: u64) {
+        if let Err(e) = std::fs::remove_file(self.pending(map, seq))
+            && e.kind() != std::io::ErrorKind::NotFound
+        {
+            warn!(
+                map,
+                seq, "removing a finished keyframe from the journal: {e}"
+            );
+        }
+    }
+
+    /// Counters, duplicate tables and the keyframes still pending.
+    fn load(&self) -> (HashMap<String, MapCounter>, Vec<ReconstructJob>) {
+        let mut maps = HashMap::new();
+        let mut jobs = Vec::new();
+        let Ok(entries) = std::fs::read_dir(self.root.join("ingest")) else {
+            return (maps, jobs);
+        };
+        for e in entries.flatten() {
+            let Some(map) = e.file_name().to_str().map(str::to_string) else {
+                continue;
+            };
+            let mut counter = MapCounter::default();
+            if let Ok(text) = std::fs::read_to_string(e.path().join("accepted.log")) {
+                for line in text.lines() {
+                    let f: Vec<&str> = line.split_whitespace().collect();
+                    if let [drone, dseq, seq] = f[..]
+                        && let (Ok(dseq), Ok(seq)) = (dseq.parse::<u64>(), seq.parse::<u64>())
+                    {
+                        counter.seen.insert((drone.to_string(), dseq), seq);
+                        counter.next_seq = counter.next_seq.max(seq + 1);
+                    }
+                }
+            }
+            let mut files: Vec<_> = std::fs::read_dir(e.path().join("pending"))
+                .into_iter()
+                .flatten()
+                .flatten()
+                .map(|f| f.path())
+                .filter(|p| p.extension().and_then(|x| x.to_str()) == Some("pb"))
+                .collect();
+            files.sort();
+            for f in files {
+                match std::fs::read(&f)
+                    .map_err(|e| e.to_string())
+                    .and_then(|b| codec::decode_request(&b).map_err(|e| e.to_string()))
+                {
+                    Ok(mut job) => {
+                        job.attempt = 0;
+                        counter.next_seq = counter.next_seq.max(job.map_seq + 1);
+                        jobs.push(job);
+                    }
+                    Err(err) => warn!("journal file {} unreadable: {err}", f.display()),
+                }
+            }
+            maps.insert(map, counter);
+        }
+        (maps, jobs)
+    }
 }
 
 impl Shared {
@@ -154,15 +260,27 @@ impl Shared {
         }
         let counter = st.maps.entry(id.map_id.clone()).or_default();
         let seq = counter.next_seq;
+        let job = ReconstructJob {
+            keyframe: kf,
+            map_seq: seq,
+            attempt: 0,
+        };
+        if let Some(j) = &self.journal
+            && let Err(e) = j.accept(&job)
+        {
+            return (
+                id,
+                Err(WireError::new(
+                    ErrorCode::Internal,
+                    format!("could not store the keyframe: {e}"),
+                )),
+            );
+        }
         counter.next_seq += 1;
         counter
             .seen
             .insert((id.drone_id.clone(), id.drone_seq), seq);
-        st.queue.push_back(ReconstructJob {
-            keyframe: kf,
-            map_seq: seq,
-            attempt: 0,
-        });
+        st.queue.push_back(job);
         self.publish_depths(&st);
         (id, Ok(seq))
     }
@@ -207,7 +325,12 @@ impl Shared {
             w.outstanding = w.outstanding.saturating_sub(1);
         }
         let retry = match result {
-            Ok(()) => None,
+            Ok(()) => {
+                if let Some(j) = &self.journal {
+                    j.done(&job.keyframe.id.map_id, job.map_seq);
+                }
+                None
+            }
             Err(reason) => {
                 self.config.metrics.dispatch_retries.inc();
                 warn!(map = %job.keyframe.id.map_id, map_seq = job.map_seq, worker, attempt = job.attempt, "dispatch failed: {reason}");
@@ -268,7 +391,7 @@ async fn dispatch(
             code: ErrorCode::ReconstructionFailed,
             reason: format!("no worker reconstructed it in {} attempts", failed.attempt),
         };
-        if let Err(e) = shared
+        match shared
             .session
             .put(
                 keys::mesh(&failed.keyframe.id.map_id, failed.map_seq),
@@ -276,7 +399,12 @@ async fn dispatch(
             )
             .await
         {
-            warn!("publishing a mesh failure: {e}");
+            Ok(()) => {
+                if let Some(j) = &shared.journal {
+                    j.done(&failed.keyframe.id.map_id, failed.map_seq);
+                }
+            }
+            Err(e) => warn!("publishing a mesh failure: {e}"),
         }
     }
     shared.wake.notify_one();
@@ -288,9 +416,25 @@ pub async fn run(
     session: zenoh::Session,
     mut shutdown: Shutdown,
 ) -> Result<(), IngestError> {
+    let journal = config
+        .state_dir
+        .as_ref()
+        .map(|d| Journal { root: d.clone() });
+    let mut state = State::default();
+    if let Some(j) = &journal {
+        let (maps, jobs) = j.load();
+        info!(
+            "journal: {} maps, {} accepted keyframes still pending",
+            maps.len(),
+            jobs.len()
+        );
+        state.maps = maps;
+        state.queue.extend(jobs);
+    }
     let shared = Arc::new(Shared {
         config,
-        state: Mutex::new(State::default()),
+        journal,
+        state: Mutex::new(state),
         wake: Notify::new(),
         session: session.clone(),
     });
