@@ -311,11 +311,7 @@ pub enum ServiceCommand {
 
 /// `terrainmesh service ...`: one service, connected to a zenoh router.
 pub async fn service(c: &ServiceCommand) -> Result<()> {
-    let (trigger, shutdown) = terrainmesh_runtime::shutdown_pair();
-    tokio::spawn(async move {
-        ctrl_c().await;
-        trigger.trigger();
-    });
+    let shutdown = terrainmesh_runtime::ctrl_c_shutdown();
     match c {
         ServiceCommand::Ingest { connect } => {
             let s = ZenohConfig::client(connect).open().await?;

@@ -26,6 +26,22 @@ pub trait MergeStrategy: Send + Sync + std::fmt::Debug {
     fn mesh(&self) -> &TriMesh;
 }
 
+/// Appends a per-vertex attribute; the result has it only if every part had it.
+fn concat_attribute<T: Clone>(
+    merged: Option<Vec<T>>,
+    new: &Option<Vec<T>>,
+    merged_has_vertices: bool,
+) -> Option<Vec<T>> {
+    match (merged, new) {
+        (Some(mut m), Some(n)) => {
+            m.extend_from_slice(n);
+            Some(m)
+        }
+        (None, Some(n)) if !merged_has_vertices => Some(n.clone()),
+        _ => None,
+    }
+}
+
 /// The paper's "simple stacking" baseline: every local mesh is kept side by side.
 #[derive(Debug, Default, Clone)]
 pub struct SimpleStacking {
@@ -46,24 +62,12 @@ impl MergeStrategy for SimpleStacking {
             .faces
             .extend(world_mesh.faces.iter().map(|f| f.map(|i| i + base)));
         // Attributes are kept only while every part has them.
-        let colors = match (self.merged.colors.take(), &world_mesh.colors) {
-            (Some(mut c), Some(w)) => {
-                c.extend_from_slice(w);
-                Some(c)
-            }
-            (None, Some(w)) if !had => Some(w.clone()),
-            _ => None,
-        };
-        self.merged.colors = colors;
-        let scores = match (self.merged.class_scores.take(), &world_mesh.class_scores) {
-            (Some(mut c), Some(w)) => {
-                c.extend_from_slice(w);
-                Some(c)
-            }
-            (None, Some(w)) if !had => Some(w.clone()),
-            _ => None,
-        };
-        self.merged.class_scores = scores;
+        self.merged.colors = concat_attribute(self.merged.colors.take(), &world_mesh.colors, had);
+        self.merged.class_scores = concat_attribute(
+            self.merged.class_scores.take(),
+            &world_mesh.class_scores,
+            had,
+        );
         debug_assert!(
             self.merged
                 .colors

@@ -165,14 +165,15 @@ impl Journal {
                     }
                 }
             }
-            let mut files: Vec<_> = std::fs::read_dir(e.path().join("pending"))
+            let files: Vec<_> = std::fs::read_dir(e.path().join("pending"))
                 .into_iter()
                 .flatten()
                 .flatten()
                 .map(|f| f.path())
                 .filter(|p| p.extension().and_then(|x| x.to_str()) == Some("pb"))
+                .collect::<std::collections::BTreeSet<_>>()
+                .into_iter()
                 .collect();
-            files.sort();
             for f in files {
                 match std::fs::read(&f)
                     .map_err(|e| e.to_string())

@@ -94,21 +94,7 @@ fn store(dir: &std::path::Path, r: &MeshResult, bytes: &[u8]) -> std::io::Result
 
 fn load(dir: &std::path::Path) -> Vec<MeshResult> {
     let mut out = Vec::new();
-    let Ok(maps) = std::fs::read_dir(dir) else {
-        return out;
-    };
-    let mut files: Vec<PathBuf> = maps
-        .filter_map(|e| e.ok())
-        .filter(|e| e.path().is_dir())
-        .flat_map(|e| {
-            std::fs::read_dir(e.path())
-                .into_iter()
-                .flatten()
-                .filter_map(|f| f.ok().map(|f| f.path()))
-        })
-        .filter(|p| p.extension().and_then(|x| x.to_str()) == Some("pb"))
-        .collect();
-    files.sort();
+    let files = terrainmesh_runtime::files_in_subdirs(dir, None, "pb");
     for f in files {
         match std::fs::read(&f)
             .map_err(|e| e.to_string())

@@ -4,11 +4,7 @@ use anyhow::Result;
 
 #[tokio::main]
 async fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .init();
+    terrainmesh_runtime::init_tracing();
     let mut args = std::env::args().skip(1);
     let connect = args.next().unwrap_or_else(|| "tcp/127.0.0.1:7447".into());
     let http_addr = args
@@ -19,11 +15,7 @@ async fn main() -> Result<()> {
     let session = terrainmesh_runtime::ZenohConfig::client(&connect)
         .open()
         .await?;
-    let (trigger, shutdown) = terrainmesh_runtime::shutdown_pair();
-    tokio::spawn(async move {
-        let _ = tokio::signal::ctrl_c().await;
-        trigger.trigger();
-    });
+    let shutdown = terrainmesh_runtime::ctrl_c_shutdown();
     let config = terrainmesh_merger::MergerConfig {
         http_addr,
         state_dir,

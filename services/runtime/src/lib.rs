@@ -115,6 +115,53 @@ impl Shutdown {
     }
 }
 
+/// Logging for the service binaries: `RUST_LOG` filter, default `info`.
+pub fn init_tracing() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+}
+
+/// A shutdown signal triggered by Ctrl-C (needs a tokio runtime).
+pub fn ctrl_c_shutdown() -> Shutdown {
+    let (trigger, shutdown) = shutdown_pair();
+    tokio::spawn(async move {
+        let _ = tokio::signal::ctrl_c().await;
+        trigger.trigger();
+    });
+    shutdown
+}
+
+/// Files with extension `ext` in the sub-folders of `dir` (one level), sorted by path.
+pub fn files_in_subdirs(
+    dir: &std::path::Path,
+    sub: Option<&str>,
+    ext: &str,
+) -> Vec<std::path::PathBuf> {
+    let mut out: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.path().is_dir())
+        .flat_map(|e| {
+            let d = match sub {
+                Some(s) => e.path().join(s),
+                None => e.path(),
+            };
+            std::fs::read_dir(d)
+                .into_iter()
+                .flatten()
+                .flatten()
+                .map(|f| f.path())
+        })
+        .filter(|p| p.extension().and_then(|x| x.to_str()) == Some(ext))
+        .collect();
+    out.sort();
+    out
+}
+
 /// `tokio::time::timeout` with a readable error.
 pub async fn within<T>(
     d: Duration,
