@@ -502,11 +502,15 @@ async fn keyframes_of_a_dying_worker_are_redispatched() {
         .collect();
     assert_eq!(ids.len(), kfs.len(), "every keyframe exactly once");
     assert!(frames.iter().all(|f| f["worker_id"] == "worker-0"));
-    assert!(
-        sys.metrics
-            .render()
-            .contains("terrainmesh_dispatch_retries_total 2")
-    );
+    // At least the two jobs it held were retried (more if a retry raced the news of its
+    // departure and went to it again).
+    let metrics = sys.metrics.render();
+    let retries: u64 = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("terrainmesh_dispatch_retries_total "))
+        .and_then(|v| v.trim().parse().ok())
+        .expect("retry counter");
+    assert!(retries >= 2, "{retries} retries");
     within("close", a.session.close()).await.ok();
     within("close", b.session.close()).await.ok();
     within("stop", sys.stop()).await;
