@@ -194,6 +194,10 @@ async fn run_flight(
     assert_eq!(status, 200);
     assert!(one.starts_with(b"glTF"));
     save_glb(&format!("frame-{workers}-workers.glb"), &one);
+    let (status, head, png) = http_get(sys.http_addr, "/maps/valley/preview.png", "").await;
+    assert_eq!(status, 200);
+    assert!(head.to_ascii_lowercase().contains("image/png"));
+    assert!(png.starts_with(b"\x89PNG"));
     let (status, _, body) = http_get(sys.http_addr, "/maps/nowhere/mesh.glb", "").await;
     assert_eq!(status, 404);
     assert!(String::from_utf8_lossy(&body).contains("error"));

@@ -4,6 +4,7 @@
 //! |---|---|
 //! | `GET /maps` | JSON list: id, version, keyframes, vertices, faces, bounds, pending, failed, strategy |
 //! | `GET /maps/{map}/mesh.glb` | the merged map (GLB); `ETag` from the version, `If-None-Match` gives 304; unknown map 404 with a JSON error |
+//! | `GET /maps/{map}/preview.png` | a 1024-pixel top-down picture of the merged map (north up) |
 //! | `GET /maps/{map}/frames` | JSON list of applied keyframes: map_seq, drone, drone_seq, worker, method, sizes (or the failure) |
 //! | `GET /maps/{map}/frames/{seq}/mesh.glb` | one keyframe's world-frame local mesh |
 //! | `GET /healthz` | `ok` |
@@ -136,6 +137,46 @@ async fn frames(State(s): State<AppState>, Path(map): Path<String>) -> Response 
     Json(json!(list)).into_response()
 }
 
+/// A top-down picture of the merged map: a virtual nadir camera far above the map's
+/// centre (nearly orthographic), image `size` pixels on the longer side.
+pub fn preview_png(mesh: &terrainmesh_geometry::TriMesh, size: u32) -> Result<Vec<u8>, String> {
+    use nalgebra::{Matrix3, Vector3};
+    let (lo, hi) = mesh.bounds().ok_or("the map is empty")?;
+    let span = (hi.x - lo.x).max(hi.y - lo.y).max(1.0);
+    let altitude = 20.0 * span;
+    let f = size as f64 * altitude / (span * 1.05);
+    let k = terrainmesh_geometry::Intrinsics::square(size, f);
+    let centre = Vector3::new((lo.x + hi.x) / 2.0, (lo.y + hi.y) / 2.0, hi.z + altitude);
+    // Image up = north: camera x = east, y = south, z = down.
+    let pose = terrainmesh_geometry::Pose::from_axes(
+        centre,
+        Matrix3::from_columns(&[Vector3::x(), -Vector3::y(), -Vector3::z()]),
+    );
+    let rot = pose.camera_from_world_matrix();
+    let cam: Vec<_> = mesh
+        .vertices
+        .iter()
+        .map(|p| rot * (p - pose.translation_m))
+        .collect();
+    let mut raster = terrainmesh_geometry::raster::Raster::new(size, size);
+    terrainmesh_geometry::raster::rasterize_into(&k, &cam, &mesh.faces, &mut raster);
+    let gray = vec![[160u8, 160, 160]; mesh.vertices.len()];
+    let colors = mesh.colors.as_deref().unwrap_or(&gray);
+    let img = raster.color_image(&mesh.faces, colors, [255, 255, 255]);
+    terrainmesh_proto::codec::encode_png(&img).map_err(|e| e.to_string())
+}
+
+async fn preview(State(s): State<AppState>, Path(map): Path<String>) -> Response {
+    let maps = s.maps.read().await;
+    let Some(m) = maps.get(&map) else {
+        return error(StatusCode::NOT_FOUND, format!("no map `{map}`"));
+    };
+    match preview_png(m.mesh(), 1024) {
+        Ok(png) => ([(header::CONTENT_TYPE, "image/png")], png).into_response(),
+        Err(e) => error(StatusCode::NOT_FOUND, format!("map `{map}`: {e}")),
+    }
+}
+
 async fn metrics(State(s): State<AppState>) -> Response {
     (
         [(
@@ -152,6 +193,7 @@ pub fn router(state: AppState) -> Router {
         .route("/maps", get(list))
         .route("/maps/{map}/mesh.glb", get(map_glb))
         .route("/maps/{map}/frames", get(frames))
+        .route("/maps/{map}/preview.png", get(preview))
         .route("/maps/{map}/frames/{seq}/mesh.glb", get(frame_glb))
         .route("/healthz", get(|| async { "ok" }))
         .route("/metrics", get(metrics))
