@@ -297,6 +297,9 @@ pub enum ServiceCommand {
         id: Option<String>,
         #[arg(long, default_value = "init")]
         method: String,
+        /// Keyframes this worker reconstructs at once.
+        #[arg(long, default_value_t = 1)]
+        concurrency: usize,
     },
     /// The map merger and its HTTP API.
     Merger {
@@ -321,11 +324,13 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
             connect,
             id,
             method,
+            concurrency,
         } => {
             let s = ZenohConfig::client(connect).open().await?;
             let config = terrainmesh_reconstruct::ReconstructConfig {
                 worker_id: id.clone(),
                 method: crate::evaluate::parse_method(method, 32)?,
+                concurrency: *concurrency,
                 ..Default::default()
             };
             terrainmesh_reconstruct::run(config, s, shutdown).await?;

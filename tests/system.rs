@@ -582,3 +582,63 @@ async fn a_restart_keeps_the_map_and_the_sequence_numbers() {
     within("stop", sys.stop()).await;
     let _ = std::fs::remove_dir_all(&state);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_replay_command_flies_a_recorded_sequence() {
+    let dir = common::temp_dir("replay");
+    let seq = dir.join("seq");
+    let seq_s = seq.to_str().expect("path").to_string();
+    let render = tokio::task::spawn_blocking(move || {
+        common::terrainmesh(&[
+            "dataset",
+            "render",
+            "--scene",
+            "procedural",
+            "--scene-size-m",
+            "200",
+            "--cell-m",
+            "0.5",
+            "--seed",
+            "5",
+            "--out",
+            &seq_s,
+            "--frames",
+            "5",
+            "--points",
+            "1000",
+            "--noise",
+            "slam",
+        ])
+    });
+    within("render", render).await.expect("render");
+    let sys = start(1).await;
+    wait_for_workers(&sys, 1).await;
+    let (endpoint, seq_s) = (
+        sys.router_endpoint.clone(),
+        seq.to_str().expect("path").to_string(),
+    );
+    let out = within(
+        "replay",
+        tokio::task::spawn_blocking(move || {
+            common::terrainmesh(&[
+                "replay",
+                &seq_s,
+                "--map",
+                "rec",
+                "--drone",
+                "d1",
+                "--rate",
+                "0",
+                "--connect",
+                &endpoint,
+            ])
+        }),
+    )
+    .await
+    .expect("replay");
+    assert!(out.contains("5 keyframes accepted, 0 rejected"), "{out}");
+    let map = wait_for_keyframes(&sys, "rec", 5).await;
+    assert_eq!(map["vertices"].as_u64(), Some(5 * 1024));
+    within("stop", sys.stop()).await;
+    let _ = std::fs::remove_dir_all(&dir);
+}
