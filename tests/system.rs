@@ -124,6 +124,19 @@ async fn drone(sys: &System, id: &str) -> Drone {
     Drone::new(s, "valley", id)
 }
 
+/// The distinct (drone, drone_seq) pairs of a `/maps/{map}/frames` listing.
+fn keyframe_ids(frames: &[serde_json::Value]) -> BTreeSet<(String, u64)> {
+    frames
+        .iter()
+        .map(|f| {
+            (
+                f["drone_id"].as_str().expect("drone").to_string(),
+                f["drone_seq"].as_u64().expect("seq"),
+            )
+        })
+        .collect()
+}
+
 /// Waits until the map has applied `n` keyframes.
 async fn wait_for_keyframes(sys: &System, map: &str, n: u64) -> serde_json::Value {
     within("map completion", async {
@@ -230,15 +243,7 @@ async fn two_drones_two_workers_one_map_and_one_worker_gives_the_same_bytes() {
     // Every accepted keyframe is in the map exactly once.
     let frames = frames.as_array().expect("frames");
     assert_eq!(frames.len(), 2 * per_drone);
-    let ids: BTreeSet<(String, u64)> = frames
-        .iter()
-        .map(|f| {
-            (
-                f["drone_id"].as_str().expect("drone").to_string(),
-                f["drone_seq"].as_u64().expect("seq"),
-            )
-        })
-        .collect();
+    let ids = keyframe_ids(frames);
     assert_eq!(ids.len(), 2 * per_drone);
     let workers: BTreeSet<&str> = frames
         .iter()
@@ -495,15 +500,7 @@ async fn keyframes_of_a_dying_worker_are_redispatched() {
     assert_eq!(map["keyframes"].as_u64(), Some(kfs.len() as u64));
     let frames = get_json(sys.http_addr, "/maps/valley/frames").await;
     let frames = frames.as_array().expect("frames");
-    let ids: BTreeSet<(String, u64)> = frames
-        .iter()
-        .map(|f| {
-            (
-                f["drone_id"].as_str().expect("drone").to_string(),
-                f["drone_seq"].as_u64().expect("seq"),
-            )
-        })
-        .collect();
+    let ids = keyframe_ids(frames);
     assert_eq!(ids.len(), kfs.len(), "every keyframe exactly once");
     assert!(frames.iter().all(|f| f["worker_id"] == "worker-0"));
     // At least the two jobs it held were retried (more if a retry raced the news of its
