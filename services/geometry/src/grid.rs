@@ -163,19 +163,6 @@ impl GridMesh {
             })
             .collect()
     }
-
-    /// Applies `L_n` to per-vertex values of any dimension.
-    pub fn apply_laplacian(&self, values: &[Vector3<f64>]) -> Vec<Vector3<f64>> {
-        self.neighbors
-            .iter()
-            .enumerate()
-            .map(|(i, nb)| {
-                let mean =
-                    nb.iter().map(|&j| values[j as usize]).sum::<Vector3<f64>>() / nb.len() as f64;
-                values[i] - mean
-            })
-            .collect()
-    }
 }
 
 #[cfg(test)]

@@ -8,7 +8,7 @@
 //! Accuracy = mean dist P -> Q, Completeness = mean dist Q -> P, Precision / Recall = the
 //! fraction of P / Q within the threshold of the other set, F-score their harmonic mean.
 
-use crate::raster::{NO_FACE, Raster, rasterize};
+use crate::raster::{Raster, rasterize};
 use crate::{DepthImage, GeometryError, Image, Intrinsics, TriMesh, classes};
 use kiddo::SquaredEuclidean;
 use kiddo::immutable::float::kdtree::ImmutableKdTree;
@@ -332,11 +332,6 @@ pub fn class_iou(
         }
     }
     Ok(out)
-}
-
-/// Whether a raster pixel is covered.
-pub fn covered(raster: &Raster, idx: usize) -> bool {
-    raster.face[idx] != NO_FACE
 }
 
 #[cfg(test)]

@@ -3,7 +3,6 @@
 
 pub mod metrics;
 
-use std::time::Duration;
 use tokio::sync::watch;
 
 pub use metrics::Metrics;
@@ -109,10 +108,6 @@ impl Shutdown {
             }
         }
     }
-
-    pub fn is_triggered(&self) -> bool {
-        *self.0.borrow()
-    }
 }
 
 /// Logging for the service binaries: `RUST_LOG` filter, default `info`.
@@ -160,15 +155,4 @@ pub fn files_in_subdirs(
         .collect();
     out.sort();
     out
-}
-
-/// `tokio::time::timeout` with a readable error.
-pub async fn within<T>(
-    d: Duration,
-    what: &str,
-    f: impl std::future::Future<Output = T>,
-) -> Result<T, String> {
-    tokio::time::timeout(d, f)
-        .await
-        .map_err(|_| format!("{what}: timed out after {d:?}"))
 }
