@@ -6,7 +6,9 @@ use anyhow::Result;
 async fn main() -> Result<()> {
     terrainmesh_runtime::init_tracing();
     let mut args = std::env::args().skip(1);
-    let connect = args.next().unwrap_or_else(|| "tcp/127.0.0.1:7447".into());
+    let connect = args
+        .next()
+        .unwrap_or_else(|| terrainmesh_runtime::DEFAULT_ROUTER_ENDPOINT.into());
     let http_addr = args
         .next()
         .unwrap_or_else(|| "127.0.0.1:8080".into())

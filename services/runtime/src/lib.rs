@@ -16,6 +16,18 @@ pub enum RuntimeError {
     Port(#[from] std::io::Error),
 }
 
+/// The router endpoint services and drones use when none is given.
+pub const DEFAULT_ROUTER_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// For the service binaries: a client session to the router named by the first command
+/// line argument (default [`DEFAULT_ROUTER_ENDPOINT`]).
+pub async fn client_session_from_args() -> Result<zenoh::Session, RuntimeError> {
+    let connect = std::env::args()
+        .nth(1)
+        .unwrap_or_else(|| DEFAULT_ROUTER_ENDPOINT.into());
+    ZenohConfig::client(&connect).open().await
+}
+
 /// How a service joins the zenoh network.
 #[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 pub struct ZenohConfig {
