@@ -73,7 +73,29 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
     let chamfer_ms = median_ms(repeats, || {
         std::hint::black_box(point_metrics(&p, &q, 0.5).ok());
     });
+    // The whole worker pipeline on one PNG keyframe: decode, init, render, EDT, network,
+    // offsets, colours, with the committed model on this build's backend.
+    let kf = terrainmesh::drone::keyframe_from_frame(&frame, k, 1, "bench", "bench")?;
+    let refiner = std::sync::Arc::new(terrainmesh_refine::Refiner::default_model(
+        Default::default(),
+    )?);
+    let pipeline = terrainmesh_reconstruct::pipeline::Pipeline::refining(
+        terrainmesh_geometry::reconstruct::Method::Init { grid_n: 32 },
+        refiner.clone(),
+    )?;
+    pipeline.run(&kf)?;
+    let frame_repeats = repeats.clamp(1, 20);
+    let frame_ms = median_ms(frame_repeats, || {
+        std::hint::black_box(pipeline.run(&kf).ok());
+    });
+    let frame_key = match terrainmesh_refine::backend_name() {
+        "tract" => "frame_ms",
+        _ => "frame_ms_onnxruntime",
+    };
     let result = json!({
+        frame_key: frame_ms,
+        "model": refiner.model_id(),
+        "backend": terrainmesh_refine::backend_name(),
         "init_ms": init_ms,
         "raster_ms": raster_ms,
         "edt_ms": edt_ms,
@@ -95,6 +117,11 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
         println!("edt_ms     {edt_ms:8.3}  (512x512)");
         println!("sdtri_ms   {sdtri_ms:8.3}  ({} points)", points.len());
         println!("chamfer_ms {chamfer_ms:8.3}  (10,000 vs 10,000, both directions, k-d trees)");
+        println!(
+            "{frame_key:<10} {frame_ms:8.3}  (whole worker pipeline, 512x512 PNG keyframe, model {}, {} backend, median of {frame_repeats})",
+            refiner.model_id(),
+            terrainmesh_refine::backend_name()
+        );
     }
     Ok(())
 }

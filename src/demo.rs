@@ -41,11 +41,13 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         unit_m: None,
         size: 512,
         focal: 512.0,
+        region: vec![0.0, 0.0, 1.0, 1.0],
     })?;
     let figures = a.out.join("figures");
     eval_dataset(&EvalArgs {
         dataset: seq,
         methods: vec!["sdtri".into(), "init".into()],
+        model: None,
         points: 1000,
         grid: 32,
         json: Some(a.out.join("eval_1000pts.json")),

@@ -81,10 +81,12 @@ pub struct EvalFrameArgs<'a> {
     pub intrinsics: Intrinsics,
     pub json: bool,
     pub seed: u64,
+    /// Refinement model (default: the committed one).
+    pub model: Option<&'a Path>,
 }
 
-/// `eval-frame DIR`: SD-tri and Init at 576 / 1024 / 2025 vertices on one frame, plus the
-/// authors' refined mesh when the folder has `refined_mesh/refine_depth.obj`.
+/// `eval-frame DIR`: SD-tri, Init at 576 / 1024 / 2025 vertices and the learned
+/// refinement (`refine`, with the model id) on one frame, plus the authors' refined mesh when the folder has `refined_mesh/refine_depth.obj`.
 pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
     let frame = SingleFrame::open(a.dir)
         .with_context(|| format!("reading the frame in {}", a.dir.display()))?;
@@ -118,6 +120,20 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
         rows.push(table_row(&method.name(), &m));
         out.insert(method.name(), metrics_json(&m));
     }
+    let refiner = load_refiner(a.model)?;
+    let mesh = run_method(
+        &rec,
+        Some(&refiner),
+        MethodSpec::Refine,
+        &k,
+        Some(&frame.rgb),
+        &points,
+    )?;
+    let (m, _) = eval_mesh(&k, &mesh, &frame.depth_m, &gts, &s)?;
+    rows.push(table_row("refine", &m));
+    let mut v = metrics_json(&m);
+    v["model"] = json!(refiner.model_id());
+    out.insert("refine".into(), v);
     let refined = a.dir.join("refined_mesh").join("refine_depth.obj");
     if refined.is_file() {
         let text = std::fs::read_to_string(&refined)?;
@@ -147,9 +163,13 @@ pub struct EvalArgs {
     /// Sequence folder in the TerrainMesh layout.
     #[arg(long)]
     pub dataset: std::path::PathBuf,
-    /// Methods: `sdtri`, `init` (grid from `--grid`) or `init_N` (N vertices).
+    /// Methods: `sdtri`, `init` (grid from `--grid`), `init_N` (N vertices) or `refine`
+    /// (init on the model's grid, then the learned refinement).
     #[arg(long, value_delimiter = ',', default_value = "sdtri,init")]
     pub methods: Vec<String>,
+    /// Refinement model for `refine` (default: the committed model).
+    #[arg(long)]
+    pub model: Option<std::path::PathBuf>,
     /// Sparse point count (the `Pcds_N` folder).
     #[arg(long, default_value_t = 1000)]
     pub points: usize,
@@ -194,17 +214,78 @@ pub fn parse_method(name: &str, grid: usize) -> Result<Method> {
     })
 }
 
+/// A method of the command line: a closed-form one or the learned refinement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MethodSpec {
+    Plain(Method),
+    /// Init on the model's grid, then the refinement network.
+    Refine,
+}
+
+impl MethodSpec {
+    pub fn name(&self, grid_n: usize) -> String {
+        match self {
+            MethodSpec::Plain(m) => m.name(),
+            MethodSpec::Refine => format!("refine_{}", grid_n * grid_n),
+        }
+    }
+}
+
+/// Parses `sdtri`, `init`, `init_N` or `refine`.
+pub fn parse_method_spec(name: &str, grid: usize) -> Result<MethodSpec> {
+    Ok(match name {
+        "refine" => MethodSpec::Refine,
+        other => MethodSpec::Plain(parse_method(other, grid)?),
+    })
+}
+
+/// The worker settings of a method name: its init stage and refinement (`model` picks
+/// another model file for `refine`).
+pub fn worker_method(
+    name: &str,
+    model: Option<&Path>,
+) -> Result<(Method, terrainmesh_reconstruct::RefineMode)> {
+    use terrainmesh_reconstruct::RefineMode;
+    Ok(match parse_method_spec(name, 32)? {
+        MethodSpec::Plain(m) => (m, RefineMode::Off),
+        MethodSpec::Refine => {
+            let (bytes, mode) = match model {
+                Some(p) => (
+                    std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
+                    RefineMode::File(p.to_path_buf()),
+                ),
+                None => (
+                    terrainmesh_refine::DEFAULT_MODEL_ONNX.to_vec(),
+                    RefineMode::DefaultModel,
+                ),
+            };
+            let n = terrainmesh_refine::read_contract(&bytes)?.grid_n;
+            (Method::Init { grid_n: n }, mode)
+        }
+    })
+}
+
 /// `terrainmesh eval`: mean metrics over a sequence's frames, the table, JSON and figures.
 pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     use terrainmesh_dataset::viz;
     let seq = Sequence::open(&a.dataset, None)
         .with_context(|| format!("opening {}", a.dataset.display()))?;
     check_points(&seq, a.points)?;
-    let methods: Vec<Method> = a
+    let methods: Vec<MethodSpec> = a
         .methods
         .iter()
-        .map(|m| parse_method(m, a.grid))
+        .map(|m| parse_method_spec(m, a.grid))
         .collect::<Result<_>>()?;
+    let refiner = if methods.contains(&MethodSpec::Refine) {
+        Some(load_refiner(a.model.as_deref())?)
+    } else {
+        None
+    };
+    let model_grid = refiner
+        .as_ref()
+        .map(|r| r.contract().grid_n)
+        .unwrap_or(a.grid);
+    let names: Vec<String> = methods.iter().map(|m| m.name(model_grid)).collect();
     let k = seq.intrinsics;
     let s = EvalSettings {
         seed: a.seed,
@@ -233,15 +314,17 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         };
         let mut rasters = Vec::new();
         let mut results = Vec::new();
-        for method in &methods {
-            let r = rec
-                .run(*method, &k, &points)
-                .map_err(anyhow::Error::from)
+        let rgb = match refiner.is_some() || a.figures.is_some() {
+            true => Some(seq.rgb(i)?),
+            false => None,
+        };
+        for (method, name) in methods.iter().zip(&names) {
+            let r = run_method(&rec, refiner.as_ref(), *method, &k, rgb.as_ref(), &points)
                 .and_then(|mesh| eval_mesh(&k, &mesh, &gt, &gts, &s));
             match r {
                 Ok(v) => results.push(v),
                 Err(e) => {
-                    skipped.push(format!("{} {}: {e}", seq.frames[i].name, method.name()));
+                    skipped.push(format!("{} {name}: {e}", seq.frames[i].name));
                     break;
                 }
             }
@@ -252,22 +335,24 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         let mut frame_json = Map::new();
         frame_json.insert("frame".into(), json!(seq.frames[i].name));
         for (m, (metrics, raster)) in results.into_iter().enumerate() {
-            frame_json.insert(methods[m].name(), metrics_json(&metrics));
+            frame_json.insert(names[m].clone(), metrics_json(&metrics));
             per_method[m].push(metrics);
             rasters.push(raster);
         }
         per_frame.push(Value::Object(frame_json));
-        if a.figures.is_some() && figure_rows.len() < a.figure_frames {
-            let rgb = seq.rgb(i)?;
+        if let (Some(rgb), true) = (
+            rgb,
+            a.figures.is_some() && figure_rows.len() < a.figure_frames,
+        ) {
             let range = viz::depth_range(&gt);
             let sparse_panel = viz::draw_points(&rgb, &points, range);
             let mut panels: Vec<(String, terrainmesh_geometry::Image<u8>)> = vec![
                 ("RGB".into(), rgb),
                 (format!("{} POINTS", points.len()), sparse_panel),
             ];
-            for (m, r) in methods.iter().zip(&rasters) {
+            for (m, r) in names.iter().zip(&rasters) {
                 panels.push((
-                    m.name().to_uppercase(),
+                    m.to_uppercase(),
                     viz::colorize_depth(&r.depth_image(), range),
                 ));
             }
@@ -291,10 +376,13 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         k.fx
     );
     println!("{}", table_header());
-    for (method, all) in methods.iter().zip(&per_method) {
+    for (name, all) in names.iter().zip(&per_method) {
         let mean = FrameMetrics::mean(all);
-        println!("{}", table_row(&method.name(), &mean));
-        out.insert(method.name(), metrics_json(&mean));
+        println!("{}", table_row(name, &mean));
+        out.insert(name.clone(), metrics_json(&mean));
+    }
+    if let Some(r) = &refiner {
+        out.insert("model".into(), json!(r.model_id()));
     }
     for s in &skipped {
         eprintln!("skipped {s}");
@@ -318,6 +406,42 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         eprintln!("figure: {}", path.display());
     }
     Ok(result)
+}
+
+/// The refinement model: a file or the committed one (pure-Rust backend by default).
+pub fn load_refiner(model: Option<&Path>) -> Result<terrainmesh_refine::Refiner> {
+    let cfg = terrainmesh_refine::BackendConfig::default();
+    Ok(match model {
+        Some(p) => terrainmesh_refine::Refiner::from_file(p, cfg)?,
+        None => terrainmesh_refine::Refiner::default_model(cfg)?,
+    })
+}
+
+/// One method on one frame: the camera-frame mesh.
+pub fn run_method(
+    rec: &Reconstructor,
+    refiner: Option<&terrainmesh_refine::Refiner>,
+    method: MethodSpec,
+    k: &Intrinsics,
+    rgb: Option<&terrainmesh_geometry::Image<u8>>,
+    points: &[terrainmesh_geometry::SparsePoint],
+) -> Result<TriMesh> {
+    Ok(match method {
+        MethodSpec::Plain(m) => rec.run(m, k, points)?,
+        MethodSpec::Refine => {
+            let (Some(r), Some(rgb)) = (refiner, rgb) else {
+                bail!("refine needs a loaded model and the keyframe image");
+            };
+            let init = rec.run(
+                Method::Init {
+                    grid_n: r.contract().grid_n,
+                },
+                k,
+                points,
+            )?;
+            r.refine_mesh(k, rgb, &init, points)?
+        }
+    })
 }
 
 /// Which sparse point folder to use for `points` in a sequence.

@@ -16,8 +16,43 @@ use terrainmesh_dataset::procedural::SceneParams;
 use terrainmesh_dataset::sparse::NoiseModel;
 use terrainmesh_geometry::Intrinsics;
 use terrainmesh_geometry::keyframe::Keyframe;
-use terrainmesh_geometry::reconstruct::Method;
 use terrainmesh_runtime::{Metrics, ZenohConfig};
+
+/// Where the refinement network runs.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct BackendArgs {
+    /// ONNX Runtime library (builds with `--features onnxruntime`; default
+    /// `ORT_DYLIB_PATH`, then the system's libonnxruntime.so).
+    #[arg(long)]
+    pub onnxruntime_lib: Option<PathBuf>,
+    /// Execution provider of ONNX Runtime: `cpu`, `cuda` or `tensorrt`.
+    #[arg(long, default_value = "cpu")]
+    pub execution_provider: String,
+    /// Intra-op threads per ONNX Runtime session.
+    #[arg(long, default_value_t = 1)]
+    pub intra_threads: usize,
+}
+
+impl BackendArgs {
+    pub fn config(&self) -> Result<terrainmesh_refine::BackendConfig> {
+        let ep: terrainmesh_refine::ExecutionProvider = self
+            .execution_provider
+            .parse()
+            .map_err(|e: String| anyhow::anyhow!(e))?;
+        let wants_ort = self.onnxruntime_lib.is_some() || ep != Default::default();
+        if wants_ort && terrainmesh_refine::backend_name() != "onnxruntime" {
+            anyhow::bail!(
+                "this build runs the model with tract; --onnxruntime-lib and --execution-provider \
+                 need `cargo build --release --no-default-features --features onnxruntime`"
+            );
+        }
+        Ok(terrainmesh_refine::BackendConfig {
+            onnxruntime_library: self.onnxruntime_lib.clone(),
+            execution_provider: ep,
+            intra_threads: self.intra_threads,
+        })
+    }
+}
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct RunArgs {
@@ -33,20 +68,50 @@ pub struct RunArgs {
     /// zenoh router endpoint to listen on (drones connect here).
     #[arg(long, default_value = "tcp/127.0.0.1:7447")]
     pub listen: String,
-    /// Mesh method: `init` (32 x 32 grid), `init_N` or `sdtri`.
-    #[arg(long, default_value = "init")]
+    #[command(flatten)]
+    pub worker: WorkerArgs,
+}
+
+/// What the reconstruction workers run.
+#[derive(clap::Args, Debug, Clone)]
+pub struct WorkerArgs {
+    /// Mesh method: `refine` (init on the model's grid, then the learned refinement),
+    /// `init` (32 x 32 grid), `init_N` or `sdtri`.
+    #[arg(long, default_value = "refine")]
     pub method: String,
+    /// Refinement model for `refine` (default: the committed model).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    #[command(flatten)]
+    pub backend: BackendArgs,
+}
+
+impl WorkerArgs {
+    /// The init method, the refinement and its backend.
+    pub fn settings(
+        &self,
+    ) -> Result<(
+        terrainmesh_geometry::reconstruct::Method,
+        terrainmesh_reconstruct::RefineMode,
+        terrainmesh_refine::BackendConfig,
+    )> {
+        let (method, refine) = crate::evaluate::worker_method(&self.method, self.model.as_deref())?;
+        Ok((method, refine, self.backend.config()?))
+    }
 }
 
 impl RunArgs {
     pub fn config(&self) -> Result<SystemConfig> {
         let metrics = Metrics::new();
+        let (method, refine, backend) = self.worker.settings()?;
         Ok(SystemConfig {
             router_endpoint: Some(self.listen.clone()),
             http_addr: self.http,
             state_dir: self.state.clone(),
             workers: self.workers,
-            method: crate::evaluate::parse_method(&self.method, 32)?,
+            method,
+            refine,
+            backend,
             ingest: terrainmesh_ingest::IngestConfig {
                 metrics: metrics.clone(),
                 ..Default::default()
@@ -167,6 +232,8 @@ pub struct DemoArgs {
     /// Exit after the flights instead of serving until Ctrl-C.
     #[arg(long)]
     pub exit: bool,
+    #[command(flatten)]
+    pub worker: WorkerArgs,
 }
 
 /// Renders each drone's flight (keyframes are made on the fly, as a drone would).
@@ -223,7 +290,7 @@ pub async fn demo(a: &DemoArgs) -> Result<()> {
         state: None,
         workers: a.workers,
         listen: a.listen.clone(),
-        method: "init".into(),
+        worker: a.worker.clone(),
     };
     let sys = System::start(run.config()?).await?;
     println!(
@@ -295,8 +362,8 @@ pub enum ServiceCommand {
         connect: String,
         #[arg(long)]
         id: Option<String>,
-        #[arg(long, default_value = "init")]
-        method: String,
+        #[command(flatten)]
+        worker: WorkerArgs,
         /// Keyframes this worker reconstructs at once.
         #[arg(long, default_value_t = 1)]
         concurrency: usize,
@@ -323,13 +390,16 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
         ServiceCommand::Reconstruct {
             connect,
             id,
-            method,
+            worker,
             concurrency,
         } => {
             let s = ZenohConfig::client(connect).open().await?;
+            let (method, refine, backend) = worker.settings()?;
             let config = terrainmesh_reconstruct::ReconstructConfig {
                 worker_id: id.clone(),
-                method: crate::evaluate::parse_method(method, 32)?,
+                method,
+                refine,
+                backend,
                 concurrency: *concurrency,
                 ..Default::default()
             };
@@ -353,7 +423,8 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
 }
 
 /// `terrainmesh bench-system`: end-to-end keyframes per second.
-pub async fn bench_system(workers: &[usize], frames: usize) -> Result<()> {
+pub async fn bench_system(workers: &[usize], frames: usize, method: &str) -> Result<()> {
+    let (method, refine) = crate::evaluate::worker_method(method, None)?;
     let flights = tokio::task::spawn_blocking(move || {
         drone_flights(
             &SurfaceSource::Procedural(SceneParams {
@@ -370,7 +441,8 @@ pub async fn bench_system(workers: &[usize], frames: usize) -> Result<()> {
     for &w in workers {
         let sys = System::start(SystemConfig {
             workers: w,
-            method: Method::Init { grid_n: 32 },
+            method,
+            refine: refine.clone(),
             ..Default::default()
         })
         .await?;

@@ -3,6 +3,7 @@
 mod bench;
 mod demo;
 mod evaluate;
+mod export_cmd;
 mod live;
 mod progress;
 mod render_cmd;
@@ -75,11 +76,14 @@ enum Command {
         /// Keyframes per drone (two drones).
         #[arg(long, default_value_t = 30)]
         frames: usize,
+        /// Worker method (`refine`, `init`, ...).
+        #[arg(long, default_value = "refine")]
+        method: String,
     },
     /// Offline: render a procedural flight, reconstruct and evaluate every keyframe, write
     /// figures (needs no external data).
     OfflineDemo(demo::DemoArgs),
-    /// Evaluate SD-tri and Init (576/1024/2025 vertices) on one frame folder
+    /// Evaluate SD-tri, Init (576/1024/2025 vertices) and Refine on one frame folder
     /// (RGB.png, GT_Depth.png, SparseDepth.png[, GT_Semantics.png]).
     EvalFrame {
         dir: PathBuf,
@@ -91,6 +95,9 @@ enum Command {
         /// Seed of the Chamfer surface samples.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Refinement model for the `refine` entry (default: the committed model).
+        #[arg(long)]
+        model: Option<PathBuf>,
     },
     /// Evaluate methods over a sequence: the paper-style table, JSON and figures.
     Eval(evaluate::EvalArgs),
@@ -114,6 +121,8 @@ enum Command {
 enum DatasetCommand {
     /// Render a flight over a LAS/LAZ surface or the procedural scene.
     Render(render_cmd::RenderArgs),
+    /// Export the refinement network's inputs and ground truth as .npy for the trainer.
+    ExportTraining(export_cmd::ExportArgs),
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -136,12 +145,14 @@ fn main() -> Result<()> {
             json,
             camera,
             seed,
+            model,
         } => {
             evaluate::eval_frame(&evaluate::EvalFrameArgs {
                 dir: &dir,
                 intrinsics: camera.intrinsics(),
                 json,
                 seed,
+                model: model.as_deref(),
             })?;
         }
         Command::OfflineDemo(args) => demo::run(&args)?,
@@ -149,15 +160,20 @@ fn main() -> Result<()> {
         Command::Run(args) => runtime()?.block_on(live::run(&args))?,
         Command::Replay(args) => runtime()?.block_on(live::replay(&args))?,
         Command::Service { command } => runtime()?.block_on(live::service(&command))?,
-        Command::BenchSystem { workers, frames } => {
-            runtime()?.block_on(live::bench_system(&workers, frames))?
-        }
+        Command::BenchSystem {
+            workers,
+            frames,
+            method,
+        } => runtime()?.block_on(live::bench_system(&workers, frames, &method))?,
         Command::Eval(args) => {
             evaluate::eval_dataset(&args)?;
         }
         Command::Dataset {
             command: DatasetCommand::Render(args),
         } => render_cmd::run(&args)?,
+        Command::Dataset {
+            command: DatasetCommand::ExportTraining(args),
+        } => export_cmd::run(&args)?,
         Command::Bench { json, repeats } => bench::run(json, repeats)?,
     }
     Ok(())

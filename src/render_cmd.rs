@@ -60,6 +60,10 @@ pub struct RenderArgs {
     pub size: u32,
     #[arg(long, default_value_t = 512.0)]
     pub focal: f64,
+    /// Fly only over this part of the surface: `x0,y0,x1,y1` as fractions of its extent
+    /// (camera centres stay inside; footprints reach half a footprint beyond).
+    #[arg(long, value_delimiter = ',', default_value = "0,0,1,1")]
+    pub region: Vec<f64>,
 }
 
 impl RenderArgs {
@@ -87,6 +91,15 @@ impl RenderArgs {
         })
     }
 
+    /// `--region` as `[x0, y0, x1, y1]` (`run` checks there are four).
+    fn region_fractions(&self) -> [f64; 4] {
+        let mut r = [0.0, 0.0, 1.0, 1.0];
+        for (dst, v) in r.iter_mut().zip(&self.region) {
+            *dst = *v;
+        }
+        r
+    }
+
     pub fn settings(&self) -> RenderSettings {
         RenderSettings {
             intrinsics: Intrinsics::square(self.size, self.focal),
@@ -97,6 +110,7 @@ impl RenderArgs {
                 pitch_deg: self.pitch_deg,
                 frames: self.frames,
                 seed: self.seed,
+                region: self.region_fractions(),
                 ..Default::default()
             },
             counts: self.points.clone(),
@@ -107,6 +121,10 @@ impl RenderArgs {
 }
 
 pub fn run(a: &RenderArgs) -> Result<()> {
+    let r = &a.region;
+    if r.len() != 4 || !(r[0] < r[2] && r[1] < r[3]) || r.iter().any(|v| !(0.0..=1.0).contains(v)) {
+        bail!("--region needs x0,y0,x1,y1 with 0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1, got {r:?}");
+    }
     let source = a.source()?;
     let t = std::time::Instant::now();
     let hf = build_surface(&source).context("building the surface")?;

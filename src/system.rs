@@ -20,7 +20,11 @@ pub struct SystemConfig {
     pub http_addr: SocketAddr,
     pub state_dir: Option<PathBuf>,
     pub workers: usize,
+    /// Init-stage method of the workers.
     pub method: Method,
+    /// Learned refinement (loaded once, shared by every worker of the process).
+    pub refine: terrainmesh_reconstruct::RefineMode,
+    pub backend: terrainmesh_refine::BackendConfig,
     pub ingest: terrainmesh_ingest::IngestConfig,
     pub metrics: Metrics,
 }
@@ -34,6 +38,8 @@ impl Default for SystemConfig {
             state_dir: None,
             workers: 2,
             method: Method::Init { grid_n: 32 },
+            refine: terrainmesh_reconstruct::RefineMode::DefaultModel,
+            backend: Default::default(),
             ingest: terrainmesh_ingest::IngestConfig {
                 metrics: metrics.clone(),
                 ..Default::default()
@@ -60,6 +66,11 @@ pub struct System {
 impl System {
     /// Starts the router and every service; returns once HTTP is bound.
     pub async fn start(config: SystemConfig) -> Result<Self> {
+        let (mode, backend) = (config.refine.clone(), config.backend.clone());
+        let refine = match tokio::task::spawn_blocking(move || mode.load(&backend)).await?? {
+            Some(r) => terrainmesh_reconstruct::RefineMode::Loaded(r),
+            None => terrainmesh_reconstruct::RefineMode::Off,
+        };
         let endpoint = match &config.router_endpoint {
             Some(e) => e.clone(),
             None => format!("tcp/127.0.0.1:{}", free_loopback_port()?),
@@ -97,6 +108,8 @@ impl System {
             let wc = terrainmesh_reconstruct::ReconstructConfig {
                 worker_id: Some(format!("worker-{i}")),
                 method: config.method,
+                refine: refine.clone(),
+                backend: config.backend.clone(),
                 concurrency: 1,
                 metrics: config.metrics.clone(),
             };

@@ -254,6 +254,13 @@ async fn two_drones_two_workers_one_map_and_one_worker_gives_the_same_bytes() {
         2,
         "both workers must have worked: {workers:?}"
     );
+    // The workers run the learned refinement with the committed model by default.
+    let model = terrainmesh_refine::read_contract(terrainmesh_refine::DEFAULT_MODEL_ONNX)
+        .expect("committed model");
+    for f in frames {
+        assert_eq!(f["method"], "refine_1024", "{f}");
+        assert_eq!(f["model_id"].as_str(), Some(model.model_id.as_str()), "{f}");
+    }
     assert!(
         metrics.contains("terrainmesh_keyframes_accepted_total 40"),
         "{metrics}"

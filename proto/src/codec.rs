@@ -495,6 +495,7 @@ pub fn local_mesh_to_wire(m: &LocalMesh) -> pb::LocalMesh {
             .collect(),
         method: m.method.clone(),
         worker_id: m.worker_id.clone(),
+        model_id: m.model_id.clone(),
     }
 }
 
@@ -583,6 +584,7 @@ pub fn local_mesh_from_wire(m: pb::LocalMesh) -> Result<LocalMesh, WireError> {
             .collect(),
         method: m.method,
         worker_id: m.worker_id,
+        model_id: m.model_id,
     })
 }
 
@@ -770,6 +772,7 @@ mod tests {
             }],
             method: "sdtri".into(),
             worker_id: "w".into(),
+            model_id: String::new(),
         };
         let r = MeshResult::Mesh(Box::new(lm));
         assert_eq!(

@@ -27,6 +27,25 @@ pub struct FlightPlan {
     /// surface data (real LiDAR tiles are rarely rectangles).
     #[serde(default = "default_min_coverage")]
     pub min_coverage: f64,
+    /// The part of the surface's extent the camera centres stay in, as fractions
+    /// `[x0, y0, x1, y1]` of its width and height (default: all of it). Used to fly
+    /// disjoint training and test areas over one tile.
+    #[serde(default = "default_region")]
+    pub region: [f64; 4],
+}
+
+fn default_region() -> [f64; 4] {
+    [0.0, 0.0, 1.0, 1.0]
+}
+
+impl FlightPlan {
+    /// The rectangle `region` selects of `extent = (xmin, ymin, xmax, ymax)`.
+    pub fn region_of(&self, extent: (f64, f64, f64, f64)) -> (f64, f64, f64, f64) {
+        let (x0, y0, x1, y1) = extent;
+        let [a, b, c, d] = self.region;
+        let (w, h) = (x1 - x0, y1 - y0);
+        (x0 + a * w, y0 + b * h, x0 + c * w, y0 + d * h)
+    }
 }
 
 fn default_min_coverage() -> f64 {
@@ -46,6 +65,7 @@ impl Default for FlightPlan {
             jitter_deg: 2.0,
             seed: 0,
             min_coverage: default_min_coverage(),
+            region: default_region(),
         }
     }
 }

@@ -103,7 +103,7 @@ pub fn flight_poses(hf: &Heightfield, s: &RenderSettings) -> Vec<Pose> {
     plan(
         &s.plan,
         &s.intrinsics,
-        hf.extent(),
+        s.plan.region_of(hf.extent()),
         median,
         &hf.coverage_fn(),
     )

@@ -7,6 +7,7 @@ pub mod generate;
 pub mod io;
 pub mod layout;
 pub mod lidar;
+pub mod npy;
 pub mod procedural;
 pub mod render;
 pub mod sparse;

@@ -57,4 +57,6 @@ pub struct LocalMesh {
     pub timings: Vec<StageTiming>,
     pub method: String,
     pub worker_id: String,
+    /// The refinement model that moved the vertices (empty when none did).
+    pub model_id: String,
 }

@@ -25,6 +25,7 @@ pub mod mesh;
 pub mod metrics;
 pub mod raster;
 pub mod reconstruct;
+pub mod refine_input;
 pub mod sdtri;
 
 pub use camera::{Intrinsics, Pose};

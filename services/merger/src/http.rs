@@ -5,7 +5,7 @@
 //! | `GET /maps` | JSON list: id, version, keyframes, vertices, faces, bounds, pending, failed, strategy |
 //! | `GET /maps/{map}/mesh.glb` | the merged map (GLB); `ETag` from the version, `If-None-Match` gives 304; unknown map 404 with a JSON error |
 //! | `GET /maps/{map}/preview.png` | a 1024-pixel top-down picture of the merged map (north up) |
-//! | `GET /maps/{map}/frames` | JSON list of applied keyframes: map_seq, drone, drone_seq, worker, method, sizes (or the failure) |
+//! | `GET /maps/{map}/frames` | JSON list of applied keyframes: map_seq, drone, drone_seq, worker, method, refinement model id, sizes (or the failure) |
 //! | `GET /maps/{map}/frames/{seq}/mesh.glb` | one keyframe's world-frame local mesh |
 //! | `GET /healthz` | `ok` |
 //! | `GET /metrics` | Prometheus text |
@@ -129,7 +129,7 @@ async fn frames(State(s): State<AppState>, Path(map): Path<String>) -> Response 
         .map(|(seq, f)| match f {
             crate::state::Applied::Mesh(r) => json!({
                 "map_seq": seq, "drone_id": r.drone_id, "drone_seq": r.drone_seq, "worker_id": r.worker_id,
-                "method": r.method, "vertices": r.mesh_world_m.vertices.len(), "faces": r.mesh_world_m.faces.len(),
+                "method": r.method, "model_id": r.model_id, "vertices": r.mesh_world_m.vertices.len(), "faces": r.mesh_world_m.faces.len(),
             }),
             crate::state::Applied::Failed { reason } => json!({"map_seq": seq, "failed": reason}),
         })

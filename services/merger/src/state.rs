@@ -12,6 +12,8 @@ pub struct FrameRecord {
     pub drone_seq: u64,
     pub worker_id: String,
     pub method: String,
+    /// Refinement model id ("" when the mesh was not refined).
+    pub model_id: String,
     /// World-frame local mesh (what went into the map).
     pub mesh_world_m: TriMesh,
 }
@@ -79,6 +81,7 @@ impl MapState {
                         drone_seq: m.id.drone_seq,
                         worker_id: m.worker_id.clone(),
                         method: m.method.clone(),
+                        model_id: m.model_id.clone(),
                         mesh_world_m: world,
                     })
                 }

@@ -5,15 +5,48 @@
 
 pub mod pipeline;
 
-use pipeline::Pipeline;
+use pipeline::{Pipeline, PipelineOutput};
+use std::path::PathBuf;
 use std::sync::Arc;
 use terrainmesh_geometry::keyframe::LocalMesh;
 use terrainmesh_geometry::reconstruct::Method;
 use terrainmesh_proto::codec::{self, MeshResult};
 use terrainmesh_proto::{ErrorCode, keys};
+use terrainmesh_refine::{BackendConfig, Refiner};
 use terrainmesh_runtime::{Metrics, Shutdown};
 use tokio::sync::Semaphore;
 use tracing::{Instrument, info, warn};
+
+/// Which learned refinement model the worker runs after initialization.
+#[derive(Debug, Clone, Default)]
+pub enum RefineMode {
+    /// None: the worker publishes the initialized mesh.
+    Off,
+    /// The committed model (`terrainmesh_refine::DEFAULT_MODEL_ONNX`).
+    #[default]
+    DefaultModel,
+    /// An ONNX file following the contract.
+    File(PathBuf),
+    /// A model already loaded (shared by the workers of one process).
+    Loaded(Arc<Refiner>),
+}
+
+impl RefineMode {
+    /// Loads the model (validating its contract), or `None` for [`RefineMode::Off`].
+    pub fn load(&self, backend: &BackendConfig) -> Result<Option<Arc<Refiner>>, ReconstructError> {
+        let model = |e: terrainmesh_refine::RefineError| ReconstructError::Model(e.to_string());
+        Ok(match self {
+            RefineMode::Off => None,
+            RefineMode::DefaultModel => Some(Arc::new(
+                Refiner::default_model(backend.clone()).map_err(model)?,
+            )),
+            RefineMode::File(p) => Some(Arc::new(
+                Refiner::from_file(p, backend.clone()).map_err(model)?,
+            )),
+            RefineMode::Loaded(r) => Some(r.clone()),
+        })
+    }
+}
 
 /// Worker settings.
 #[derive(Debug, Clone)]
@@ -22,6 +55,9 @@ pub struct ReconstructConfig {
     pub worker_id: Option<String>,
     /// Mesh method of the pipeline's init stage.
     pub method: Method,
+    /// Learned refinement after the init stage (on by default, with the committed model).
+    pub refine: RefineMode,
+    pub backend: BackendConfig,
     /// Keyframes reconstructed at once (each on a blocking thread).
     pub concurrency: usize,
     pub metrics: Metrics,
@@ -32,6 +68,8 @@ impl Default for ReconstructConfig {
         Self {
             worker_id: None,
             method: Method::Init { grid_n: 32 },
+            refine: RefineMode::DefaultModel,
+            backend: BackendConfig::default(),
             concurrency: 1,
             metrics: Metrics::new(),
         }
@@ -42,6 +80,8 @@ impl Default for ReconstructConfig {
 pub enum ReconstructError {
     #[error("zenoh: {0}")]
     Zenoh(String),
+    #[error("refinement model: {0}")]
+    Model(String),
 }
 
 fn z(e: impl std::fmt::Display) -> ReconstructError {
@@ -58,6 +98,18 @@ pub async fn run(
         .worker_id
         .clone()
         .unwrap_or_else(|| session.zid().to_string());
+    // Load (and check) the model before announcing the worker, so a bad model never
+    // takes work.
+    let (mode, backend) = (config.refine.clone(), config.backend.clone());
+    let refiner = tokio::task::spawn_blocking(move || mode.load(&backend))
+        .await
+        .map_err(|e| ReconstructError::Model(format!("loading thread: {e}")))??;
+    let pipeline = Arc::new(match &refiner {
+        Some(r) => Pipeline::refining(config.method, r.clone())
+            .map_err(|e| ReconstructError::Model(e.to_string()))?,
+        None => Pipeline::standard(config.method),
+    });
+    let model_id = refiner.as_ref().map(|r| r.model_id().to_string());
     let queryable = session
         .declare_queryable(keys::worker_queue(&worker_id))
         .await
@@ -67,8 +119,7 @@ pub async fn run(
         .declare_token(keys::worker_token(&worker_id))
         .await
         .map_err(z)?;
-    info!(worker = %worker_id, method = %config.method.name(), "reconstruction worker ready");
-    let pipeline = Arc::new(Pipeline::standard(config.method));
+    info!(worker = %worker_id, method = %config.method.name(), model = model_id.as_deref().unwrap_or("none"), "reconstruction worker ready");
     let permits = Arc::new(Semaphore::new(config.concurrency.max(1)));
     loop {
         let query = tokio::select! {
@@ -129,7 +180,13 @@ async fn handle(
             .await
             .map_err(|e| format!("worker thread: {e}"))?;
         let result = match out {
-            Ok((mesh, grid_n, method, timings)) => {
+            Ok(PipelineOutput {
+                mesh,
+                grid_n,
+                method,
+                model_id,
+                timings,
+            }) => {
                 metrics
                     .reconstruction_seconds
                     .observe(t.elapsed().as_secs_f64());
@@ -149,6 +206,7 @@ async fn handle(
                     timings,
                     method,
                     worker_id: worker_id.to_string(),
+                    model_id,
                 }))
             }
             Err(e) => {

@@ -1,6 +1,6 @@
 //! The per-keyframe reconstruction pipeline: an ordered list of stages over a frame
-//! context. Today: decode the image, build the mesh (closed-form initialization or
-//! SD-tri), sample vertex colours. The learned refinement will be one more stage.
+//! context: decode the image, build the mesh (closed-form initialization or SD-tri),
+//! refine it with the learned model (when one is loaded), sample vertex colours.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -8,6 +8,7 @@ use terrainmesh_geometry::keyframe::{Keyframe, StageTiming};
 use terrainmesh_geometry::raster::sample_bilinear;
 use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
 use terrainmesh_geometry::{Image, TriMesh};
+use terrainmesh_refine::Refiner;
 
 /// Errors of a stage, with the stage's name.
 #[derive(Debug, thiserror::Error)]
@@ -26,6 +27,18 @@ pub struct FrameContext<'a> {
     pub mesh: Option<TriMesh>,
     pub grid_n: u32,
     pub method: String,
+    /// The refinement model's id once the refine stage ran.
+    pub model_id: String,
+}
+
+/// What the pipeline made of one keyframe.
+#[derive(Debug)]
+pub struct PipelineOutput {
+    pub mesh: TriMesh,
+    pub grid_n: u32,
+    pub method: String,
+    pub model_id: String,
+    pub timings: Vec<StageTiming>,
 }
 
 /// One pipeline stage.
@@ -86,6 +99,46 @@ impl Stage for Initialize {
     }
 }
 
+/// Moves the initialized grid's vertices by the learned model's offsets.
+#[derive(Debug)]
+pub struct Refine {
+    pub refiner: Arc<Refiner>,
+}
+
+impl Stage for Refine {
+    fn name(&self) -> &'static str {
+        "refine"
+    }
+    fn run(&self, ctx: &mut FrameContext<'_>) -> Result<(), StageError> {
+        let err = |reason: String| StageError {
+            stage: "refine",
+            reason,
+        };
+        let kf = ctx.keyframe;
+        let (Some(rgb), Some(mesh)) = (ctx.rgb.as_ref(), ctx.mesh.as_ref()) else {
+            return Err(err(
+                "needs the decoded image and the initialized mesh".into()
+            ));
+        };
+        let n = self.refiner.contract().grid_n;
+        if ctx.grid_n as usize != n {
+            return Err(err(format!(
+                "model {} refines {n}x{n} grids, the mesh is {}",
+                self.refiner.model_id(),
+                ctx.method
+            )));
+        }
+        let refined = self
+            .refiner
+            .refine_mesh(&kf.intrinsics, rgb, mesh, &kf.keypoints)
+            .map_err(|e| err(e.to_string()))?;
+        ctx.mesh = Some(refined);
+        ctx.method = format!("refine_{}", n * n);
+        ctx.model_id = self.refiner.model_id().to_string();
+        Ok(())
+    }
+}
+
 /// Colours each vertex with the image at its projection (bilinear, edge-clamped).
 #[derive(Debug)]
 pub struct SampleColors;
@@ -140,17 +193,35 @@ impl Pipeline {
         }
     }
 
-    /// Runs every stage; returns the mesh, grid size, method name and stage timings.
-    pub fn run(
-        &self,
-        keyframe: &Keyframe,
-    ) -> Result<(TriMesh, u32, String, Vec<StageTiming>), StageError> {
+    /// Decode, initialize with `method`, refine with `refiner`, sample colours. Fails when
+    /// the model cannot refine `method`'s meshes.
+    pub fn refining(method: Method, refiner: Arc<Refiner>) -> Result<Self, StageError> {
+        let n = refiner.contract().grid_n;
+        if method != (Method::Init { grid_n: n }) {
+            return Err(StageError {
+                stage: "refine",
+                reason: format!(
+                    "model {} refines init_{} meshes, not {}",
+                    refiner.model_id(),
+                    n * n,
+                    method.name()
+                ),
+            });
+        }
+        let mut p = Self::standard(method);
+        p.stages.insert(2, Box::new(Refine { refiner }));
+        Ok(p)
+    }
+
+    /// Runs every stage.
+    pub fn run(&self, keyframe: &Keyframe) -> Result<PipelineOutput, StageError> {
         let mut ctx = FrameContext {
             keyframe,
             rgb: None,
             mesh: None,
             grid_n: 0,
             method: String::new(),
+            model_id: String::new(),
         };
         let mut timings = Vec::with_capacity(self.stages.len());
         for stage in &self.stages {
@@ -166,6 +237,12 @@ impl Pipeline {
             stage: "pipeline",
             reason: "no stage produced a mesh".into(),
         })?;
-        Ok((mesh, ctx.grid_n, ctx.method, timings))
+        Ok(PipelineOutput {
+            mesh,
+            grid_n: ctx.grid_n,
+            method: ctx.method,
+            model_id: ctx.model_id,
+            timings,
+        })
     }
 }

@@ -1,0 +1,304 @@
+//! Learned refinement of the initialized grid mesh (TerrainMesh paper, section V-B):
+//! the ONNX model contract ([`contract`]) and inference with `ort`.
+//!
+//! Backends (cargo features, exclusive): `tract` (default) runs the model with the pure
+//! Rust tract engine through ort's API; `onnxruntime` loads a real ONNX Runtime shared
+//! library at run time (CPU, CUDA or TensorRT execution provider) for GPU ground stations.
+//! A backend session runs one inference at a time, so a [`Refiner`] keeps a pool of
+//! sessions and every concurrently refining thread uses its own.
+
+pub mod contract;
+
+pub use contract::{ModelContract, read_contract};
+
+use ort::session::Session;
+use ort::value::Tensor;
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, OnceLock};
+use terrainmesh_geometry::refine_input::{RefineInput, build_refine_input};
+use terrainmesh_geometry::{GeometryError, Image, Intrinsics, SparsePoint, TriMesh};
+
+#[cfg(all(feature = "tract", feature = "onnxruntime"))]
+compile_error!(
+    "features `tract` and `onnxruntime` are exclusive: build with `--no-default-features --features onnxruntime`"
+);
+#[cfg(not(any(feature = "tract", feature = "onnxruntime")))]
+compile_error!("enable one backend feature: `tract` (default) or `onnxruntime`");
+
+/// The committed default model, produced by `bash training/train.sh` (see
+/// `services/refine/model/manifest.json`).
+pub static DEFAULT_MODEL_ONNX: &[u8] = include_bytes!("../model/terrainmesh-refine.onnx");
+/// The manifest beside it: command, seed, data, validation metrics.
+pub static DEFAULT_MODEL_MANIFEST: &str = include_str!("../model/manifest.json");
+
+#[derive(Debug, thiserror::Error)]
+pub enum RefineError {
+    #[error("model contract: {0}")]
+    Contract(String),
+    #[error("reading the model {path}: {source}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("inference backend: {0}")]
+    Backend(String),
+    #[error("refinement input: {0}")]
+    Input(#[from] GeometryError),
+    #[error("the network returned {0}")]
+    Output(String),
+}
+
+fn backend_err(e: impl std::fmt::Display) -> RefineError {
+    RefineError::Backend(e.to_string())
+}
+
+/// Execution provider of the `onnxruntime` backend.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ExecutionProvider {
+    #[default]
+    Cpu,
+    Cuda,
+    TensorRt,
+}
+
+impl std::str::FromStr for ExecutionProvider {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "cpu" => Ok(Self::Cpu),
+            "cuda" => Ok(Self::Cuda),
+            "tensorrt" => Ok(Self::TensorRt),
+            other => Err(format!(
+                "unknown execution provider `{other}` (cpu, cuda, tensorrt)"
+            )),
+        }
+    }
+}
+
+/// Backend settings.
+#[derive(Debug, Clone, Default)]
+pub struct BackendConfig {
+    /// ONNX Runtime library for the `onnxruntime` backend (default: `ORT_DYLIB_PATH`, then
+    /// the system's `libonnxruntime.so`). Ignored by tract.
+    pub onnxruntime_library: Option<PathBuf>,
+    pub execution_provider: ExecutionProvider,
+    /// Intra-op threads per session (`onnxruntime`; tract runs on the calling thread).
+    pub intra_threads: usize,
+}
+
+/// The name of the backend this build runs.
+pub fn backend_name() -> &'static str {
+    if cfg!(feature = "tract") {
+        "tract"
+    } else {
+        "onnxruntime"
+    }
+}
+
+/// The process-wide ort environment, made once.
+fn environment(cfg: &BackendConfig) -> Result<&'static ort::environment::Environment, RefineError> {
+    static ENV: OnceLock<Result<ort::environment::Environment, String>> = OnceLock::new();
+    ENV.get_or_init(|| {
+        #[cfg(feature = "tract")]
+        let builder = {
+            let _ = cfg;
+            ort::set_api(ort_tract::api());
+            ort::init()
+        };
+        #[cfg(feature = "onnxruntime")]
+        let builder = match &cfg.onnxruntime_library {
+            Some(path) => ort::init_from(path)
+                .map_err(|e| format!("loading ONNX Runtime from {}: {e}", path.display()))?,
+            None => ort::init(),
+        };
+        builder
+            .with_name("terrainmesh")
+            .build()
+            .map_err(|e| e.to_string())
+    })
+    .as_ref()
+    .map_err(|e| RefineError::Backend(e.clone()))
+}
+
+/// Refined vertices of one keyframe.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RefineOutput {
+    /// Final offsets (refined minus initialized vertex), camera frame, metres.
+    pub offsets_m: Vec<[f32; 3]>,
+    /// Offsets after the first stage.
+    pub offsets_stage1_m: Vec<[f32; 3]>,
+}
+
+/// A loaded, validated refinement model with its pool of backend sessions.
+#[derive(Debug)]
+pub struct Refiner {
+    contract: ModelContract,
+    model: Vec<u8>,
+    config: BackendConfig,
+    sessions: Mutex<Vec<Session>>,
+}
+
+impl Refiner {
+    /// Validates `model` against the contract and builds a first session (so an
+    /// operator the backend lacks fails here, not on the first keyframe).
+    pub fn new(model: Vec<u8>, config: BackendConfig) -> Result<Self, RefineError> {
+        let contract = read_contract(&model)?;
+        let refiner = Self {
+            contract,
+            model,
+            config,
+            sessions: Mutex::new(Vec::new()),
+        };
+        let first = refiner.new_session()?;
+        refiner.put_back(first);
+        Ok(refiner)
+    }
+
+    /// The committed model on the given backend.
+    pub fn default_model(config: BackendConfig) -> Result<Self, RefineError> {
+        Self::new(DEFAULT_MODEL_ONNX.to_vec(), config)
+    }
+
+    /// A model file.
+    pub fn from_file(path: &Path, config: BackendConfig) -> Result<Self, RefineError> {
+        let model = std::fs::read(path).map_err(|source| RefineError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::new(model, config)
+    }
+
+    pub fn contract(&self) -> &ModelContract {
+        &self.contract
+    }
+
+    pub fn model_id(&self) -> &str {
+        &self.contract.model_id
+    }
+
+    fn new_session(&self) -> Result<Session, RefineError> {
+        let env = environment(&self.config)?;
+        let mut builder = Session::builder(env).map_err(backend_err)?;
+        if cfg!(feature = "onnxruntime") {
+            builder = builder
+                .with_intra_threads(self.config.intra_threads.max(1))
+                .map_err(backend_err)?;
+        }
+        #[cfg(feature = "onnxruntime")]
+        {
+            use ort::ep;
+            let eps = match self.config.execution_provider {
+                ExecutionProvider::Cpu => vec![],
+                ExecutionProvider::Cuda => vec![ep::CUDA::default().build().error_on_failure()],
+                ExecutionProvider::TensorRt => vec![
+                    ep::TensorRT::default().build().error_on_failure(),
+                    ep::CUDA::default().build().error_on_failure(),
+                ],
+            };
+            builder = builder.with_execution_providers(eps).map_err(backend_err)?;
+        }
+        builder.commit_from_memory(&self.model).map_err(backend_err)
+    }
+
+    fn take_session(&self) -> Result<Session, RefineError> {
+        let pooled = self
+            .sessions
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .pop();
+        match pooled {
+            Some(s) => Ok(s),
+            None => self.new_session(),
+        }
+    }
+
+    fn put_back(&self, s: Session) {
+        self.sessions
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(s);
+    }
+
+    /// Runs the network on prepared inputs.
+    pub fn run(&self, input: &RefineInput) -> Result<RefineOutput, RefineError> {
+        let c = &self.contract;
+        let v = c.vertex_count();
+        if input.size != c.input_size {
+            return Err(RefineError::Contract(format!(
+                "input is {0}x{0}, model {1} takes {2}x{2}",
+                input.size, c.model_id, c.input_size
+            )));
+        }
+        if input.vertices_camera_m.len() != v * 3 {
+            return Err(RefineError::Contract(format!(
+                "mesh has {} vertices, model {} refines {}x{} = {v}",
+                input.vertices_camera_m.len() / 3,
+                c.model_id,
+                c.grid_n,
+                c.grid_n
+            )));
+        }
+        let s = input.size as usize;
+        let image =
+            Tensor::from_array(([1usize, 5, s, s], input.image.clone())).map_err(backend_err)?;
+        let vertices = Tensor::from_array(([1usize, v, 3], input.vertices_camera_m.clone()))
+            .map_err(backend_err)?;
+        let camera =
+            Tensor::from_array(([1usize, 4], input.camera.to_vec())).map_err(backend_err)?;
+        let mut session = self.take_session()?;
+        let result = (|| {
+            let outputs = session
+                .run(ort::inputs! {
+                    contract::INPUT_IMAGE => image,
+                    contract::INPUT_VERTICES => vertices,
+                    contract::INPUT_CAMERA => camera,
+                })
+                .map_err(backend_err)?;
+            let read = |name: &str| -> Result<Vec<[f32; 3]>, RefineError> {
+                let value = outputs
+                    .get(name)
+                    .ok_or_else(|| RefineError::Output(format!("no output `{name}`")))?;
+                let (shape, data) = value.try_extract_tensor::<f32>().map_err(backend_err)?;
+                if data.len() != v * 3 {
+                    return Err(RefineError::Output(format!(
+                        "`{name}` with shape {shape:?}, expected [1, {v}, 3]"
+                    )));
+                }
+                if data.iter().any(|x| !x.is_finite()) {
+                    return Err(RefineError::Output(format!(
+                        "non-finite values in `{name}`"
+                    )));
+                }
+                Ok(data.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect())
+            };
+            Ok(RefineOutput {
+                offsets_m: read(contract::OUTPUT_OFFSETS)?,
+                offsets_stage1_m: read(contract::OUTPUT_OFFSETS_STAGE1)?,
+            })
+        })();
+        self.put_back(session);
+        result
+    }
+
+    /// Refines a keyframe's initialized grid mesh (camera frame, metres): builds the
+    /// inputs, runs the network, moves every vertex by its offset. Colours and class
+    /// scores are dropped (they belong to the old positions).
+    pub fn refine_mesh(
+        &self,
+        k: &Intrinsics,
+        rgb: &Image<u8>,
+        init_mesh: &TriMesh,
+        points: &[SparsePoint],
+    ) -> Result<TriMesh, RefineError> {
+        let input = build_refine_input(k, rgb, init_mesh, points, self.contract.input_size)?;
+        let out = self.run(&input)?;
+        let vertices = init_mesh
+            .vertices
+            .iter()
+            .zip(&out.offsets_m)
+            .map(|(v, o)| v + nalgebra::Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64))
+            .collect();
+        Ok(TriMesh::new(vertices, init_mesh.faces.clone()))
+    }
+}

@@ -1,0 +1,170 @@
+"""Exports a trained checkpoint to ONNX (contract `terrainmesh-refine/1`), checks it with
+onnxruntime against PyTorch, writes the numerics fixture the Rust test compares with,
+and writes the manifest beside the committed model.
+
+    training/.venv/bin/python training/export.py [--run training/runs/default]
+"""
+
+import argparse
+import datetime
+import hashlib
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+
+from terrainmesh_train.data import ExportSet
+from terrainmesh_train.model import RefineNet
+
+CONTRACT = "terrainmesh-refine/1"
+NORMALIZATION = (
+    "image[0:3] = RGB/255; image[3] = rendered init depth in km (m/1000, 0 = not drawn); "
+    "image[4] = EDT to the nearest sparse pixel in full-resolution pixels /20 clamped to [0, 2]; "
+    "all channels made at the keyframe resolution and resampled bilinearly at output pixel centres; "
+    "camera = [fx/W, fy/H, cx/W, cy/H]"
+)
+
+
+class Exported(torch.nn.Module):
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, image, vertices, camera):
+        out = self.net(image, vertices, camera)
+        return out[-1] - vertices, out[0] - vertices
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--run", default="training/runs/default")
+    p.add_argument("--checkpoint", default="best.pt")
+    p.add_argument("--out", default="services/refine/model/terrainmesh-refine.onnx")
+    p.add_argument("--fixture", default="services/refine/tests/fixtures/procedural",
+                   help="export folder (from make_fixture.sh) to write PyTorch outputs into")
+    p.add_argument("--command", default="bash training/train.sh")
+    a = p.parse_args()
+    run = Path(a.run)
+    ck = torch.load(run / a.checkpoint, weights_only=False)
+    args = ck["args"]
+    net = RefineNet(ck["neighbours"], width=args["width"], hidden=args["hidden"], stages=args["stages"])
+    net.load_state_dict(ck["model"])
+    net.eval()
+    model = Exported(net).eval()
+    meta = ck["export_meta"]
+    s, n = meta["input_size"], meta["grid_n"]
+    v = n * n
+    val = ExportSet(Path(args["data"]) / "val", args["loss_size"])
+    img, verts, cam, _ = val.batch([0])
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(
+        model,
+        (img, verts, cam),
+        str(out),
+        input_names=["image", "vertices", "camera"],
+        output_names=["offsets_m", "offsets_stage1_m"],
+        opset_version=17,
+        dynamo=False,
+        do_constant_folding=True,
+    )
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d")
+    epoch = ck["state"]["epoch"]
+    best = min(ck["state"]["history"], key=lambda h: h["val_depth"])
+    model_id = f"terrainmesh-refine-v1-w{args['width']}-e{best['epoch']}-{stamp}"
+    m = onnx.load(str(out))
+    props = {
+        "terrainmesh.contract": CONTRACT,
+        "terrainmesh.model_id": model_id,
+        "terrainmesh.grid_n": str(n),
+        "terrainmesh.input_size": str(s),
+        "terrainmesh.stages": str(args["stages"]),
+        "terrainmesh.backbone": f"ResNet-18 layout, width {args['width']}, trained from scratch",
+        "terrainmesh.normalization": NORMALIZATION,
+        "terrainmesh.trained_on": ", ".join(name for name, _ in ck["train_sources"]),
+    }
+    del m.metadata_props[:]
+    for k, val_ in props.items():
+        e = m.metadata_props.add()
+        e.key, e.value = k, val_
+    m.producer_name = "terrainmesh training/export.py"
+    m.doc_string = "TerrainMesh learned refinement; contract in services/refine/src/contract.rs"
+    onnx.checker.check_model(m)
+    onnx.save(m, str(out))
+    for inp in m.graph.input:
+        dims = [d.dim_value for d in inp.type.tensor_type.shape.dim]
+        print("input", inp.name, dims)
+    for o in m.graph.output:
+        print("output", o.name, [d.dim_value for d in o.type.tensor_type.shape.dim])
+
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    worst = 0.0
+    with torch.no_grad():
+        for i in range(min(8, len(val))):
+            img, verts, cam, _ = val.batch([i])
+            ref = model(img, verts, cam)[0].numpy()
+            got = sess.run(None, {"image": img.numpy(), "vertices": verts.numpy(), "camera": cam.numpy()})[0]
+            worst = max(worst, float(np.abs(ref - got).max()))
+    print(f"onnxruntime vs PyTorch on 8 validation samples: max |offset difference| {worst:.2e} m")
+
+    fixture = Path(a.fixture)
+    if (fixture / "inputs.npy").exists():
+        fimg = torch.from_numpy(np.load(fixture / "inputs.npy"))
+        fv = torch.from_numpy(np.load(fixture / "vertices.npy"))
+        fc = torch.from_numpy(np.load(fixture / "camera.npy"))
+        with torch.no_grad():
+            o1, o2 = model(fimg, fv, fc)
+        np.save(fixture / "offsets_torch.npy", o1.numpy().astype(np.float32))
+        np.save(fixture / "offsets_stage1_torch.npy", o2.numpy().astype(np.float32))
+        (fixture / "model_id.txt").write_text(model_id + "\n")
+        print(f"fixture: PyTorch offsets written to {fixture} (mean |offset| {o1.abs().mean():.3f} m)")
+    else:
+        print(f"no fixture inputs in {fixture}: run services/refine/tests/fixtures/make_fixture.sh", file=sys.stderr)
+
+    hist = ck["state"]["history"]
+    manifest = {
+        "model_id": model_id,
+        "file": out.name,
+        "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
+        "bytes": out.stat().st_size,
+        "contract": CONTRACT,
+        "command": a.command,
+        "train_args": args,
+        "seed": args["seed"],
+        "epochs_trained": epoch,
+        "selected_epoch": best["epoch"],
+        "training_minutes": round(ck["state"]["elapsed_s"] / 60, 1),
+        "machine": "2-core Intel Xeon dev machine, CPU only",
+        "torch": torch.__version__,
+        "data": {
+            "train": ck["train_sources"],
+            "val": ck["val_sources"],
+            "split": "by area: see training/make_data.sh",
+            "points": 1000,
+        },
+        "validation": {
+            "init_depth_l1_m": ck["baseline"]["depth"],
+            "init_chamfer_m2": ck["baseline"]["chamfer"],
+            "refine_depth_l1_m": best["val_depth"],
+            "refine_chamfer_m2": best["val_chamfer"],
+        },
+        "history": hist,
+        "onnxruntime_vs_pytorch_max_abs_m": worst,
+        "normalization": NORMALIZATION,
+    }
+    (out.parent / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    docs = Path("training/docs")
+    docs.mkdir(exist_ok=True)
+    if (run / "curves.png").exists():
+        shutil.copy(run / "curves.png", docs / "training_curves.png")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB), model id {model_id}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""PyTorch trainer of the terrainmesh refinement network (TerrainMesh paper, section V-B)."""

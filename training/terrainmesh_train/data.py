@@ -1,0 +1,70 @@
+"""Loads the arrays written by `terrainmesh dataset export-training`."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def downsample_depth(depth_cm, factor):
+    """Depth [N, H, W] in cm -> metres at 1/factor resolution: the mean of the 2x2
+    pixels around each low-resolution pixel centre, where all four have data."""
+    if factor == 1:
+        return depth_cm.astype(np.float32) / 100.0
+    if factor % 2:
+        raise ValueError("loss resolution factor must be even")
+    a = factor // 2 - 1
+    n, h, w = depth_cm.shape
+    blocks = [
+        depth_cm[:, a + dy :: factor, a + dx :: factor][:, : h // factor, : w // factor]
+        for dy in (0, 1)
+        for dx in (0, 1)
+    ]
+    stack = np.stack(blocks).astype(np.float32) / 100.0
+    valid = (stack > 0).all(axis=0)
+    return np.where(valid, stack.mean(axis=0), 0.0).astype(np.float32)
+
+
+class ExportSet:
+    """All samples of the export folders under `root` (e.g. training/data/train)."""
+
+    def __init__(self, root, loss_size):
+        dirs = sorted(p.parent for p in Path(root).glob("*/meta.json"))
+        if not dirs:
+            raise FileNotFoundError(f"no exports under {root}: run training/make_data.sh")
+        self.sources = []
+        inputs, verts, cams, depths = [], [], [], []
+        self.meta = None
+        for d in dirs:
+            meta = json.loads((d / "meta.json").read_text())
+            if self.meta is None:
+                self.meta = meta
+            for key in ("contract", "grid_n", "input_size", "image_width", "image_height"):
+                if meta[key] != self.meta[key]:
+                    raise ValueError(f"{d}: {key} {meta[key]} differs from {self.meta[key]}")
+            inputs.append(np.load(d / "inputs.npy", mmap_mode="r"))
+            verts.append(np.load(d / "vertices.npy"))
+            cams.append(np.load(d / "camera.npy"))
+            factor = meta["image_width"] // loss_size
+            depths.append(downsample_depth(np.load(d / "depth_cm.npy"), factor))
+            self.sources.append((d.name, len(cams[-1])))
+        self.faces = torch.from_numpy(np.load(dirs[0] / "faces.npy").astype(np.int64))
+        self.inputs = np.concatenate(inputs)
+        self.vertices = torch.from_numpy(np.concatenate(verts))
+        self.camera = torch.from_numpy(np.concatenate(cams))
+        self.depth = torch.from_numpy(np.concatenate(depths))
+
+    def __len__(self):
+        return len(self.camera)
+
+    def batch(self, idx):
+        idx = np.asarray(idx)
+        return (
+            torch.from_numpy(np.ascontiguousarray(self.inputs[np.sort(idx)]))[
+                torch.from_numpy(np.argsort(np.argsort(idx)))
+            ],
+            self.vertices[idx],
+            self.camera[idx],
+            self.depth[idx],
+        )
