@@ -423,8 +423,8 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
 }
 
 /// `terrainmesh bench-system`: end-to-end keyframes per second.
-pub async fn bench_system(workers: &[usize], frames: usize, method: &str) -> Result<()> {
-    let (method, refine) = crate::evaluate::worker_method(method, None)?;
+pub async fn bench_system(workers: &[usize], frames: usize, method_name: &str) -> Result<()> {
+    let (method, refine) = crate::evaluate::worker_method(method_name, None)?;
     let flights = tokio::task::spawn_blocking(move || {
         drone_flights(
             &SurfaceSource::Procedural(SceneParams {
@@ -479,7 +479,7 @@ pub async fn bench_system(workers: &[usize], frames: usize, method: &str) -> Res
         }
         let secs = start.elapsed().as_secs_f64();
         println!(
-            "workers {w}: {total} keyframes (512x512 PNG, 1000 points, init 1024) in {secs:.2} s = {:.1} keyframes/s end to end",
+            "workers {w}: {total} keyframes (512x512 PNG, 1000 points, method {method_name}) in {secs:.2} s = {:.1} keyframes/s end to end",
             total as f64 / secs
         );
         sys.stop().await;
