@@ -15,38 +15,26 @@ pub trait NpyElement: Copy {
     const SIZE: usize;
 }
 
-impl NpyElement for f32 {
-    const DESCR: &'static str = "<f4";
-    const SIZE: usize = 4;
-    fn write_le(self, out: &mut Vec<u8>) {
-        out.extend_from_slice(&self.to_le_bytes());
-    }
-    fn read_le(b: &[u8]) -> Self {
-        f32::from_le_bytes([b[0], b[1], b[2], b[3]])
-    }
+macro_rules! npy_element {
+    ($t:ty, $descr:literal) => {
+        impl NpyElement for $t {
+            const DESCR: &'static str = $descr;
+            const SIZE: usize = std::mem::size_of::<$t>();
+            fn write_le(self, out: &mut Vec<u8>) {
+                out.extend_from_slice(&self.to_le_bytes());
+            }
+            fn read_le(b: &[u8]) -> Self {
+                let mut a = [0u8; std::mem::size_of::<$t>()];
+                a.copy_from_slice(&b[..std::mem::size_of::<$t>()]);
+                <$t>::from_le_bytes(a)
+            }
+        }
+    };
 }
 
-impl NpyElement for i32 {
-    const DESCR: &'static str = "<i4";
-    const SIZE: usize = 4;
-    fn write_le(self, out: &mut Vec<u8>) {
-        out.extend_from_slice(&self.to_le_bytes());
-    }
-    fn read_le(b: &[u8]) -> Self {
-        i32::from_le_bytes([b[0], b[1], b[2], b[3]])
-    }
-}
-
-impl NpyElement for u16 {
-    const DESCR: &'static str = "<u2";
-    const SIZE: usize = 2;
-    fn write_le(self, out: &mut Vec<u8>) {
-        out.extend_from_slice(&self.to_le_bytes());
-    }
-    fn read_le(b: &[u8]) -> Self {
-        u16::from_le_bytes([b[0], b[1]])
-    }
-}
+npy_element!(f32, "<f4");
+npy_element!(i32, "<i4");
+npy_element!(u16, "<u2");
 
 fn io_err(path: &Path, e: impl std::fmt::Display) -> DatasetError {
     DatasetError::Image {
