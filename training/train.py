@@ -20,11 +20,11 @@ import torch
 from terrainmesh_train.data import ExportSet
 from terrainmesh_train.losses import (
     WEIGHTS,
-    backproject,
     chamfer,
     depth_l1,
     edge_length,
     laplacian,
+    sample_ground_truth,
     sample_mesh,
 )
 from terrainmesh_train.model import RefineNet, neighbour_table
@@ -56,11 +56,8 @@ def edges_of(faces):
 
 
 def losses(stages_out, init_verts, faces, nbrs, edges, camera, gt_depth, samples, gen):
-    gt_pts, gt_mask = backproject(gt_depth, camera)
     # The same random subset of ground-truth points for every stage.
-    pick = torch.multinomial(gt_mask.float() + 1e-9, samples, replacement=True, generator=gen)
-    gt_s = torch.gather(gt_pts, 1, pick.unsqueeze(-1).expand(-1, -1, 3))
-    mask_s = torch.gather(gt_mask, 1, pick)
+    gt_s, mask_s = sample_ground_truth(gt_depth, camera, samples, gen)
     total = 0.0
     parts = {}
     for i, v in enumerate(stages_out):
@@ -87,10 +84,7 @@ def evaluate(model, ds, faces, samples, batch, seed, refine=True):
         img, verts, cam, depth = ds.batch(range(s, min(s + batch, len(ds))))
         v = model(img, verts, cam)[-1] if refine else verts
         _, d = depth_l1(v, faces, cam, depth)
-        gt_pts, gt_mask = backproject(depth, cam)
-        pick = torch.multinomial(gt_mask.float() + 1e-9, samples, replacement=True, generator=gen)
-        gt_s = torch.gather(gt_pts, 1, pick.unsqueeze(-1).expand(-1, -1, 3))
-        mask_s = torch.gather(gt_mask, 1, pick)
+        gt_s, mask_s = sample_ground_truth(depth, cam, samples, gen)
         _, c = chamfer(sample_mesh(v, faces, samples, gen), gt_s, mask_s)
         d_all.append(d)
         c_all.append(c)

@@ -77,3 +77,11 @@ def backproject(depth, camera):
     y = (vv - cy) / fy * depth
     pts = torch.stack([x, y, depth], dim=-1).view(b, h * w, 3)
     return pts, (depth > 0).view(b, h * w)
+
+
+def sample_ground_truth(depth, camera, samples, generator=None):
+    """`samples` back-projected ground-truth pixels per image (drawn among the valid
+    ones, with replacement) and their validity: [B, samples, 3], [B, samples]."""
+    pts, mask = backproject(depth, camera)
+    pick = torch.multinomial(mask.float() + 1e-9, samples, replacement=True, generator=generator)
+    return torch.gather(pts, 1, pick.unsqueeze(-1).expand(-1, -1, 3)), torch.gather(mask, 1, pick)
