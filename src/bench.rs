@@ -43,6 +43,7 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
         },
         counts: vec![1000],
         noise: NoiseModel::Slam,
+        noise_scale: 1.0,
         seed: 1,
     };
     let pose = flight_poses(&hf, &settings)[1];
@@ -74,7 +75,7 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
         std::hint::black_box(point_metrics(&p, &q, 0.5).ok());
     });
     // The whole worker pipeline on one PNG keyframe: decode, init, render, EDT, network,
-    // offsets, colours, with the committed model on this build's backend.
+    // offsets, guard, colours, with the committed model on this build's backend.
     let kf = terrainmesh::drone::keyframe_from_frame(&frame, k, 1, "bench", "bench")?;
     let refiner = std::sync::Arc::new(terrainmesh_refine::Refiner::default_model(
         Default::default(),
@@ -82,6 +83,7 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
     let pipeline = terrainmesh_reconstruct::pipeline::Pipeline::refining(
         terrainmesh_geometry::reconstruct::Method::Init { grid_n: 32 },
         refiner.clone(),
+        Some(terrainmesh_geometry::guard::RefineGuard::default()),
     )?;
     pipeline.run(&kf)?;
     let frame_repeats = repeats.clamp(1, 20);

@@ -24,7 +24,7 @@ pub struct DemoArgs {
 pub fn run(a: &DemoArgs) -> Result<()> {
     let seq = a.out.join("procedural-slam");
     render(&RenderArgs {
-        las: None,
+        las: Vec::new(),
         ortho: None,
         scene: "procedural".into(),
         scene_size_m: 300.0,
@@ -32,7 +32,12 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         frames: a.frames,
         altitude_m: 100.0,
         seed: a.seed,
+        scene_seed: None,
         noise: NoiseModel::Slam,
+        noise_scale: 1.0,
+        random_poses: false,
+        altitude_range_m: vec![25.0, 200.0],
+        pitch_range_deg: vec![0.0, 25.0],
         points: vec![500, 1000, 2000, 4000],
         heading_deg: 0.0,
         pitch_deg: 0.0,
@@ -55,6 +60,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         figure_frames: 4,
         max_frames: None,
         seed: 0,
+        sigma: crate::evaluate::SigmaUse::None,
     })?;
     println!("figures in {}", figures.display());
     Ok(())

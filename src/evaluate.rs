@@ -3,14 +3,17 @@
 use anyhow::{Context, Result, bail};
 use serde_json::{Map, Value, json};
 use std::path::Path;
-use terrainmesh_dataset::io::sparse_points;
+use terrainmesh_dataset::io::{sparse_points, sparse_points_with_sigma};
 use terrainmesh_dataset::layout::{Sequence, SingleFrame};
+use terrainmesh_geometry::guard::RefineGuard;
+use terrainmesh_geometry::keyframe::{ImageData, Keyframe, KeyframeId};
 use terrainmesh_geometry::metrics::{
     EvalSettings, FrameMetrics, GroundTruthSamples, evaluate_mesh,
 };
 use terrainmesh_geometry::raster::Raster;
-use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
+use terrainmesh_geometry::reconstruct::Method;
 use terrainmesh_geometry::{DepthImage, Intrinsics, TriMesh};
+use terrainmesh_reconstruct::pipeline::Pipeline;
 
 /// Metrics as the JSON object of one method.
 pub fn metrics_json(m: &FrameMetrics) -> Value {
@@ -86,7 +89,9 @@ pub struct EvalFrameArgs<'a> {
 }
 
 /// `eval-frame DIR`: SD-tri, Init at 576 / 1024 / 2025 vertices and the learned
-/// refinement (`refine`, with the model id) on one frame, plus the authors' refined mesh when the folder has `refined_mesh/refine_depth.obj`.
+/// refinement (`refine` with the guard, as the workers ship it, and `refine_raw`
+/// without it; with the model id and the method the pipeline reported) on one frame,
+/// all through the workers' pipeline, plus the authors' refined mesh when the folder has `refined_mesh/refine_depth.obj`.
 pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
     let frame = SingleFrame::open(a.dir)
         .with_context(|| format!("reading the frame in {}", a.dir.display()))?;
@@ -106,34 +111,28 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
         ..Default::default()
     };
     let gts = GroundTruthSamples::new(&k, &frame.depth_m, &s)?;
-    let rec = Reconstructor::new();
     let mut out = Map::new();
     let mut rows = Vec::new();
-    for method in [
-        Method::SdTri,
-        Method::Init { grid_n: 24 },
-        Method::Init { grid_n: 32 },
-        Method::Init { grid_n: 45 },
-    ] {
-        let mesh = rec.run(method, &k, &points)?;
-        let (m, _) = eval_mesh(&k, &mesh, &frame.depth_m, &gts, &s)?;
-        rows.push(table_row(&method.name(), &m));
-        out.insert(method.name(), metrics_json(&m));
+    let refiner = std::sync::Arc::new(load_refiner(a.model)?);
+    let kf = eval_keyframe(k, frame.rgb.clone(), points.clone(), None);
+    let mut specs: Vec<MethodSpec> = [24, 32, 45]
+        .map(|n| MethodSpec::Plain(Method::Init { grid_n: n }))
+        .to_vec();
+    specs.insert(0, MethodSpec::Plain(Method::SdTri));
+    specs.extend([MethodSpec::Refine, MethodSpec::RefineRaw]);
+    for spec in specs {
+        let pipeline = spec.pipeline(Some(&refiner))?;
+        let outp = pipeline.run(&kf)?;
+        let (m, _) = eval_mesh(&k, &outp.mesh, &frame.depth_m, &gts, &s)?;
+        let key = spec.json_key();
+        rows.push(table_row(&key, &m));
+        let mut v = metrics_json(&m);
+        if matches!(spec, MethodSpec::Refine | MethodSpec::RefineRaw) {
+            v["model"] = json!(refiner.model_id());
+            v["method"] = json!(outp.method);
+        }
+        out.insert(key, v);
     }
-    let refiner = load_refiner(a.model)?;
-    let mesh = run_method(
-        &rec,
-        Some(&refiner),
-        MethodSpec::Refine,
-        &k,
-        Some(&frame.rgb),
-        &points,
-    )?;
-    let (m, _) = eval_mesh(&k, &mesh, &frame.depth_m, &gts, &s)?;
-    rows.push(table_row("refine", &m));
-    let mut v = metrics_json(&m);
-    v["model"] = json!(refiner.model_id());
-    out.insert("refine".into(), v);
     let refined = a.dir.join("refined_mesh").join("refine_depth.obj");
     if refined.is_file() {
         let text = std::fs::read_to_string(&refined)?;
@@ -191,6 +190,17 @@ pub struct EvalArgs {
     /// Seed of the Chamfer surface samples.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Keypoint sigmas: `none` (a drone that sends none) or `given` (the sequence's
+    /// `Sigmas_N/`, as a drone that reports them).
+    #[arg(long, default_value = "none")]
+    pub sigma: SigmaUse,
+}
+
+/// Whether the evaluated keyframes carry their keypoints' sigmas.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SigmaUse {
+    None,
+    Given,
 }
 
 /// Parses a method name.
@@ -214,12 +224,16 @@ pub fn parse_method(name: &str, grid: usize) -> Result<Method> {
     })
 }
 
-/// A method of the command line: a closed-form one or the learned refinement.
+/// A method of the command line: a closed-form one or the learned refinement, each run
+/// as the workers' pipeline (`terrainmesh_reconstruct::pipeline`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MethodSpec {
     Plain(Method),
-    /// Init on the model's grid, then the refinement network.
+    /// Init on the model's grid, then the refinement network with the keypoint guard:
+    /// what the workers ship by default.
     Refine,
+    /// The same without the guard: the network's own result on every frame.
+    RefineRaw,
 }
 
 impl MethodSpec {
@@ -227,7 +241,62 @@ impl MethodSpec {
         match self {
             MethodSpec::Plain(m) => m.name(),
             MethodSpec::Refine => format!("refine_{}", grid_n * grid_n),
+            MethodSpec::RefineRaw => format!("refine_raw_{}", grid_n * grid_n),
         }
+    }
+
+    /// Key in `eval-frame`'s JSON: the method name, or `refine` / `refine_raw`.
+    pub fn json_key(&self) -> String {
+        match self {
+            MethodSpec::Plain(m) => m.name(),
+            MethodSpec::Refine => "refine".into(),
+            MethodSpec::RefineRaw => "refine_raw".into(),
+        }
+    }
+
+    /// The workers' pipeline for this method.
+    pub fn pipeline(
+        &self,
+        refiner: Option<&std::sync::Arc<terrainmesh_refine::Refiner>>,
+    ) -> Result<Pipeline> {
+        Ok(match self {
+            MethodSpec::Plain(m) => Pipeline::standard(*m),
+            MethodSpec::Refine | MethodSpec::RefineRaw => {
+                let Some(r) = refiner else {
+                    bail!("refine needs a loaded model");
+                };
+                let guard = (*self == MethodSpec::Refine).then(RefineGuard::default);
+                Pipeline::refining(
+                    Method::Init {
+                        grid_n: r.contract().grid_n,
+                    },
+                    r.clone(),
+                    guard,
+                )?
+            }
+        })
+    }
+}
+
+/// A keyframe as a drone would send it, for the evaluation's pipelines (decoded RGB).
+pub fn eval_keyframe(
+    k: Intrinsics,
+    rgb: terrainmesh_geometry::Image<u8>,
+    points: Vec<terrainmesh_geometry::SparsePoint>,
+    sigma_m: Option<Vec<f64>>,
+) -> Keyframe {
+    Keyframe {
+        id: KeyframeId {
+            map_id: "eval".into(),
+            drone_id: "eval".into(),
+            drone_seq: 0,
+        },
+        capture_time_ns: 0,
+        intrinsics: k,
+        world_from_camera: terrainmesh_geometry::Pose::identity(),
+        image: ImageData::Rgb8(rgb),
+        keypoints: points,
+        sigma_m,
     }
 }
 
@@ -235,6 +304,7 @@ impl MethodSpec {
 pub fn parse_method_spec(name: &str, grid: usize) -> Result<MethodSpec> {
     Ok(match name {
         "refine" => MethodSpec::Refine,
+        "refine_raw" => MethodSpec::RefineRaw,
         other => MethodSpec::Plain(parse_method(other, grid)?),
     })
 }
@@ -248,7 +318,7 @@ pub fn worker_method(
     use terrainmesh_reconstruct::RefineMode;
     Ok(match parse_method_spec(name, 32)? {
         MethodSpec::Plain(m) => (m, RefineMode::Off),
-        MethodSpec::Refine => {
+        MethodSpec::Refine | MethodSpec::RefineRaw => {
             let (bytes, mode) = match model {
                 Some(p) => (
                     std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
@@ -276,11 +346,18 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         .iter()
         .map(|m| parse_method_spec(m, a.grid))
         .collect::<Result<_>>()?;
-    let refiner = if methods.contains(&MethodSpec::Refine) {
-        Some(load_refiner(a.model.as_deref())?)
+    let refiner = if methods
+        .iter()
+        .any(|m| matches!(m, MethodSpec::Refine | MethodSpec::RefineRaw))
+    {
+        Some(std::sync::Arc::new(load_refiner(a.model.as_deref())?))
     } else {
         None
     };
+    let pipelines: Vec<Pipeline> = methods
+        .iter()
+        .map(|m| m.pipeline(refiner.as_ref()))
+        .collect::<Result<_>>()?;
     let model_grid = refiner
         .as_ref()
         .map(|r| r.contract().grid_n)
@@ -292,7 +369,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         ..Default::default()
     };
     let n_frames = a.max_frames.unwrap_or(usize::MAX).min(seq.frames.len());
-    let rec = Reconstructor::new();
+    let mut fallbacks = vec![0usize; methods.len()];
     let mut per_method: Vec<Vec<FrameMetrics>> = vec![Vec::new(); methods.len()];
     let mut skipped = Vec::new();
     let mut figure_rows = Vec::new();
@@ -304,7 +381,18 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     for i in 0..n_frames {
         pb.set_position(i as u64);
         let gt = seq.depth(i)?;
-        let points = sparse_points(&seq.sparse(i, a.points)?);
+        let sparse = seq.sparse(i, a.points)?;
+        let sigma_img = match a.sigma {
+            SigmaUse::None => None,
+            SigmaUse::Given => Some(seq.sigma(i, a.points)?.with_context(|| {
+                format!(
+                    "--sigma given: {} has no Sigmas_{}/",
+                    seq.root.display(),
+                    a.points
+                )
+            })?),
+        };
+        let (points, sigma) = sparse_points_with_sigma(&sparse, sigma_img.as_ref())?;
         let gts = match GroundTruthSamples::new(&k, &gt, &s) {
             Ok(g) => g,
             Err(e) => {
@@ -314,13 +402,18 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         };
         let mut rasters = Vec::new();
         let mut results = Vec::new();
-        let rgb = match refiner.is_some() || a.figures.is_some() {
-            true => Some(seq.rgb(i)?),
-            false => None,
-        };
-        for (method, name) in methods.iter().zip(&names) {
-            let r = run_method(&rec, refiner.as_ref(), *method, &k, rgb.as_ref(), &points)
-                .and_then(|mesh| eval_mesh(&k, &mesh, &gt, &gts, &s));
+        let rgb = seq.rgb(i)?;
+        let kf = eval_keyframe(k, rgb.clone(), points.clone(), sigma);
+        let mut frame_methods = Vec::new();
+        for (m, (pipeline, name)) in pipelines.iter().zip(&names).enumerate() {
+            let r = pipeline
+                .run(&kf)
+                .map_err(anyhow::Error::from)
+                .and_then(|o| {
+                    fallbacks[m] += o.method.ends_with("_fallback") as usize;
+                    frame_methods.push((o.method.clone(), o.guard));
+                    eval_mesh(&k, &o.mesh, &gt, &gts, &s)
+                });
             match r {
                 Ok(v) => results.push(v),
                 Err(e) => {
@@ -335,15 +428,23 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         let mut frame_json = Map::new();
         frame_json.insert("frame".into(), json!(seq.frames[i].name));
         for (m, (metrics, raster)) in results.into_iter().enumerate() {
-            frame_json.insert(names[m].clone(), metrics_json(&metrics));
+            let mut v = metrics_json(&metrics);
+            let (method, guard) = &frame_methods[m];
+            v["method"] = json!(method);
+            if let Some(g) = guard {
+                v["guard"] = json!({
+                    "init_median_rel": g.init.median_rel,
+                    "refined_median_rel": g.refined.median_rel,
+                    "sigma_median_rel": g.sigma_median_rel,
+                    "accepted": g.accepted,
+                });
+            }
+            frame_json.insert(names[m].clone(), v);
             per_method[m].push(metrics);
             rasters.push(raster);
         }
         per_frame.push(Value::Object(frame_json));
-        if let (Some(rgb), true) = (
-            rgb,
-            a.figures.is_some() && figure_rows.len() < a.figure_frames,
-        ) {
+        if a.figures.is_some() && figure_rows.len() < a.figure_frames {
             let range = viz::depth_range(&gt);
             let sparse_panel = viz::draw_points(&rgb, &points, range);
             let mut panels: Vec<(String, terrainmesh_geometry::Image<u8>)> = vec![
@@ -376,10 +477,19 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         k.fx
     );
     println!("{}", table_header());
-    for (name, all) in names.iter().zip(&per_method) {
+    for (m, (name, all)) in names.iter().zip(&per_method).enumerate() {
         let mean = FrameMetrics::mean(all);
         println!("{}", table_row(name, &mean));
-        out.insert(name.clone(), metrics_json(&mean));
+        let mut v = metrics_json(&mean);
+        if matches!(methods[m], MethodSpec::Refine) {
+            v["guard_fallbacks"] = json!(fallbacks[m]);
+            println!(
+                "  guard kept the initialized mesh on {} of {} frames",
+                fallbacks[m],
+                all.len()
+            );
+        }
+        out.insert(name.clone(), v);
     }
     if let Some(r) = &refiner {
         out.insert("model".into(), json!(r.model_id()));
@@ -389,6 +499,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     }
     out.insert("frames".into(), json!(evaluated));
     out.insert("points".into(), json!(a.points));
+    out.insert("sigma".into(), json!(a.sigma == SigmaUse::Given));
     out.insert("dataset".into(), json!(a.dataset.display().to_string()));
     out.insert("skipped".into(), json!(skipped));
     out.insert("per_frame".into(), Value::Array(per_frame));
@@ -414,33 +525,6 @@ pub fn load_refiner(model: Option<&Path>) -> Result<terrainmesh_refine::Refiner>
     Ok(match model {
         Some(p) => terrainmesh_refine::Refiner::from_file(p, cfg)?,
         None => terrainmesh_refine::Refiner::default_model(cfg)?,
-    })
-}
-
-/// One method on one frame: the camera-frame mesh.
-pub fn run_method(
-    rec: &Reconstructor,
-    refiner: Option<&terrainmesh_refine::Refiner>,
-    method: MethodSpec,
-    k: &Intrinsics,
-    rgb: Option<&terrainmesh_geometry::Image<u8>>,
-    points: &[terrainmesh_geometry::SparsePoint],
-) -> Result<TriMesh> {
-    Ok(match method {
-        MethodSpec::Plain(m) => rec.run(m, k, points)?,
-        MethodSpec::Refine => {
-            let (Some(r), Some(rgb)) = (refiner, rgb) else {
-                bail!("refine needs a loaded model and the keyframe image");
-            };
-            let init = rec.run(
-                Method::Init {
-                    grid_n: r.contract().grid_n,
-                },
-                k,
-                points,
-            )?;
-            r.refine_mesh(k, rgb, &init, points)?
-        }
     })
 }
 

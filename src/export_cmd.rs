@@ -6,7 +6,7 @@ use crate::progress;
 use anyhow::{Context, Result, bail};
 use serde_json::json;
 use std::path::PathBuf;
-use terrainmesh_dataset::io::sparse_points;
+use terrainmesh_dataset::io::sparse_points_with_sigma;
 use terrainmesh_dataset::layout::Sequence;
 use terrainmesh_dataset::npy::write_npy;
 use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
@@ -29,10 +29,23 @@ pub struct ExportArgs {
     /// Side of the square network input.
     #[arg(long, default_value_t = 256)]
     pub input_size: u32,
+    /// Keypoint sigmas in the samples: `none` (every sample as from a drone that sends
+    /// none), `given` (every sample with the sequence's `Sigmas_N/`) or `alternate`
+    /// (even frames with, odd frames without: one model for both kinds of drone).
+    #[arg(long, default_value = "alternate")]
+    pub sigma: SigmaExport,
 }
 
-/// Writes `inputs.npy` `[N, 5, S, S]` f32, `vertices.npy` `[N, V, 3]` f32 (initialized
-/// mesh, camera frame, metres), `camera.npy` `[N, 4]` f32 (`[fx/W, fy/H, cx/W, cy/H]`),
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SigmaExport {
+    None,
+    Given,
+    Alternate,
+}
+
+/// Writes `inputs.npy` `[N, 6, S, S]` f32, `vertices.npy` `[N, V, 3]` f32 (initialized
+/// mesh, camera frame, in units of the sample's depth scale), `scale_m.npy` `[N]` f32
+/// (that scale, metres), `camera.npy` `[N, 4]` f32 (`[fx/W, fy/H, cx/W, cy/H]`),
 /// `depth_cm.npy` `[N, H, W]` u16 (ground-truth depth in centimetres, 0 = none),
 /// `faces.npy` `[F, 3]` i32 and `meta.json`.
 pub fn run(a: &ExportArgs) -> Result<()> {
@@ -51,8 +64,8 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         .iter()
         .flat_map(|f| f.map(|i| i as i32))
         .collect();
-    let (mut inputs, mut vertices, mut cameras, mut depths) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut inputs, mut vertices, mut cameras, mut depths, mut scales) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut samples = Vec::new();
     let mut skipped = Vec::new();
     let pb = progress::bar(seq.frames.len(), "exporting");
@@ -62,15 +75,31 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         let rgb = seq.rgb(i)?;
         let gt = seq.depth(i)?;
         for &count in &a.points {
-            let points = sparse_points(&seq.sparse(i, count)?);
+            let sparse = seq.sparse(i, count)?;
+            let with_sigma = match a.sigma {
+                SigmaExport::None => false,
+                SigmaExport::Given => true,
+                SigmaExport::Alternate => i % 2 == 0,
+            };
+            let sigma_img =
+                match with_sigma {
+                    true => Some(seq.sigma(i, count)?.with_context(|| {
+                        format!("{} has no Sigmas_{count}/", seq.root.display())
+                    })?),
+                    false => None,
+                };
+            let (points, sigma) = sparse_points_with_sigma(&sparse, sigma_img.as_ref())?;
             let built = rec
-                .run(method, &k, &points)
-                .and_then(|mesh| build_refine_input(&k, &rgb, &mesh, &points, a.input_size));
+                .run_with_sigma(method, &k, &points, sigma.as_deref())
+                .and_then(|mesh| {
+                    build_refine_input(&k, &rgb, &mesh, &points, sigma.as_deref(), a.input_size)
+                });
             match built {
                 Ok(input) => {
                     inputs.extend_from_slice(&input.image);
-                    vertices.extend_from_slice(&input.vertices_camera_m);
+                    vertices.extend_from_slice(&input.vertices_scaled);
                     cameras.extend_from_slice(&input.camera);
+                    scales.push(input.scale_m as f32);
                     depths.extend(gt.data.iter().map(|d| {
                         if d.is_finite() && *d > 0.0 {
                             (d * 100.0).round().clamp(0.0, 65535.0) as u16
@@ -78,7 +107,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
                             0
                         }
                     }));
-                    samples.push(json!({"frame": name, "points": count}));
+                    samples.push(json!({"frame": name, "points": count, "sigma": with_sigma}));
                 }
                 Err(e) => skipped.push(format!("{name} ({count} points): {e}")),
             }
@@ -95,6 +124,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
     write_npy(&a.out.join("inputs.npy"), &[n, CHANNELS, s, s], &inputs)?;
     write_npy(&a.out.join("vertices.npy"), &[n, v, 3], &vertices)?;
     write_npy(&a.out.join("camera.npy"), &[n, 4], &cameras)?;
+    write_npy(&a.out.join("scale_m.npy"), &[n], &scales)?;
     write_npy(
         &a.out.join("depth_cm.npy"),
         &[n, k.height as usize, k.width as usize],

@@ -75,7 +75,8 @@ pub struct RunArgs {
 /// What the reconstruction workers run.
 #[derive(clap::Args, Debug, Clone)]
 pub struct WorkerArgs {
-    /// Mesh method: `refine` (init on the model's grid, then the learned refinement),
+    /// Mesh method: `refine` (init on the model's grid, then the learned refinement,
+    /// checked by the keypoint guard), `refine_raw` (the same without the guard),
     /// `init` (32 x 32 grid), `init_N` or `sdtri`.
     #[arg(long, default_value = "refine")]
     pub method: String,
@@ -88,22 +89,35 @@ pub struct WorkerArgs {
 
 impl WorkerArgs {
     /// The init method, the refinement and its backend.
-    pub fn settings(
-        &self,
-    ) -> Result<(
-        terrainmesh_geometry::reconstruct::Method,
-        terrainmesh_reconstruct::RefineMode,
-        terrainmesh_refine::BackendConfig,
-    )> {
+    pub fn settings(&self) -> Result<WorkerSettings> {
         let (method, refine) = crate::evaluate::worker_method(&self.method, self.model.as_deref())?;
-        Ok((method, refine, self.backend.config()?))
+        Ok(WorkerSettings {
+            method,
+            refine,
+            guard: (self.method != "refine_raw").then(Default::default),
+            backend: self.backend.config()?,
+        })
     }
+}
+
+/// What [`WorkerArgs`] selects.
+#[derive(Debug, Clone)]
+pub struct WorkerSettings {
+    pub method: terrainmesh_geometry::reconstruct::Method,
+    pub refine: terrainmesh_reconstruct::RefineMode,
+    pub guard: Option<terrainmesh_geometry::guard::RefineGuard>,
+    pub backend: terrainmesh_refine::BackendConfig,
 }
 
 impl RunArgs {
     pub fn config(&self) -> Result<SystemConfig> {
         let metrics = Metrics::new();
-        let (method, refine, backend) = self.worker.settings()?;
+        let WorkerSettings {
+            method,
+            refine,
+            guard,
+            backend,
+        } = self.worker.settings()?;
         Ok(SystemConfig {
             router_endpoint: Some(self.listen.clone()),
             http_addr: self.http,
@@ -111,6 +125,7 @@ impl RunArgs {
             workers: self.workers,
             method,
             refine,
+            guard,
             backend,
             ingest: terrainmesh_ingest::IngestConfig {
                 metrics: metrics.clone(),
@@ -256,6 +271,7 @@ fn drone_flights(
             },
             counts: vec![1000],
             noise: NoiseModel::Slam,
+            noise_scale: 1.0,
             seed,
         };
         let kfs = flight_poses(&hf, &s)
@@ -274,7 +290,7 @@ fn drone_flights(
 pub async fn demo(a: &DemoArgs) -> Result<()> {
     let source = match &a.las {
         Some(p) => SurfaceSource::Las {
-            path: p.clone(),
+            paths: vec![p.clone()],
             ortho: a.ortho.clone(),
             unit_m: None,
             cell_m: None,
@@ -394,11 +410,17 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
             concurrency,
         } => {
             let s = ZenohConfig::client(connect).open().await?;
-            let (method, refine, backend) = worker.settings()?;
+            let WorkerSettings {
+                method,
+                refine,
+                guard,
+                backend,
+            } = worker.settings()?;
             let config = terrainmesh_reconstruct::ReconstructConfig {
                 worker_id: id.clone(),
                 method,
                 refine,
+                guard,
                 backend,
                 concurrency: *concurrency,
                 ..Default::default()

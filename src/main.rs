@@ -120,7 +120,7 @@ enum Command {
 #[derive(Subcommand, Debug)]
 enum DatasetCommand {
     /// Render a flight over a LAS/LAZ surface or the procedural scene.
-    Render(render_cmd::RenderArgs),
+    Render(Box<render_cmd::RenderArgs>),
     /// Export the refinement network's inputs and ground truth as .npy for the trainer.
     ExportTraining(export_cmd::ExportArgs),
 }

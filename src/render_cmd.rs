@@ -3,7 +3,7 @@
 use crate::progress;
 use anyhow::{Context, Result, bail};
 use std::path::PathBuf;
-use terrainmesh_dataset::flight::FlightPlan;
+use terrainmesh_dataset::flight::{FlightPlan, PoseRanges};
 use terrainmesh_dataset::generate::{
     RenderSettings, SurfaceSource, build_surface, render_sequence,
 };
@@ -13,9 +13,11 @@ use terrainmesh_geometry::Intrinsics;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct RenderArgs {
-    /// LAS/LAZ point cloud to fly over (otherwise `--scene procedural`).
-    #[arg(long)]
-    pub las: Option<PathBuf>,
+    /// LAS/LAZ point cloud to fly over (otherwise `--scene procedural`); several
+    /// comma-separated adjacent tiles of one CRS make one surface. Clouds without
+    /// colours are textured from their classes.
+    #[arg(long, value_delimiter = ',')]
+    pub las: Vec<PathBuf>,
     /// Orthophoto draped over the LiDAR surface (world file beside it).
     #[arg(long)]
     pub ortho: Option<PathBuf>,
@@ -34,9 +36,25 @@ pub struct RenderArgs {
     pub altitude_m: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Sparse depth noise: `none` (exact) or `slam`.
+    /// Seed of the procedural scene (default: `--seed`), so several flights with their own
+    /// seeds can fly one scene.
+    #[arg(long)]
+    pub scene_seed: Option<u64>,
+    /// Sparse depth noise: `none` (exact), `slam` or `sfm` (structure-from-motion-like,
+    /// heavy tails biased too far; `terrainmesh_dataset::sparse` documents all three).
     #[arg(long, default_value = "none")]
     pub noise: NoiseModel,
+    /// Multiplies the noise model's sigma and outlier magnitudes.
+    #[arg(long, default_value_t = 1.0)]
+    pub noise_scale: f64,
+    /// Random independent poses instead of lanes: altitude log-uniform in
+    /// `--altitude-range-m`, tilt uniform in `--pitch-range-deg`, any heading.
+    #[arg(long)]
+    pub random_poses: bool,
+    #[arg(long, value_delimiter = ',', default_value = "25,200")]
+    pub altitude_range_m: Vec<f64>,
+    #[arg(long, value_delimiter = ',', default_value = "0,25")]
+    pub pitch_range_deg: Vec<f64>,
     /// Sparse point counts.
     #[arg(long, value_delimiter = ',', default_value = "500,1000,2000,4000")]
     pub points: Vec<usize>,
@@ -68,14 +86,14 @@ pub struct RenderArgs {
 
 impl RenderArgs {
     pub fn source(&self) -> Result<SurfaceSource> {
-        Ok(match &self.las {
-            Some(path) => SurfaceSource::Las {
-                path: path.clone(),
+        Ok(match self.las.is_empty() {
+            false => SurfaceSource::Las {
+                paths: self.las.clone(),
                 ortho: self.ortho.clone(),
                 unit_m: self.unit_m,
                 cell_m: self.cell_m,
             },
-            None => {
+            true => {
                 if self.scene != "procedural" {
                     bail!(
                         "unknown scene `{}` (the built-in scene is `procedural`)",
@@ -85,7 +103,7 @@ impl RenderArgs {
                 SurfaceSource::Procedural(SceneParams {
                     size_m: self.scene_size_m,
                     cell_m: self.cell_m.unwrap_or(0.25),
-                    seed: self.seed,
+                    seed: self.scene_seed.unwrap_or(self.seed),
                 })
             }
         })
@@ -111,16 +129,42 @@ impl RenderArgs {
                 frames: self.frames,
                 seed: self.seed,
                 region: self.region_fractions(),
+                random: self.random_poses.then(|| PoseRanges {
+                    altitude_m: pair(&self.altitude_range_m, [25.0, 200.0]),
+                    pitch_deg: pair(&self.pitch_range_deg, [0.0, 25.0]),
+                }),
                 ..Default::default()
             },
             counts: self.points.clone(),
             noise: self.noise,
+            noise_scale: self.noise_scale,
             seed: self.seed,
         }
     }
 }
 
+fn pair(v: &[f64], default: [f64; 2]) -> [f64; 2] {
+    match v {
+        [a, b] => [*a, *b],
+        _ => default,
+    }
+}
+
 pub fn run(a: &RenderArgs) -> Result<()> {
+    for (name, v) in [
+        ("--altitude-range-m", &a.altitude_range_m),
+        ("--pitch-range-deg", &a.pitch_range_deg),
+    ] {
+        if v.len() != 2 || !(v[0] <= v[1]) || v[0] < 0.0 {
+            bail!("{name} needs lo,hi with 0 <= lo <= hi, got {v:?}");
+        }
+    }
+    if !(a.noise_scale.is_finite() && a.noise_scale >= 0.0) {
+        bail!(
+            "--noise-scale must be finite and >= 0, got {}",
+            a.noise_scale
+        );
+    }
     let r = &a.region;
     if r.len() != 4 || !(r[0] < r[2] && r[1] < r[3]) || r.iter().any(|v| !(0.0..=1.0).contains(v)) {
         bail!("--region needs x0,y0,x1,y1 with 0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1, got {r:?}");
@@ -145,16 +189,21 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     );
     let settings = a.settings();
     let pb = progress::bar(a.frames, "rendering");
-    let desc = match &a.las {
-        Some(p) => format!(
+    let names: Vec<String> = a.las.iter().map(|p| p.display().to_string()).collect();
+    let desc = match a.las.is_empty() {
+        false => format!(
             "las {}{}",
-            p.display(),
+            names.join(" + "),
             a.ortho
                 .as_ref()
                 .map(|o| format!(" + ortho {}", o.display()))
                 .unwrap_or_default()
         ),
-        None => format!("procedural seed {} size {} m", a.seed, a.scene_size_m),
+        true => format!(
+            "procedural seed {} size {} m",
+            a.scene_seed.unwrap_or(a.seed),
+            a.scene_size_m
+        ),
     };
     let summary = render_sequence(&hf, &settings, &a.out, &desc, |done, _| {
         pb.set_position(done as u64)

@@ -24,6 +24,8 @@ pub struct SystemConfig {
     pub method: Method,
     /// Learned refinement (loaded once, shared by every worker of the process).
     pub refine: terrainmesh_reconstruct::RefineMode,
+    /// The keypoint guard on the refinement (`None`: ship the network's mesh as it is).
+    pub guard: Option<terrainmesh_geometry::guard::RefineGuard>,
     pub backend: terrainmesh_refine::BackendConfig,
     pub ingest: terrainmesh_ingest::IngestConfig,
     pub metrics: Metrics,
@@ -39,6 +41,7 @@ impl Default for SystemConfig {
             workers: 2,
             method: Method::Init { grid_n: 32 },
             refine: terrainmesh_reconstruct::RefineMode::DefaultModel,
+            guard: Some(Default::default()),
             backend: Default::default(),
             ingest: terrainmesh_ingest::IngestConfig {
                 metrics: metrics.clone(),
@@ -110,6 +113,7 @@ impl System {
                 method: config.method,
                 refine: refine.clone(),
                 backend: config.backend.clone(),
+                guard: config.guard,
                 concurrency: 1,
                 metrics: config.metrics.clone(),
             };

@@ -19,28 +19,49 @@ fn fixture(name: &str) -> PathBuf {
         .join(name)
 }
 
+/// `terrainmesh dataset render` of a procedural flight into `out` (1000 points).
+fn render(out: &Path, seed: &str, frames: &str, noise: &str, scene_size_m: Option<&str>) {
+    let mut args = vec![
+        "dataset", "render", "--seed", seed, "--frames", frames, "--noise", noise, "--points",
+        "1000", "--out",
+    ];
+    args.push(out.to_str().expect("utf-8"));
+    if let Some(size) = scene_size_m {
+        args.extend(["--scene-size-m", size]);
+    }
+    terrainmesh(&args);
+}
+
+/// A keyframe as a drone would send it (decoded RGB, identity pose).
+fn keyframe(
+    seq: &Sequence,
+    i: usize,
+    keypoints: Vec<terrainmesh_geometry::SparsePoint>,
+    sigma_m: Option<Vec<f64>>,
+) -> terrainmesh_geometry::keyframe::Keyframe {
+    use terrainmesh_geometry::keyframe::{ImageData, Keyframe, KeyframeId};
+    Keyframe {
+        id: KeyframeId {
+            map_id: "m".into(),
+            drone_id: "d".into(),
+            drone_seq: i as u64,
+        },
+        capture_time_ns: 0,
+        intrinsics: seq.intrinsics,
+        world_from_camera: terrainmesh_geometry::Pose::identity(),
+        image: ImageData::Rgb8(seq.rgb(i).expect("rgb")),
+        keypoints,
+        sigma_m,
+    }
+}
+
 #[test]
 fn exported_tensors_reproduce_the_numerics_fixture() {
     // The exact commands of services/refine/tests/fixtures/make_fixture.sh.
     let dir = temp_dir("refine-fixture");
     let seq = dir.join("seq");
     let export = dir.join("export");
-    terrainmesh(&[
-        "dataset",
-        "render",
-        "--seed",
-        "7",
-        "--frames",
-        "1",
-        "--noise",
-        "slam",
-        "--points",
-        "1000",
-        "--scene-size-m",
-        "300",
-        "--out",
-        seq.to_str().expect("utf-8"),
-    ]);
+    render(&seq, "7", "1", "slam", Some("300"));
     terrainmesh(&[
         "dataset",
         "export-training",
@@ -73,20 +94,7 @@ fn refinement_improves_on_init_on_an_unseen_procedural_scene() {
     // Scene 3 is the procedural test scene: the model never trained on it.
     let dir = temp_dir("refine-scene3");
     let seq_dir = dir.join("seq");
-    terrainmesh(&[
-        "dataset",
-        "render",
-        "--seed",
-        "3",
-        "--frames",
-        "6",
-        "--noise",
-        "slam",
-        "--points",
-        "1000",
-        "--out",
-        seq_dir.to_str().expect("utf-8"),
-    ]);
+    render(&seq_dir, "3", "6", "slam", None);
     let seq = Sequence::open(&seq_dir, None).expect("sequence");
     let k = seq.intrinsics;
     let refiner = Refiner::default_model(BackendConfig::default()).expect("model");
@@ -102,7 +110,7 @@ fn refinement_improves_on_init_on_an_unseen_procedural_scene() {
             .run(Method::Init { grid_n: 32 }, &k, &points)
             .expect("init");
         let refined = refiner
-            .refine_mesh(&k, &rgb, &init, &points)
+            .refine_mesh(&k, &rgb, &init, &points, None)
             .expect("refine");
         assert_eq!(refined.faces, init.faces);
         assert!(
@@ -130,5 +138,121 @@ fn refinement_improves_on_init_on_an_unseen_procedural_scene() {
         refine_l1 < init_l1,
         "refinement made the depth worse: {refine_l1} vs {init_l1}"
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The property the contract is designed for, through the workers' pipeline with the
+/// committed model: the same keyframe with every keypoint depth (and sigma) times `s`
+/// gives the refined mesh times `s` (the network sees identical tensors).
+#[test]
+fn refinement_is_scale_equivariant_end_to_end() {
+    use std::sync::Arc;
+    use terrainmesh_geometry::SparsePoint;
+    use terrainmesh_reconstruct::pipeline::Pipeline;
+    let dir = temp_dir("refine-scale");
+    let seq_dir = dir.join("seq");
+    render(&seq_dir, "5", "2", "sfm", Some("300"));
+    let seq = Sequence::open(&seq_dir, None).expect("sequence");
+    let refiner = Arc::new(Refiner::default_model(BackendConfig::default()).expect("model"));
+    let pipeline =
+        Pipeline::refining(Method::Init { grid_n: 32 }, refiner, None).expect("pipeline");
+    for i in 0..seq.frames.len() {
+        let (points, sigma) = terrainmesh_dataset::io::sparse_points_with_sigma(
+            &seq.sparse(i, 1000).expect("sparse"),
+            seq.sigma(i, 1000).expect("sigma").as_ref(),
+        )
+        .expect("points");
+        let keyframe = |factor: f64, with_sigma: bool| {
+            let scaled = points
+                .iter()
+                .map(|p| SparsePoint {
+                    depth_m: p.depth_m * factor,
+                    ..*p
+                })
+                .collect();
+            let sigma_m = with_sigma
+                .then(|| {
+                    sigma
+                        .as_ref()
+                        .map(|s| s.iter().map(|x| x * factor).collect())
+                })
+                .flatten();
+            keyframe(&seq, i, scaled, sigma_m)
+        };
+        for with_sigma in [false, true] {
+            let base = pipeline.run(&keyframe(1.0, with_sigma)).expect("refine");
+            assert_eq!(base.method, "refine_1024");
+            let mut moved = 0.0;
+            for factor in [0.35, 2.0] {
+                let far = pipeline.run(&keyframe(factor, with_sigma)).expect("refine");
+                let mut worst = 0.0f64;
+                for (a, b) in base.mesh.vertices.iter().zip(&far.mesh.vertices) {
+                    worst = worst.max((a * factor - b).norm() / b.norm());
+                }
+                println!(
+                    "frame {i}, sigma {with_sigma}, x{factor}: worst relative vertex difference {worst:.2e}"
+                );
+                assert!(worst < 1e-4, "refinement is not scale-equivariant: {worst}");
+            }
+            let init = Pipeline::standard(Method::Init { grid_n: 32 })
+                .run(&keyframe(1.0, with_sigma))
+                .expect("init");
+            for (a, b) in base.mesh.vertices.iter().zip(&init.mesh.vertices) {
+                moved += (a - b).norm();
+            }
+            assert!(
+                moved > 0.0,
+                "the model moved nothing: the test would prove nothing"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The guard's wiring in the workers' pipeline: a rejecting guard ships the initialized
+/// mesh and says so in the method, an accepting one ships the network's mesh, and the
+/// decision carries both keypoint fits.
+#[test]
+fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
+    use std::sync::Arc;
+    use terrainmesh_geometry::guard::RefineGuard;
+    use terrainmesh_reconstruct::pipeline::Pipeline;
+    let dir = temp_dir("refine-guard");
+    let seq_dir = dir.join("seq");
+    render(&seq_dir, "9", "1", "slam", Some("300"));
+    let seq = Sequence::open(&seq_dir, None).expect("sequence");
+    let kf = keyframe(
+        &seq,
+        0,
+        sparse_points(&seq.sparse(0, 1000).expect("sparse")),
+        None,
+    );
+    let refiner = Arc::new(Refiner::default_model(BackendConfig::default()).expect("model"));
+    let m = Method::Init { grid_n: 32 };
+    let init = Pipeline::standard(m).run(&kf).expect("init");
+    let reject = RefineGuard {
+        max_ratio: 0.0,
+        slack_rel: -1.0,
+        sigma_factor: 0.0,
+    };
+    let out = Pipeline::refining(m, refiner.clone(), Some(reject))
+        .expect("pipeline")
+        .run(&kf)
+        .expect("run");
+    assert_eq!(out.method, "init_1024_fallback");
+    assert_eq!(out.mesh.vertices, init.mesh.vertices);
+    let d = out.guard.expect("decision");
+    assert!(!d.accepted && d.init.median_rel > 0.0 && d.refined.median_rel > 0.0);
+    let accept = RefineGuard {
+        max_ratio: f64::INFINITY,
+        slack_rel: 0.0,
+        sigma_factor: 0.0,
+    };
+    let out = Pipeline::refining(m, refiner, Some(accept))
+        .expect("pipeline")
+        .run(&kf)
+        .expect("run");
+    assert_eq!(out.method, "refine_1024");
+    assert_ne!(out.mesh.vertices, init.mesh.vertices);
     let _ = std::fs::remove_dir_all(&dir);
 }

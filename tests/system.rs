@@ -85,6 +85,7 @@ fn flights_over(
             },
             counts: vec![1000],
             noise: NoiseModel::Slam,
+            noise_scale: 1.0,
             seed: 3,
         };
         for (i, pose) in flight_poses(hf, &s).iter().enumerate() {
@@ -257,14 +258,31 @@ async fn two_drones_two_workers_one_map_and_one_worker_gives_the_same_bytes() {
     // The workers run the learned refinement with the committed model by default.
     let model = terrainmesh_refine::read_contract(terrainmesh_refine::DEFAULT_MODEL_ONNX)
         .expect("committed model");
+    // The keypoint guard may keep the initialized mesh of a frame; it says so in the
+    // method and counts it in /metrics.
+    let mut fallbacks = 0;
     for f in frames {
-        assert_eq!(f["method"], "refine_1024", "{f}");
+        let method = f["method"].as_str().expect("method");
+        assert!(
+            method == "refine_1024" || method == "init_1024_fallback",
+            "{f}"
+        );
+        fallbacks += (method == "init_1024_fallback") as u64;
         assert_eq!(f["model_id"].as_str(), Some(model.model_id.as_str()), "{f}");
     }
     assert!(
         metrics.contains("terrainmesh_keyframes_accepted_total 40"),
         "{metrics}"
     );
+    let outcome = |reason: &str| -> u64 {
+        let key = format!("terrainmesh_refine_outcomes_total{{reason=\"{reason}\"}} ");
+        metrics
+            .lines()
+            .find_map(|l| l.strip_prefix(key.as_str()))
+            .map_or(0, |v| v.trim().parse().expect("counter"))
+    };
+    assert_eq!(outcome("fallback"), fallbacks, "{metrics}");
+    assert_eq!(outcome("accepted") + outcome("fallback"), 40, "{metrics}");
     // Parse the GLB independently and check it against the flight.
     let doc = gltf::Gltf::from_slice(&glb).expect("gltf parse");
     let blob = doc.blob.clone().expect("binary chunk");
@@ -308,7 +326,7 @@ async fn two_drones_fly_the_autzen_lidar() {
     };
     let hf = terrainmesh_dataset::generate::build_surface(
         &terrainmesh_dataset::generate::SurfaceSource::Las {
-            path: dir.join("autzen_trim.laz"),
+            paths: vec![dir.join("autzen_trim.laz")],
             ortho: Some(dir.join("autzen.jpg")),
             unit_m: None,
             cell_m: None,

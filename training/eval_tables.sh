@@ -1,38 +1,71 @@
 #!/usr/bin/env bash
-# The paper-style tables of the held-out test areas (never seen in training; see
-# make_data.sh): SD-tri, Init and Refine at 500/1000/2000/4000 points, noiseless and SLAM
-# noise. Writes one JSON per run under $OUT and prints a markdown table of l2 / l3.
+# The held-out evaluation of the refinement: every test flight rendered by make_data.sh
+# (areas never trained on: procedural scene 3 and the test strips of Autzen, France,
+# Delft and Sevilla; altitudes 35/70/100/150 m; nadir and 15 degrees tilt; noise none,
+# SLAM and SfM-like; 1000 points) through the workers' pipeline: init, refine (with the
+# keypoint guard, what the workers ship) and refine_raw (the network alone).
+#
+#   bash training/eval_tables.sh                 # keyframes without sigmas
+#   SIGMA=given bash training/eval_tables.sh     # keyframes with their reported sigmas
+#   MODEL=path.onnx bash training/eval_tables.sh # another model
+#
+# Writes one JSON per flight under $OUT and prints a markdown table (l2 = depth L1 in m,
+# l3 = Chamfer in m^2, gain = 1 - refine / init) plus the summary the issue asks for.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${TRAINING_DATA:-training/data}
-OUT=${EVAL_OUT:-training/runs/eval}
+SIGMA=${SIGMA:-none}
+OUT=${EVAL_OUT:-training/runs/eval-sigma-$SIGMA}
 TM=target/release/terrainmesh
 mkdir -p "$OUT"
-for f in autzen-test france-test procedural-3; do
-  for noise in none slam; do
-    seq="$DATA/flights/$f-$noise"
-    [ -d "$seq" ] || { echo "skipping $seq (not rendered)" >&2; continue; }
-    for n in 500 1000 2000 4000; do
-      json="$OUT/$f-$noise-$n.json"
-      [ -f "$json" ] || "$TM" eval --dataset "$seq" --methods sdtri,init,refine --points "$n" --json "$json" > /dev/null
-    done
-  done
-done
+ls -d "$DATA"/flights/test-* > "$OUT/flights.txt"
+run_one() {
+  local seq=$1 json="$OUT/$(basename "$1").json" model=()
+  [ -n "${MODEL:-}" ] && model=(--model "$MODEL")
+  [ -f "$json" ] || "$TM" eval --dataset "$seq" --methods init,refine,refine_raw --points 1000 \
+    --sigma "$SIGMA" "${model[@]}" --json "$json" > /dev/null 2>&1 || echo "failed: $seq" >&2
+}
+export -f run_one
+export OUT SIGMA TM MODEL
+# Two flights at a time (one per core; each evaluation is single-threaded).
+xargs -P 2 -I{} bash -c 'run_one "$1"' _ {} < "$OUT/flights.txt"
 python3 - "$OUT" <<'PY'
-import json, sys, pathlib
+import json, sys, pathlib, re
 out = pathlib.Path(sys.argv[1])
-print("| flight | noise | method | l2 @500 | @1000 | @2000 | @4000 | l3 @500 | @1000 | @2000 | @4000 |")
-print("|---|---|---|---|---|---|---|---|---|---|---|")
-for f in ["autzen-test", "france-test", "procedural-3"]:
-    for noise in ["none", "slam"]:
-        runs = {n: out / f"{f}-{noise}-{n}.json" for n in (500, 1000, 2000, 4000)}
-        if not all(p.exists() for p in runs.values()):
-            continue
-        res = {n: json.loads(p.read_text()) for n, p in runs.items()}
-        for key, label in [("sdtri", "SD-tri"), ("init_1024", "Init 1024"), ("refine_1024", "Refine 1024")]:
-            l2 = " | ".join(f"{res[n][key]['l1_m']:.2f}" for n in runs)
-            l3 = " | ".join(f"{res[n][key]['chamfer_m2']:.2f}" for n in runs)
-            print(f"| {f} ({res[500]['frames']} frames) | {noise} | {label} | {l2} | {l3} |")
-        i, r = res[1000]["init_1024"], res[1000]["refine_1024"]
-        print(f"| | | Refine vs Init @1000 | {100 * (1 - r['l1_m'] / i['l1_m']):.0f} % l2 | | | | {100 * (1 - r['chamfer_m2'] / i['chamfer_m2']):.0f} % l3 | | | |")
+rows = []
+for p in sorted(out.glob("test-*.json")):
+    m = re.match(r"test-(.+)-a(\d+)-p(\d+)-(none|slam|sfm)\.json", p.name)
+    if not m:
+        continue
+    r = json.loads(p.read_text())
+    rows.append((m.group(1), int(m.group(2)), int(m.group(3)), m.group(4), r))
+rows.sort(key=lambda x: (x[0], x[3], x[1], x[2]))
+g = lambda a, b: 100 * (1 - b / a) if a > 0 else 0.0
+print(f"sigma: {out.name}")
+print("| area | alt m | tilt | noise | frames | init l2 | refine l2 | gain l2 | init l3 | refine l3 | gain l3 | guard fallbacks | raw gain l2 | raw gain l3 |")
+print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+noisy2, noisy3, clean2, lose = [], [], [], []
+for area, alt, tilt, noise, r in rows:
+    i, f, w = r["init_1024"], r["refine_1024"], r["refine_raw_1024"]
+    g2, g3 = g(i["l1_m"], f["l1_m"]), g(i["chamfer_m2"], f["chamfer_m2"])
+    print(f"| {area} | {alt} | {tilt} | {noise} | {r['frames']} | {i['l1_m']:.3f} | {f['l1_m']:.3f} | {g2:+.1f} % | {i['chamfer_m2']:.3f} | {f['chamfer_m2']:.3f} | {g3:+.1f} % | {f.get('guard_fallbacks', 0)}/{r['frames']} | {g(i['l1_m'], w['l1_m']):+.1f} % | {g(i['chamfer_m2'], w['chamfer_m2']):+.1f} % |")
+    if noise == "none":
+        clean2.append((g2, f"{area} {alt} m {tilt} deg"))
+    else:
+        noisy2.append((g2, f"{area} {alt} m {tilt} deg {noise}"))
+        noisy3.append((g3, f"{area} {alt} m {tilt} deg {noise}"))
+    if f["l1_m"] > i["l1_m"]:
+        lose.append(f"{area} {alt} m {tilt} deg {noise} ({g2:+.1f} % l2)")
+mean = lambda v: sum(x for x, _ in v) / max(len(v), 1)
+print()
+if noisy2:
+    print(f"noisy rows ({len(noisy2)}): mean gain l2 {mean(noisy2):+.1f} % (worst {min(noisy2)[0]:+.1f} %, {min(noisy2)[1]}), "
+          f"mean gain l3 {mean(noisy3):+.1f} % (worst {min(noisy3)[0]:+.1f} %, {min(noisy3)[1]})")
+if clean2:
+    print(f"noiseless rows ({len(clean2)}): mean gain l2 {mean(clean2):+.1f} % (worst {min(clean2)[0]:+.1f} %, {min(clean2)[1]}); "
+          f"within 5 % of init: {sum(1 for x, _ in clean2 if x >= -5)}/{len(clean2)}")
+print(f"rows where refine (guarded) is worse than init in l2: {len(lose)}/{len(rows)}" + ("" if not lose else ": " + "; ".join(lose)))
 PY
+if [ -x training/.venv/bin/python ]; then
+  training/.venv/bin/python training/plot_eval.py "$OUT" "training/docs/eval_gain_sigma_$SIGMA.png"
+fi

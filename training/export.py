@@ -1,4 +1,4 @@
-"""Exports a trained checkpoint to ONNX (contract `terrainmesh-refine/1`), checks it with
+"""Exports a trained checkpoint to ONNX (contract `terrainmesh-refine/2`), checks it with
 onnxruntime against PyTorch, writes the numerics fixture the Rust test compares with,
 and writes the manifest beside the committed model.
 
@@ -20,11 +20,13 @@ import torch
 from terrainmesh_train.data import ExportSet
 from terrainmesh_train.model import RefineNet
 
-CONTRACT = "terrainmesh-refine/1"
+CONTRACT = "terrainmesh-refine/2"
 NORMALIZATION = (
-    "image[0:3] = RGB/255; image[3] = rendered init depth in km (m/1000, 0 = not drawn); "
-    "image[4] = EDT to the nearest sparse pixel in full-resolution pixels /20 clamped to [0, 2]; "
-    "all channels made at the keyframe resolution and resampled bilinearly at output pixel centres; "
+    "scale_m = median sparse depth; image[0:3] = RGB/255; image[3] = rendered init depth / scale_m "
+    "(0 = not drawn); image[4] = EDT to the nearest sparse pixel in full-resolution pixels /20 "
+    "clamped to [0, 2]; image[5] = sigma/depth of the nearest sparse point x50 clamped to [0, 2], "
+    "-1 when the keyframe has no sigmas; channels 0-4 made at the keyframe resolution and resampled "
+    "bilinearly at output pixel centres; vertices and offsets in units of scale_m; "
     "camera = [fx/W, fy/H, cx/W, cy/H]"
 )
 
@@ -67,7 +69,7 @@ def main():
         (img, verts, cam),
         str(out),
         input_names=["image", "vertices", "camera"],
-        output_names=["offsets_m", "offsets_stage1_m"],
+        output_names=["offsets", "offsets_stage1"],
         opset_version=17,
         dynamo=False,
         do_constant_folding=True,
@@ -75,7 +77,7 @@ def main():
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d")
     epoch = ck["state"]["epoch"]
     best = min(ck["state"]["history"], key=lambda h: h["val_depth"])
-    model_id = f"terrainmesh-refine-v1-w{args['width']}-e{best['epoch']}-{stamp}"
+    model_id = f"terrainmesh-refine-v2-w{args['width']}-e{best['epoch']}-{stamp}"
     m = onnx.load(str(out))
     props = {
         "terrainmesh.contract": CONTRACT,
@@ -111,7 +113,7 @@ def main():
             ref = model(img, verts, cam)[0].numpy()
             got = sess.run(None, {"image": img.numpy(), "vertices": verts.numpy(), "camera": cam.numpy()})[0]
             worst = max(worst, float(np.abs(ref - got).max()))
-    print(f"onnxruntime vs PyTorch on 8 validation samples: max |offset difference| {worst:.2e} m")
+    print(f"onnxruntime vs PyTorch on 8 validation samples: max |offset difference| {worst:.2e} (units of the depth scale)")
 
     fixture = Path(a.fixture)
     if (fixture / "inputs.npy").exists():
@@ -123,7 +125,7 @@ def main():
         np.save(fixture / "offsets_torch.npy", o1.numpy().astype(np.float32))
         np.save(fixture / "offsets_stage1_torch.npy", o2.numpy().astype(np.float32))
         (fixture / "model_id.txt").write_text(model_id + "\n")
-        print(f"fixture: PyTorch offsets written to {fixture} (mean |offset| {o1.abs().mean():.3f} m)")
+        print(f"fixture: PyTorch offsets written to {fixture} (mean |offset| {o1.abs().mean():.4f} of the depth scale)")
     else:
         print(f"no fixture inputs in {fixture}: run services/refine/tests/fixtures/make_fixture.sh", file=sys.stderr)
 
@@ -146,16 +148,16 @@ def main():
             "train": ck["train_sources"],
             "val": ck["val_sources"],
             "split": "by area: see training/make_data.sh",
-            "points": 1000,
+            "points": "250-4000 (per flight, training/make_data.sh)",
         },
-        "validation": {
-            "init_depth_l1_m": ck["baseline"]["depth"],
-            "init_chamfer_m2": ck["baseline"]["chamfer"],
-            "refine_depth_l1_m": best["val_depth"],
-            "refine_chamfer_m2": best["val_chamfer"],
+        "validation_relative_to_depth_scale": {
+            "init_depth_l1": ck["baseline"]["depth"],
+            "init_chamfer": ck["baseline"]["chamfer"],
+            "refine_depth_l1": best["val_depth"],
+            "refine_chamfer": best["val_chamfer"],
         },
         "history": hist,
-        "onnxruntime_vs_pytorch_max_abs_m": worst,
+        "onnxruntime_vs_pytorch_max_abs": worst,
         "normalization": NORMALIZATION,
     }
     (out.parent / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")

@@ -4,62 +4,114 @@
 # same Rust code the workers run makes the network inputs). Idempotent: finished flights
 # and exports are kept.
 #
-# Split by area, never by frame:
-#   Autzen (358 x 171 m; its east end has little LiDAR): camera centres in x > 48 % train,
-#     x < 20 % test (100 m apart, one 100 m footprint: no test frame sees ground a
-#     training frame saw).
-#   France (350 x 370 m): x < 45 % train, x > 75 % test (105 m apart).
-#   Procedural: scenes 11, 12, 13 train, scene 21 validates, scene 3 tests.
+# Training distribution (as wide as real flights): random independent poses
+# (`dataset render --random-poses`): altitude 25-200 m log-uniform, tilt 0-25 degrees,
+# any heading; focal lengths 512 / 400 / 300 px on 512 px images (fields of view 53, 65
+# and 81 degrees, like common drone cameras); noise none, SLAM and SfM-like at scales
+# 0.5 / 1 / 2; 250-4000 points (two counts per flight); samples alternate with and
+# without keypoint sigmas (`export-training --sigma alternate`).
+#
+# Split by area, never by frame (camera centres; footprints reach half a footprint
+# further, so a 150 m test frame can see ground near the training area's edge):
+#   Autzen (358 x 171 m): x > 48 % train, x < 20 % test.
+#   France (350 x 370 m): x < 45 % train, x > 75 % test.
+#   Delft (both AHN3 tiles, 264 x 228 m, class-textured): x < 45 % train, x > 75 % test.
+#   Sevilla catedral (300 x 300 m, class-textured): y < 45 % train, y > 75 % test;
+#     Sevilla PlazaNueva (another part of the city) validates.
+#   Procedural: scenes 11-14 train, 21 validates, 3 tests.
+# Test flights (lanes at fixed altitudes and tilts) are rendered here too and
+# evaluated by eval_tables.sh.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${TERRAINMESH_DATA:-../shared/data}
 OUT=${TRAINING_DATA:-training/data}
+FRAMES=${TRAIN_FRAMES:-20}
+TEST_FRAMES=${TEST_FRAMES:-6}
 TM=target/release/terrainmesh
 cargo build --release --bin terrainmesh
+
 AUTZEN=(--las "$DATA/autzen/autzen_trim.laz" --ortho "$DATA/autzen/autzen.jpg")
 FRANCE=(--las "$DATA/lidar-fr/las_with_several_extra_byte_bloc.laz")
+DELFT=(--las "$DATA/delft/ahn3_cropped_1.laz,$DATA/delft/ahn3_cropped_2.laz")
+SEVILLA=(--las "$DATA/sevilla/catedral.laz")
+PLAZA=(--las "$DATA/sevilla/PlazaNueva.laz")
 
 render() {
   local name=$1; shift
   if [ ! -f "$OUT/flights/$name/poses.txt" ]; then
-    "$TM" dataset render --out "$OUT/flights/$name" "$@"
+    "$TM" dataset render --out "$OUT/flights/$name" "$@" > /dev/null
+    echo "rendered $name"
   fi
 }
 export_split() {
-  local split=$1 name=$2
+  local split=$1 name=$2 points=$3
   if [ ! -f "$OUT/$split/$name/meta.json" ]; then
-    "$TM" dataset export-training --dataset "$OUT/flights/$name" --out "$OUT/$split/$name" --points 1000
+    "$TM" dataset export-training --dataset "$OUT/flights/$name" --out "$OUT/$split/$name" --points "$points" --sigma alternate > /dev/null
+    echo "exported $split/$name"
   fi
 }
 
-if [ -f "$DATA/autzen/autzen_trim.laz" ]; then
-  render autzen-train-slam "${AUTZEN[@]}" --region 0.48,0,1,1 --frames 150 --noise slam --seed 101
-  render autzen-train-none "${AUTZEN[@]}" --region 0.48,0,1,1 --frames 100 --noise none --seed 102 --heading-deg 90
-  render autzen-test-slam "${AUTZEN[@]}" --region 0,0,0.2,1 --frames 40 --noise slam --seed 103
-  render autzen-test-none "${AUTZEN[@]}" --region 0,0,0.2,1 --frames 40 --noise none --seed 104
-  export_split train autzen-train-slam
-  export_split train autzen-train-none
-else
-  echo "no Autzen data under $DATA: training without it" >&2
+FOCALS=(512 400 300)
+SCALES=(0.5 1 2)
+COUNTS=(250 500 1000 2000 4000)
+flight_index=0
+# One training (or validation) area: three flights (noise none, slam, sfm), random poses.
+train_area() {
+  local split=$1 name=$2 region=$3 seed=$4; shift 4
+  local noise
+  for noise in none slam sfm; do
+    local i=$flight_index
+    flight_index=$((flight_index + 1))
+    local focal=${FOCALS[$((i % 3))]} scale=${SCALES[$(((i / 3) % 3))]}
+    local c1=${COUNTS[$((i % 5))]} c2=${COUNTS[$(((i + 2) % 5))]}
+    local f="$name-$noise"
+    render "$f" "$@" --region "$region" --random-poses --altitude-range-m 25,200 \
+      --pitch-range-deg 0,25 --frames "$FRAMES" --noise "$noise" --noise-scale "$scale" \
+      --focal "$focal" --points "$c1,$c2" --seed "$((seed + i))"
+    export_split "$split" "$f" "$c1,$c2"
+  done
+}
+
+# Test flights: lanes at 35, 70, 100, 150 m, nadir and 15 degrees, noise none/slam/sfm,
+# 1000 points, focal 512.
+test_area() {
+  local name=$1 region=$2 seed=$3; shift 3
+  local alt pitch noise
+  for alt in 35 70 100 150; do
+    for pitch in 0 15; do
+      for noise in none slam sfm; do
+        render "test-$name-a$alt-p$pitch-$noise" "$@" --region "$region" --altitude-m "$alt" \
+          --pitch-deg "$pitch" --heading-deg 45 --frames "$TEST_FRAMES" --noise "$noise" \
+          --points 1000 --seed "$((seed + alt + pitch))"
+      done
+    done
+  done
+}
+
+have() { [ -f "$1" ] || { echo "no $1: training without it" >&2; return 1; }; }
+
+if have "$DATA/autzen/autzen_trim.laz"; then
+  train_area train autzen 0.48,0,1,1 1000 "${AUTZEN[@]}"
+  test_area autzen 0,0,0.2,1 1100 "${AUTZEN[@]}"
 fi
-if [ -f "$DATA/lidar-fr/las_with_several_extra_byte_bloc.laz" ]; then
-  render france-train-slam "${FRANCE[@]}" --region 0,0,0.45,1 --frames 150 --noise slam --seed 201
-  render france-train-none "${FRANCE[@]}" --region 0,0,0.45,1 --frames 100 --noise none --seed 202 --heading-deg 90
-  render france-test-slam "${FRANCE[@]}" --region 0.75,0,1,1 --frames 40 --noise slam --seed 203
-  render france-test-none "${FRANCE[@]}" --region 0.75,0,1,1 --frames 40 --noise none --seed 204
-  export_split train france-train-slam
-  export_split train france-train-none
-else
-  echo "no France data under $DATA: training without it" >&2
+if have "$DATA/lidar-fr/las_with_several_extra_byte_bloc.laz"; then
+  train_area train france 0,0,0.45,1 2000 "${FRANCE[@]}"
+  test_area france 0.75,0,1,1 2100 "${FRANCE[@]}"
 fi
-for s in 11 12 13; do
-  render "procedural-$s-slam" --seed "$s" --frames 80 --noise slam
-  render "procedural-$s-none" --seed "$s" --frames 40 --noise none --heading-deg 90
-  export_split train "procedural-$s-slam"
-  export_split train "procedural-$s-none"
+if have "$DATA/delft/ahn3_cropped_1.laz"; then
+  train_area train delft 0,0,0.45,1 3000 "${DELFT[@]}"
+  test_area delft 0.75,0,1,1 3100 "${DELFT[@]}"
+fi
+if have "$DATA/sevilla/catedral.laz"; then
+  train_area train sevilla 0,0,1,0.45 4000 "${SEVILLA[@]}"
+  test_area sevilla 0,0.75,1,1 4100 "${SEVILLA[@]}"
+fi
+if have "$DATA/sevilla/PlazaNueva.laz"; then
+  train_area val plazanueva 0,0,1,1 4500 "${PLAZA[@]}"
+fi
+for s in 11 12 13 14; do
+  train_area train "procedural-$s" 0,0,1,1 "$((5000 + 100 * s))" --scene-seed "$s"
 done
-render procedural-21-slam --seed 21 --frames 40 --noise slam
-export_split val procedural-21-slam
-render procedural-3-slam --seed 3 --frames 60 --noise slam
-render procedural-3-none --seed 3 --frames 60 --noise none
+train_area val procedural-21 0,0,1,1 7100 --scene-seed 21
+test_area procedural-3 0,0,1,1 7300 --scene-seed 3
 echo "training data ready under $OUT"

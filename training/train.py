@@ -34,8 +34,8 @@ def parse_args():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--data", default="training/data", help="folder with train/ and val/ exports")
     p.add_argument("--run", default="training/runs/default", help="checkpoints, history, curves")
-    p.add_argument("--epochs", type=int, default=12)
-    p.add_argument("--time-budget-min", type=float, default=110.0,
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--time-budget-min", type=float, default=150.0,
                    help="stop after the epoch that crosses this wall time (all sessions summed)")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--lr", type=float, default=5e-4)
@@ -46,7 +46,30 @@ def parse_args():
     p.add_argument("--samples", type=int, default=2000, help="Chamfer samples per side")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu or cuda (never required)")
+    p.add_argument("--val-stride", type=int, default=3, help="validate on every n-th sample")
+    p.add_argument("--squared-scale", type=float, default=10.0,
+                   help="multiplier of the squared loss terms (Chamfer, edge) in relative units")
     return p.parse_args()
+
+
+def augment(img, gen):
+    """Photometric augmentation of the RGB channels (in place on a copy): brightness,
+    contrast, per-channel gain (white balance / hue shift), sensor noise, and a 3x3 blur
+    on a quarter of the images. Geometry channels are untouched."""
+    img = img.clone()
+    b = img.shape[0]
+    rgb = img[:, 0:3]
+    u = lambda lo, hi, *shape: lo + (hi - lo) * torch.rand(*shape, generator=gen)
+    mean = rgb.mean(dim=(1, 2, 3), keepdim=True)
+    rgb = (rgb - mean) * u(0.7, 1.3, b, 1, 1, 1) + mean * u(0.7, 1.3, b, 1, 1, 1)
+    rgb = rgb * u(0.9, 1.1, b, 3, 1, 1)
+    rgb = rgb + 0.02 * torch.rand(b, 1, 1, 1, generator=gen) * torch.randn(rgb.shape, generator=gen)
+    blur = torch.rand(b, generator=gen) < 0.25
+    if blur.any():
+        rgb[blur] = torch.nn.functional.avg_pool2d(rgb[blur], 3, 1, 1, count_include_pad=False)
+    img[:, 0:3] = rgb.clamp(0, 1)
+    return img
 
 
 def edges_of(faces):
@@ -55,7 +78,16 @@ def edges_of(faces):
     return torch.unique(e, dim=0)
 
 
-def losses(stages_out, init_verts, faces, nbrs, edges, camera, gt_depth, samples, gen):
+# Geometry is in units of each sample's depth scale (contract terrainmesh-refine/2), so
+# the squared terms (Chamfer, edge length) are much smaller than the linear ones. The
+# paper's weights, set in metres, would correspond to multiplying them by the typical
+# depth (~100 m); on this wide distribution (tilted, low and wide-angle views) that made
+# the Chamfer term 8x the depth term in the first epoch and the depth L1 got worse than
+# init's, so `--squared-scale` (default 10) brings the two terms to about the balance the
+# metre-unit model had at 100 m (depth : Chamfer about 1 : 1).
+
+
+def losses(stages_out, init_verts, faces, nbrs, edges, camera, gt_depth, samples, gen, sq_scale):
     # The same random subset of ground-truth points for every stage.
     gt_s, mask_s = sample_ground_truth(gt_depth, camera, samples, gen)
     total = 0.0
@@ -65,8 +97,8 @@ def losses(stages_out, init_verts, faces, nbrs, edges, camera, gt_depth, samples
         c, _ = chamfer(sample_mesh(v, faces, samples, gen), gt_s, mask_s)
         lap = laplacian(v, nbrs)
         edge = edge_length(v, edges)
-        total = total + WEIGHTS["depth"] * d + WEIGHTS["chamfer"] * c
-        total = total + WEIGHTS["laplacian"] * lap + WEIGHTS["edge"] * edge
+        total = total + WEIGHTS["depth"] * d + sq_scale * WEIGHTS["chamfer"] * c
+        total = total + WEIGHTS["laplacian"] * lap + sq_scale * WEIGHTS["edge"] * edge
         parts[f"s{i + 1}_depth"] = d.item()
         parts[f"s{i + 1}_chamfer"] = c.item()
     parts["laplacian"] = lap.item()
@@ -75,19 +107,22 @@ def losses(stages_out, init_verts, faces, nbrs, edges, camera, gt_depth, samples
 
 
 @torch.no_grad()
-def evaluate(model, ds, faces, samples, batch, seed, refine=True):
-    """Mean depth L1 (m) and Chamfer (m^2) of the final stage (or of the init mesh)."""
+def evaluate(model, ds, faces, samples, batch, seed, refine=True, dev="cpu", stride=1):
+    """Mean depth L1 and Chamfer of the final stage (or of the init mesh), in units of
+    each sample's depth scale (relative: 0.01 = 1 % of the median sparse depth), over
+    every `stride`-th sample."""
     model.eval()
     gen = torch.Generator().manual_seed(seed)
     d_all, c_all = [], []
-    for s in range(0, len(ds), batch):
-        img, verts, cam, depth = ds.batch(range(s, min(s + batch, len(ds))))
+    idx = list(range(0, len(ds), stride))
+    for s in range(0, len(idx), batch):
+        img, verts, cam, depth = (t.to(dev) for t in ds.batch(idx[s : s + batch]))
         v = model(img, verts, cam)[-1] if refine else verts
         _, d = depth_l1(v, faces, cam, depth)
         gt_s, mask_s = sample_ground_truth(depth, cam, samples, gen)
         _, c = chamfer(sample_mesh(v, faces, samples, gen), gt_s, mask_s)
-        d_all.append(d)
-        c_all.append(c)
+        d_all.append(d.cpu())
+        c_all.append(c.cpu())
     model.train()
     return torch.cat(d_all).mean().item(), torch.cat(c_all).mean().item()
 
@@ -107,13 +142,13 @@ def plot(history, baseline, path):
     ax[1].plot(ep, [h["train_depth"] for h in history], label="train (final stage)")
     ax[1].plot(ep, [h["val_depth"] for h in history], label="validation (final stage)")
     ax[1].axhline(baseline["depth"], color="gray", ls="--", label="validation, Init")
-    ax[1].set_title("depth L1 l2 (m)")
+    ax[1].set_title("depth L1 l2 (relative to the median sparse depth)")
     ax[1].set_xlabel("epoch")
     ax[1].legend()
     ax[2].plot(ep, [h["train_chamfer"] for h in history], label="train (final stage)")
     ax[2].plot(ep, [h["val_chamfer"] for h in history], label="validation (final stage)")
     ax[2].axhline(baseline["chamfer"], color="gray", ls="--", label="validation, Init")
-    ax[2].set_title("Chamfer l3 (m^2)")
+    ax[2].set_title("Chamfer l3 (relative^2)")
     ax[2].set_xlabel("epoch")
     ax[2].set_yscale("log")
     ax[2].legend()
@@ -131,19 +166,20 @@ def main():
     data = Path(a.data)
     train = ExportSet(data / "train", a.loss_size)
     val = ExportSet(data / "val", a.loss_size)
-    faces = train.faces
+    dev = torch.device(a.device)
+    faces = train.faces.to(dev)
     nv = train.vertices.shape[1]
-    nbrs = neighbour_table(faces, nv)
+    nbrs = neighbour_table(train.faces, nv).to(dev)
     edges = edges_of(faces)
     print(f"train: {len(train)} samples from {train.sources}")
     print(f"val: {len(val)} samples from {val.sources}")
-    model = RefineNet(nbrs, width=a.width, hidden=a.hidden, stages=a.stages)
+    model = RefineNet(nbrs, width=a.width, hidden=a.hidden, stages=a.stages).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=a.lr, amsgrad=True)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=2)
     state = {"epoch": 0, "history": [], "elapsed_s": 0.0, "best_val_depth": math.inf}
     last = run / "last.pt"
     if last.exists():
-        ck = torch.load(last, weights_only=False)
+        ck = torch.load(last, weights_only=False, map_location=dev)
         if ck["args"]["width"] != a.width or ck["args"]["stages"] != a.stages:
             raise SystemExit(f"{last} was trained with other model settings: use another --run")
         model.load_state_dict(ck["model"])
@@ -152,9 +188,9 @@ def main():
         state = ck["state"]
         torch.set_rng_state(ck["rng"])
         print(f"resumed from {last} at epoch {state['epoch']} ({state['elapsed_s'] / 60:.1f} min)")
-    base_d, base_c = evaluate(model, val, faces, a.samples, a.batch, a.seed, refine=False)
+    base_d, base_c = evaluate(model, val, faces, a.samples, a.batch, a.seed, refine=False, dev=dev, stride=a.val_stride)
     baseline = {"depth": base_d, "chamfer": base_c}
-    print(f"validation Init: depth L1 {base_d:.3f} m, Chamfer {base_c:.3f} m^2")
+    print(f"validation Init: depth L1 {base_d:.4f}, Chamfer {base_c:.5f} (relative)")
     gen = torch.Generator().manual_seed(a.seed + state["epoch"])
     rng = np.random.default_rng(a.seed + state["epoch"])
     n_params = sum(p.numel() for p in model.parameters())
@@ -166,8 +202,10 @@ def main():
         nb = 0
         for s in range(0, len(order) - a.batch + 1, a.batch):
             img, verts, cam, depth = train.batch(order[s : s + a.batch])
+            img = augment(img, gen)
+            img, verts, cam, depth = (t.to(dev) for t in (img, verts, cam, depth))
             out = model(img, verts, cam)
-            loss, parts = losses(out, verts, faces, nbrs, edges, cam, depth, a.samples, gen)
+            loss, parts = losses(out, verts, faces, nbrs, edges, cam, depth, a.samples, gen, a.squared_scale)
             if not torch.isfinite(loss):
                 print("non-finite loss, batch skipped")
                 opt.zero_grad()
@@ -182,7 +220,7 @@ def main():
             sums["chamfer"] += parts[f"s{a.stages}_chamfer"]
             if nb % 20 == 0:
                 print(f"  epoch {state['epoch'] + 1} batch {nb}: loss {loss.item():.3f} {parts}", flush=True)
-        vd, vc = evaluate(model, val, faces, a.samples, a.batch, a.seed)
+        vd, vc = evaluate(model, val, faces, a.samples, a.batch, a.seed, dev=dev, stride=a.val_stride)
         sched.step(vd)
         state["epoch"] += 1
         state["elapsed_s"] += time.time() - t0
@@ -199,14 +237,14 @@ def main():
         state["history"].append(rec)
         print(json.dumps(rec), flush=True)
         ck = {
-            "model": model.state_dict(),
+            "model": {k: v.cpu() for k, v in model.state_dict().items()},
             "opt": opt.state_dict(),
             "sched": sched.state_dict(),
             "state": state,
             "rng": torch.get_rng_state(),
             "args": vars(a),
-            "neighbours": nbrs,
-            "faces": faces,
+            "neighbours": nbrs.cpu(),
+            "faces": faces.cpu(),
             "train_sources": train.sources,
             "val_sources": val.sources,
             "baseline": baseline,
@@ -218,7 +256,7 @@ def main():
         torch.save(ck, last)
         (run / "history.json").write_text(json.dumps({"baseline": baseline, "history": state["history"]}, indent=1))
         plot(state["history"], baseline, run / "curves.png")
-    print(f"done: {state['epoch']} epochs, {state['elapsed_s'] / 60:.1f} min, best validation depth L1 {state['best_val_depth']:.3f} m")
+    print(f"done: {state['epoch']} epochs, {state['elapsed_s'] / 60:.1f} min, best validation depth L1 {state['best_val_depth']:.4f} (relative)")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,6 @@
-"""Loads the arrays written by `terrainmesh dataset export-training`."""
+"""Loads the arrays written by `terrainmesh dataset export-training` (contract
+`terrainmesh-refine/2`: vertices and, here, ground-truth depth in units of each sample's
+depth scale `scale_m`)."""
 
 import json
 from pathlib import Path
@@ -34,7 +36,7 @@ class ExportSet:
         if not dirs:
             raise FileNotFoundError(f"no exports under {root}: run training/make_data.sh")
         self.sources = []
-        inputs, verts, cams, depths = [], [], [], []
+        inputs, verts, cams, depths, scales = [], [], [], [], []
         self.meta = None
         for d in dirs:
             meta = json.loads((d / "meta.json").read_text())
@@ -46,14 +48,18 @@ class ExportSet:
             inputs.append(np.load(d / "inputs.npy", mmap_mode="r"))
             verts.append(np.load(d / "vertices.npy"))
             cams.append(np.load(d / "camera.npy"))
+            scale = np.load(d / "scale_m.npy").astype(np.float32)
+            scales.append(scale)
             factor = meta["image_width"] // loss_size
-            depths.append(downsample_depth(np.load(d / "depth_cm.npy"), factor))
+            # Ground truth in units of each sample's depth scale, like the vertices.
+            depths.append(downsample_depth(np.load(d / "depth_cm.npy"), factor) / scale[:, None, None])
             self.sources.append((d.name, len(cams[-1])))
         self.faces = torch.from_numpy(np.load(dirs[0] / "faces.npy").astype(np.int64))
         self.inputs = np.concatenate(inputs)
         self.vertices = torch.from_numpy(np.concatenate(verts))
         self.camera = torch.from_numpy(np.concatenate(cams))
         self.depth = torch.from_numpy(np.concatenate(depths))
+        self.scale_m = torch.from_numpy(np.concatenate(scales))
 
     def __len__(self):
         return len(self.camera)

@@ -1,4 +1,4 @@
-"""The refinement network: a ResNet-18-shaped backbone trained from scratch on 5 input
+"""The refinement network: a ResNet-18-shaped backbone trained from scratch on 6 input
 channels, bilinear vertex-image association on its four feature levels, and two stages of
 three Mesh R-CNN graph convolutions that each predict a full 3D offset per vertex.
 
@@ -36,7 +36,7 @@ class Backbone(nn.Module):
     """ResNet-18 layout ([2, 2, 2, 2] basic blocks) with widths w, 2w, 4w, 8w; returns the
     features of layer1..layer4 (strides 4, 8, 16, 32)."""
 
-    def __init__(self, width=16, in_channels=5):
+    def __init__(self, width=16, in_channels=6):
         super().__init__()
         w = width
         self.stem = nn.Sequential(
@@ -139,8 +139,11 @@ class RefineStage(nn.Module):
 
 
 class RefineNet(nn.Module):
-    """Inputs: image [B, 5, S, S], vertices [B, V, 3] (init mesh, camera frame, metres),
-    camera [B, 4]. Returns the vertices after each stage, metres."""
+    """Inputs: image [B, 6, S, S], vertices [B, V, 3] (init mesh, camera frame, in units of
+    the keyframe's depth scale, the median sparse depth), camera [B, 4]. Returns the
+    vertices after each stage in the same units. Nothing in the network knows metres, so
+    a keyframe seen from twice as high gets twice the offsets (contract
+    `terrainmesh-refine/2`)."""
 
     def __init__(self, neighbours, width=16, hidden=32, stages=2):
         super().__init__()
@@ -153,8 +156,7 @@ class RefineNet(nn.Module):
 
     def forward(self, image, vertices, camera):
         fmaps = self.backbone(image)
-        scale = vertices[..., 2].mean(dim=1).view(-1, 1, 1)
-        v = vertices / scale
+        v = vertices
         prev = None
         out = []
         for stage in self.stages:
@@ -162,7 +164,7 @@ class RefineNet(nn.Module):
             f = torch.cat([sample_bilinear(m, uv) for m in fmaps], dim=-1)
             off, prev = stage(f, v, prev, self.neighbours)
             v = v + off
-            out.append(v * scale)
+            out.append(v)
         return out
 
 

@@ -17,13 +17,14 @@ from terrainmesh_train.render import render_depth  # noqa: E402
 def main():
     ds = ExportSet(Path("training/data/val"), 128)
     img, verts, cam, _ = ds.batch(range(4))
-    # The export's channel 3 is the Rust rasterizer's 512 x 512 depth, 2 x 2 averaged, in km.
+    # The export's channel 3 is the Rust rasterizer's 512 x 512 depth, 2 x 2 averaged, in
+    # units of the sample's depth scale, like the vertices (contract terrainmesh-refine/2).
     full, drawn = render_depth(verts, ds.faces, cam, 512, 512, window=24)
     mine = full.view(4, 256, 2, 256, 2).mean((2, 4))
-    rust = img[:, 3] * 1000
+    rust = img[:, 3]
     err = (mine - rust).abs().max().item()
-    print(f"max |PyTorch - Rust| rendered depth: {err:.2e} m, drawn {drawn.float().mean():.3f}")
-    assert err < 1e-3
+    print(f"max |PyTorch - Rust| rendered depth: {err:.2e} of the depth scale, drawn {drawn.float().mean():.3f}")
+    assert err < 1e-5
     # Gradient of the mean depth w.r.t. one vertex's z, against a central difference.
     v = verts[:1].double().clone().requires_grad_(True)
     c = cam[:1].double()

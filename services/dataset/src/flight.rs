@@ -32,6 +32,75 @@ pub struct FlightPlan {
     /// disjoint training and test areas over one tile.
     #[serde(default = "default_region")]
     pub region: [f64; 4],
+    /// Instead of lanes: independent random poses (training data that spans altitudes,
+    /// tilts and headings within one sequence).
+    #[serde(default)]
+    pub random: Option<PoseRanges>,
+}
+
+/// Ranges of [`random_poses`]: altitude log-uniform in `altitude_m`, tilt from nadir
+/// uniform in `pitch_deg`, heading uniform over the circle, roll within the plan's
+/// `jitter_deg`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PoseRanges {
+    pub altitude_m: [f64; 2],
+    pub pitch_deg: [f64; 2],
+}
+
+/// `plan.frames` independent random poses over `area` (module docs of [`PoseRanges`]);
+/// a pose is kept when the footprint around the point it looks at has at least
+/// `plan.min_coverage` data (up to 200 tries per pose, then the best try).
+pub fn random_poses(
+    plan: &FlightPlan,
+    ranges: &PoseRanges,
+    k: &Intrinsics,
+    area: (f64, f64, f64, f64),
+    ground_z_m: f64,
+    coverage: &dyn Fn(f64, f64, f64) -> f64,
+) -> Vec<Pose> {
+    let (xmin, ymin, xmax, ymax) = area;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(plan.seed ^ 0x005e_ed0f_1a9e);
+    let [a0, a1] = ranges.altitude_m;
+    let [p0, p1] = ranges.pitch_deg;
+    let (la0, la1) = (a0.max(1.0).ln(), a1.max(a0.max(1.0)).ln());
+    let mut poses = Vec::with_capacity(plan.frames);
+    for _ in 0..plan.frames {
+        let mut best: Option<(f64, Pose)> = None;
+        for _ in 0..200 {
+            let alt = if la1 > la0 {
+                rng.random_range(la0..=la1).exp()
+            } else {
+                la0.exp()
+            };
+            let pitch = if p1 > p0 {
+                rng.random_range(p0..=p1)
+            } else {
+                p0
+            }
+            .to_radians();
+            let psi = rng.random_range(0.0..std::f64::consts::TAU);
+            let heading = Vector3::new(psi.cos(), psi.sin(), 0.0);
+            let x = rng.random_range(xmin..=xmax.max(xmin + 1e-9));
+            let y = rng.random_range(ymin..=ymax.max(ymin + 1e-9));
+            let look = Vector3::new(x, y, 0.0) + heading * alt * pitch.tan();
+            let footprint = alt * k.width as f64 / k.fx;
+            let cov = coverage(look.x, look.y, footprint);
+            let mut rot = camera_rotation(heading, pitch);
+            let roll = rng.random_range(-1.0..=1.0) * plan.jitter_deg.to_radians();
+            rot *= nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), roll).into_inner();
+            let pose = Pose::from_axes(Vector3::new(x, y, ground_z_m + alt), rot);
+            if best.as_ref().is_none_or(|(c, _)| cov > *c) {
+                best = Some((cov, pose));
+            }
+            if cov >= plan.min_coverage {
+                break;
+            }
+        }
+        if let Some((_, pose)) = best {
+            poses.push(pose);
+        }
+    }
+    poses
 }
 
 fn default_region() -> [f64; 4] {
@@ -66,6 +135,7 @@ impl Default for FlightPlan {
             seed: 0,
             min_coverage: default_min_coverage(),
             region: default_region(),
+            random: None,
         }
     }
 }
@@ -210,6 +280,45 @@ mod tests {
         }
         let again = plan(&fp, &k, (0.0, 0.0, 350.0, 370.0), 10.0, &full);
         assert_eq!(poses, again);
+    }
+
+    #[test]
+    fn random_poses_span_the_ranges() {
+        let k = Intrinsics::sensat_urban();
+        let fp = FlightPlan {
+            frames: 400,
+            seed: 5,
+            ..Default::default()
+        };
+        let r = PoseRanges {
+            altitude_m: [25.0, 200.0],
+            pitch_deg: [0.0, 25.0],
+        };
+        let full = |_: f64, _: f64, _: f64| 1.0;
+        let poses = random_poses(&fp, &r, &k, (0.0, 0.0, 300.0, 300.0), 10.0, &full);
+        assert_eq!(poses.len(), 400);
+        let alts: Vec<f64> = poses.iter().map(|p| p.translation_m.z - 10.0).collect();
+        assert!(
+            alts.iter()
+                .all(|a| (25.0 - 1e-9..=200.0 + 1e-9).contains(a))
+        );
+        // Log-uniform: about half below the geometric mean (70.7 m).
+        let below = alts.iter().filter(|a| **a < 70.7).count() as f64 / 400.0;
+        assert!((below - 0.5).abs() < 0.08, "{below}");
+        let tilts: Vec<f64> = poses
+            .iter()
+            .map(|p| {
+                let z = p
+                    .rotation
+                    .to_rotation_matrix()
+                    .matrix()
+                    .column(2)
+                    .into_owned();
+                (-z.z).clamp(-1.0, 1.0).acos().to_degrees()
+            })
+            .collect();
+        assert!(tilts.iter().all(|t| *t <= 25.0 + 2.1));
+        assert!(tilts.iter().any(|t| *t > 20.0) && tilts.iter().any(|t| *t < 5.0));
     }
 
     #[test]

@@ -1,8 +1,8 @@
 //! Rendering whole flights into the TerrainMesh layout.
 
-use crate::flight::{FlightPlan, plan};
+use crate::flight::{FlightPlan, plan, random_poses};
 use crate::layout::{FrameData, SequenceInfo, SequenceWriter};
-use crate::lidar::{auto_cell_m, dsm, orthophoto_texture, read_point_cloud, read_world_file};
+use crate::lidar::{auto_cell_m, dsm, orthophoto_texture, read_point_clouds, read_world_file};
 use crate::procedural::{SceneParams, procedural_scene};
 use crate::render::render_view;
 use crate::sparse::{NoiseModel, sparse_sets};
@@ -10,14 +10,15 @@ use crate::surface::Heightfield;
 use crate::{DatasetError, io};
 use serde_json::json;
 use std::path::{Path, PathBuf};
-use terrainmesh_geometry::{Intrinsics, Pose};
+use terrainmesh_geometry::{Intrinsics, Pose, SparsePoint};
 
 /// Where a flight's surface comes from.
 #[derive(Debug, Clone)]
 pub enum SurfaceSource {
     Procedural(SceneParams),
     Las {
-        path: PathBuf,
+        /// One tile, or adjacent tiles of one CRS merged into one surface.
+        paths: Vec<PathBuf>,
         /// Orthophoto with a world file beside it (`.wld`, `.jgw`, `.pgw` or `.tfw`).
         ortho: Option<PathBuf>,
         /// Metres per native unit (default: from the file's WKT).
@@ -40,14 +41,15 @@ pub fn build_surface(source: &SurfaceSource) -> Result<Heightfield, DatasetError
     match source {
         SurfaceSource::Procedural(p) => Ok(procedural_scene(p)),
         SurfaceSource::Las {
-            path,
+            paths,
             ortho,
             unit_m,
             cell_m,
         } => {
-            let cloud = read_point_cloud(path, *unit_m)?;
+            let cloud = read_point_clouds(paths, *unit_m)?;
             let cell = cell_m.unwrap_or_else(|| auto_cell_m(&cloud));
-            let mut hf = dsm(&cloud, cell, &path.display().to_string());
+            let names: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
+            let mut hf = dsm(&cloud, cell, &names.join(" + "));
             if let Some(img_path) = ortho {
                 let wld = world_file_for(img_path).ok_or_else(|| {
                     DatasetError::Invalid(format!(
@@ -71,6 +73,8 @@ pub struct RenderSettings {
     /// Sparse point counts, e.g. 500, 1000, 2000, 4000.
     pub counts: Vec<usize>,
     pub noise: NoiseModel,
+    /// Multiplies the noise model's inlier sigma and outlier magnitudes.
+    pub noise_scale: f64,
     pub seed: u64,
 }
 
@@ -83,12 +87,28 @@ pub fn render_frame(hf: &Heightfield, s: &RenderSettings, pose: &Pose, index: us
         &view.depth_m,
         &s.counts,
         s.noise,
+        s.noise_scale,
         s.seed.wrapping_add(index as u64),
     );
     FrameData {
+        sigma: sets
+            .iter()
+            .map(|set| {
+                let at: Vec<SparsePoint> = set
+                    .points
+                    .iter()
+                    .zip(&set.sigma_m)
+                    .map(|(p, sig)| SparsePoint {
+                        depth_m: *sig,
+                        ..*p
+                    })
+                    .collect();
+                (set.count, io::sparse_image(k.width, k.height, &at))
+            })
+            .collect(),
         sparse: sets
             .into_iter()
-            .map(|(n, pts)| (n, io::sparse_image(k.width, k.height, &pts)))
+            .map(|set| (set.count, io::sparse_image(k.width, k.height, &set.points)))
             .collect(),
         rgb: view.rgb,
         depth_m: view.depth_m,
@@ -100,13 +120,23 @@ pub fn render_frame(hf: &Heightfield, s: &RenderSettings, pose: &Pose, index: us
 /// The poses of the flight over the surface.
 pub fn flight_poses(hf: &Heightfield, s: &RenderSettings) -> Vec<Pose> {
     let (_, median, _) = hf.height_stats();
-    plan(
-        &s.plan,
-        &s.intrinsics,
-        s.plan.region_of(hf.extent()),
-        median,
-        &hf.coverage_fn(),
-    )
+    match &s.plan.random {
+        Some(ranges) => random_poses(
+            &s.plan,
+            ranges,
+            &s.intrinsics,
+            s.plan.region_of(hf.extent()),
+            median,
+            &hf.coverage_fn(),
+        ),
+        None => plan(
+            &s.plan,
+            &s.intrinsics,
+            s.plan.region_of(hf.extent()),
+            median,
+            &hf.coverage_fn(),
+        ),
+    }
 }
 
 /// Summary of a rendered sequence.
@@ -139,6 +169,7 @@ pub fn render_sequence(
             },
             "flight": s.plan,
             "noise": s.noise,
+            "noise_scale": s.noise_scale,
             "seed": s.seed,
             "sparse_counts": s.counts,
             "world_frame": "local ENU (x east, y north, z up), metres",

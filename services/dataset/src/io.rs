@@ -117,6 +117,37 @@ pub fn sparse_points(sparse: &DepthImage) -> Vec<SparsePoint> {
         .collect()
 }
 
+/// The points of a sparse depth image and, when a sigma image is given, each point's
+/// sigma (the sigma image's value at the point's pixel). Errors when a point has no
+/// sigma there.
+pub fn sparse_points_with_sigma(
+    sparse: &DepthImage,
+    sigma: Option<&DepthImage>,
+) -> Result<(Vec<SparsePoint>, Option<Vec<f64>>), DatasetError> {
+    let points = sparse_points(sparse);
+    let Some(sig) = sigma else {
+        return Ok((points, None));
+    };
+    if sig.width != sparse.width || sig.height != sparse.height {
+        return Err(DatasetError::Layout(
+            "sigma image size differs from the sparse depth image".into(),
+        ));
+    }
+    let w = sparse.width as usize;
+    let mut out = Vec::with_capacity(points.len());
+    for p in &points {
+        let v = sig.data[p.v.floor() as usize * w + p.u.floor() as usize];
+        if !(v > 0.0 && v.is_finite()) {
+            return Err(DatasetError::Layout(format!(
+                "no sigma at sparse point ({}, {})",
+                p.u, p.v
+            )));
+        }
+        out.push(v as f64);
+    }
+    Ok((points, Some(out)))
+}
+
 /// A sparse depth image holding `points` (at their pixels; later points overwrite).
 pub fn sparse_image(width: u32, height: u32, points: &[SparsePoint]) -> DepthImage {
     let mut img = DepthImage::empty_depth(width, height);

@@ -5,6 +5,8 @@
 //! SEQ/Images/NNNN.png         RGB 8-bit
 //! SEQ/Depths/NNNN.png         16-bit, metres = value / 100, 0 = invalid
 //! SEQ/Pcds_{500,...}/NNNN.png sparse depth, same encoding
+//! SEQ/Sigmas_{500,...}/NNNN.png reported depth sigma of each sparse point, same encoding
+//!                             (terrainmesh's addition, optional; at least 1 cm)
 //! SEQ/Semantics_5/NNNN.png    8-bit class ids 0-4 (optional)
 //! SEQ/poses.txt               `idx tx ty tz qx qy qz qw`, world_from_camera, TUM order
 //! SEQ/camera.json             intrinsics and provenance (terrainmesh's addition, optional)
@@ -25,6 +27,11 @@ pub const CAMERA: &str = "camera.json";
 /// Folder name of the sparse depth images with `count` points.
 pub fn pcds_dir(count: usize) -> String {
     format!("Pcds_{count}")
+}
+
+/// Folder name of the sparse points' reported sigmas with `count` points.
+pub fn sigmas_dir(count: usize) -> String {
+    format!("Sigmas_{count}")
 }
 
 /// `camera.json`: intrinsics plus how the sequence was made.
@@ -178,6 +185,16 @@ impl Sequence {
         io::read_depth(&self.path(&pcds_dir(count), i))
     }
 
+    /// Reported sigmas of the `count`-point set, `None` when the sequence has none.
+    pub fn sigma(&self, i: usize, count: usize) -> Result<Option<DepthImage>, DatasetError> {
+        let p = self.path(&sigmas_dir(count), i);
+        if p.is_file() {
+            io::read_depth(&p).map(Some)
+        } else {
+            Ok(None)
+        }
+    }
+
     /// Ground-truth labels, `None` when the sequence has no `Semantics_5/`.
     pub fn semantics(&self, i: usize) -> Result<Option<Image<u8>>, DatasetError> {
         let p = self.path(SEMANTICS, i);
@@ -197,6 +214,8 @@ pub struct FrameData {
     pub labels: Option<Image<u8>>,
     /// `(count, sparse depth image)` per point count.
     pub sparse: Vec<(usize, DepthImage)>,
+    /// `(count, reported sigma image)` per point count (at the sparse points' pixels).
+    pub sigma: Vec<(usize, DepthImage)>,
     pub world_from_camera: Pose,
 }
 
@@ -235,6 +254,17 @@ impl SequenceWriter {
             let dir = self.root.join(pcds_dir(*count));
             std::fs::create_dir_all(&dir).map_err(|e| DatasetError::io(&dir, e))?;
             io::write_depth(&dir.join(&file), img)?;
+        }
+        for (count, img) in &frame.sigma {
+            let dir = self.root.join(sigmas_dir(*count));
+            std::fs::create_dir_all(&dir).map_err(|e| DatasetError::io(&dir, e))?;
+            let mut at_least_cm = img.clone();
+            for v in &mut at_least_cm.data {
+                if *v > 0.0 {
+                    *v = v.max(0.01);
+                }
+            }
+            io::write_depth(&dir.join(&file), &at_least_cm)?;
         }
         self.poses
             .push(frame.world_from_camera.to_tum_line(self.count));
@@ -314,6 +344,7 @@ mod tests {
             },
             counts: vec![50, 100],
             noise: NoiseModel::Slam,
+            noise_scale: 1.0,
             seed: 4,
         };
         let info = SequenceInfo {
@@ -342,6 +373,15 @@ mod tests {
             }
             let sp = seq.sparse(i, 100).expect("sparse");
             assert_eq!(sp.data.iter().filter(|v| **v > 0.0).count(), 100);
+            let sig = seq.sigma(i, 100).expect("sigma").expect("sigmas written");
+            let (pts, sigma) = io::sparse_points_with_sigma(&sp, Some(&sig)).expect("pair");
+            let sigma = sigma.expect("sigma per point");
+            assert_eq!(pts.len(), sigma.len());
+            for (p, s) in pts.iter().zip(&sigma) {
+                // SLAM's nominal sigma at the measured depth, 1 cm encoding.
+                let want = crate::sparse::slam_sigma_m(p.depth_m).max(0.01);
+                assert!((s - want).abs() < 0.006 + 0.01 * want, "{s} vs {want}");
+            }
             let p = seq.frames[i].world_from_camera;
             assert!((p.translation_m - f.world_from_camera.translation_m).norm() < 1e-5);
             assert!(p.rotation.angle_to(&f.world_from_camera.rotation) < 1e-7);

@@ -24,7 +24,7 @@
 
 use crate::DatasetError;
 use crate::surface::{Heightfield, Texture, UvMap};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use terrainmesh_geometry::{Image, classes};
 
 /// TerrainMesh class of an ASPRS LAS class (table in the module docs).
@@ -50,6 +50,9 @@ pub struct PointCloud {
     pub origin_native: [f64; 2],
     /// Metres per native linear unit.
     pub unit_m: f64,
+    /// Whether any point has a non-black colour (Delft's and Sevilla's clouds have none:
+    /// their surfaces are textured from their classes, [`class_colors`]).
+    pub has_color: bool,
 }
 
 /// The linear unit (metres per unit) of the last `UNIT`/`LENGTHUNIT` of a WKT string.
@@ -89,6 +92,54 @@ pub fn wkt_linear_unit_m(wkt: &str) -> Option<f64> {
 
 /// Reads a LAS or LAZ file. `unit_m` overrides the unit found in the file.
 pub fn read_point_cloud(path: &Path, unit_m: Option<f64>) -> Result<PointCloud, DatasetError> {
+    read_point_cloud_at(path, unit_m, None)
+}
+
+/// Reads adjacent LAS/LAZ tiles into one cloud (local frame centred on their joint
+/// bounds). They must share one CRS; `unit_m` as in [`read_point_cloud`].
+pub fn read_point_clouds(
+    paths: &[PathBuf],
+    unit_m: Option<f64>,
+) -> Result<PointCloud, DatasetError> {
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for path in paths {
+        let reader = las::Reader::from_path(path).map_err(|e| DatasetError::Las {
+            path: path.clone(),
+            reason: e.to_string(),
+        })?;
+        let b = reader.header().bounds();
+        lo = [lo[0].min(b.min.x), lo[1].min(b.min.y)];
+        hi = [hi[0].max(b.max.x), hi[1].max(b.max.y)];
+    }
+    let Some(first) = paths.first() else {
+        return Err(DatasetError::Invalid("no point cloud files given".into()));
+    };
+    let origin = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
+    let mut cloud = read_point_cloud_at(first, unit_m, Some(origin))?;
+    for path in &paths[1..] {
+        let more = read_point_cloud_at(path, unit_m, Some(origin))?;
+        if (more.unit_m - cloud.unit_m).abs() > 1e-12 {
+            return Err(DatasetError::Invalid(format!(
+                "{}: unit {} m differs from {} m of {}",
+                path.display(),
+                more.unit_m,
+                cloud.unit_m,
+                first.display()
+            )));
+        }
+        cloud.xyz.extend(more.xyz);
+        cloud.rgb.extend(more.rgb);
+        cloud.las_class.extend(more.las_class);
+        cloud.has_color |= more.has_color;
+    }
+    Ok(cloud)
+}
+
+fn read_point_cloud_at(
+    path: &Path,
+    unit_m: Option<f64>,
+    origin: Option<[f64; 2]>,
+) -> Result<PointCloud, DatasetError> {
     let err = |reason: String| DatasetError::Las {
         path: path.to_path_buf(),
         reason,
@@ -108,7 +159,7 @@ pub fn read_point_cloud(path: &Path, unit_m: Option<f64>) -> Result<PointCloud, 
     }
     let unit = unit.unwrap_or(1.0);
     let b = header.bounds();
-    let origin = [(b.min.x + b.max.x) / 2.0, (b.min.y + b.max.y) / 2.0];
+    let origin = origin.unwrap_or([(b.min.x + b.max.x) / 2.0, (b.min.y + b.max.y) / 2.0]);
     let data = reader.read_all().map_err(|e| err(e.to_string()))?;
     let mut cloud = PointCloud {
         xyz: Vec::with_capacity(data.len()),
@@ -116,13 +167,16 @@ pub fn read_point_cloud(path: &Path, unit_m: Option<f64>) -> Result<PointCloud, 
         las_class: Vec::with_capacity(data.len()),
         origin_native: origin,
         unit_m: unit,
+        has_color: false,
     };
     let mut max_channel = 0u16;
+    let mut any_color = false;
     let mut raw_rgb = Vec::with_capacity(data.len());
     for p in data.points() {
         let p = p.map_err(|e| err(e.to_string()))?;
         let class: u8 = p.classification.into();
-        if class == 7 || class == 18 || p.is_withheld {
+        // 7 / 18: noise; 12: overlap points of neighbouring strips (duplicates).
+        if class == 7 || class == 12 || class == 18 || p.is_withheld {
             continue;
         }
         cloud.xyz.push([
@@ -130,6 +184,9 @@ pub fn read_point_cloud(path: &Path, unit_m: Option<f64>) -> Result<PointCloud, 
             (p.y - origin[1]) * unit,
             p.z * unit,
         ]);
+        any_color |= p
+            .color
+            .is_some_and(|c| c.red > 0 || c.green > 0 || c.blue > 0);
         let c = p
             .color
             .map(|c| [c.red, c.green, c.blue])
@@ -144,6 +201,7 @@ pub fn read_point_cloud(path: &Path, unit_m: Option<f64>) -> Result<PointCloud, 
         .into_iter()
         .map(|c| c.map(|v| (v >> shift) as u8))
         .collect();
+    cloud.has_color = any_color;
     if cloud.xyz.is_empty() {
         return Err(err("no usable points".into()));
     }
@@ -260,7 +318,59 @@ pub fn dsm(cloud: &PointCloud, cell_m: f64, source: &str) -> Heightfield {
         }
     }
     hf.fill_holes(3);
+    if !cloud.has_color {
+        class_colors(&mut hf);
+    }
     hf
+}
+
+/// Colours a surface from its classes, for clouds without RGB: a base colour per class
+/// (ground earth, vegetation green, building roof tones, road grey, other blue-grey),
+/// varied by value noise at 1.5 and 6 m and by hillshade (sun from the north-west, 45
+/// degrees up), so images have the texture keypoints and the network need (the
+/// geometry is real; the colours are not).
+pub fn class_colors(hf: &mut Heightfield) {
+    let base = |class: u8| -> [f64; 3] {
+        match class {
+            classes::GROUND => [128.0, 116.0, 96.0],
+            classes::VEGETATION => [64.0, 108.0, 48.0],
+            classes::BUILDING => [168.0, 112.0, 92.0],
+            classes::ROAD => [112.0, 112.0, 116.0],
+            _ => [92.0, 104.0, 112.0],
+        }
+    };
+    let cell = hf.cell_m;
+    let h = |r: usize, c: usize| -> f64 {
+        let v = hf.height_m[hf.idx(r, c)];
+        if v.is_finite() { v as f64 } else { f64::NAN }
+    };
+    let (az, el) = (315f64.to_radians(), 45f64.to_radians());
+    let sun = [el.cos() * az.sin(), el.cos() * az.cos(), el.sin()];
+    let mut colors = hf.color.clone();
+    for r in 0..hf.ny {
+        for c in 0..hf.nx {
+            let i = hf.idx(r, c);
+            let z = h(r, c);
+            let (rl, rh) = (r.saturating_sub(1), (r + 1).min(hf.ny - 1));
+            let (cl, ch) = (c.saturating_sub(1), (c + 1).min(hf.nx - 1));
+            let dzdx = (h(r, ch) - h(r, cl)) / ((ch - cl).max(1) as f64 * cell);
+            let dzdy = (h(rh, c) - h(rl, c)) / ((rh - rl).max(1) as f64 * cell);
+            let shade = if z.is_finite() && dzdx.is_finite() && dzdy.is_finite() {
+                let n = [-dzdx, -dzdy, 1.0];
+                let len = (n[0] * n[0] + n[1] * n[1] + 1.0).sqrt();
+                ((n[0] * sun[0] + n[1] * sun[1] + n[2] * sun[2]) / len).clamp(0.15, 1.0)
+            } else {
+                0.7
+            };
+            let (x, y) = (c as f64 * cell, r as f64 * cell);
+            let fine = crate::procedural::value_noise(x, y, 1.5, 1);
+            let coarse = crate::procedural::value_noise(x, y, 6.0, 2);
+            let vary = 0.7 + 0.35 * fine + 0.25 * coarse;
+            let b = base(hf.class[i]);
+            colors[i] = b.map(|v| (v * vary * (0.45 + 0.75 * shade)).clamp(0.0, 255.0) as u8);
+        }
+    }
+    hf.color = colors;
 }
 
 #[cfg(test)]
@@ -273,6 +383,66 @@ mod tests {
         assert_eq!(wkt_linear_unit_m(feet), Some(0.3048));
         let metre = r#"PROJCRS["RGF93 / Lambert-93",BASEGEOGCRS["RGF93",ELLIPSOID["GRS 1980",6378137,298.25,LENGTHUNIT["metre",1]]],CS[Cartesian,2],LENGTHUNIT["metre",1]]"#;
         assert_eq!(wkt_linear_unit_m(metre), Some(1.0));
+    }
+
+    /// Class textures: classes get distinct mean colours, and a flat class area still has
+    /// texture (noise), and a slope facing away from the sun is darker.
+    #[test]
+    fn class_colors_separate_classes_and_carry_texture() {
+        let mut hf = Heightfield::new(0.0, 0.0, 0.5, 80, 40, "test");
+        for r in 0..40 {
+            for c in 0..80 {
+                let k = hf.idx(r, c);
+                hf.height_m[k] = 0.0;
+                hf.class[k] = if c < 40 {
+                    classes::GROUND
+                } else {
+                    classes::VEGETATION
+                };
+            }
+        }
+        class_colors(&mut hf);
+        let stats = |c0: usize, c1: usize| {
+            let v: Vec<[f64; 3]> = (0..40)
+                .flat_map(|r| (c0..c1).map(move |c| (r, c)))
+                .map(|(r, c)| hf.color[hf.idx(r, c)].map(|x| x as f64))
+                .collect();
+            let mean = [0, 1, 2].map(|i| v.iter().map(|p| p[i]).sum::<f64>() / v.len() as f64);
+            let sd =
+                (v.iter().map(|p| (p[1] - mean[1]).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
+            (mean, sd)
+        };
+        let (ground, sd_ground) = stats(0, 40);
+        let (veg, _) = stats(40, 80);
+        assert!(
+            veg[1] > veg[0] && ground[0] > ground[1],
+            "{ground:?} {veg:?}"
+        );
+        assert!(
+            sd_ground > 5.0,
+            "flat ground has no texture: sd {sd_ground}"
+        );
+        // A 45 degree slope rising to the west faces east, away from the north-west sun.
+        let mut tilted = hf.clone();
+        for r in 0..40 {
+            for c in 0..80 {
+                let k = tilted.idx(r, c);
+                tilted.height_m[k] = (80 - c) as f32 * 0.5;
+                tilted.class[k] = classes::GROUND;
+            }
+        }
+        let flat = hf.clone();
+        class_colors(&mut tilted);
+        let lum = |h: &Heightfield| {
+            (0..40)
+                .flat_map(|r| (1..39).map(move |c| (r, c)))
+                .map(|(r, c)| h.color[h.idx(r, c)].iter().map(|x| *x as f64).sum::<f64>())
+                .sum::<f64>()
+        };
+        assert!(
+            lum(&tilted) < lum(&flat),
+            "hillshade: an east-facing slope is darker"
+        );
     }
 
     #[test]
@@ -290,6 +460,7 @@ mod tests {
             xyz: vec![],
             rgb: vec![],
             las_class: vec![],
+            has_color: true,
             origin_native: [1000.0, 2000.0],
             unit_m: 0.5,
         };

@@ -41,7 +41,7 @@ fn hash(ix: i64, iy: i64, seed: u64) -> f64 {
 }
 
 /// Smooth value noise in [0, 1) with features of about `scale` metres.
-fn value_noise(x: f64, y: f64, scale: f64, seed: u64) -> f64 {
+pub(crate) fn value_noise(x: f64, y: f64, scale: f64, seed: u64) -> f64 {
     let (fx, fy) = (x / scale, y / scale);
     let (ix, iy) = (fx.floor() as i64, fy.floor() as i64);
     let (tx, ty) = (fx - ix as f64, fy - iy as f64);

@@ -12,7 +12,25 @@
 //! - `slam`: triangulation-like error, Gaussian with sigma = 2.5e-4 * d^2 m (0.9 m at 60 m,
 //!   2.5 m at 100 m), plus 2 % outliers off by 10-30 % of the depth. Mean |error| is about
 //!   1.0 m at 60 m and 2.4 m at 100 m range, like the paper's SLAM points (1-2.5 m).
-//!   A point's noise depends only on the seed and its pixel, so nested sets agree.
+//! - `sfm`: structure-from-motion-like, fitted to the real SfM points of the SensatUrban
+//!   frame (`SparseDepth.png` vs `GT_Depth.png`, depths 55-75 m: median |error| 0.36 m,
+//!   30 % > 1 m, 21.7 % > 2 m, 13.6 % > 5 m, 8.1 % > 10 m, 0.2 % > 20 m, mean signed
+//!   +1.5 m, 95 % of the > 5 m errors too far). Inliers: Gaussian with
+//!   sigma = 8.4e-5 * d^2 m (0.39 m at 68 m); 22 % outliers off by a relative
+//!   `0.02 + 0.23 u^1.5` (u uniform in [0, 1): 2-25 % of the depth, median 10 %), too far
+//!   with probability 0.9. At 68 m this gives median |error| about 0.35 m, 13-14 % > 5 m,
+//!   7 % > 10 m, mean signed +1.4 m (test `sfm_noise_matches_the_real_frame`).
+//!
+//! Every model takes a scale (`dataset render --noise-scale`) that multiplies its
+//! inlier sigma and its outlier magnitudes. A point's noise depends only on the seed
+//! and its pixel, so nested sets agree.
+//!
+//! Reported sigma (what a drone would send as `Keypoints.sigma_m`, written as
+//! `Sigmas_N/`): the model's nominal inlier sigma at the measured depth (`none`: 0.2 %
+//! of the depth, a drone claiming near-exact depth); for `sfm` each point's own sigma,
+//! the nominal one times a log-normal factor (sigma of its log 0.25), with which its
+//! inlier error is drawn (per-point covariances vary and mean something). Outliers
+//! report a sigma like inliers: the drone does not know which points are wrong.
 
 use rand::{Rng, SeedableRng};
 use rand_distr_free::standard_normal;
@@ -25,6 +43,7 @@ use terrainmesh_geometry::{DepthImage, Image, SparsePoint};
 pub enum NoiseModel {
     None,
     Slam,
+    Sfm,
 }
 
 impl std::str::FromStr for NoiseModel {
@@ -33,8 +52,9 @@ impl std::str::FromStr for NoiseModel {
         match s {
             "none" => Ok(Self::None),
             "slam" => Ok(Self::Slam),
+            "sfm" => Ok(Self::Sfm),
             other => Err(format!(
-                "unknown noise model `{other}` (expected none or slam)"
+                "unknown noise model `{other}` (expected none, slam or sfm)"
             )),
         }
     }
@@ -58,25 +78,74 @@ mod rand_distr_free {
     }
 }
 
+/// Sigma of the SfM model's inliers at depth `d` metres.
+pub fn sfm_sigma_m(d: f64) -> f64 {
+    8.4e-5 * d * d
+}
+
+/// Fraction of SfM outliers and the probability that one is too far.
+pub const SFM_OUTLIER_FRACTION: f64 = 0.22;
+pub const SFM_TOO_FAR: f64 = 0.9;
+
+/// The sigma a drone reports with a `none` (exact) keypoint, as a fraction of the depth.
+pub const EXACT_REPORTED_SIGMA_REL: f64 = 0.002;
+
+/// A keypoint as a front end would report it: measured depth and reported sigma.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measurement {
+    pub depth_m: f64,
+    pub sigma_m: f64,
+}
+
 /// The depth a SLAM front end would report for a keypoint of true depth `d` at pixel
-/// index `pixel`.
+/// index `pixel` (noise scale 1).
 pub fn noisy_depth(model: NoiseModel, d: f64, pixel: usize, seed: u64) -> f64 {
-    match model {
-        NoiseModel::None => d,
+    measure(model, 1.0, d, pixel, seed).depth_m
+}
+
+/// Measured depth and reported sigma of a keypoint of true depth `d` under `model` with
+/// its noise scaled by `scale` (module docs).
+pub fn measure(model: NoiseModel, scale: f64, d: f64, pixel: usize, seed: u64) -> Measurement {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+        seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ pixel as u64,
+    );
+    let (depth, nominal) = match model {
+        NoiseModel::None => (d, EXACT_REPORTED_SIGMA_REL * d),
         NoiseModel::Slam => {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
-                seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ pixel as u64,
-            );
             let noisy = if rng.random::<f64>() < SLAM_OUTLIER_FRACTION {
-                let mag = rng.random_range(0.1..0.3);
+                let mag = scale * rng.random_range(0.1..0.3);
                 let sign = if rng.random::<bool>() { 1.0 } else { -1.0 };
                 d * (1.0 + sign * mag)
             } else {
-                d + slam_sigma_m(d) * standard_normal(&mut rng)
+                d + scale * slam_sigma_m(d) * standard_normal(&mut rng)
             };
-            noisy.max(0.05 * d)
+            (noisy, scale * slam_sigma_m(d))
         }
-    }
+        NoiseModel::Sfm => {
+            // Per-point sigma (what the drone reports), and inliers are drawn with it.
+            let sigma = scale * sfm_sigma_m(d) * (0.25 * standard_normal(&mut rng)).exp();
+            let noisy = if rng.random::<f64>() < SFM_OUTLIER_FRACTION {
+                let u: f64 = rng.random();
+                let mag = scale * (0.02 + 0.23 * u.powf(1.5));
+                let sign = if rng.random::<f64>() < SFM_TOO_FAR {
+                    1.0
+                } else {
+                    -1.0
+                };
+                d * (1.0 + sign * mag)
+            } else {
+                d + sigma * standard_normal(&mut rng)
+            };
+            (noisy, sigma)
+        }
+    };
+    let depth_m = depth.max(0.05 * d);
+    // Reported from the measured depth (the drone does not know the true one).
+    let sigma_m = match model {
+        NoiseModel::None => nominal,
+        _ => nominal * (depth_m / d).powi(2),
+    };
+    Measurement { depth_m, sigma_m }
 }
 
 /// Shi-Tomasi corner response per pixel of an RGB image.
@@ -210,30 +279,43 @@ pub fn select_keypoints(
     order
 }
 
-/// Nested sparse point sets for every count in `counts`, with `model` noise.
+/// One sparse point set: the points and the sigma each would be reported with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SparseSet {
+    pub count: usize,
+    pub points: Vec<SparsePoint>,
+    pub sigma_m: Vec<f64>,
+}
+
+/// Nested sparse point sets for every count in `counts`, with `model` noise at `scale`.
 pub fn sparse_sets(
     rgb: &Image<u8>,
     depth: &DepthImage,
     counts: &[usize],
     model: NoiseModel,
+    scale: f64,
     seed: u64,
-) -> Vec<(usize, Vec<SparsePoint>)> {
+) -> Vec<SparseSet> {
     let max = counts.iter().copied().max().unwrap_or(0);
     let order = select_keypoints(rgb, depth, max, seed);
     let w = depth.width as usize;
-    let all: Vec<SparsePoint> = order
+    let all: Vec<(SparsePoint, f64)> = order
         .iter()
         .map(|&i| {
-            SparsePoint::at_pixel(
-                i / w,
-                i % w,
-                noisy_depth(model, depth.data[i] as f64, i, seed),
-            )
+            let m = measure(model, scale, depth.data[i] as f64, i, seed);
+            (SparsePoint::at_pixel(i / w, i % w, m.depth_m), m.sigma_m)
         })
         .collect();
     counts
         .iter()
-        .map(|&n| (n, all[..n.min(all.len())].to_vec()))
+        .map(|&n| {
+            let part = &all[..n.min(all.len())];
+            SparseSet {
+                count: n,
+                points: part.iter().map(|x| x.0).collect(),
+                sigma_m: part.iter().map(|x| x.1).collect(),
+            }
+        })
         .collect()
 }
 
@@ -260,11 +342,12 @@ mod tests {
     fn keypoints_sit_on_corners_and_are_nested() {
         let rgb = checker(128, 16);
         let depth = DepthImage::filled(128, 128, 1, 50.0);
-        let sets = sparse_sets(&rgb, &depth, &[10, 40], NoiseModel::None, 1);
-        assert_eq!(sets[0].1.len(), 10);
-        assert_eq!(sets[1].1[..10], sets[0].1[..]);
+        let sets = sparse_sets(&rgb, &depth, &[10, 40], NoiseModel::None, 1.0, 1);
+        assert_eq!(sets[0].points.len(), 10);
+        assert_eq!(sets[1].points[..10], sets[0].points[..]);
+        assert!(sets[1].sigma_m.iter().all(|s| (s - 0.1).abs() < 1e-12));
         // The strongest corners are checkerboard corners: within 2 px of a multiple of 16.
-        for p in &sets[0].1 {
+        for p in &sets[0].points {
             let near = |x: f64| {
                 let m = x.rem_euclid(16.0);
                 m.min(16.0 - m) <= 2.5
@@ -296,5 +379,60 @@ mod tests {
             noisy_depth(NoiseModel::Slam, d, 17, 3),
             noisy_depth(NoiseModel::Slam, d, 17, 3)
         );
+    }
+
+    /// The SfM model against the statistics of the real SfM points of the SensatUrban
+    /// frame (module docs), at its median depth of 68 m.
+    #[test]
+    fn sfm_noise_matches_the_real_frame() {
+        let n = 40000;
+        let d = 68.4;
+        let errs: Vec<f64> = (0..n)
+            .map(|i| measure(NoiseModel::Sfm, 1.0, d, i, 11).depth_m - d)
+            .collect();
+        let frac = |t: f64| errs.iter().filter(|e| e.abs() > t).count() as f64 / n as f64;
+        let mut abs: Vec<f64> = errs.iter().map(|e| e.abs()).collect();
+        abs.sort_by(f64::total_cmp);
+        let median = abs[n / 2];
+        let mean_signed = errs.iter().sum::<f64>() / n as f64;
+        // Real frame: 0.355 m, 13.6 %, 8.1 %, 0.2 %, +1.51 m.
+        assert!((median - 0.355).abs() < 0.06, "median |error| {median}");
+        assert!((frac(5.0) - 0.136).abs() < 0.02, "> 5 m: {}", frac(5.0));
+        assert!((frac(10.0) - 0.081).abs() < 0.02, "> 10 m: {}", frac(10.0));
+        assert!(frac(20.0) < 0.01, "> 20 m: {}", frac(20.0));
+        assert!(
+            (mean_signed - 1.51).abs() < 0.35,
+            "mean signed {mean_signed}"
+        );
+        let far = errs.iter().filter(|e| **e > 5.0).count() as f64;
+        assert!(
+            far / (frac(5.0) * n as f64) > 0.85,
+            "big errors are mostly too far"
+        );
+        // Noise scale 2 doubles the inlier spread.
+        let m2: Vec<f64> = (0..n)
+            .map(|i| (measure(NoiseModel::Sfm, 2.0, d, i, 11).depth_m - d).abs())
+            .filter(|e| *e < 0.015 * d)
+            .collect();
+        let m1: Vec<f64> = abs.iter().copied().filter(|e| *e < 0.0075 * d).collect();
+        let rms = |v: &[f64]| (v.iter().map(|e| e * e).sum::<f64>() / v.len() as f64).sqrt();
+        assert!(
+            (rms(&m2) / rms(&m1) - 2.0).abs() < 0.15,
+            "{} {}",
+            rms(&m2),
+            rms(&m1)
+        );
+        // Reported sigma: nominal inlier sigma with a log-normal spread, outliers too.
+        let sig: Vec<f64> = (0..n)
+            .map(|i| measure(NoiseModel::Sfm, 1.0, d, i, 11).sigma_m)
+            .collect();
+        let mut sorted = sig.clone();
+        sorted.sort_by(f64::total_cmp);
+        let med_sigma = sorted[n / 2];
+        assert!(
+            (med_sigma / sfm_sigma_m(d) - 1.0).abs() < 0.1,
+            "{med_sigma}"
+        );
+        assert!(sig.iter().all(|s| *s > 0.0 && s.is_finite()));
     }
 }

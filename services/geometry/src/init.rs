@@ -75,6 +75,60 @@ impl std::fmt::Debug for Workspace {
 /// The paper's Laplacian weight before scaling by `N_s / n`.
 pub const DEFAULT_LAPLACIAN_WEIGHT: f64 = 0.5;
 
+/// Smallest depth standard deviation a weight assumes, as a fraction of the depth (a
+/// reported sigma of 0 would otherwise give one point all the weight).
+pub const MIN_RELATIVE_SIGMA: f64 = 1e-3;
+/// Weights are kept within this factor of their median, so a handful of points with
+/// tiny reported sigmas cannot pin the mesh on their own.
+pub const MAX_WEIGHT_RATIO: f64 = 30.0;
+
+/// Data-row weights of eq. 13 from per-point depth standard deviations: the solve is in
+/// inverse depth, whose standard deviation is `sigma_rho = sigma_d / d^2`, so a point
+/// weighs `1 / sigma_rho^2`. Weights are bounded to [`MAX_WEIGHT_RATIO`] around their
+/// median and scaled to mean 1, so the data term keeps the paper's total weight `N_s`
+/// against the Laplacian. Scaling every depth and sigma by one factor leaves the
+/// weights unchanged. Errors on a length mismatch or a negative or non-finite sigma.
+pub fn inverse_depth_weights(
+    points: &[SparsePoint],
+    sigma_m: &[f64],
+) -> Result<Vec<f64>, GeometryError> {
+    if sigma_m.len() != points.len() {
+        return Err(GeometryError::Mismatch(
+            "keypoint sigmas",
+            format!("{} sigmas for {} points", sigma_m.len(), points.len()),
+        ));
+    }
+    let mut raw = Vec::with_capacity(points.len());
+    for (index, (p, s)) in points.iter().zip(sigma_m).enumerate() {
+        if !(s.is_finite() && *s >= 0.0) {
+            return Err(GeometryError::Mismatch(
+                "keypoint sigmas",
+                format!("sigma_m[{index}] = {s}: must be finite and >= 0"),
+            ));
+        }
+        if !(p.depth_m.is_finite() && p.depth_m > 0.0) {
+            return Err(GeometryError::BadDepth {
+                index,
+                depth_m: p.depth_m,
+            });
+        }
+        let sigma_d = s.max(MIN_RELATIVE_SIGMA * p.depth_m);
+        let sigma_rho = sigma_d / (p.depth_m * p.depth_m);
+        raw.push(1.0 / (sigma_rho * sigma_rho));
+    }
+    if raw.is_empty() {
+        return Ok(raw);
+    }
+    let mut sorted = raw.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted[sorted.len() / 2];
+    for w in &mut raw {
+        *w = w.clamp(median / MAX_WEIGHT_RATIO, median * MAX_WEIGHT_RATIO);
+    }
+    let mean = raw.iter().sum::<f64>() / raw.len() as f64;
+    Ok(raw.into_iter().map(|w| w / mean).collect())
+}
+
 /// Reusable solver for one grid size and camera.
 #[derive(Debug, Clone)]
 pub struct InitSolver {
@@ -248,24 +302,47 @@ impl InitSolver {
     /// 80-110 m with 500 SLAM points), and such huge triangles dominate area-weighted
     /// samples. [`InitResult::clamped`] counts the clamped vertices.
     pub fn solve(&self, points: &[SparsePoint]) -> Result<InitResult, GeometryError> {
+        self.solve_weighted(points, None)
+    }
+
+    /// [`InitSolver::solve`] with one weight per point on its data row (squared-residual
+    /// weight, as from [`inverse_depth_weights`]); `None` weighs every point 1.
+    pub fn solve_weighted(
+        &self,
+        points: &[SparsePoint],
+        weights: Option<&[f64]>,
+    ) -> Result<InitResult, GeometryError> {
         Self::validate_points(&self.intrinsics, points)?;
+        if let Some(w) = weights
+            && (w.len() != points.len() || w.iter().any(|x| !(x.is_finite() && *x > 0.0)))
+        {
+            return Err(GeometryError::Mismatch(
+                "point weights",
+                format!(
+                    "{} weights for {} points (each finite and > 0)",
+                    w.len(),
+                    points.len()
+                ),
+            ));
+        }
         let nv = self.grid.vertex_count();
         let w = (self.laplacian_weight * points.len() as f64 / nv as f64).powi(2);
         let mut values: Vec<f64> = self.ltl_values.iter().map(|v| v * w).collect();
         let mut rhs = Mat::<f64>::zeros(nv, 1);
         let mut min_rho = f64::INFINITY;
         let mut max_rho = 0.0f64;
-        for p in points {
+        for (i, p) in points.iter().enumerate() {
             let loc = self.grid.locate(p.u, p.v);
             let rho = 1.0 / p.depth_m;
+            let row_weight = weights.map_or(1.0, |w| w[i]);
             min_rho = min_rho.min(rho);
             max_rho = max_rho.max(rho);
             let slots = &self.face_slots[loc.face];
             for a in 0..3 {
-                rhs[(loc.vertices[a] as usize, 0)] += loc.weights[a] * rho;
+                rhs[(loc.vertices[a] as usize, 0)] += row_weight * loc.weights[a] * rho;
                 for b in 0..3 {
                     if loc.vertices[a] >= loc.vertices[b] {
-                        values[slots[a][b]] += loc.weights[a] * loc.weights[b];
+                        values[slots[a][b]] += row_weight * loc.weights[a] * loc.weights[b];
                     }
                 }
             }
@@ -349,6 +426,79 @@ mod tests {
                 SparsePoint::at_pixel(row, col, depth)
             })
             .collect()
+    }
+
+    #[test]
+    fn sigma_weights_are_scale_free_and_down_weight_uncertain_points() {
+        let k = Intrinsics::square(64, 64.0);
+        let pts = random_points(&k, 50, 3);
+        let sigma: Vec<f64> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| 2.5e-4 * p.depth_m * p.depth_m * (1.0 + (i % 5) as f64))
+            .collect();
+        let w = inverse_depth_weights(&pts, &sigma).expect("weights");
+        assert!((w.iter().sum::<f64>() / w.len() as f64 - 1.0).abs() < 1e-12);
+        let scaled: Vec<SparsePoint> = pts
+            .iter()
+            .map(|p| SparsePoint {
+                depth_m: 3.0 * p.depth_m,
+                ..*p
+            })
+            .collect();
+        let s3: Vec<f64> = sigma.iter().map(|s| 3.0 * s).collect();
+        let w3 = inverse_depth_weights(&scaled, &s3).expect("weights");
+        for (a, b) in w.iter().zip(&w3) {
+            assert!(
+                (a - b).abs() < 1e-9 * a,
+                "weights depend on the depth scale"
+            );
+        }
+        // sigma_rho = 2.5e-4 (1 + i%5): weight ~ 1 / (1 + i%5)^2.
+        assert!((w[0] / w[4] - 25.0).abs() < 1e-9);
+        assert!(inverse_depth_weights(&pts, &sigma[1..]).is_err());
+        let mut bad = sigma.clone();
+        bad[3] = f64::NAN;
+        assert!(inverse_depth_weights(&pts, &bad).is_err());
+    }
+
+    /// Equal weights are the unweighted solve; a point with a huge sigma stops mattering
+    /// (the weighted solve approaches the solve without it).
+    #[test]
+    fn weighted_solve_limits() {
+        let k = Intrinsics::square(64, 64.0);
+        let solver = InitSolver::new(GridMesh::new(8, 64, 64).expect("grid"), k).expect("solver");
+        let pts = random_points(&k, 60, 9);
+        let plain = solver.solve(&pts).expect("solve");
+        let ones = vec![1.0; pts.len()];
+        let same = solver.solve_weighted(&pts, Some(&ones)).expect("solve");
+        assert_eq!(plain.inverse_depth_per_m, same.inverse_depth_per_m);
+        // Corrupt point 0 by +50 %, then give it a tiny weight.
+        let mut bad = pts.clone();
+        bad[0].depth_m *= 1.5;
+        let mut w = vec![1.0; pts.len()];
+        w[0] = 1e-9;
+        let without: Vec<SparsePoint> = pts[1..].to_vec();
+        // Same Laplacian weight: the weight is (0.5 N_s / n)^2 with N_s = 60 in both.
+        let weighted = solver.solve_weighted(&bad, Some(&w)).expect("solve");
+        let mut w_without = vec![1.0; without.len()];
+        w_without[0] = 1.0;
+        let reference = InitSolver::with_weight(
+            GridMesh::new(8, 64, 64).expect("grid"),
+            k,
+            DEFAULT_LAPLACIAN_WEIGHT * 60.0 / 59.0,
+        )
+        .expect("solver")
+        .solve_weighted(&without, Some(&w_without))
+        .expect("solve");
+        for (a, b) in weighted
+            .inverse_depth_per_m
+            .iter()
+            .zip(&reference.inverse_depth_per_m)
+        {
+            assert!((a - b).abs() < 1e-6 * b, "{a} vs {b}");
+        }
+        assert!(solver.solve_weighted(&pts, Some(&ones[1..])).is_err());
     }
 
     /// Independent reference: a dense least-squares solve of the stacked system

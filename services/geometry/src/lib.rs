@@ -17,6 +17,7 @@ pub mod edt;
 pub mod error;
 pub mod gltf;
 pub mod grid;
+pub mod guard;
 pub mod image;
 pub mod init;
 pub mod keyframe;

@@ -1,5 +1,6 @@
 //! The per-frame reconstruction methods that need no learned model.
 
+use crate::init::inverse_depth_weights;
 use crate::{
     GeometryError, GridMesh, InitSolver, Intrinsics, SparsePoint, TriMesh, sdtri::sdtri_mesh,
 };
@@ -68,11 +69,27 @@ impl Reconstructor {
         k: &Intrinsics,
         points: &[SparsePoint],
     ) -> Result<TriMesh, GeometryError> {
+        self.run_with_sigma(method, k, points, None)
+    }
+
+    /// [`Reconstructor::run`] with optional per-point depth standard deviations (metres):
+    /// the initialization then weighs each point by its inverse-depth precision
+    /// ([`inverse_depth_weights`]); SD-tri ignores them.
+    pub fn run_with_sigma(
+        &self,
+        method: Method,
+        k: &Intrinsics,
+        points: &[SparsePoint],
+        sigma_m: Option<&[f64]>,
+    ) -> Result<TriMesh, GeometryError> {
         match method {
             Method::SdTri => sdtri_mesh(k, points),
             Method::Init { grid_n } => {
                 let solver = self.solver(grid_n, k)?;
-                let r = solver.solve(points)?;
+                let weights = sigma_m
+                    .map(|s| inverse_depth_weights(points, s))
+                    .transpose()?;
+                let r = solver.solve_weighted(points, weights.as_deref())?;
                 Ok(TriMesh::new(
                     r.vertices_camera_m,
                     solver.grid().faces.clone(),

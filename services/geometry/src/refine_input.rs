@@ -1,47 +1,85 @@
-//! The input tensors of the learned refinement network (contract `terrainmesh-refine/1`).
+//! The input tensors of the learned refinement network (contract `terrainmesh-refine/2`).
 //!
 //! One function, [`build_refine_input`], makes them, and both sides use it: the workers
 //! before every inference and `terrainmesh dataset export-training` for the PyTorch
 //! trainer, so training and inference cannot drift apart.
 //!
-//! Channels of `image` (`[5, S, S]`, row-major, float32), following REFERENCE.md:
-//! 0-2. RGB / 255;
-//! 3. the initialized mesh's rendered depth in kilometres (metres / 1000), 0 where it
-//!    draws nothing;
-//! 4. the Euclidean distance (in full-resolution pixels) to the nearest sparse point,
-//!    divided by 20 and clamped to [0, 2].
+//! Geometry enters and leaves the network in units of the keyframe's **depth scale**
+//! `scale_m`, the median depth of its sparse points ([`depth_scale_m`]): the rendered
+//! depth channel and the vertices are divided by it and the network's offsets are
+//! multiplied by it. A keyframe seen from `s` times as high (every depth and sigma
+//! times `s`, same image) therefore gives the network exactly the same tensors and gets
+//! offsets `s` times as large: the refinement is scale-equivariant by construction, and
+//! a model trained at 100 m means the same thing at 35 m.
 //!
-//! Every channel is computed at the keyframe's resolution and then resampled to `S x S`
-//! bilinearly at the output pixel centres (for 512 -> 256 that is the 2x2 mean).
+//! Channels of `image` (`[6, S, S]`, row-major, float32):
+//! 0-2. RGB / 255;
+//! 3. the initialized mesh's rendered depth divided by `scale_m`, 0 where it draws
+//!    nothing;
+//! 4. the Euclidean distance (in full-resolution pixels) to the nearest sparse point,
+//!    divided by 20 and clamped to [0, 2] (REFERENCE.md);
+//! 5. confidence: the relative depth standard deviation `sigma_m / depth_m` of the
+//!    nearest sparse point, times [`SIGMA_CHANNEL_GAIN`], clamped to [0, 2]; the
+//!    constant [`SIGMA_UNKNOWN`] (-1) everywhere when the keyframe carries no sigmas.
+//!
+//! Channels 0-4 are computed at the keyframe's resolution and then resampled to `S x S`
+//! bilinearly at the output pixel centres (for 512 -> 256 that is the 2x2 mean); channel
+//! 5 is made at `S x S` directly (nearest point by two-pass propagation).
 //! `camera` holds the intrinsics normalized by the image size, `[fx/W, fy/H, cx/W, cy/H]`:
 //! the network projects a camera-frame vertex to `u = fx/W * X/Z + cx/W` in [0, 1] of the
-//! image width (pixel centres at `(c + 0.5) / W`), and likewise `v`.
+//! image width (pixel centres at `(c + 0.5) / W`), and likewise `v`; projection does not
+//! depend on the depth scale.
 
 use crate::edt::squared_edt;
 use crate::raster::rasterize;
 use crate::{GeometryError, Image, Intrinsics, SparsePoint, TriMesh};
 
 /// The contract name written into (and checked against) the model's metadata.
-pub const CONTRACT: &str = "terrainmesh-refine/1";
+pub const CONTRACT: &str = "terrainmesh-refine/2";
 /// Input channels.
-pub const CHANNELS: usize = 5;
+pub const CHANNELS: usize = 6;
 /// EDT scaling: pixels are divided by this, then clamped to [`EDT_CLAMP`].
 pub const EDT_DIVISOR_PX: f32 = 20.0;
 pub const EDT_CLAMP: f32 = 2.0;
-/// Rendered depth is given to the network in kilometres.
-pub const DEPTH_SCALE_PER_M: f32 = 1e-3;
+/// Relative sigma (sigma / depth) is multiplied by this in channel 5 (0.02 -> 1.0).
+pub const SIGMA_CHANNEL_GAIN: f32 = 50.0;
+pub const SIGMA_CLAMP: f32 = 2.0;
+/// Channel 5 when the keyframe carries no per-point sigma.
+pub const SIGMA_UNKNOWN: f32 = -1.0;
 
 /// The network input of one keyframe.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RefineInput {
     /// Side `S` of the square network input.
     pub size: u32,
-    /// `[5, S, S]` row-major.
+    /// `[6, S, S]` row-major.
     pub image: Vec<f32>,
-    /// `[V, 3]`: the initialized mesh's vertices, camera frame, metres.
-    pub vertices_camera_m: Vec<f32>,
+    /// `[V, 3]`: the initialized mesh's vertices, camera frame, in units of `scale_m`.
+    pub vertices_scaled: Vec<f32>,
     /// `[fx/W, fy/H, cx/W, cy/H]`.
     pub camera: [f32; 4],
+    /// The keyframe's depth scale, metres: the network's offsets are multiplied by it.
+    pub scale_m: f64,
+}
+
+/// The depth scale of a keyframe: the median depth of its sparse points, metres (the
+/// upper median for an even count). Robust to a minority of outliers.
+pub fn depth_scale_m(points: &[SparsePoint]) -> Result<f64, GeometryError> {
+    if points.is_empty() {
+        return Err(GeometryError::NoSparsePoints);
+    }
+    let mut d: Vec<f64> = Vec::with_capacity(points.len());
+    for (index, p) in points.iter().enumerate() {
+        if !(p.depth_m.is_finite() && p.depth_m > 0.0) {
+            return Err(GeometryError::BadDepth {
+                index,
+                depth_m: p.depth_m,
+            });
+        }
+        d.push(p.depth_m);
+    }
+    d.sort_by(f64::total_cmp);
+    Ok(d[d.len() / 2])
 }
 
 /// Resamples a one-channel `w x h` plane to `s x s` (bilinear at output pixel centres,
@@ -66,13 +104,81 @@ fn resample_into(src: &[f32], w: usize, h: usize, s: usize, out: &mut [f32]) {
     }
 }
 
+/// Per output pixel (`s x s` over a `w x h` image), the index of the nearest point:
+/// seeds at the points' output pixels, then forward and backward raster passes that
+/// take a neighbour's nearest point when it is closer (Danielsson's 8SSEDT order;
+/// exact almost everywhere, otherwise within a pixel or so of the nearest).
+fn nearest_point_index(points: &[SparsePoint], w: usize, h: usize, s: usize) -> Vec<u32> {
+    const NONE: u32 = u32::MAX;
+    let (fx, fy) = (s as f64 / w as f64, s as f64 / h as f64);
+    let pos: Vec<(f64, f64)> = points.iter().map(|p| (p.u * fx, p.v * fy)).collect();
+    let mut nearest = vec![NONE; s * s];
+    let dist2 = |i: u32, r: usize, c: usize| {
+        let (x, y) = pos[i as usize];
+        let (dx, dy) = (x - (c as f64 + 0.5), y - (r as f64 + 0.5));
+        dx * dx + dy * dy
+    };
+    for (i, (x, y)) in pos.iter().enumerate() {
+        let (c, r) = (x.floor(), y.floor());
+        if c >= 0.0 && r >= 0.0 && (c as usize) < s && (r as usize) < s {
+            let k = r as usize * s + c as usize;
+            if nearest[k] == NONE
+                || dist2(i as u32, r as usize, c as usize)
+                    < dist2(nearest[k], r as usize, c as usize)
+            {
+                nearest[k] = i as u32;
+            }
+        }
+    }
+    let relax = |nearest: &mut Vec<u32>, r: usize, c: usize, nr: isize, nc: isize| {
+        if nr < 0 || nc < 0 || nr as usize >= s || nc as usize >= s {
+            return;
+        }
+        let cand = nearest[nr as usize * s + nc as usize];
+        if cand == NONE {
+            return;
+        }
+        let k = r * s + c;
+        if nearest[k] == NONE || dist2(cand, r, c) < dist2(nearest[k], r, c) {
+            nearest[k] = cand;
+        }
+    };
+    // 8SSEDT order: each row top to bottom, left to right from the row above and the
+    // left, then right to left; then bottom to top mirrored.
+    for r in 0..s {
+        for c in 0..s {
+            let (ri, ci) = (r as isize, c as isize);
+            for (dr, dc) in [(-1, -1), (-1, 0), (-1, 1), (0, -1)] {
+                relax(&mut nearest, r, c, ri + dr, ci + dc);
+            }
+        }
+        for c in (0..s).rev() {
+            relax(&mut nearest, r, c, r as isize, c as isize + 1);
+        }
+    }
+    for r in (0..s).rev() {
+        for c in (0..s).rev() {
+            let (ri, ci) = (r as isize, c as isize);
+            for (dr, dc) in [(1, 1), (1, 0), (1, -1), (0, 1)] {
+                relax(&mut nearest, r, c, ri + dr, ci + dc);
+            }
+        }
+        for c in 0..s {
+            relax(&mut nearest, r, c, r as isize, c as isize - 1);
+        }
+    }
+    nearest
+}
+
 /// Builds the network input for a keyframe: its RGB image, its initialized mesh (camera
-/// frame, metres) and its sparse points, at network input side `size`.
+/// frame, metres), its sparse points and, when the keyframe has them, the points' depth
+/// standard deviations (metres), at network input side `size`.
 pub fn build_refine_input(
     k: &Intrinsics,
     rgb: &Image<u8>,
     init_mesh: &TriMesh,
     points: &[SparsePoint],
+    sigma_m: Option<&[f64]>,
     size: u32,
 ) -> Result<RefineInput, GeometryError> {
     let (w, h) = (k.width as usize, k.height as usize);
@@ -91,8 +197,20 @@ pub fn build_refine_input(
             "network input size must be positive".into(),
         ));
     }
-    if points.is_empty() {
-        return Err(GeometryError::NoSparsePoints);
+    let scale_m = depth_scale_m(points)?;
+    if let Some(sig) = sigma_m {
+        if sig.len() != points.len() {
+            return Err(GeometryError::Mismatch(
+                "keypoint sigmas",
+                format!("{} sigmas for {} points", sig.len(), points.len()),
+            ));
+        }
+        if let Some(i) = sig.iter().position(|x| !(x.is_finite() && *x >= 0.0)) {
+            return Err(GeometryError::Mismatch(
+                "keypoint sigmas",
+                format!("sigma_m[{i}] = {}: must be finite and >= 0", sig[i]),
+            ));
+        }
     }
     let s = size as usize;
     let plane = s * s;
@@ -106,7 +224,7 @@ pub fn build_refine_input(
     }
     let raster = rasterize(k, init_mesh);
     for (dst, d) in channel.iter_mut().zip(&raster.depth_m) {
-        *dst = d * DEPTH_SCALE_PER_M;
+        *dst = (*d as f64 / scale_m) as f32;
     }
     resample_into(&channel, w, h, s, &mut image[3 * plane..4 * plane]);
     let mut seeds = vec![false; w * h];
@@ -120,21 +238,45 @@ pub fn build_refine_input(
         *dst = (d2.sqrt() as f32 / EDT_DIVISOR_PX).clamp(0.0, EDT_CLAMP);
     }
     resample_into(&channel, w, h, s, &mut image[4 * plane..5 * plane]);
-    let vertices_camera_m = init_mesh
+    let sigma_plane = &mut image[5 * plane..6 * plane];
+    match sigma_m {
+        None => sigma_plane.fill(SIGMA_UNKNOWN),
+        Some(sig) => {
+            let rel: Vec<f32> = points
+                .iter()
+                .zip(sig)
+                .map(|(p, s)| ((s / p.depth_m) as f32 * SIGMA_CHANNEL_GAIN).clamp(0.0, SIGMA_CLAMP))
+                .collect();
+            for (dst, i) in sigma_plane
+                .iter_mut()
+                .zip(nearest_point_index(points, w, h, s))
+            {
+                *dst = rel.get(i as usize).copied().unwrap_or(SIGMA_UNKNOWN);
+            }
+        }
+    }
+    let vertices_scaled = init_mesh
         .vertices
         .iter()
-        .flat_map(|v| [v.x as f32, v.y as f32, v.z as f32])
+        .flat_map(|v| {
+            [
+                (v.x / scale_m) as f32,
+                (v.y / scale_m) as f32,
+                (v.z / scale_m) as f32,
+            ]
+        })
         .collect();
     Ok(RefineInput {
         size,
         image,
-        vertices_camera_m,
+        vertices_scaled,
         camera: [
             (k.fx / k.width as f64) as f32,
             (k.fy / k.height as f64) as f32,
             (k.cx / k.width as f64) as f32,
             (k.cy / k.height as f64) as f32,
         ],
+        scale_m,
     })
 }
 
@@ -152,20 +294,26 @@ mod tests {
         assert_eq!(out, vec![2.5, 4.5, 10.5, 12.5]);
     }
 
-    #[test]
-    fn channels_follow_the_contract() {
+    fn flat_frame() -> (Intrinsics, Image<u8>, Vec<SparsePoint>) {
         let k = Intrinsics::square(64, 64.0);
         let rgb = Image::filled(64, 64, 3, 51u8);
         // A flat plane 80 m away: every sparse point and the init mesh sit at 80 m.
         let points: Vec<SparsePoint> = (0..40)
             .map(|i| SparsePoint::at_pixel((i * 7) % 64, (i * 13) % 64, 80.0))
             .collect();
+        (k, rgb, points)
+    }
+
+    #[test]
+    fn channels_follow_the_contract() {
+        let (k, rgb, points) = flat_frame();
         let mesh = Reconstructor::new()
             .run(Method::Init { grid_n: 8 }, &k, &points)
             .expect("init");
-        let input = build_refine_input(&k, &rgb, &mesh, &points, 32).expect("input");
+        let input = build_refine_input(&k, &rgb, &mesh, &points, None, 32).expect("input");
         let plane = 32 * 32;
-        assert_eq!(input.image.len(), 5 * plane);
+        assert_eq!(input.image.len(), CHANNELS * plane);
+        assert_eq!(input.scale_m, 80.0);
         assert!(
             input.image[..3 * plane]
                 .iter()
@@ -174,15 +322,151 @@ mod tests {
         assert!(
             input.image[3 * plane..4 * plane]
                 .iter()
-                .all(|v| (v - 0.08).abs() < 1e-5),
-            "rendered depth in km"
+                .all(|v| (v - 1.0).abs() < 1e-5),
+            "rendered depth in units of the depth scale"
         );
-        let edt = &input.image[4 * plane..];
+        let edt = &input.image[4 * plane..5 * plane];
         assert!(edt.iter().all(|v| (0.0..=EDT_CLAMP).contains(v)));
         assert!(edt.iter().any(|v| *v > 0.05));
-        assert_eq!(input.vertices_camera_m.len(), 64 * 3);
+        assert!(input.image[5 * plane..].iter().all(|v| *v == SIGMA_UNKNOWN));
+        assert_eq!(input.vertices_scaled.len(), 64 * 3);
+        assert!(
+            input
+                .vertices_scaled
+                .chunks_exact(3)
+                .all(|v| (v[2] - 1.0).abs() < 1e-6)
+        );
         assert_eq!(input.camera, [1.0, 1.0, 0.5, 0.5]);
         let bad = Image::filled(32, 64, 3, 0u8);
-        assert!(build_refine_input(&k, &bad, &mesh, &points, 32).is_err());
+        assert!(build_refine_input(&k, &bad, &mesh, &points, None, 32).is_err());
+        let short = vec![1.0; 3];
+        assert!(build_refine_input(&k, &rgb, &mesh, &points, Some(&short), 32).is_err());
+    }
+
+    /// Channel 5 holds each output pixel's nearest point's relative sigma.
+    #[test]
+    fn sigma_channel_is_the_nearest_points_relative_sigma() {
+        let k = Intrinsics::square(64, 64.0);
+        let rgb = Image::filled(64, 64, 3, 0u8);
+        // Left half: a point at 50 m with sigma 0.5 m; right half: 100 m, sigma 3 m.
+        let points = vec![
+            SparsePoint::at_pixel(32, 8, 50.0),
+            SparsePoint::at_pixel(32, 56, 100.0),
+        ];
+        let sigma = vec![0.5, 3.0];
+        let mesh = Reconstructor::new()
+            .run(Method::Init { grid_n: 4 }, &k, &points)
+            .expect("init");
+        let input = build_refine_input(&k, &rgb, &mesh, &points, Some(&sigma), 16).expect("input");
+        let ch = &input.image[5 * 256..];
+        for r in 0..16 {
+            for c in 0..16 {
+                let want = if c < 8 {
+                    0.01 * SIGMA_CHANNEL_GAIN
+                } else {
+                    0.03 * SIGMA_CHANNEL_GAIN
+                };
+                assert!(
+                    (ch[r * 16 + c] - want).abs() < 1e-6,
+                    "({r},{c}) {}",
+                    ch[r * 16 + c]
+                );
+            }
+        }
+        // Brute force on a Fibonacci lattice (spread points, like bucketed keypoints):
+        // propagation finds the nearest point almost always, and is never far off. (Two
+        // points in one output pixel keep one seed; the other's cell goes to its
+        // neighbour, at most a pixel or so further.)
+        let pts: Vec<SparsePoint> = (0..60)
+            .map(|i| SparsePoint {
+                u: 64.0 * (i as f64 * 0.618_033_988_75).fract(),
+                v: 64.0 * (i as f64 + 0.5) / 60.0,
+                depth_m: 10.0,
+            })
+            .collect();
+        let near = nearest_point_index(&pts, 64, 64, 32);
+        let mut worse = 0;
+        for r in 0..32 {
+            for c in 0..32 {
+                let d = |i: usize| {
+                    let (x, y) = (
+                        pts[i].u / 2.0 - c as f64 - 0.5,
+                        pts[i].v / 2.0 - r as f64 - 0.5,
+                    );
+                    x * x + y * y
+                };
+                let best = (0..pts.len()).map(d).fold(f64::INFINITY, f64::min);
+                let got = d(near[r * 32 + c] as usize);
+                assert!(got.sqrt() <= best.sqrt() + 1.5, "({r},{c}) {got} vs {best}");
+                worse += (got > best + 1e-9) as usize;
+            }
+        }
+        assert!(
+            worse < 1024 / 50,
+            "{worse} of 1024 pixels not at the nearest point"
+        );
+    }
+
+    /// The property the contract is built for: the same scene `s` times farther (depths
+    /// and sigmas times `s`, same image) gives the same network tensors, with `scale_m`
+    /// times `s`.
+    #[test]
+    fn inputs_are_scale_free() {
+        let k = Intrinsics::square(64, 64.0);
+        let mut rgb = Image::filled(64, 64, 3, 0u8);
+        for (i, v) in rgb.data.iter_mut().enumerate() {
+            *v = (i * 31 % 251) as u8;
+        }
+        let points: Vec<SparsePoint> = (0..90)
+            .map(|i| {
+                let (r, c) = ((i * 7) % 64, (i * 13) % 64);
+                SparsePoint::at_pixel(r, c, 40.0 + 8.0 * (c as f64 / 9.0).sin() + r as f64 * 0.2)
+            })
+            .collect();
+        let sigma: Vec<f64> = points
+            .iter()
+            .map(|p| 2.5e-4 * p.depth_m * p.depth_m)
+            .collect();
+        let rec = Reconstructor::new();
+        let m = Method::Init { grid_n: 8 };
+        for factor in [0.35, 2.0, 3.7] {
+            let far: Vec<SparsePoint> = points
+                .iter()
+                .map(|p| SparsePoint {
+                    depth_m: p.depth_m * factor,
+                    ..*p
+                })
+                .collect();
+            let far_sigma: Vec<f64> = sigma.iter().map(|s| s * factor).collect();
+            let a_mesh = rec
+                .run_with_sigma(m, &k, &points, Some(&sigma))
+                .expect("init");
+            let b_mesh = rec
+                .run_with_sigma(m, &k, &far, Some(&far_sigma))
+                .expect("init");
+            for (a, b) in a_mesh.vertices.iter().zip(&b_mesh.vertices) {
+                assert!(
+                    (a * factor - b).norm() < 1e-9 * b.norm(),
+                    "init is not scale-equivariant"
+                );
+            }
+            let a =
+                build_refine_input(&k, &rgb, &a_mesh, &points, Some(&sigma), 32).expect("input");
+            let b =
+                build_refine_input(&k, &rgb, &b_mesh, &far, Some(&far_sigma), 32).expect("input");
+            assert!((b.scale_m - a.scale_m * factor).abs() < 1e-9 * b.scale_m);
+            let max_diff = a
+                .image
+                .iter()
+                .zip(&b.image)
+                .chain(a.vertices_scaled.iter().zip(&b.vertices_scaled))
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max);
+            assert!(
+                max_diff < 1e-5,
+                "factor {factor}: tensors differ by {max_diff}"
+            );
+            assert_eq!(a.camera, b.camera);
+        }
     }
 }

@@ -8,6 +8,7 @@ pub mod pipeline;
 use pipeline::{Pipeline, PipelineOutput};
 use std::path::PathBuf;
 use std::sync::Arc;
+use terrainmesh_geometry::guard::RefineGuard;
 use terrainmesh_geometry::keyframe::LocalMesh;
 use terrainmesh_geometry::reconstruct::Method;
 use terrainmesh_proto::codec::{self, MeshResult};
@@ -57,6 +58,9 @@ pub struct ReconstructConfig {
     pub method: Method,
     /// Learned refinement after the init stage (on by default, with the committed model).
     pub refine: RefineMode,
+    /// The keypoint guard on the refinement (on by default; `None` ships every
+    /// refinement as the network made it).
+    pub guard: Option<RefineGuard>,
     pub backend: BackendConfig,
     /// Keyframes reconstructed at once (each on a blocking thread).
     pub concurrency: usize,
@@ -69,6 +73,7 @@ impl Default for ReconstructConfig {
             worker_id: None,
             method: Method::Init { grid_n: 32 },
             refine: RefineMode::DefaultModel,
+            guard: Some(RefineGuard::default()),
             backend: BackendConfig::default(),
             concurrency: 1,
             metrics: Metrics::new(),
@@ -105,7 +110,7 @@ pub async fn run(
         .await
         .map_err(|e| ReconstructError::Model(format!("loading thread: {e}")))??;
     let pipeline = Arc::new(match &refiner {
-        Some(r) => Pipeline::refining(config.method, r.clone())
+        Some(r) => Pipeline::refining(config.method, r.clone(), config.guard)
             .map_err(|e| ReconstructError::Model(e.to_string()))?,
         None => Pipeline::standard(config.method),
     });
@@ -185,8 +190,18 @@ async fn handle(
                 grid_n,
                 method,
                 model_id,
+                guard,
                 timings,
             }) => {
+                if let Some(d) = guard {
+                    let reason = if d.accepted { "accepted" } else { "fallback" };
+                    metrics
+                        .refine_outcomes
+                        .get_or_create(&terrainmesh_runtime::metrics::ReasonLabel {
+                            reason: reason.into(),
+                        })
+                        .inc();
+                }
                 metrics
                     .reconstruction_seconds
                     .observe(t.elapsed().as_secs_f64());

@@ -1,9 +1,13 @@
 //! The per-keyframe reconstruction pipeline: an ordered list of stages over a frame
-//! context: decode the image, build the mesh (closed-form initialization or SD-tri),
-//! refine it with the learned model (when one is loaded), sample vertex colours.
+//! context: decode the image, build the mesh (closed-form initialization or SD-tri,
+//! weighting keypoints by their sigmas when the keyframe has them), refine it with the
+//! learned model (when one is loaded; the keypoint guard may keep the initialized mesh),
+//! sample vertex colours. The workers, `terrainmesh eval`, `eval-frame` and `bench` all
+//! run this pipeline.
 
 use std::sync::Arc;
 use std::time::Instant;
+use terrainmesh_geometry::guard::{GuardDecision, RefineGuard};
 use terrainmesh_geometry::keyframe::{Keyframe, StageTiming};
 use terrainmesh_geometry::raster::sample_bilinear;
 use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
@@ -29,6 +33,8 @@ pub struct FrameContext<'a> {
     pub method: String,
     /// The refinement model's id once the refine stage ran.
     pub model_id: String,
+    /// The refinement guard's decision, when the refine stage ran with one.
+    pub guard: Option<GuardDecision>,
 }
 
 /// What the pipeline made of one keyframe.
@@ -36,8 +42,11 @@ pub struct FrameContext<'a> {
 pub struct PipelineOutput {
     pub mesh: TriMesh,
     pub grid_n: u32,
+    /// `init_N`, `sdtri`, `refine_N`, or `init_N_fallback` when the guard rejected the
+    /// refinement and kept the initialized mesh.
     pub method: String,
     pub model_id: String,
+    pub guard: Option<GuardDecision>,
     pub timings: Vec<StageTiming>,
 }
 
@@ -87,7 +96,12 @@ impl Stage for Initialize {
         };
         let mesh = self
             .reconstructor
-            .run(self.method, &kf.intrinsics, &kf.keypoints)
+            .run_with_sigma(
+                self.method,
+                &kf.intrinsics,
+                &kf.keypoints,
+                kf.sigma_m.as_deref(),
+            )
             .map_err(err)?;
         ctx.grid_n = match self.method {
             Method::SdTri => 0,
@@ -99,10 +113,12 @@ impl Stage for Initialize {
     }
 }
 
-/// Moves the initialized grid's vertices by the learned model's offsets.
+/// Moves the initialized grid's vertices by the learned model's offsets; with a guard,
+/// keeps the initialized mesh when the refined one contradicts the keypoints.
 #[derive(Debug)]
 pub struct Refine {
     pub refiner: Arc<Refiner>,
+    pub guard: Option<RefineGuard>,
 }
 
 impl Stage for Refine {
@@ -130,11 +146,39 @@ impl Stage for Refine {
         }
         let refined = self
             .refiner
-            .refine_mesh(&kf.intrinsics, rgb, mesh, &kf.keypoints)
+            .refine_mesh(
+                &kf.intrinsics,
+                rgb,
+                mesh,
+                &kf.keypoints,
+                kf.sigma_m.as_deref(),
+            )
             .map_err(|e| err(e.to_string()))?;
-        ctx.mesh = Some(refined);
-        ctx.method = format!("refine_{}", n * n);
         ctx.model_id = self.refiner.model_id().to_string();
+        let decision = self.guard.map(|g| {
+            g.decide(
+                &kf.intrinsics,
+                mesh,
+                &refined,
+                &kf.keypoints,
+                kf.sigma_m.as_deref(),
+            )
+        });
+        ctx.guard = decision;
+        match decision {
+            Some(d) if !d.accepted => {
+                tracing::debug!(
+                    init_median_rel = d.init.median_rel,
+                    refined_median_rel = d.refined.median_rel,
+                    "refinement contradicts the keypoints: keeping the initialized mesh"
+                );
+                ctx.method = format!("init_{}_fallback", n * n);
+            }
+            _ => {
+                ctx.mesh = Some(refined);
+                ctx.method = format!("refine_{}", n * n);
+            }
+        }
         Ok(())
     }
 }
@@ -193,9 +237,13 @@ impl Pipeline {
         }
     }
 
-    /// Decode, initialize with `method`, refine with `refiner`, sample colours. Fails when
-    /// the model cannot refine `method`'s meshes.
-    pub fn refining(method: Method, refiner: Arc<Refiner>) -> Result<Self, StageError> {
+    /// Decode, initialize with `method`, refine with `refiner` (checked by `guard` when
+    /// given), sample colours. Fails when the model cannot refine `method`'s meshes.
+    pub fn refining(
+        method: Method,
+        refiner: Arc<Refiner>,
+        guard: Option<RefineGuard>,
+    ) -> Result<Self, StageError> {
         let n = refiner.contract().grid_n;
         if method != (Method::Init { grid_n: n }) {
             return Err(StageError {
@@ -209,7 +257,7 @@ impl Pipeline {
             });
         }
         let mut p = Self::standard(method);
-        p.stages.insert(2, Box::new(Refine { refiner }));
+        p.stages.insert(2, Box::new(Refine { refiner, guard }));
         Ok(p)
     }
 
@@ -222,6 +270,7 @@ impl Pipeline {
             grid_n: 0,
             method: String::new(),
             model_id: String::new(),
+            guard: None,
         };
         let mut timings = Vec::with_capacity(self.stages.len());
         for stage in &self.stages {
@@ -242,6 +291,7 @@ impl Pipeline {
             grid_n: ctx.grid_n,
             method: ctx.method,
             model_id: ctx.model_id,
+            guard: ctx.guard,
             timings,
         })
     }

@@ -1,4 +1,4 @@
-//! The ONNX model contract `terrainmesh-refine/1`, checked when a model is loaded.
+//! The ONNX model contract `terrainmesh-refine/2`, checked when a model is loaded.
 //!
 //! The model file is read with a minimal protobuf view of ONNX's `ModelProto` (metadata
 //! and graph input/output declarations only), so the check is the same whatever backend
@@ -6,11 +6,15 @@
 //!
 //! | name | kind | dtype | shape | meaning |
 //! |---|---|---|---|---|
-//! | `image` | input | float32 | `[1, 5, S, S]` | RGB/255, rendered init depth (km), EDT/20 clamped to [0, 2] ([`terrainmesh_geometry::refine_input`]) |
-//! | `vertices` | input | float32 | `[1, V, 3]` | initialized mesh, camera frame, metres (`V = n * n`, grid of REFERENCE.md) |
+//! | `image` | input | float32 | `[1, 6, S, S]` | RGB/255, rendered init depth / `scale_m`, EDT/20 clamped to [0, 2], relative sigma of the nearest point x 50 clamped to [0, 2] or -1 when unknown ([`terrainmesh_geometry::refine_input`]) |
+//! | `vertices` | input | float32 | `[1, V, 3]` | initialized mesh, camera frame, in units of `scale_m` (`V = n * n`, grid of REFERENCE.md) |
 //! | `camera` | input | float32 | `[1, 4]` | `[fx/W, fy/H, cx/W, cy/H]` |
-//! | `offsets_m` | output | float32 | `[1, V, 3]` | refined minus initialized vertex, camera frame, metres |
-//! | `offsets_stage1_m` | output | float32 | `[1, V, 3]` | the same after the first stage |
+//! | `offsets` | output | float32 | `[1, V, 3]` | refined minus initialized vertex, camera frame, in units of `scale_m` |
+//! | `offsets_stage1` | output | float32 | `[1, V, 3]` | the same after the first stage |
+//!
+//! `scale_m` is the keyframe's median sparse depth
+//! ([`terrainmesh_geometry::refine_input::depth_scale_m`]); the caller divides by it before
+//! and multiplies the offsets by it after, so the network never sees metres.
 //!
 //! Metadata (`metadata_props`): `terrainmesh.contract` = [`CONTRACT`],
 //! `terrainmesh.model_id`, `terrainmesh.grid_n` (`n`), `terrainmesh.input_size` (`S`),
@@ -25,8 +29,8 @@ use terrainmesh_geometry::refine_input::{CHANNELS, CONTRACT};
 pub const INPUT_IMAGE: &str = "image";
 pub const INPUT_VERTICES: &str = "vertices";
 pub const INPUT_CAMERA: &str = "camera";
-pub const OUTPUT_OFFSETS: &str = "offsets_m";
-pub const OUTPUT_OFFSETS_STAGE1: &str = "offsets_stage1_m";
+pub const OUTPUT_OFFSETS: &str = "offsets";
+pub const OUTPUT_OFFSETS_STAGE1: &str = "offsets_stage1";
 /// ONNX `TensorProto.DataType.FLOAT`.
 const ONNX_FLOAT: i32 = 1;
 
@@ -249,7 +253,7 @@ pub(crate) mod tests {
             ir_version: 8,
             graph: Some(GraphProto {
                 input: vec![
-                    tensor(INPUT_IMAGE, &[1, 5, 64, 64]),
+                    tensor(INPUT_IMAGE, &[1, CHANNELS as i64, 64, 64]),
                     tensor(INPUT_VERTICES, vertices_dims),
                     tensor(INPUT_CAMERA, &[1, 4]),
                 ],

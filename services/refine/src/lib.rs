@@ -15,7 +15,7 @@ use ort::session::Session;
 use ort::value::Tensor;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
-use terrainmesh_geometry::refine_input::{RefineInput, build_refine_input};
+use terrainmesh_geometry::refine_input::{CHANNELS, RefineInput, build_refine_input};
 use terrainmesh_geometry::{GeometryError, Image, Intrinsics, SparsePoint, TriMesh};
 
 #[cfg(all(feature = "tract", feature = "onnxruntime"))]
@@ -121,13 +121,13 @@ fn environment(cfg: &BackendConfig) -> Result<&'static ort::environment::Environ
     .map_err(|e| RefineError::Backend(e.clone()))
 }
 
-/// Refined vertices of one keyframe.
+/// The network's answer for one keyframe, in units of the input's `scale_m`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RefineOutput {
-    /// Final offsets (refined minus initialized vertex), camera frame, metres.
-    pub offsets_m: Vec<[f32; 3]>,
+    /// Final offsets (refined minus initialized vertex), camera frame, / `scale_m`.
+    pub offsets_scaled: Vec<[f32; 3]>,
     /// Offsets after the first stage.
-    pub offsets_stage1_m: Vec<[f32; 3]>,
+    pub offsets_stage1_scaled: Vec<[f32; 3]>,
 }
 
 /// A loaded, validated refinement model with its pool of backend sessions.
@@ -230,19 +230,25 @@ impl Refiner {
                 input.size, c.model_id, c.input_size
             )));
         }
-        if input.vertices_camera_m.len() != v * 3 {
+        if input.vertices_scaled.len() != v * 3 {
             return Err(RefineError::Contract(format!(
                 "mesh has {} vertices, model {} refines {}x{} = {v}",
-                input.vertices_camera_m.len() / 3,
+                input.vertices_scaled.len() / 3,
                 c.model_id,
                 c.grid_n,
                 c.grid_n
             )));
         }
         let s = input.size as usize;
-        let image =
-            Tensor::from_array(([1usize, 5, s, s], input.image.clone())).map_err(backend_err)?;
-        let vertices = Tensor::from_array(([1usize, v, 3], input.vertices_camera_m.clone()))
+        if input.image.len() != CHANNELS * s * s {
+            return Err(RefineError::Contract(format!(
+                "image tensor has {} values, expected {CHANNELS} x {s} x {s}",
+                input.image.len()
+            )));
+        }
+        let image = Tensor::from_array(([1usize, CHANNELS, s, s], input.image.clone()))
+            .map_err(backend_err)?;
+        let vertices = Tensor::from_array(([1usize, v, 3], input.vertices_scaled.clone()))
             .map_err(backend_err)?;
         let camera =
             Tensor::from_array(([1usize, 4], input.camera.to_vec())).map_err(backend_err)?;
@@ -273,8 +279,8 @@ impl Refiner {
                 Ok(data.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect())
             };
             Ok(RefineOutput {
-                offsets_m: read(contract::OUTPUT_OFFSETS)?,
-                offsets_stage1_m: read(contract::OUTPUT_OFFSETS_STAGE1)?,
+                offsets_scaled: read(contract::OUTPUT_OFFSETS)?,
+                offsets_stage1_scaled: read(contract::OUTPUT_OFFSETS_STAGE1)?,
             })
         })();
         self.put_back(session);
@@ -282,22 +288,26 @@ impl Refiner {
     }
 
     /// Refines a keyframe's initialized grid mesh (camera frame, metres): builds the
-    /// inputs, runs the network, moves every vertex by its offset. Colours and class
-    /// scores are dropped (they belong to the old positions).
+    /// inputs (with the keypoints' depth sigmas when the keyframe has them), runs the
+    /// network, moves every vertex by its offset times the keyframe's depth scale.
+    /// Colours and class scores are dropped (they belong to the old positions).
     pub fn refine_mesh(
         &self,
         k: &Intrinsics,
         rgb: &Image<u8>,
         init_mesh: &TriMesh,
         points: &[SparsePoint],
+        sigma_m: Option<&[f64]>,
     ) -> Result<TriMesh, RefineError> {
-        let input = build_refine_input(k, rgb, init_mesh, points, self.contract.input_size)?;
+        let input =
+            build_refine_input(k, rgb, init_mesh, points, sigma_m, self.contract.input_size)?;
         let out = self.run(&input)?;
+        let scale = input.scale_m;
         let vertices = init_mesh
             .vertices
             .iter()
-            .zip(&out.offsets_m)
-            .map(|(v, o)| v + nalgebra::Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64))
+            .zip(&out.offsets_scaled)
+            .map(|(v, o)| v + nalgebra::Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64) * scale)
             .collect();
         Ok(TriMesh::new(vertices, init_mesh.faces.clone()))
     }

@@ -3,13 +3,14 @@
 
 use std::path::PathBuf;
 use terrainmesh_dataset::npy::read_npy;
-use terrainmesh_geometry::refine_input::RefineInput;
+use terrainmesh_geometry::refine_input::{CHANNELS, RefineInput};
 use terrainmesh_refine::{BackendConfig, Refiner};
 
-/// Largest allowed |tract - PyTorch| of any offset coordinate, metres.
-const MAX_ABS_M: f32 = 1e-3;
-/// Largest allowed mean |tract - PyTorch|, metres.
-const MEAN_ABS_M: f32 = 1e-4;
+/// Largest allowed |tract - PyTorch| of any offset coordinate, in units of the
+/// keyframe's depth scale (1e-5 of 100 m = 1 mm).
+const MAX_ABS: f32 = 1e-5;
+/// Largest allowed mean |tract - PyTorch|, same units.
+const MEAN_ABS: f32 = 1e-6;
 
 fn fixture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -32,13 +33,15 @@ fn tract_matches_pytorch_on_the_fixture() {
     let input = RefineInput {
         size: ishape[2] as u32,
         image,
-        vertices_camera_m: vertices,
+        vertices_scaled: vertices,
         camera: [camera[0], camera[1], camera[2], camera[3]],
+        // The network never sees the scale; `run` returns offsets in its units.
+        scale_m: 1.0,
     };
     let out = refiner.run(&input).expect("inference");
     for (name, got) in [
-        ("offsets_torch.npy", &out.offsets_m),
-        ("offsets_stage1_torch.npy", &out.offsets_stage1_m),
+        ("offsets_torch.npy", &out.offsets_scaled),
+        ("offsets_stage1_torch.npy", &out.offsets_stage1_scaled),
     ] {
         let (shape, want) = read_npy::<f32>(&fixture(name)).expect("PyTorch outputs");
         assert_eq!(shape, vec![1, got.len(), 3]);
@@ -52,12 +55,12 @@ fn tract_matches_pytorch_on_the_fixture() {
         let mean = diffs.iter().sum::<f32>() / diffs.len() as f32;
         let scale = want.iter().map(|v| v.abs()).sum::<f32>() / want.len() as f32;
         println!(
-            "{name}: max |tract - torch| {max:.2e} m, mean {mean:.2e} m (mean |offset| {scale:.3} m)"
+            "{name}: max |tract - torch| {max:.2e}, mean {mean:.2e} (mean |offset| {scale:.4}; units of the depth scale)"
         );
-        assert!(max <= MAX_ABS_M, "{name}: max difference {max} m");
-        assert!(mean <= MEAN_ABS_M, "{name}: mean difference {mean} m");
+        assert!(max <= MAX_ABS, "{name}: max difference {max}");
+        assert!(mean <= MEAN_ABS, "{name}: mean difference {mean}");
         assert!(
-            scale > 1e-3,
+            scale > 1e-4,
             "{name}: the model moves nothing, the test would prove nothing"
         );
     }
@@ -73,17 +76,19 @@ fn rejects_inputs_that_break_the_contract() {
     let s = c.input_size as usize;
     let wrong_size = RefineInput {
         size: c.input_size / 2,
-        image: vec![0.0; 5 * s * s / 4],
-        vertices_camera_m: vec![1.0; c.vertex_count() * 3],
+        image: vec![0.0; CHANNELS * s * s / 4],
+        vertices_scaled: vec![1.0; c.vertex_count() * 3],
         camera: [1.0, 1.0, 0.5, 0.5],
+        scale_m: 1.0,
     };
     let e = refiner.run(&wrong_size).expect_err("size").to_string();
     assert!(e.contains("takes"), "{e}");
     let wrong_grid = RefineInput {
         size: c.input_size,
-        image: vec![0.0; 5 * s * s],
-        vertices_camera_m: vec![1.0; 576 * 3],
+        image: vec![0.0; CHANNELS * s * s],
+        vertices_scaled: vec![1.0; 576 * 3],
         camera: [1.0, 1.0, 0.5, 0.5],
+        scale_m: 1.0,
     };
     let e = refiner.run(&wrong_grid).expect_err("grid").to_string();
     assert!(e.contains("576 vertices"), "{e}");

@@ -45,6 +45,9 @@ pub struct Metrics {
     pub reconstruction_failures: Counter,
     /// Per-keyframe reconstruction time in the worker, seconds.
     pub reconstruction_seconds: Histogram,
+    /// Refinement outcomes in workers: `accepted`, or `fallback` when the guard kept
+    /// the initialized mesh because the refined one contradicted the keypoints.
+    pub refine_outcomes: Family<ReasonLabel, Counter>,
     /// Mesh results received by the merger but not yet applied (waiting for a gap).
     pub merge_pending: Gauge,
     /// Map versions.
@@ -75,6 +78,7 @@ impl Metrics {
             reconstruction_seconds: Histogram::new([
                 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
             ]),
+            refine_outcomes: Family::default(),
             merge_pending: Gauge::default(),
             map_version: Family::default(),
             merge_ignored: Family::default(),
@@ -123,6 +127,11 @@ impl Metrics {
             "reconstruction_seconds",
             "Per-keyframe reconstruction time in the worker",
             m.reconstruction_seconds.clone(),
+        );
+        r.register(
+            "refine_outcomes",
+            "Refinements accepted, or replaced by the initialized mesh by the keypoint guard (reason label)",
+            m.refine_outcomes.clone(),
         );
         r.register(
             "merge_pending",
