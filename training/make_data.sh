@@ -25,7 +25,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${TERRAINMESH_DATA:-../shared/data}
 OUT=${TRAINING_DATA:-training/data}
-FRAMES=${TRAIN_FRAMES:-20}
+FRAMES=${TRAIN_FRAMES:-30}
 TEST_FRAMES=${TEST_FRAMES:-6}
 TM=target/release/terrainmesh
 cargo build --release --bin terrainmesh
