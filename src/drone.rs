@@ -108,3 +108,26 @@ pub fn keyframe_from_frame(
         sigma_m: None,
     })
 }
+
+/// A keyframe for running the pipeline in this process (`eval`, tests): decoded RGB,
+/// identity pose, placeholder ids.
+pub fn local_keyframe(
+    intrinsics: terrainmesh_geometry::Intrinsics,
+    rgb: terrainmesh_geometry::Image<u8>,
+    keypoints: Vec<terrainmesh_geometry::SparsePoint>,
+    sigma_m: Option<Vec<f64>>,
+) -> Keyframe {
+    Keyframe {
+        id: KeyframeId {
+            map_id: "local".into(),
+            drone_id: "local".into(),
+            drone_seq: 0,
+        },
+        capture_time_ns: 0,
+        intrinsics,
+        world_from_camera: terrainmesh_geometry::Pose::identity(),
+        image: ImageData::Rgb8(rgb),
+        keypoints,
+        sigma_m,
+    }
+}

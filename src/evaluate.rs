@@ -3,10 +3,9 @@
 use anyhow::{Context, Result, bail};
 use serde_json::{Map, Value, json};
 use std::path::Path;
-use terrainmesh_dataset::io::{sparse_points, sparse_points_with_sigma};
+use terrainmesh_dataset::io::sparse_points;
 use terrainmesh_dataset::layout::{Sequence, SingleFrame};
 use terrainmesh_geometry::guard::RefineGuard;
-use terrainmesh_geometry::keyframe::{ImageData, Keyframe, KeyframeId};
 use terrainmesh_geometry::metrics::{
     EvalSettings, FrameMetrics, GroundTruthSamples, evaluate_mesh,
 };
@@ -114,13 +113,16 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
     let mut out = Map::new();
     let mut rows = Vec::new();
     let refiner = std::sync::Arc::new(load_refiner(a.model)?);
-    let kf = eval_keyframe(k, frame.rgb.clone(), points.clone(), None);
-    let mut specs: Vec<MethodSpec> = [24, 32, 45]
-        .map(|n| MethodSpec::Plain(Method::Init { grid_n: n }))
-        .to_vec();
-    specs.insert(0, MethodSpec::Plain(Method::SdTri));
-    specs.extend([MethodSpec::Refine, MethodSpec::RefineRaw]);
-    for spec in specs {
+    let kf = terrainmesh::drone::local_keyframe(k, frame.rgb.clone(), points.clone(), None);
+    let init = |grid_n| MethodSpec::Plain(Method::Init { grid_n });
+    for spec in [
+        MethodSpec::Plain(Method::SdTri),
+        init(24),
+        init(32),
+        init(45),
+        MethodSpec::Refine,
+        MethodSpec::RefineRaw,
+    ] {
         let pipeline = spec.pipeline(Some(&refiner))?;
         let outp = pipeline.run(&kf)?;
         let (m, _) = eval_mesh(&k, &outp.mesh, &frame.depth_m, &gts, &s)?;
@@ -254,6 +256,12 @@ impl MethodSpec {
         }
     }
 
+    /// The keypoint guard this method runs with: the calibrated default for `refine`,
+    /// none for `refine_raw` (and for methods without a refine stage).
+    pub fn guard(&self) -> Option<RefineGuard> {
+        (*self == MethodSpec::Refine).then(RefineGuard::default)
+    }
+
     /// The workers' pipeline for this method.
     pub fn pipeline(
         &self,
@@ -265,38 +273,15 @@ impl MethodSpec {
                 let Some(r) = refiner else {
                     bail!("refine needs a loaded model");
                 };
-                let guard = (*self == MethodSpec::Refine).then(RefineGuard::default);
                 Pipeline::refining(
                     Method::Init {
                         grid_n: r.contract().grid_n,
                     },
                     r.clone(),
-                    guard,
+                    self.guard(),
                 )?
             }
         })
-    }
-}
-
-/// A keyframe as a drone would send it, for the evaluation's pipelines (decoded RGB).
-pub fn eval_keyframe(
-    k: Intrinsics,
-    rgb: terrainmesh_geometry::Image<u8>,
-    points: Vec<terrainmesh_geometry::SparsePoint>,
-    sigma_m: Option<Vec<f64>>,
-) -> Keyframe {
-    Keyframe {
-        id: KeyframeId {
-            map_id: "eval".into(),
-            drone_id: "eval".into(),
-            drone_seq: 0,
-        },
-        capture_time_ns: 0,
-        intrinsics: k,
-        world_from_camera: terrainmesh_geometry::Pose::identity(),
-        image: ImageData::Rgb8(rgb),
-        keypoints: points,
-        sigma_m,
     }
 }
 
@@ -309,15 +294,20 @@ pub fn parse_method_spec(name: &str, grid: usize) -> Result<MethodSpec> {
     })
 }
 
-/// The worker settings of a method name: its init stage and refinement (`model` picks
-/// another model file for `refine`).
+/// The worker settings of a method name: its init stage, refinement (`model` picks
+/// another model file for `refine`) and guard.
 pub fn worker_method(
     name: &str,
     model: Option<&Path>,
-) -> Result<(Method, terrainmesh_reconstruct::RefineMode)> {
+) -> Result<(
+    Method,
+    terrainmesh_reconstruct::RefineMode,
+    Option<RefineGuard>,
+)> {
     use terrainmesh_reconstruct::RefineMode;
-    Ok(match parse_method_spec(name, 32)? {
-        MethodSpec::Plain(m) => (m, RefineMode::Off),
+    let spec = parse_method_spec(name, 32)?;
+    Ok(match spec {
+        MethodSpec::Plain(m) => (m, RefineMode::Off, None),
         MethodSpec::Refine | MethodSpec::RefineRaw => {
             let (bytes, mode) = match model {
                 Some(p) => (
@@ -330,7 +320,7 @@ pub fn worker_method(
                 ),
             };
             let n = terrainmesh_refine::read_contract(&bytes)?.grid_n;
-            (Method::Init { grid_n: n }, mode)
+            (Method::Init { grid_n: n }, mode, spec.guard())
         }
     })
 }
@@ -381,18 +371,9 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     for i in 0..n_frames {
         pb.set_position(i as u64);
         let gt = seq.depth(i)?;
-        let sparse = seq.sparse(i, a.points)?;
-        let sigma_img = match a.sigma {
-            SigmaUse::None => None,
-            SigmaUse::Given => Some(seq.sigma(i, a.points)?.with_context(|| {
-                format!(
-                    "--sigma given: {} has no Sigmas_{}/",
-                    seq.root.display(),
-                    a.points
-                )
-            })?),
-        };
-        let (points, sigma) = sparse_points_with_sigma(&sparse, sigma_img.as_ref())?;
+        let (points, sigma) = seq
+            .keypoints(i, a.points, a.sigma == SigmaUse::Given)
+            .context("--sigma given")?;
         let gts = match GroundTruthSamples::new(&k, &gt, &s) {
             Ok(g) => g,
             Err(e) => {
@@ -403,7 +384,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         let mut rasters = Vec::new();
         let mut results = Vec::new();
         let rgb = seq.rgb(i)?;
-        let kf = eval_keyframe(k, rgb.clone(), points.clone(), sigma);
+        let kf = terrainmesh::drone::local_keyframe(k, rgb.clone(), points.clone(), sigma);
         let mut frame_methods = Vec::new();
         for (m, (pipeline, name)) in pipelines.iter().zip(&names).enumerate() {
             let r = pipeline

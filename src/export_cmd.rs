@@ -6,7 +6,6 @@ use crate::progress;
 use anyhow::{Context, Result, bail};
 use serde_json::json;
 use std::path::PathBuf;
-use terrainmesh_dataset::io::sparse_points_with_sigma;
 use terrainmesh_dataset::layout::Sequence;
 use terrainmesh_dataset::npy::write_npy;
 use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
@@ -75,20 +74,12 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         let rgb = seq.rgb(i)?;
         let gt = seq.depth(i)?;
         for &count in &a.points {
-            let sparse = seq.sparse(i, count)?;
             let with_sigma = match a.sigma {
                 SigmaExport::None => false,
                 SigmaExport::Given => true,
                 SigmaExport::Alternate => i % 2 == 0,
             };
-            let sigma_img =
-                match with_sigma {
-                    true => Some(seq.sigma(i, count)?.with_context(|| {
-                        format!("{} has no Sigmas_{count}/", seq.root.display())
-                    })?),
-                    false => None,
-                };
-            let (points, sigma) = sparse_points_with_sigma(&sparse, sigma_img.as_ref())?;
+            let (points, sigma) = seq.keypoints(i, count, with_sigma)?;
             let built = rec
                 .run_with_sigma(method, &k, &points, sigma.as_deref())
                 .and_then(|mesh| {

@@ -90,11 +90,12 @@ pub struct WorkerArgs {
 impl WorkerArgs {
     /// The init method, the refinement and its backend.
     pub fn settings(&self) -> Result<WorkerSettings> {
-        let (method, refine) = crate::evaluate::worker_method(&self.method, self.model.as_deref())?;
+        let (method, refine, guard) =
+            crate::evaluate::worker_method(&self.method, self.model.as_deref())?;
         Ok(WorkerSettings {
             method,
             refine,
-            guard: (self.method != "refine_raw").then(Default::default),
+            guard,
             backend: self.backend.config()?,
         })
     }
@@ -446,7 +447,7 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
 
 /// `terrainmesh bench-system`: end-to-end keyframes per second.
 pub async fn bench_system(workers: &[usize], frames: usize, method_name: &str) -> Result<()> {
-    let (method, refine) = crate::evaluate::worker_method(method_name, None)?;
+    let (method, refine, guard) = crate::evaluate::worker_method(method_name, None)?;
     let flights = tokio::task::spawn_blocking(move || {
         drone_flights(
             &SurfaceSource::Procedural(SceneParams {
@@ -465,6 +466,7 @@ pub async fn bench_system(workers: &[usize], frames: usize, method_name: &str) -
             workers: w,
             method,
             refine: refine.clone(),
+            guard,
             ..Default::default()
         })
         .await?;

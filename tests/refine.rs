@@ -6,6 +6,7 @@ mod common;
 
 use common::{temp_dir, terrainmesh};
 use std::path::{Path, PathBuf};
+use terrainmesh::drone::local_keyframe;
 use terrainmesh_dataset::io::sparse_points;
 use terrainmesh_dataset::layout::Sequence;
 use terrainmesh_dataset::npy::read_npy;
@@ -30,29 +31,6 @@ fn render(out: &Path, seed: &str, frames: &str, noise: &str, scene_size_m: Optio
         args.extend(["--scene-size-m", size]);
     }
     terrainmesh(&args);
-}
-
-/// A keyframe as a drone would send it (decoded RGB, identity pose).
-fn keyframe(
-    seq: &Sequence,
-    i: usize,
-    keypoints: Vec<terrainmesh_geometry::SparsePoint>,
-    sigma_m: Option<Vec<f64>>,
-) -> terrainmesh_geometry::keyframe::Keyframe {
-    use terrainmesh_geometry::keyframe::{ImageData, Keyframe, KeyframeId};
-    Keyframe {
-        id: KeyframeId {
-            map_id: "m".into(),
-            drone_id: "d".into(),
-            drone_seq: i as u64,
-        },
-        capture_time_ns: 0,
-        intrinsics: seq.intrinsics,
-        world_from_camera: terrainmesh_geometry::Pose::identity(),
-        image: ImageData::Rgb8(seq.rgb(i).expect("rgb")),
-        keypoints,
-        sigma_m,
-    }
 }
 
 #[test]
@@ -157,11 +135,7 @@ fn refinement_is_scale_equivariant_end_to_end() {
     let pipeline =
         Pipeline::refining(Method::Init { grid_n: 32 }, refiner, None).expect("pipeline");
     for i in 0..seq.frames.len() {
-        let (points, sigma) = terrainmesh_dataset::io::sparse_points_with_sigma(
-            &seq.sparse(i, 1000).expect("sparse"),
-            seq.sigma(i, 1000).expect("sigma").as_ref(),
-        )
-        .expect("points");
+        let (points, sigma) = seq.keypoints(i, 1000, true).expect("keypoints");
         let keyframe = |factor: f64, with_sigma: bool| {
             let scaled = points
                 .iter()
@@ -177,7 +151,7 @@ fn refinement_is_scale_equivariant_end_to_end() {
                         .map(|s| s.iter().map(|x| x * factor).collect())
                 })
                 .flatten();
-            keyframe(&seq, i, scaled, sigma_m)
+            local_keyframe(seq.intrinsics, seq.rgb(i).expect("rgb"), scaled, sigma_m)
         };
         for with_sigma in [false, true] {
             let base = pipeline.run(&keyframe(1.0, with_sigma)).expect("refine");
@@ -221,9 +195,9 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
     let seq_dir = dir.join("seq");
     render(&seq_dir, "9", "1", "slam", Some("300"));
     let seq = Sequence::open(&seq_dir, None).expect("sequence");
-    let kf = keyframe(
-        &seq,
-        0,
+    let kf = local_keyframe(
+        seq.intrinsics,
+        seq.rgb(0).expect("rgb"),
         sparse_points(&seq.sparse(0, 1000).expect("sparse")),
         None,
     );

@@ -120,22 +120,10 @@ pub fn render_frame(hf: &Heightfield, s: &RenderSettings, pose: &Pose, index: us
 /// The poses of the flight over the surface.
 pub fn flight_poses(hf: &Heightfield, s: &RenderSettings) -> Vec<Pose> {
     let (_, median, _) = hf.height_stats();
+    let (area, coverage) = (s.plan.region_of(hf.extent()), hf.coverage_fn());
     match &s.plan.random {
-        Some(ranges) => random_poses(
-            &s.plan,
-            ranges,
-            &s.intrinsics,
-            s.plan.region_of(hf.extent()),
-            median,
-            &hf.coverage_fn(),
-        ),
-        None => plan(
-            &s.plan,
-            &s.intrinsics,
-            s.plan.region_of(hf.extent()),
-            median,
-            &hf.coverage_fn(),
-        ),
+        Some(r) => random_poses(&s.plan, r, &s.intrinsics, area, median, &coverage),
+        None => plan(&s.plan, &s.intrinsics, area, median, &coverage),
     }
 }
 

@@ -16,7 +16,7 @@ use crate::{DatasetError, io};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use terrainmesh_geometry::camera::parse_tum_poses;
-use terrainmesh_geometry::{DepthImage, Image, Intrinsics, Pose};
+use terrainmesh_geometry::{DepthImage, Image, Intrinsics, Pose, SparsePoint};
 
 pub const IMAGES: &str = "Images";
 pub const DEPTHS: &str = "Depths";
@@ -193,6 +193,28 @@ impl Sequence {
         } else {
             Ok(None)
         }
+    }
+
+    /// The `count`-point keypoints of frame `i` and, when `with_sigma`, each point's
+    /// reported sigma (an error when the sequence has no `Sigmas_N/`).
+    pub fn keypoints(
+        &self,
+        i: usize,
+        count: usize,
+        with_sigma: bool,
+    ) -> Result<(Vec<SparsePoint>, Option<Vec<f64>>), DatasetError> {
+        let sparse = self.sparse(i, count)?;
+        let sigma = match with_sigma {
+            false => None,
+            true => Some(self.sigma(i, count)?.ok_or_else(|| {
+                DatasetError::Layout(format!(
+                    "{} has no {}/",
+                    self.root.display(),
+                    sigmas_dir(count)
+                ))
+            })?),
+        };
+        io::sparse_points_with_sigma(&sparse, sigma.as_ref())
     }
 
     /// Ground-truth labels, `None` when the sequence has no `Semantics_5/`.
@@ -373,8 +395,7 @@ mod tests {
             }
             let sp = seq.sparse(i, 100).expect("sparse");
             assert_eq!(sp.data.iter().filter(|v| **v > 0.0).count(), 100);
-            let sig = seq.sigma(i, 100).expect("sigma").expect("sigmas written");
-            let (pts, sigma) = io::sparse_points_with_sigma(&sp, Some(&sig)).expect("pair");
+            let (pts, sigma) = seq.keypoints(i, 100, true).expect("keypoints");
             let sigma = sigma.expect("sigma per point");
             assert_eq!(pts.len(), sigma.len());
             for (p, s) in pts.iter().zip(&sigma) {

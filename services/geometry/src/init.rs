@@ -82,6 +82,23 @@ pub const MIN_RELATIVE_SIGMA: f64 = 1e-3;
 /// tiny reported sigmas cannot pin the mesh on their own.
 pub const MAX_WEIGHT_RATIO: f64 = 30.0;
 
+/// Checks per-point depth standard deviations: one per point, each finite and >= 0.
+pub fn validate_sigmas(points: &[SparsePoint], sigma_m: &[f64]) -> Result<(), GeometryError> {
+    if sigma_m.len() != points.len() {
+        return Err(GeometryError::Mismatch(
+            "keypoint sigmas",
+            format!("{} sigmas for {} points", sigma_m.len(), points.len()),
+        ));
+    }
+    if let Some(i) = sigma_m.iter().position(|s| !(s.is_finite() && *s >= 0.0)) {
+        return Err(GeometryError::Mismatch(
+            "keypoint sigmas",
+            format!("sigma_m[{i}] = {}: must be finite and >= 0", sigma_m[i]),
+        ));
+    }
+    Ok(())
+}
+
 /// Data-row weights of eq. 13 from per-point depth standard deviations: the solve is in
 /// inverse depth, whose standard deviation is `sigma_rho = sigma_d / d^2`, so a point
 /// weighs `1 / sigma_rho^2`. Weights are bounded to [`MAX_WEIGHT_RATIO`] around their
@@ -92,20 +109,9 @@ pub fn inverse_depth_weights(
     points: &[SparsePoint],
     sigma_m: &[f64],
 ) -> Result<Vec<f64>, GeometryError> {
-    if sigma_m.len() != points.len() {
-        return Err(GeometryError::Mismatch(
-            "keypoint sigmas",
-            format!("{} sigmas for {} points", sigma_m.len(), points.len()),
-        ));
-    }
+    validate_sigmas(points, sigma_m)?;
     let mut raw = Vec::with_capacity(points.len());
     for (index, (p, s)) in points.iter().zip(sigma_m).enumerate() {
-        if !(s.is_finite() && *s >= 0.0) {
-            return Err(GeometryError::Mismatch(
-                "keypoint sigmas",
-                format!("sigma_m[{index}] = {s}: must be finite and >= 0"),
-            ));
-        }
         if !(p.depth_m.is_finite() && p.depth_m > 0.0) {
             return Err(GeometryError::BadDepth {
                 index,

@@ -31,6 +31,7 @@
 //! depend on the depth scale.
 
 use crate::edt::squared_edt;
+use crate::init::validate_sigmas;
 use crate::raster::rasterize;
 use crate::{GeometryError, Image, Intrinsics, SparsePoint, TriMesh};
 
@@ -199,18 +200,7 @@ pub fn build_refine_input(
     }
     let scale_m = depth_scale_m(points)?;
     if let Some(sig) = sigma_m {
-        if sig.len() != points.len() {
-            return Err(GeometryError::Mismatch(
-                "keypoint sigmas",
-                format!("{} sigmas for {} points", sig.len(), points.len()),
-            ));
-        }
-        if let Some(i) = sig.iter().position(|x| !(x.is_finite() && *x >= 0.0)) {
-            return Err(GeometryError::Mismatch(
-                "keypoint sigmas",
-                format!("sigma_m[{i}] = {}: must be finite and >= 0", sig[i]),
-            ));
-        }
+        validate_sigmas(points, sig)?;
     }
     let s = size as usize;
     let plane = s * s;
