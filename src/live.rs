@@ -5,7 +5,9 @@ use anyhow::{Result, bail};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
-use terrainmesh::drone::{Drone, keyframe_from_frame, keyframe_from_sequence};
+use terrainmesh::drone::{
+    Delivery, Drone, RetryPolicy, keyframe_from_frame, keyframe_from_sequence,
+};
 use terrainmesh::system::{System, SystemConfig};
 use terrainmesh_dataset::flight::FlightPlan;
 use terrainmesh_dataset::generate::{
@@ -138,7 +140,7 @@ impl RunArgs {
 }
 
 async fn ctrl_c() {
-    let _ = tokio::signal::ctrl_c().await;
+    terrainmesh_runtime::termination().await;
 }
 
 /// `terrainmesh run`: every service in this process until Ctrl-C.
@@ -170,32 +172,61 @@ pub struct ReplayArgs {
     /// Which sparse point set to send.
     #[arg(long, default_value_t = 1000)]
     pub points: usize,
+    /// The drone's boot id (`drone_session`); give a new one when the drone restarted its
+    /// counter, keep it to resume an interrupted replay without duplicates.
+    #[arg(long, default_value = "")]
+    pub session: String,
+    /// Attempts per keyframe (OVERLOADED, INTERNAL and timeouts are retried with backoff).
+    #[arg(long, default_value_t = 30)]
+    pub max_attempts: u32,
 }
 
-/// Sends keyframes, printing every rejection; returns (accepted, rejected).
+/// What a flight delivered.
+#[derive(Debug, Default)]
+pub struct FlightReport {
+    pub accepted: usize,
+    /// Rejected for good (the keyframe was wrong).
+    pub rejected: usize,
+    /// Could not be delivered within the retry policy: these drone_seqs.
+    pub undelivered: Vec<u64>,
+}
+
+/// Sends keyframes with retries, printing every final rejection and every keyframe it
+/// could not deliver.
 async fn fly(
     drone: &Drone,
     kfs: impl Iterator<Item = Result<Keyframe>>,
     rate: f64,
-) -> Result<(usize, usize)> {
+    policy: &RetryPolicy,
+) -> Result<FlightReport> {
     let period = if rate > 0.0 {
         Duration::from_secs_f64(1.0 / rate)
     } else {
         Duration::ZERO
     };
-    let (mut ok, mut bad) = (0, 0);
+    let mut report = FlightReport::default();
     for kf in kfs {
         let kf = kf?;
         let t = Instant::now();
-        match drone.send(&kf).await? {
-            Ok(seq) => {
-                ok += 1;
-                tracing::debug!(drone = %drone.drone_id, drone_seq = kf.id.drone_seq, map_seq = seq, "accepted");
+        match drone.send_with_retry(&kf, policy).await {
+            Delivery::Accepted { map_seq, attempts } => {
+                report.accepted += 1;
+                tracing::debug!(drone = %drone.drone_id, drone_seq = kf.id.drone_seq, map_seq, attempts, "accepted");
             }
-            Err(e) => {
-                bad += 1;
+            Delivery::Rejected(e) => {
+                report.rejected += 1;
                 println!(
                     "{} keyframe {} rejected: {e}",
+                    drone.drone_id, kf.id.drone_seq
+                );
+            }
+            Delivery::GaveUp {
+                attempts,
+                last_error,
+            } => {
+                report.undelivered.push(kf.id.drone_seq);
+                println!(
+                    "{} keyframe {} NOT delivered after {attempts} attempts: {last_error}",
                     drone.drone_id, kf.id.drone_seq
                 );
             }
@@ -204,7 +235,7 @@ async fn fly(
             tokio::time::sleep(rest).await;
         }
     }
-    Ok((ok, bad))
+    Ok(report)
 }
 
 /// `terrainmesh replay`: a drone publishing a recorded sequence.
@@ -213,14 +244,43 @@ pub async fn replay(a: &ReplayArgs) -> Result<()> {
     let session = ZenohConfig::client(&a.connect).open().await?;
     let drone = Drone::new(session.clone(), &a.map, &a.drone);
     let n = seq.frames.len();
-    let (ok, bad) = fly(
+    let policy = RetryPolicy {
+        max_attempts: a.max_attempts.max(1),
+        ..Default::default()
+    };
+    let report = fly(
         &drone,
-        (0..n).map(|i| keyframe_from_sequence(&seq, i, a.points, &a.map, &a.drone)),
+        (0..n).map(|i| {
+            keyframe_from_sequence(&seq, i, a.points, &a.map, &a.drone).map(|mut k| {
+                k.drone_session = a.session.clone();
+                k
+            })
+        }),
         a.rate,
+        &policy,
     )
     .await?;
-    println!("{}: {ok} keyframes accepted, {bad} rejected", a.drone);
-    let _ = session.close().await;
+    println!(
+        "{}: {} keyframes accepted, {} rejected, {} not delivered{}",
+        a.drone,
+        report.accepted,
+        report.rejected,
+        report.undelivered.len(),
+        if report.undelivered.is_empty() {
+            String::new()
+        } else {
+            format!(" (drone_seq {:?})", report.undelivered)
+        }
+    );
+    if let Err(e) = session.close().await {
+        tracing::warn!("closing the zenoh session: {e}");
+    }
+    if !report.undelivered.is_empty() {
+        bail!(
+            "{} keyframes could not be delivered",
+            report.undelivered.len()
+        );
+    }
     Ok(())
 }
 
@@ -333,15 +393,18 @@ pub async fn demo(a: &DemoArgs) -> Result<()> {
                     Ok(k)
                 }),
                 rate,
+                &RetryPolicy::default(),
             )
             .await;
-            let _ = drone.session.close().await;
+            if let Err(e) = drone.session.close().await {
+                tracing::warn!("closing a drone's zenoh session: {e}");
+            }
             r
         }));
     }
     let mut accepted = 0;
     for t in tasks {
-        accepted += t.await??.0;
+        accepted += t.await??.accepted;
     }
     pb.finish_and_clear();
     println!(
@@ -366,17 +429,32 @@ pub async fn demo(a: &DemoArgs) -> Result<()> {
     Ok(())
 }
 
+/// The flags every service shares.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ServiceArgs {
+    /// zenoh router to connect to.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    pub connect: String,
+    /// Where `/metrics`, `/healthz` and `/readyz` listen (port 0: any free port; the
+    /// merger serves them on `--http` as well).
+    #[arg(long)]
+    pub metrics_addr: Option<SocketAddr>,
+}
+
 #[derive(clap::Subcommand, Debug, Clone)]
 pub enum ServiceCommand {
     /// Keyframe ingest.
     Ingest {
-        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
-        connect: String,
+        #[command(flatten)]
+        common: ServiceArgs,
+        /// Folder of the journal (`ingest.redb`): accepted keyframes survive restarts.
+        #[arg(long)]
+        state: Option<PathBuf>,
     },
     /// One reconstruction worker.
     Reconstruct {
-        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
-        connect: String,
+        #[command(flatten)]
+        common: ServiceArgs,
         #[arg(long)]
         id: Option<String>,
         #[command(flatten)]
@@ -387,30 +465,66 @@ pub enum ServiceCommand {
     },
     /// The map merger and its HTTP API.
     Merger {
-        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
-        connect: String,
+        #[command(flatten)]
+        common: ServiceArgs,
         #[arg(long, default_value = "127.0.0.1:8080")]
         http: SocketAddr,
+        /// Folder of the map state (`merger.redb`).
         #[arg(long)]
         state: Option<PathBuf>,
     },
 }
 
-/// `terrainmesh service ...`: one service, connected to a zenoh router.
+/// Serves `/metrics`, `/healthz`, `/readyz` when `--metrics-addr` is given; prints the
+/// bound address (`metrics http://ADDR`) on stdout.
+async fn service_http(
+    common: &ServiceArgs,
+    metrics: &Metrics,
+    readiness: &terrainmesh_runtime::http::Readiness,
+    shutdown: &terrainmesh_runtime::Shutdown,
+) -> Result<()> {
+    if let Some(addr) = common.metrics_addr {
+        let (bound, _task) = terrainmesh_runtime::http::spawn_service_http(
+            addr,
+            metrics.clone(),
+            readiness.clone(),
+            shutdown.clone(),
+        )
+        .await?;
+        println!("metrics http://{bound}");
+    }
+    Ok(())
+}
+
+/// `terrainmesh service ...`: one service, connected to a zenoh router. Ctrl-C and
+/// SIGTERM drain it.
 pub async fn service(c: &ServiceCommand) -> Result<()> {
     let shutdown = terrainmesh_runtime::ctrl_c_shutdown();
+    let metrics = Metrics::new();
     match c {
-        ServiceCommand::Ingest { connect } => {
-            let s = ZenohConfig::client(connect).open().await?;
-            terrainmesh_ingest::run(Default::default(), s, shutdown).await?;
+        ServiceCommand::Ingest { common, state } => {
+            let s = ZenohConfig::client(&common.connect).open().await?;
+            let readiness = terrainmesh_runtime::http::Readiness::new(s.clone(), None);
+            service_http(common, &metrics, &readiness, &shutdown).await?;
+            let config = terrainmesh_ingest::IngestConfig {
+                state_dir: state.clone(),
+                metrics,
+                ..Default::default()
+            };
+            terrainmesh_ingest::run_with(config, s.clone(), shutdown, Some(readiness)).await?;
+            s.close()
+                .await
+                .map_err(|e| anyhow::anyhow!("closing zenoh: {e}"))?;
         }
         ServiceCommand::Reconstruct {
-            connect,
+            common,
             id,
             worker,
             concurrency,
         } => {
-            let s = ZenohConfig::client(connect).open().await?;
+            let s = ZenohConfig::client(&common.connect).open().await?;
+            let readiness = terrainmesh_runtime::http::Readiness::new(s.clone(), None);
+            service_http(common, &metrics, &readiness, &shutdown).await?;
             let WorkerSettings {
                 method,
                 refine,
@@ -424,24 +538,67 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
                 guard,
                 backend,
                 concurrency: *concurrency,
-                ..Default::default()
+                metrics,
+                started: readiness.started.clone(),
             };
-            terrainmesh_reconstruct::run(config, s, shutdown).await?;
+            terrainmesh_reconstruct::run(config, s.clone(), shutdown).await?;
+            s.close()
+                .await
+                .map_err(|e| anyhow::anyhow!("closing zenoh: {e}"))?;
         }
         ServiceCommand::Merger {
-            connect,
+            common,
             http,
             state,
         } => {
-            let s = ZenohConfig::client(connect).open().await?;
+            let s = ZenohConfig::client(&common.connect).open().await?;
             let config = terrainmesh_merger::MergerConfig {
                 http_addr: *http,
                 state_dir: state.clone(),
-                metrics: Metrics::new(),
+                metrics: metrics.clone(),
+                ..Default::default()
             };
-            terrainmesh_merger::run(config, s, shutdown).await?;
+            if common.metrics_addr.is_some() {
+                let readiness = terrainmesh_runtime::http::Readiness::new(s.clone(), None);
+                readiness.set_started();
+                service_http(common, &metrics, &readiness, &shutdown).await?;
+            }
+            let (tx, rx) = tokio::sync::oneshot::channel();
+            let run = tokio::spawn(terrainmesh_merger::run_with(
+                config,
+                s.clone(),
+                shutdown,
+                Some(tx),
+            ));
+            if let Ok(addr) = rx.await {
+                println!("merger http://{addr}");
+            }
+            run.await??;
+            s.close()
+                .await
+                .map_err(|e| anyhow::anyhow!("closing zenoh: {e}"))?;
         }
     }
+    Ok(())
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct RouterArgs {
+    /// Endpoint to listen on.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    pub listen: String,
+}
+
+/// `terrainmesh router`: a plain zenoh router (multicast scouting off) until Ctrl-C or
+/// SIGTERM.
+pub async fn router(a: &RouterArgs) -> Result<()> {
+    let session = ZenohConfig::router(&a.listen).open().await?;
+    println!("zenoh router on {}", a.listen);
+    terrainmesh_runtime::termination().await;
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
     Ok(())
 }
 
@@ -487,7 +644,13 @@ pub async fn bench_system(workers: &[usize], frames: usize, method_name: &str) -
             let session = ZenohConfig::client(&sys.router_endpoint).open().await?;
             let drone = Drone::new(session, "bench", &d);
             tasks.push(tokio::spawn(async move {
-                fly(&drone, kfs.into_iter().map(Ok), 0.0).await
+                fly(
+                    &drone,
+                    kfs.into_iter().map(Ok),
+                    0.0,
+                    &RetryPolicy::default(),
+                )
+                .await
             }));
         }
         for t in tasks {

@@ -63,6 +63,8 @@ enum Command {
     Run(live::RunArgs),
     /// A drone replaying a recorded sequence into a running system; prints rejections.
     Replay(live::ReplayArgs),
+    /// A plain zenoh router for services and drones run as separate processes.
+    Router(live::RouterArgs),
     /// One service on its own, connected to a zenoh router.
     Service {
         #[command(subcommand)]
@@ -159,6 +161,7 @@ fn main() -> Result<()> {
         Command::Demo(args) => runtime()?.block_on(live::demo(&args))?,
         Command::Run(args) => runtime()?.block_on(live::run(&args))?,
         Command::Replay(args) => runtime()?.block_on(live::replay(&args))?,
+        Command::Router(args) => runtime()?.block_on(live::router(&args))?,
         Command::Service { command } => runtime()?.block_on(live::service(&command))?,
         Command::BenchSystem {
             workers,

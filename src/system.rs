@@ -92,6 +92,7 @@ impl System {
             http_addr: config.http_addr,
             state_dir: config.state_dir.clone(),
             metrics: config.metrics.clone(),
+            ..Default::default()
         };
         let sd = shutdown.clone();
         tasks.push(tokio::spawn(async move {
@@ -116,6 +117,7 @@ impl System {
                 guard: config.guard,
                 concurrency: 1,
                 metrics: config.metrics.clone(),
+                started: Default::default(),
             };
             let sd = shutdown.clone();
             tasks.push(tokio::spawn(async move {

@@ -249,6 +249,7 @@ pub fn keyframe_to_wire(kf: &Keyframe) -> pb::Keyframe {
                 .map(|s| s.iter().map(|x| *x as f32).collect())
                 .unwrap_or_default(),
         }),
+        drone_session: kf.drone_session.clone(),
     }
 }
 
@@ -265,6 +266,15 @@ pub fn keyframe_from_wire(m: pb::Keyframe) -> Result<Keyframe, WireError> {
                 format!("`{name}` {v:?} must match [A-Za-z0-9_-]{{1,64}}"),
             ));
         }
+    }
+    if !(m.drone_session.is_empty() || valid_id(&m.drone_session)) {
+        return Err(WireError::new(
+            ErrorCode::BadId,
+            format!(
+                "`drone_session` {:?} must be empty or match [A-Za-z0-9_-]{{1,64}}",
+                m.drone_session
+            ),
+        ));
     }
     let intrinsics = intrinsics_from_wire(m.intrinsics.as_ref(), "intrinsics")?;
     let world_from_camera = pose_from_wire(m.world_from_camera.as_ref(), "world_from_camera")?;
@@ -348,6 +358,7 @@ pub fn keyframe_from_wire(m: pb::Keyframe) -> Result<Keyframe, WireError> {
         image,
         keypoints,
         sigma_m,
+        drone_session: m.drone_session,
     })
 }
 
@@ -629,26 +640,74 @@ pub fn decode_mesh_result(bytes: &[u8]) -> Result<MeshResult, WireError> {
     }
 }
 
+/// What the merger says of one map (the `MapUpdate` message).
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct MapProgress {
+    pub map_id: String,
+    /// Increases by one per applied keyframe with a mesh.
+    pub version: u64,
+    pub keyframes: u64,
+    pub vertices: u64,
+    pub faces: u64,
+    /// Every map_seq below this is applied and stored (ingest may forget it).
+    pub durable_seq: u64,
+    /// Random id of the map's stored state (part of every ETag).
+    pub incarnation: u64,
+}
+
 /// A map-update notice.
-pub fn encode_map_update(
-    map_id: &str,
-    version: u64,
-    keyframes: u64,
-    vertices: u64,
-    faces: u64,
-) -> Vec<u8> {
+pub fn encode_map_update(p: &MapProgress) -> Vec<u8> {
     pb::MapUpdate {
-        map_id: map_id.to_string(),
-        version,
-        keyframes,
-        vertices,
-        faces,
+        map_id: p.map_id.clone(),
+        version: p.version,
+        keyframes: p.keyframes,
+        vertices: p.vertices,
+        faces: p.faces,
+        durable_seq: p.durable_seq,
+        incarnation: p.incarnation,
     }
     .encode_to_vec()
 }
 
-pub fn decode_map_update(bytes: &[u8]) -> Result<pb::MapUpdate, WireError> {
-    pb::MapUpdate::decode(bytes).map_err(|e| malformed("MapUpdate", e))
+/// Decodes a map update; the map id must be a valid id.
+pub fn decode_map_update(bytes: &[u8]) -> Result<MapProgress, WireError> {
+    let m = pb::MapUpdate::decode(bytes).map_err(|e| malformed("MapUpdate", e))?;
+    if !valid_id(&m.map_id) {
+        return Err(WireError::new(
+            ErrorCode::BadId,
+            format!("`map_id` {:?} must match [A-Za-z0-9_-]{{1,64}}", m.map_id),
+        ));
+    }
+    Ok(MapProgress {
+        map_id: m.map_id,
+        version: m.version,
+        keyframes: m.keyframes,
+        vertices: m.vertices,
+        faces: m.faces,
+        durable_seq: m.durable_seq,
+        incarnation: m.incarnation,
+    })
+}
+
+/// The merger's request to send these sequence numbers of a map again.
+pub fn encode_repair_request(map_id: &str, map_seqs: &[u64]) -> Vec<u8> {
+    pb::RepairRequest {
+        map_id: map_id.to_string(),
+        map_seq: map_seqs.to_vec(),
+    }
+    .encode_to_vec()
+}
+
+/// Decodes a repair request: (map id, sequence numbers).
+pub fn decode_repair_request(bytes: &[u8]) -> Result<(String, Vec<u64>), WireError> {
+    let m = pb::RepairRequest::decode(bytes).map_err(|e| malformed("RepairRequest", e))?;
+    if !valid_id(&m.map_id) {
+        return Err(WireError::new(
+            ErrorCode::BadId,
+            format!("`map_id` {:?} must match [A-Za-z0-9_-]{{1,64}}", m.map_id),
+        ));
+    }
+    Ok((m.map_id, m.map_seq))
 }
 
 #[cfg(test)]
@@ -679,7 +738,42 @@ mod tests {
                 },
             ],
             sigma_m: Some(vec![0.5, 0.25]),
+            drone_session: "boot-7".into(),
         }
+    }
+
+    #[test]
+    fn map_updates_and_repairs_round_trip() {
+        let p = MapProgress {
+            map_id: "m".into(),
+            version: 3,
+            keyframes: 3,
+            vertices: 9,
+            faces: 4,
+            durable_seq: 5,
+            incarnation: 0xdead_beef,
+        };
+        assert_eq!(
+            decode_map_update(&encode_map_update(&p)).expect("decode"),
+            p
+        );
+        assert_eq!(
+            decode_repair_request(&encode_repair_request("m", &[4, 9])).expect("decode"),
+            ("m".to_string(), vec![4, 9])
+        );
+        assert_eq!(
+            decode_repair_request(&encode_repair_request("a/b", &[1]))
+                .expect_err("bad id")
+                .code,
+            ErrorCode::BadId
+        );
+    }
+
+    #[test]
+    fn a_bad_drone_session_is_a_bad_id() {
+        let mut m = keyframe_to_wire(&sample());
+        m.drone_session = "a b".into();
+        assert_eq!(code_of(m), ErrorCode::BadId);
     }
 
     #[test]

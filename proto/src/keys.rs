@@ -39,10 +39,33 @@ pub fn mesh(map_id: &str, map_seq: u64) -> String {
 /// The merger's subscription to every mesh result (payloads as [`mesh`]).
 pub const MESHES_ALL: &str = "terrainmesh/v1/meshes/*/*";
 
-/// Published by the merger after each change of a map: payload `MapUpdate`.
+/// Published by the merger after each change of a map and once a second for every map
+/// (a heartbeat): payload `MapUpdate`, whose `durable_seq` is the map's durable watermark
+/// (ingest forgets keyframes below it).
 pub fn map_updates(map_id: &str) -> String {
     format!("{ROOT}/maps/{map_id}/updates")
 }
+
+/// Every map's updates (ingest subscribes for the watermarks).
+pub const MAP_UPDATES_ALL: &str = "terrainmesh/v1/maps/*/updates";
+
+/// The merger's queryable of a map's current `MapUpdate` (no query payload): ingest asks at
+/// start, before re-dispatching its journal, so it does not redo what is already applied.
+pub fn map_state(map_id: &str) -> String {
+    format!("{ROOT}/maps/{map_id}/state")
+}
+
+/// Every map's state (the merger's queryable, and ingest's query at start).
+pub const MAP_STATES_ALL: &str = "terrainmesh/v1/maps/*/state";
+
+/// Put by the merger when a map has a gap (later sequence numbers arrived, an earlier one
+/// did not): payload `RepairRequest`; ingest sends those keyframes' results again.
+pub fn repair(map_id: &str) -> String {
+    format!("{ROOT}/repair/{map_id}")
+}
+
+/// Every map's repair requests (ingest subscribes).
+pub const REPAIRS_ALL: &str = "terrainmesh/v1/repair/*";
 
 /// Last component of a worker token key: the worker id.
 pub fn worker_id_of_token(key: &str) -> Option<&str> {

@@ -32,6 +32,9 @@ pub struct Keyframe {
     pub keypoints: Vec<SparsePoint>,
     /// Optional per-keypoint depth standard deviation, metres.
     pub sigma_m: Option<Vec<f64>>,
+    /// The drone's boot id ("" when it sends none): keyframes of a new session never
+    /// collide with an old session's `drone_seq`.
+    pub drone_session: String,
 }
 
 /// Wall time of one pipeline stage.

@@ -1,59 +1,66 @@
 //! Keyframe ingest: accepts keyframes from any number of drones, validates them, answers
 //! each with an acknowledgement (its per-map sequence number) or a specific rejection, and
-//! hands each accepted keyframe to exactly one live reconstruction worker.
+//! holds every accepted keyframe until the merger reports it durably applied.
+//!
+//! The promise: a keyframe acknowledged to a drone is in the journal ([`journal`]) before the
+//! reply leaves, and leaves the journal only when the merger's watermark (`MapUpdate.
+//! durable_seq`, published after each change and every second) passes it. In between the
+//! [`scheduler`] sends it to a worker, again after a worker failure, timeout or death, again
+//! when its result is not acknowledged within `ack_timeout` (lost on the way, or the merger
+//! was down), and at once when the merger asks for it (`RepairRequest`: a gap in its map).
+//! Results are idempotent (the merger applies each sequence number once), so sending one
+//! twice is harmless.
 //!
 //! Dispatch: zenoh has no queue groups, so workers announce themselves with liveliness
-//! tokens and ingest sends each job as a query to one worker's own queryable, choosing the
-//! live worker with the fewest outstanding jobs (ties: smallest id), at most
-//! `max_in_flight_per_worker` each. A job whose worker leaves, times out or fails goes back
-//! to the front of the queue and is sent again (up to `max_attempts`); after that ingest
-//! publishes a `MeshFailure` so the merger does not wait for it.
+//! tokens and ingest sends each job as a query to one worker's own queryable.
 //!
-//! Back-pressure: the queue holds at most `queue_capacity` accepted keyframes waiting for a
-//! worker. When it is full, new keyframes are rejected with `ERROR_CODE_OVERLOADED` (the
-//! drone keeps them and retries); keyframes already accepted are never dropped.
+//! Back-pressure: `ERROR_CODE_OVERLOADED` when `queue_capacity` keyframes wait for a worker
+//! or `retained_capacity` are not yet in their maps; the drone retries. Keyframes already
+//! accepted are never dropped.
 //!
-//! A keyframe sent again with the same (map, drone, drone_seq) is acknowledged with the
-//! sequence number it already has (a drone retrying after a lost reply creates no
-//! duplicate).
-//!
-//! Durability: with a state folder, ingest writes every accepted keyframe to
-//! `STATE/ingest/{map}/pending/{map_seq}.pb` and appends `drone drone_seq map_seq` to
-//! `STATE/ingest/{map}/accepted.log` *before* it acknowledges; the pending file is removed
-//! once its result is published. At start the log restores the sequence counters and the
-//! duplicate table, and pending keyframes go back into the queue, so a restart loses
-//! nothing that was acknowledged.
+//! Retries: a keyframe sent again with the same (map, drone, drone_session, drone_seq) and
+//! the same bytes (sha256) gets the sequence number it already has; the same ids with
+//! other bytes get `ERROR_CODE_DUPLICATE`. Storage errors: `ERROR_CODE_INTERNAL`, and
+//! nothing is acknowledged.
 
-use std::collections::{BTreeMap, HashMap, VecDeque};
+pub mod journal;
+pub mod scheduler;
+
+use journal::Journal;
+use scheduler::{Admission, Assignment, DedupKey, GiveUp, Limits, Outcome, Scheduler};
+use sha2::Digest;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use terrainmesh_geometry::keyframe::{Keyframe, KeyframeId};
 use terrainmesh_proto::codec::{self, MeshResult, ReconstructJob, WireError};
 use terrainmesh_proto::{ErrorCode, keys};
+use terrainmesh_runtime::metrics::ReasonLabel;
 use terrainmesh_runtime::{Metrics, Shutdown};
-use tokio::sync::{Notify, watch};
-use tracing::{Instrument, debug, info, warn};
+use tokio::sync::Notify;
+use tracing::{Instrument, debug, error, info, warn};
+use zenoh::qos::CongestionControl;
 
 /// Ingest settings.
 #[derive(Debug, Clone)]
 pub struct IngestConfig {
-    pub queue_capacity: usize,
+    pub limits: Limits,
+    /// How long a worker may take to answer one job.
     pub dispatch_timeout: Duration,
-    pub max_attempts: u32,
-    pub max_in_flight_per_worker: usize,
-    /// Where accepted keyframes are kept until their result is published.
+    /// Folder of the journal (`ingest.redb`); `None` keeps it in memory only.
     pub state_dir: Option<std::path::PathBuf>,
+    /// How long to wait at start for the merger's watermarks before re-dispatching the
+    /// journal (keyframes it already applied are not redone).
+    pub merger_state_wait: Duration,
     pub metrics: Metrics,
 }
 
 impl Default for IngestConfig {
     fn default() -> Self {
         Self {
-            queue_capacity: 256,
+            limits: Limits::default(),
             dispatch_timeout: Duration::from_secs(30),
-            max_attempts: 4,
-            max_in_flight_per_worker: 2,
             state_dir: None,
+            merger_state_wait: Duration::from_secs(2),
             metrics: Metrics::new(),
         }
     }
@@ -63,153 +70,48 @@ impl Default for IngestConfig {
 pub enum IngestError {
     #[error("zenoh: {0}")]
     Zenoh(String),
+    #[error(transparent)]
+    Storage(#[from] terrainmesh_runtime::store::StoreError),
+    #[error("storage thread: {0}")]
+    Thread(String),
 }
 
 fn z(e: impl std::fmt::Display) -> IngestError {
     IngestError::Zenoh(e.to_string())
 }
 
-#[derive(Debug)]
-struct Worker {
-    outstanding: usize,
-    /// Flips to true when the worker's token disappears.
-    gone: watch::Sender<bool>,
-}
-
-#[derive(Debug, Default)]
-struct MapCounter {
-    next_seq: u64,
-    seen: HashMap<(String, u64), u64>,
-}
-
-#[derive(Debug, Default)]
-struct State {
-    maps: HashMap<String, MapCounter>,
-    queue: VecDeque<ReconstructJob>,
-    workers: BTreeMap<String, Worker>,
-}
-
 struct Shared {
     config: IngestConfig,
     journal: Option<Journal>,
-    state: Mutex<State>,
+    /// Short critical sections only; never held across an await or a disk write.
+    scheduler: Mutex<Scheduler>,
+    /// Journal removals that failed, retried with the next acknowledgement.
+    forget_backlog: Mutex<Vec<(String, Vec<u64>)>>,
     wake: Notify,
     session: zenoh::Session,
 }
 
-/// The on-disk journal of accepted keyframes (module docs).
-#[derive(Debug, Clone)]
-struct Journal {
-    root: std::path::PathBuf,
-}
-
-impl Journal {
-    fn map_dir(&self, map: &str) -> std::path::PathBuf {
-        self.root.join("ingest").join(map)
-    }
-
-    fn pending(&self, map: &str, seq: u64) -> std::path::PathBuf {
-        self.map_dir(map)
-            .join("pending")
-            .join(format!("{seq:010}.pb"))
-    }
-
-    fn accept(&self, job: &ReconstructJob) -> std::io::Result<()> {
-        use std::io::Write;
-        let id = &job.keyframe.id;
-        let dir = self.map_dir(&id.map_id);
-        std::fs::create_dir_all(dir.join("pending"))?;
-        let path = self.pending(&id.map_id, job.map_seq);
-        let tmp = path.with_extension("tmp");
-        std::fs::write(&tmp, codec::encode_request(job))?;
-        std::fs::rename(&tmp, &path)?;
-        let mut log = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(dir.join("accepted.log"))?;
-        writeln!(log, "{} {} {}", id.drone_id, id.drone_seq, job.map_seq)?;
-        log.sync_data()
-    }
-
-    fn done(&self, map: &str, seq: u64) {
-        if let Err(e) = std::fs::remove_file(self.pending(map, seq))
-            && e.kind() != std::io::ErrorKind::NotFound
-        {
-            warn!(
-                map,
-                seq, "removing a finished keyframe from the journal: {e}"
-            );
-        }
-    }
-
-    /// Counters, duplicate tables and the keyframes still pending.
-    fn load(&self) -> (HashMap<String, MapCounter>, Vec<ReconstructJob>) {
-        let mut maps = HashMap::new();
-        let mut jobs = Vec::new();
-        let Ok(entries) = std::fs::read_dir(self.root.join("ingest")) else {
-            return (maps, jobs);
-        };
-        for e in entries.flatten() {
-            let Some(map) = e.file_name().to_str().map(str::to_string) else {
-                continue;
-            };
-            let mut counter = MapCounter::default();
-            if let Ok(text) = std::fs::read_to_string(e.path().join("accepted.log")) {
-                for line in text.lines() {
-                    let f: Vec<&str> = line.split_whitespace().collect();
-                    if let [drone, dseq, seq] = f[..]
-                        && let (Ok(dseq), Ok(seq)) = (dseq.parse::<u64>(), seq.parse::<u64>())
-                    {
-                        counter.seen.insert((drone.to_string(), dseq), seq);
-                        counter.next_seq = counter.next_seq.max(seq + 1);
-                    }
-                }
-            }
-            let files: Vec<_> = std::fs::read_dir(e.path().join("pending"))
-                .into_iter()
-                .flatten()
-                .flatten()
-                .map(|f| f.path())
-                .filter(|p| p.extension().and_then(|x| x.to_str()) == Some("pb"))
-                .collect::<std::collections::BTreeSet<_>>()
-                .into_iter()
-                .collect();
-            for f in files {
-                match std::fs::read(&f)
-                    .map_err(|e| e.to_string())
-                    .and_then(|b| codec::decode_request(&b).map_err(|e| e.to_string()))
-                {
-                    Ok(mut job) => {
-                        job.attempt = 0;
-                        counter.next_seq = counter.next_seq.max(job.map_seq + 1);
-                        jobs.push(job);
-                    }
-                    Err(err) => warn!("journal file {} unreadable: {err}", f.display()),
-                }
-            }
-            maps.insert(map, counter);
-        }
-        (maps, jobs)
-    }
-}
-
 impl Shared {
-    fn lock(&self) -> std::sync::MutexGuard<'_, State> {
-        // A panic elsewhere never leaves the state half-updated (every update is one
-        // short critical section), so a poisoned lock is safe to keep using.
-        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    fn lock(&self) -> std::sync::MutexGuard<'_, Scheduler> {
+        // Every update is one short critical section that cannot leave the scheduler
+        // half-updated, so a poisoned lock (a panic elsewhere) is safe to keep using.
+        self.scheduler.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn publish_depths(&self, st: &State) {
+    fn publish_depths(&self, s: &Scheduler) {
         let m = &self.config.metrics;
-        m.dispatch_queue_depth.set(st.queue.len() as i64);
-        m.dispatch_in_flight
-            .set(st.workers.values().map(|w| w.outstanding as i64).sum());
-        m.workers_live.set(st.workers.len() as i64);
+        m.dispatch_queue_depth.set(s.queue_len() as i64);
+        m.dispatch_in_flight.set(s.in_flight() as i64);
+        m.workers_live.set(s.workers_live() as i64);
+        m.retained_keyframes.set(s.retained_len() as i64);
     }
 
-    /// Validates and enqueues one keyframe; returns its map sequence number.
-    fn accept(&self, key: &str, payload: Option<&[u8]>) -> (KeyframeId, Result<u64, WireError>) {
+    /// Validates, journals and enqueues one keyframe; returns its map sequence number.
+    async fn accept(
+        &self,
+        key: &str,
+        payload: Option<&[u8]>,
+    ) -> (KeyframeId, Result<u64, WireError>) {
         let unknown = KeyframeId {
             map_id: String::new(),
             drone_id: String::new(),
@@ -239,206 +141,276 @@ impl Shared {
                 )),
             );
         }
-        let mut st = self.lock();
-        if let Some(seq) = st
-            .maps
-            .get(&id.map_id)
-            .and_then(|m| m.seen.get(&(id.drone_id.clone(), id.drone_seq)))
-        {
-            return (id, Ok(*seq));
-        }
-        if st.queue.len() >= self.config.queue_capacity {
-            return (
-                id,
-                Err(WireError::new(
-                    ErrorCode::Overloaded,
-                    format!(
-                        "{} keyframes are waiting for a worker (the limit): retry later",
-                        st.queue.len()
-                    ),
-                )),
-            );
-        }
-        let counter = st.maps.entry(id.map_id.clone()).or_default();
-        let seq = counter.next_seq;
+        let digest: [u8; 32] = sha2::Sha256::digest(payload).into();
+        let dedup = DedupKey {
+            map_id: id.map_id.clone(),
+            drone_id: id.drone_id.clone(),
+            drone_session: kf.drone_session.clone(),
+            drone_seq: id.drone_seq,
+        };
+        // Only this task admits keyframes, so the sequence number read here is still free
+        // after the journal write below.
+        let map_seq = match self.lock().admission(&dedup, &digest) {
+            Ok(Admission::Retry { map_seq }) => return (id, Ok(map_seq)),
+            Ok(Admission::New { map_seq }) => map_seq,
+            Err(e) => return (id, Err(e)),
+        };
         let job = ReconstructJob {
             keyframe: kf,
-            map_seq: seq,
+            map_seq,
             attempt: 0,
         };
-        if let Some(j) = &self.journal
-            && let Err(e) = j.accept(&job)
-        {
-            return (
-                id,
-                Err(WireError::new(
-                    ErrorCode::Internal,
-                    format!("could not store the keyframe: {e}"),
-                )),
-            );
+        if let Some(j) = &self.journal {
+            let (j, job, dedup) = (j.clone(), job.clone(), dedup.clone());
+            let stored = tokio::task::spawn_blocking(move || j.accept(&job, &dedup, digest))
+                .await
+                .map_err(|e| e.to_string())
+                .and_then(|r| r.map_err(|e| e.to_string()));
+            if let Err(e) = stored {
+                self.config.metrics.storage_error("ingest_accept");
+                error!(map = %id.map_id, map_seq, "journal write failed, keyframe not accepted: {e}");
+                return (
+                    id,
+                    Err(WireError::new(
+                        ErrorCode::Internal,
+                        format!("could not store the keyframe (retry later): {e}"),
+                    )),
+                );
+            }
         }
-        counter.next_seq += 1;
-        counter
-            .seen
-            .insert((id.drone_id.clone(), id.drone_seq), seq);
-        st.queue.push_back(job);
-        self.publish_depths(&st);
-        (id, Ok(seq))
+        let mut s = self.lock();
+        s.admit(job, dedup, digest);
+        self.publish_depths(&s);
+        (id, Ok(map_seq))
     }
 
-    /// Takes queued jobs for workers with spare capacity.
-    fn take_assignments(&self) -> Vec<(ReconstructJob, String, watch::Receiver<bool>)> {
-        let mut st = self.lock();
-        let mut out = Vec::new();
-        while !st.queue.is_empty() {
-            let limit = self.config.max_in_flight_per_worker;
-            let Some((id, _)) = st
-                .workers
-                .iter()
-                .filter(|(_, w)| w.outstanding < limit)
-                .min_by_key(|(id, w)| (w.outstanding, (*id).clone()))
-                .map(|(id, w)| (id.clone(), w.outstanding))
-            else {
-                break;
-            };
-            let Some(mut job) = st.queue.pop_front() else {
-                break;
-            };
-            job.attempt += 1;
-            let Some(w) = st.workers.get_mut(&id) else {
-                break;
-            };
-            w.outstanding += 1;
-            out.push((job, id, w.gone.subscribe()));
-        }
-        self.publish_depths(&st);
-        out
-    }
-
-    fn finish(
-        &self,
-        worker: &str,
-        job: ReconstructJob,
-        result: Result<(), String>,
-    ) -> Option<ReconstructJob> {
-        let mut st = self.lock();
-        if let Some(w) = st.workers.get_mut(worker) {
-            w.outstanding = w.outstanding.saturating_sub(1);
-        }
-        let retry = match result {
-            Ok(()) => {
-                if let Some(j) = &self.journal {
-                    j.done(&job.keyframe.id.map_id, job.map_seq);
-                }
-                None
-            }
-            Err(reason) => {
-                self.config.metrics.dispatch_retries.inc();
-                warn!(map = %job.keyframe.id.map_id, map_seq = job.map_seq, worker, attempt = job.attempt, "dispatch failed: {reason}");
-                if job.attempt < self.config.max_attempts {
-                    st.queue.push_front(job);
-                    None
-                } else {
-                    Some(job)
-                }
-            }
+    /// The merger's watermark for a map: forget what it has durably applied.
+    fn acknowledged(self: &Arc<Self>, map_id: &str, durable_seq: u64) {
+        let seqs = {
+            let mut s = self.lock();
+            let seqs = s.acknowledged(map_id, durable_seq);
+            self.publish_depths(&s);
+            seqs
         };
-        self.publish_depths(&st);
-        retry
+        let Some(journal) = self.journal.clone() else {
+            return;
+        };
+        let mut batch = std::mem::take(
+            &mut *self
+                .forget_backlog
+                .lock()
+                .unwrap_or_else(|p| p.into_inner()),
+        );
+        if !seqs.is_empty() {
+            batch.push((map_id.to_string(), seqs));
+        }
+        if batch.is_empty() {
+            return;
+        }
+        let shared = self.clone();
+        tokio::task::spawn_blocking(move || {
+            let mut failed = Vec::new();
+            for (map, seqs) in batch {
+                if let Err(e) = journal.forget(&map, &seqs) {
+                    // Still retained on disk only: after a restart these are sent again
+                    // and applied idempotently. Retried with the next acknowledgement.
+                    shared.config.metrics.storage_error("ingest_forget");
+                    error!(
+                        map,
+                        n = seqs.len(),
+                        "removing acknowledged keyframes from the journal: {e}"
+                    );
+                    failed.push((map, seqs));
+                }
+            }
+            shared
+                .forget_backlog
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .extend(failed);
+        });
+    }
+}
+
+/// Publishes a keyframe's final failure so the merger does not wait for it.
+async fn publish_give_up(shared: &Shared, g: &GiveUp) {
+    let r = MeshResult::Failure {
+        map_id: g.map_id.clone(),
+        map_seq: g.map_seq,
+        code: ErrorCode::ReconstructionFailed,
+        reason: g.reason.clone(),
+    };
+    if let Err(e) = shared
+        .session
+        .put(
+            keys::mesh(&g.map_id, g.map_seq),
+            codec::encode_mesh_result(&r),
+        )
+        .congestion_control(CongestionControl::Block)
+        .await
+    {
+        // Retained as Failed: published again after the ack timeout.
+        warn!(map = %g.map_id, map_seq = g.map_seq, "publishing a mesh failure: {e}");
     }
 }
 
 /// Sends one job to one worker and waits for its answer.
-async fn dispatch(
-    shared: Arc<Shared>,
-    job: ReconstructJob,
-    worker: String,
-    mut gone: watch::Receiver<bool>,
-) {
+async fn dispatch(shared: Arc<Shared>, a: Assignment) {
+    let Assignment {
+        job,
+        worker,
+        mut gone,
+    } = a;
     let span = tracing::info_span!("dispatch", map = %job.keyframe.id.map_id, map_seq = job.map_seq, worker = %worker, attempt = job.attempt);
-    let result = async {
-        let replies = shared
+    let outcome = async {
+        let replies = match shared
             .session
             .get(keys::worker_queue(&worker))
             .payload(codec::encode_request(&job))
             .timeout(shared.config.dispatch_timeout)
             .await
-            .map_err(|e| format!("query: {e}"))?;
+        {
+            Ok(r) => r,
+            Err(e) => return Outcome::Failed(format!("query: {e}")),
+        };
         let answer = async {
             match replies.recv_async().await {
                 Ok(reply) => match reply.result() {
-                    Ok(sample) => codec::decode_reconstruct_reply(&sample.payload().to_bytes())
-                        .map_err(|e| e.to_string())
-                        .and_then(|r| r),
-                    Err(e) => Err(format!(
+                    Ok(sample) => {
+                        match codec::decode_reconstruct_reply(&sample.payload().to_bytes()) {
+                            Ok(Ok(())) => Outcome::Published,
+                            Ok(Err(reason)) => Outcome::Failed(reason),
+                            Err(e) => Outcome::Failed(e.to_string()),
+                        }
+                    }
+                    Err(e) => Outcome::Failed(format!(
                         "worker error: {}",
                         String::from_utf8_lossy(&e.payload().to_bytes())
                     )),
                 },
-                Err(_) => Err("no reply (worker gone or timed out)".to_string()),
+                Err(_) => Outcome::Failed("no reply within the dispatch timeout".to_string()),
             }
         };
         tokio::select! {
             r = answer => r,
-            _ = gone.wait_for(|g| *g) => Err("worker left".to_string()),
+            _ = gone.wait_for(|g| *g) => Outcome::WorkerLost("the worker left".to_string()),
         }
     }
     .instrument(span)
     .await;
-    if let Some(failed) = shared.finish(&worker, job, result) {
-        let r = MeshResult::Failure {
-            map_id: failed.keyframe.id.map_id.clone(),
-            map_seq: failed.map_seq,
-            code: ErrorCode::ReconstructionFailed,
-            reason: format!("no worker reconstructed it in {} attempts", failed.attempt),
-        };
-        match shared
-            .session
-            .put(
-                keys::mesh(&failed.keyframe.id.map_id, failed.map_seq),
-                codec::encode_mesh_result(&r),
-            )
-            .await
-        {
-            Ok(()) => {
-                if let Some(j) = &shared.journal {
-                    j.done(&failed.keyframe.id.map_id, failed.map_seq);
-                }
-            }
-            Err(e) => warn!("publishing a mesh failure: {e}"),
-        }
+    let (map, seq) = (job.keyframe.id.map_id.clone(), job.map_seq);
+    if let Outcome::Failed(reason) | Outcome::WorkerLost(reason) = &outcome {
+        shared.config.metrics.dispatch_retries.inc();
+        warn!(
+            map,
+            map_seq = seq,
+            worker,
+            attempt = job.attempt,
+            "dispatch failed: {reason}"
+        );
+    }
+    let give_up = {
+        let mut s = shared.lock();
+        let g = s.finished(&worker, &map, seq, outcome, Instant::now());
+        shared.publish_depths(&s);
+        g
+    };
+    if let Some(g) = give_up {
+        publish_give_up(&shared, &g).await;
     }
     shared.wake.notify_one();
+}
+
+/// Asks the merger for every map's watermark (up to `wait`).
+async fn merger_watermarks(session: &zenoh::Session, wait: Duration) -> Vec<codec::MapProgress> {
+    let mut out = Vec::new();
+    let replies = match session.get(keys::MAP_STATES_ALL).timeout(wait).await {
+        Ok(r) => r,
+        Err(e) => {
+            warn!("asking the merger for its watermarks: {e}");
+            return out;
+        }
+    };
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result()
+            && let Ok(p) = codec::decode_map_update(&sample.payload().to_bytes())
+        {
+            out.push(p);
+        }
+    }
+    out
 }
 
 /// Runs ingest until `shutdown`.
 pub async fn run(
     config: IngestConfig,
     session: zenoh::Session,
-    mut shutdown: Shutdown,
+    shutdown: Shutdown,
 ) -> Result<(), IngestError> {
-    let journal = config
-        .state_dir
-        .as_ref()
-        .map(|d| Journal { root: d.clone() });
-    let mut state = State::default();
-    if let Some(j) = &journal {
-        let (maps, jobs) = j.load();
-        info!(
-            "journal: {} maps, {} accepted keyframes still pending",
-            maps.len(),
-            jobs.len()
-        );
-        state.maps = maps;
-        state.queue.extend(jobs);
-    }
+    run_with(config, session, shutdown, None).await
+}
+
+/// [`run`], setting `ready` once ingest takes keyframes.
+pub async fn run_with(
+    config: IngestConfig,
+    session: zenoh::Session,
+    mut shutdown: Shutdown,
+    ready: Option<terrainmesh_runtime::http::Readiness>,
+) -> Result<(), IngestError> {
+    // The journal must open before anything is accepted; a store that fails (a full disk
+    // while a crashed database is repaired) is retried until it opens or shutdown.
+    let mut scheduler = Scheduler::new(config.limits.clone());
+    let journal = match &config.state_dir {
+        Some(d) => {
+            let (journal, loaded) = loop {
+                let d = d.clone();
+                let opened = tokio::task::spawn_blocking(move || {
+                    let j = Journal::open(&d)?;
+                    let loaded = j.load()?;
+                    Ok::<_, terrainmesh_runtime::store::StoreError>((j, loaded))
+                })
+                .await
+                .map_err(|e| IngestError::Thread(e.to_string()))?;
+                match opened {
+                    Ok(x) => break x,
+                    Err(e) => {
+                        config.metrics.storage_error("ingest_open");
+                        error!("opening the journal failed, retrying in 1 s: {e}");
+                        tokio::select! {
+                            _ = shutdown.wait() => return Ok(()),
+                            _ = tokio::time::sleep(Duration::from_secs(1)) => {},
+                        }
+                    }
+                }
+            };
+            info!(
+                "journal: {} maps, {} accepted keyframes not yet acknowledged by the merger{}",
+                loaded.maps.len(),
+                loaded.jobs.len(),
+                if loaded.unreadable > 0 {
+                    format!(", {} unreadable entries", loaded.unreadable)
+                } else {
+                    String::new()
+                }
+            );
+            scheduler.restore(loaded.maps, loaded.jobs);
+            Some(journal)
+        }
+        None => None,
+    };
     let shared = Arc::new(Shared {
         config,
         journal,
-        state: Mutex::new(state),
+        scheduler: Mutex::new(scheduler),
+        forget_backlog: Mutex::new(Vec::new()),
         wake: Notify::new(),
         session: session.clone(),
     });
+    if shared.lock().retained_len() > 0 {
+        for p in merger_watermarks(&session, shared.config.merger_state_wait).await {
+            shared.acknowledged(&p.map_id, p.durable_seq);
+        }
+    }
     let queryable = session
         .declare_queryable(keys::KEYFRAMES_ALL)
         .await
@@ -449,20 +421,53 @@ pub async fn run(
         .history(true)
         .await
         .map_err(z)?;
+    let updates = session
+        .declare_subscriber(keys::MAP_UPDATES_ALL)
+        .await
+        .map_err(z)?;
+    let repairs = session
+        .declare_subscriber(keys::REPAIRS_ALL)
+        .await
+        .map_err(z)?;
+    if let Some(r) = &ready {
+        r.set_store(shared.journal.as_ref().map(|j| j.store()));
+        r.set_started();
+    }
     info!("ingest ready on {}", keys::KEYFRAMES_ALL);
-    // Dispatcher.
+    // Dispatcher and redelivery clock.
     let dispatcher = {
         let shared = shared.clone();
         let mut shutdown = shutdown.clone();
         tokio::spawn(async move {
             loop {
-                for (job, worker, gone) in shared.take_assignments() {
-                    tokio::spawn(dispatch(shared.clone(), job, worker, gone));
+                let (assignments, failures) = {
+                    let mut s = shared.lock();
+                    let (requeued, failures) = s.expire(Instant::now());
+                    if requeued > 0 {
+                        shared
+                            .config
+                            .metrics
+                            .redeliveries
+                            .get_or_create(&ReasonLabel {
+                                reason: "ack_timeout".into(),
+                            })
+                            .inc_by(requeued as u64);
+                        info!(requeued, "results not acknowledged in time: sending again");
+                    }
+                    let a = s.assignments();
+                    shared.publish_depths(&s);
+                    (a, failures)
+                };
+                for g in &failures {
+                    publish_give_up(&shared, g).await;
+                }
+                for a in assignments {
+                    tokio::spawn(dispatch(shared.clone(), a));
                 }
                 tokio::select! {
                     _ = shutdown.wait() => break,
                     _ = shared.wake.notified() => {},
-                    _ = tokio::time::sleep(Duration::from_millis(500)) => {},
+                    _ = tokio::time::sleep(Duration::from_millis(250)) => {},
                 }
             }
         })
@@ -474,30 +479,54 @@ pub async fn run(
                 let Ok(sample) = sample else { break };
                 let key = sample.key_expr().as_str().to_string();
                 let Some(id) = keys::worker_id_of_token(&key) else { continue };
-                let mut st = shared.lock();
+                let mut s = shared.lock();
                 match sample.kind() {
                     zenoh::sample::SampleKind::Put => {
-                        st.workers.entry(id.to_string()).or_insert_with(|| {
+                        if s.worker_joined(id) {
                             info!(worker = id, "worker joined");
-                            Worker { outstanding: 0, gone: watch::channel(false).0 }
-                        });
+                        }
                     }
                     zenoh::sample::SampleKind::Delete => {
-                        if let Some(w) = st.workers.remove(id) {
-                            info!(worker = id, outstanding = w.outstanding, "worker left");
-                            let _ = w.gone.send(true);
+                        if let Some(outstanding) = s.worker_left(id) {
+                            info!(worker = id, outstanding, "worker left");
                         }
                     }
                 }
-                shared.publish_depths(&st);
-                drop(st);
+                shared.publish_depths(&s);
+                drop(s);
                 shared.wake.notify_one();
+            }
+            sample = updates.recv_async() => {
+                let Ok(sample) = sample else { break };
+                match codec::decode_map_update(&sample.payload().to_bytes()) {
+                    Ok(p) => shared.acknowledged(&p.map_id, p.durable_seq),
+                    Err(e) => warn!("ignoring an undecodable map update on {}: {e}", sample.key_expr()),
+                }
+            }
+            sample = repairs.recv_async() => {
+                let Ok(sample) = sample else { break };
+                match codec::decode_repair_request(&sample.payload().to_bytes()) {
+                    Ok((map, seqs)) => {
+                        let (requeued, failures) = shared.lock().repair(&map, &seqs, Instant::now());
+                        if requeued + failures.len() > 0 {
+                            info!(map, requeued, failures = failures.len(), "merger asked for missing keyframes");
+                            shared.config.metrics.redeliveries
+                                .get_or_create(&ReasonLabel { reason: "repair".into() })
+                                .inc_by((requeued + failures.len()) as u64);
+                        }
+                        for g in &failures {
+                            publish_give_up(&shared, g).await;
+                        }
+                        shared.wake.notify_one();
+                    }
+                    Err(e) => warn!("ignoring an undecodable repair request on {}: {e}", sample.key_expr()),
+                }
             }
             query = queryable.recv_async() => {
                 let Ok(query) = query else { break };
                 let payload = query.payload().map(|p| p.to_bytes().to_vec());
                 let key = query.key_expr().as_str().to_string();
-                let (id, result) = shared.accept(&key, payload.as_deref());
+                let (id, result) = shared.accept(&key, payload.as_deref()).await;
                 let span = tracing::info_span!("keyframe", map = %id.map_id, drone = %id.drone_id, drone_seq = id.drone_seq);
                 let _e = span.enter();
                 match &result {
@@ -512,6 +541,7 @@ pub async fn run(
                 }
                 let reply = codec::encode_keyframe_reply(&id, &result);
                 if let Err(e) = query.reply(query.key_expr().clone(), reply).await {
+                    // The keyframe is journaled; the drone retries and gets the same seq.
                     warn!("reply to drone failed: {e}");
                 }
                 shared.wake.notify_one();

@@ -3,11 +3,12 @@
 //! | route | answer |
 //! |---|---|
 //! | `GET /maps` | JSON list: id, version, keyframes, vertices, faces, bounds, pending, failed, strategy |
-//! | `GET /maps/{map}/mesh.glb` | the merged map (GLB); `ETag` from the version, `If-None-Match` gives 304; unknown map 404 with a JSON error |
+//! | `GET /maps/{map}/mesh.glb` | the merged map (GLB), encoded once per version off the async runtime and outside the map lock; `ETag` from map id, incarnation and version, `If-None-Match` gives 304; unknown map 404 with a JSON error; a map too large for one GLB (4 GiB) 413 naming the tiled endpoint |
 //! | `GET /maps/{map}/preview.png` | a 1024-pixel top-down picture of the merged map (north up) |
 //! | `GET /maps/{map}/frames` | JSON list of applied keyframes: map_seq, drone, drone_seq, worker, method, refinement model id, sizes (or the failure) |
 //! | `GET /maps/{map}/frames/{seq}/mesh.glb` | one keyframe's world-frame local mesh |
-//! | `GET /healthz` | `ok` |
+//! | `GET /healthz` | `ok` (the process is alive) |
+//! | `GET /readyz` | `ready`, or 503 with what is not (zenoh router, storage writes) |
 //! | `GET /metrics` | Prometheus text |
 
 use crate::Maps;
@@ -17,20 +18,23 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
 use serde_json::json;
+use std::sync::Arc;
 use terrainmesh_geometry::gltf::mesh_to_glb;
 use terrainmesh_runtime::Metrics;
+use terrainmesh_runtime::http::Readiness;
 
 #[derive(Clone, Debug)]
 pub struct AppState {
     pub maps: Maps,
     pub metrics: Metrics,
+    pub readiness: Readiness,
 }
 
 fn error(status: StatusCode, message: String) -> Response {
     (status, Json(json!({"error": message}))).into_response()
 }
 
-fn glb_response(bytes: Vec<u8>, etag: Option<String>) -> Response {
+fn glb_response(bytes: impl IntoResponse, etag: Option<String>) -> Response {
     let mut h = HeaderMap::new();
     h.insert(
         header::CONTENT_TYPE,
@@ -60,6 +64,7 @@ async fn list(State(s): State<AppState>) -> Response {
                 "bounds": bounds,
                 "pending": m.pending.len(),
                 "failed": m.frames.len() - m.keyframes(),
+                "incarnation": format!("{:016x}", m.incarnation),
                 "next_seq": m.next_seq,
                 "strategy": m.strategy.name(),
                 "frame": "local ENU (x east, y north, z up), metres",
@@ -69,25 +74,69 @@ async fn list(State(s): State<AppState>) -> Response {
     Json(json!(list)).into_response()
 }
 
+/// `Arc<Vec<u8>>` as a response body without copying the cached bytes.
+struct SharedBytes(Arc<Vec<u8>>);
+
+impl AsRef<[u8]> for SharedBytes {
+    fn as_ref(&self) -> &[u8] {
+        &self.0
+    }
+}
+
 async fn map_glb(
     State(s): State<AppState>,
     Path(map): Path<String>,
     headers: HeaderMap,
 ) -> Response {
-    let mut maps = s.maps.write().await;
-    let Some(m) = maps.get_mut(&map) else {
-        return error(StatusCode::NOT_FOUND, format!("no map `{map}`"));
+    let (etag, version, snapshot) = {
+        let maps = s.maps.read().await;
+        let Some(m) = maps.get(&map) else {
+            return error(StatusCode::NOT_FOUND, format!("no map `{map}`"));
+        };
+        let etag = m.etag();
+        if headers
+            .get(header::IF_NONE_MATCH)
+            .and_then(|v| v.to_str().ok())
+            == Some(etag.as_str())
+        {
+            return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response();
+        }
+        if let Some(bytes) = m.cached_glb() {
+            return glb_response(
+                axum::body::Body::from(bytes::Bytes::from_owner(SharedBytes(bytes))),
+                Some(etag),
+            );
+        }
+        let size = m.glb_bytes_estimate();
+        if size > crate::state::GLB_LIMIT_BYTES {
+            return error(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                format!(
+                    "map `{map}` is about {} MiB, more than one GLB can hold (4 GiB): \
+                     download it by tiles from /maps/{map}/tileset.json",
+                    size >> 20
+                ),
+            );
+        }
+        // A copy of the mesh (fast) under the read lock; the encoding runs without it.
+        (etag, m.version, m.mesh().clone())
     };
-    let etag = format!("\"{}-{}\"", m.id, m.version);
-    if headers
-        .get(header::IF_NONE_MATCH)
-        .and_then(|v| v.to_str().ok())
-        == Some(etag.as_str())
-    {
-        return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response();
-    }
-    match m.glb() {
-        Ok(bytes) => glb_response(bytes, Some(etag)),
+    let name = map.clone();
+    let encoded = tokio::task::spawn_blocking(move || crate::state::encode_glb(&snapshot, &name))
+        .await
+        .map_err(|e| e.to_string())
+        .and_then(|r| r.map_err(|e| e.to_string()));
+    match encoded {
+        Ok(bytes) => {
+            let bytes = Arc::new(bytes);
+            if let Some(m) = s.maps.read().await.get(&map) {
+                m.cache_glb(version, bytes.clone());
+            }
+            glb_response(
+                axum::body::Body::from(bytes::Bytes::from_owner(SharedBytes(bytes))),
+                Some(etag),
+            )
+        }
         Err(e) => error(
             StatusCode::NOT_FOUND,
             format!("map `{map}` has no mesh yet: {e}"),
@@ -102,7 +151,7 @@ async fn frame_glb(State(s): State<AppState>, Path((map, seq)): Path<(String, u6
     };
     match m.frames.get(&seq) {
         Some(crate::state::Applied::Mesh(f)) => {
-            match mesh_to_glb(&f.mesh_world_m, &format!("{map}-{seq}")) {
+            match mesh_to_glb(&m.frame_mesh(f), &format!("{map}-{seq}")) {
                 Ok(b) => glb_response(b, None),
                 Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
             }
@@ -129,7 +178,7 @@ async fn frames(State(s): State<AppState>, Path(map): Path<String>) -> Response 
         .map(|(seq, f)| match f {
             crate::state::Applied::Mesh(r) => json!({
                 "map_seq": seq, "drone_id": r.drone_id, "drone_seq": r.drone_seq, "worker_id": r.worker_id,
-                "method": r.method, "model_id": r.model_id, "vertices": r.mesh_world_m.vertices.len(), "faces": r.mesh_world_m.faces.len(),
+                "method": r.method, "model_id": r.model_id, "vertices": r.vertices.len(), "faces": r.faces.len(),
             }),
             crate::state::Applied::Failed { reason } => json!({"map_seq": seq, "failed": reason}),
         })
@@ -167,35 +216,32 @@ pub fn preview_png(mesh: &terrainmesh_geometry::TriMesh, size: u32) -> Result<Ve
 }
 
 async fn preview(State(s): State<AppState>, Path(map): Path<String>) -> Response {
-    let maps = s.maps.read().await;
-    let Some(m) = maps.get(&map) else {
-        return error(StatusCode::NOT_FOUND, format!("no map `{map}`"));
+    let snapshot = {
+        let maps = s.maps.read().await;
+        let Some(m) = maps.get(&map) else {
+            return error(StatusCode::NOT_FOUND, format!("no map `{map}`"));
+        };
+        m.mesh().clone()
     };
-    match preview_png(m.mesh(), 1024) {
+    let png = tokio::task::spawn_blocking(move || preview_png(&snapshot, 1024))
+        .await
+        .map_err(|e| e.to_string())
+        .and_then(|r| r);
+    match png {
         Ok(png) => ([(header::CONTENT_TYPE, "image/png")], png).into_response(),
         Err(e) => error(StatusCode::NOT_FOUND, format!("map `{map}`: {e}")),
     }
 }
 
-async fn metrics(State(s): State<AppState>) -> Response {
-    (
-        [(
-            header::CONTENT_TYPE,
-            "application/openmetrics-text; version=1.0.0; charset=utf-8",
-        )],
-        s.metrics.render(),
-    )
-        .into_response()
-}
-
 pub fn router(state: AppState) -> Router {
+    let service =
+        terrainmesh_runtime::http::service_routes(state.metrics.clone(), state.readiness.clone());
     Router::new()
         .route("/maps", get(list))
         .route("/maps/{map}/mesh.glb", get(map_glb))
         .route("/maps/{map}/frames", get(frames))
         .route("/maps/{map}/preview.png", get(preview))
         .route("/maps/{map}/frames/{seq}/mesh.glb", get(frame_glb))
-        .route("/healthz", get(|| async { "ok" }))
-        .route("/metrics", get(metrics))
         .with_state(state)
+        .merge(service)
 }

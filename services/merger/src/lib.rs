@@ -1,23 +1,35 @@
 //! The global-map merger: keeps one map per map id, applies local meshes in map-sequence
 //! order (buffering out-of-order arrivals, so the map does not depend on how many workers
 //! ran or how fast), and serves the maps over HTTP ([`http`]). Today's merge strategy is
-//! the paper's "simple stacking" baseline. With a state folder every received mesh result
-//! is stored and replayed at start.
+//! the paper's "simple stacking" baseline.
+//!
+//! Delivery: each result is stored ([`store`], with a state folder) *before* it is applied;
+//! after every change, and once a second for every map, the merger publishes the map's
+//! `MapUpdate`, whose `durable_seq` (the next sequence number to apply) is the watermark
+//! ingest forgets keyframes by. Results that wait behind a missing sequence number for
+//! `repair_after` make it put a `RepairRequest` for the missing ones (again every
+//! `repair_after` while the gap lasts). Duplicates are ignored (idempotent). A result that
+//! cannot be stored is not applied: the watermark does not pass it, and ingest sends it
+//! again.
 
 pub mod http;
 pub mod state;
+pub mod store;
 
 use state::{MapState, Received};
 use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
-use terrainmesh_proto::codec::{self, MeshResult};
+use std::time::{Duration, Instant};
+use store::{MergerStore, new_incarnation};
+use terrainmesh_proto::codec::{self, MapProgress, MeshResult};
 use terrainmesh_proto::keys;
 use terrainmesh_runtime::metrics::{MapLabel, ReasonLabel};
 use terrainmesh_runtime::{Metrics, Shutdown};
 use tokio::sync::{RwLock, oneshot};
-use tracing::{info, warn};
+use tracing::{error, info, warn};
+use zenoh::qos::CongestionControl;
 
 /// All maps, shared with the HTTP handlers.
 pub type Maps = Arc<RwLock<BTreeMap<String, MapState>>>;
@@ -27,9 +39,26 @@ pub type Maps = Arc<RwLock<BTreeMap<String, MapState>>>;
 pub struct MergerConfig {
     /// Where the HTTP API listens (port 0: any free port, see `bound`).
     pub http_addr: SocketAddr,
-    /// Folder that keeps every received mesh result (replayed at start).
+    /// Folder of the durable state (`merger.redb`), replayed at start.
     pub state_dir: Option<PathBuf>,
+    /// How long results may wait behind a missing sequence number before the merger asks
+    /// ingest for it (and again after each such interval).
+    pub repair_after: Duration,
+    /// Period of the map-update heartbeat.
+    pub heartbeat: Duration,
     pub metrics: Metrics,
+}
+
+impl Default for MergerConfig {
+    fn default() -> Self {
+        Self {
+            http_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
+            state_dir: None,
+            repair_after: Duration::from_secs(1),
+            heartbeat: Duration::from_secs(1),
+            metrics: Metrics::new(),
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -38,73 +67,77 @@ pub enum MergerError {
     Zenoh(String),
     #[error("http: {0}")]
     Http(#[from] std::io::Error),
+    #[error(transparent)]
+    Storage(#[from] terrainmesh_runtime::store::StoreError),
+    #[error("storage thread: {0}")]
+    Thread(String),
 }
 
-/// Applies one result and publishes the map update.
+async fn publish_progress(session: &zenoh::Session, p: &MapProgress) {
+    if let Err(e) = session
+        .put(keys::map_updates(&p.map_id), codec::encode_map_update(p))
+        .congestion_control(CongestionControl::Block)
+        .await
+    {
+        // The heartbeat publishes it again within a second.
+        warn!(map = %p.map_id, "publishing a map update: {e}");
+    }
+}
+
+/// Applies one (stored) result; returns what happened and the map's progress.
 async fn apply(
     maps: &Maps,
     metrics: &Metrics,
-    session: &zenoh::Session,
     r: MeshResult,
-) -> Received {
+    incarnation: u64,
+) -> (Received, MapProgress) {
     let map_id = r.map_id().to_string();
-    let (received, update) = {
-        let mut maps = maps.write().await;
-        let m = maps
-            .entry(map_id.clone())
-            .or_insert_with(|| MapState::new(&map_id));
-        let rec = m.receive(r);
-        metrics
-            .merge_pending
-            .set(maps.values().map(|m| m.pending.len() as i64).sum());
-        let m = maps.get(&map_id);
-        let update = m.map(|m| {
-            metrics
-                .map_version
-                .get_or_create(&MapLabel {
-                    map: map_id.clone(),
-                })
-                .set(m.version as i64);
-            codec::encode_map_update(
-                &map_id,
-                m.version,
-                m.keyframes() as u64,
-                m.mesh().vertices.len() as u64,
-                m.mesh().faces.len() as u64,
-            )
-        });
-        (rec, update)
-    };
-    if let (Received::Applied(n), Some(update)) = (received, update)
-        && n > 0
-        && let Err(e) = session.put(keys::map_updates(&map_id), update).await
-    {
-        warn!("publishing a map update: {e}");
-    }
-    received
+    let mut maps = maps.write().await;
+    let m = maps
+        .entry(map_id.clone())
+        .or_insert_with(|| MapState::new(&map_id, incarnation));
+    let received = m.receive(r);
+    let progress = m.progress();
+    metrics
+        .map_version
+        .get_or_create(&MapLabel { map: map_id })
+        .set(progress.version as i64);
+    metrics
+        .merge_pending
+        .set(maps.values().map(|m| m.pending.len() as i64).sum());
+    (received, progress)
 }
 
-fn store(dir: &std::path::Path, r: &MeshResult, bytes: &[u8]) -> std::io::Result<()> {
-    let d = dir.join(r.map_id());
-    std::fs::create_dir_all(&d)?;
-    let tmp = d.join(format!("{:010}.pb.tmp", r.map_seq()));
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(tmp, d.join(format!("{:010}.pb", r.map_seq())))
-}
-
-fn load(dir: &std::path::Path) -> Vec<MeshResult> {
-    let mut out = Vec::new();
-    let files = terrainmesh_runtime::files_in_subdirs(dir, None, "pb");
-    for f in files {
-        match std::fs::read(&f)
-            .map_err(|e| e.to_string())
-            .and_then(|b| codec::decode_mesh_result(&b).map_err(|e| e.to_string()))
-        {
-            Ok(r) => out.push(r),
-            Err(e) => warn!("skipping stored result {}: {e}", f.display()),
+/// Loads the stored maps into `maps`.
+async fn restore(store: &MergerStore, maps: &Maps, metrics: &Metrics) -> Result<(), MergerError> {
+    let t = Instant::now();
+    let s = store.clone();
+    let stored = tokio::task::spawn_blocking(move || s.load())
+        .await
+        .map_err(|e| MergerError::Thread(e.to_string()))??;
+    let mut n = 0;
+    for (map, sm) in stored {
+        maps.write()
+            .await
+            .insert(map.clone(), MapState::new(&map, sm.incarnation));
+        for (seq, bytes) in sm.results {
+            match codec::decode_mesh_result(&bytes) {
+                Ok(r) => {
+                    apply(maps, metrics, r, sm.incarnation).await;
+                    n += 1;
+                }
+                Err(e) => warn!(
+                    map,
+                    seq, "skipping a stored result that does not decode: {e}"
+                ),
+            }
         }
     }
-    out
+    info!(
+        "restored {n} stored mesh results in {:.2} s",
+        t.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 /// Runs the merger and its HTTP server until `shutdown`. `bound` receives the HTTP
@@ -116,30 +149,64 @@ pub async fn run_with(
     bound: Option<oneshot::Sender<SocketAddr>>,
 ) -> Result<(), MergerError> {
     let maps: Maps = Arc::new(RwLock::new(BTreeMap::new()));
-    if let Some(dir) = &config.state_dir {
-        let stored = load(dir);
-        info!(
-            "replaying {} stored mesh results from {}",
-            stored.len(),
-            dir.display()
-        );
-        for r in stored {
-            apply(&maps, &config.metrics, &session, r).await;
-        }
-    }
+    // The store must open before results are taken; one that fails (a full disk while a
+    // crashed database is repaired) is retried until it opens or shutdown.
+    let store = match &config.state_dir {
+        Some(d) => loop {
+            let d = d.clone();
+            let opened = tokio::task::spawn_blocking(move || MergerStore::open(&d))
+                .await
+                .map_err(|e| MergerError::Thread(e.to_string()))?;
+            let s = match opened {
+                Ok(s) => s,
+                Err(e) => {
+                    config.metrics.storage_error("merger_open");
+                    error!("opening the map store failed, retrying in 1 s: {e}");
+                    tokio::select! {
+                        _ = shutdown.wait() => return Ok(()),
+                        _ = tokio::time::sleep(Duration::from_secs(1)) => continue,
+                    }
+                }
+            };
+            match restore(&s, &maps, &config.metrics).await {
+                Ok(()) => break Some(s),
+                Err(e) => {
+                    maps.write().await.clear();
+                    config.metrics.storage_error("merger_open");
+                    error!("reading the map store failed, retrying in 1 s: {e}");
+                    tokio::select! {
+                        _ = shutdown.wait() => return Ok(()),
+                        _ = tokio::time::sleep(Duration::from_secs(1)) => {},
+                    }
+                }
+            }
+        },
+        None => None,
+    };
     let subscriber = session
         .declare_subscriber(keys::MESHES_ALL)
+        .await
+        .map_err(|e| MergerError::Zenoh(e.to_string()))?;
+    let states = session
+        .declare_queryable(keys::MAP_STATES_ALL)
         .await
         .map_err(|e| MergerError::Zenoh(e.to_string()))?;
     let listener = tokio::net::TcpListener::bind(config.http_addr).await?;
     let addr = listener.local_addr()?;
     info!("merger HTTP on http://{addr}");
-    if let Some(tx) = bound {
-        let _ = tx.send(addr);
+    if let Some(tx) = bound
+        && tx.send(addr).is_err()
+    {
+        warn!("nobody waits for the merger's HTTP address");
     }
+    let readiness = terrainmesh_runtime::http::Readiness::new(
+        session.clone(),
+        store.as_ref().map(|s| s.store()),
+    );
     let app = http::router(http::AppState {
         maps: maps.clone(),
         metrics: config.metrics.clone(),
+        readiness: readiness.clone(),
     });
     let mut http_shutdown = shutdown.clone();
     let server = tokio::spawn(async move {
@@ -147,9 +214,53 @@ pub async fn run_with(
             .with_graceful_shutdown(async move { http_shutdown.wait().await })
             .await
     });
+    readiness.set_started();
+    let mut heartbeat = tokio::time::interval(config.heartbeat);
+    heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         tokio::select! {
             _ = shutdown.wait() => break,
+            _ = heartbeat.tick() => {
+                let (progress, repairs) = {
+                    let mut maps = maps.write().await;
+                    let now = Instant::now();
+                    let progress: Vec<MapProgress> = maps.values().map(|m| m.progress()).collect();
+                    let repairs: Vec<(String, Vec<u64>)> = maps
+                        .values_mut()
+                        .filter_map(|m| {
+                            let missing = m.missing(now, config.repair_after, 512);
+                            (!missing.is_empty()).then(|| (m.id.clone(), missing))
+                        })
+                        .collect();
+                    (progress, repairs)
+                };
+                for p in &progress {
+                    publish_progress(&session, p).await;
+                }
+                for (map, seqs) in repairs {
+                    config.metrics.repairs_requested.inc_by(seqs.len() as u64);
+                    info!(map, first = seqs[0], n = seqs.len(), "asking ingest for missing keyframes");
+                    if let Err(e) = session
+                        .put(keys::repair(&map), codec::encode_repair_request(&map, &seqs))
+                        .congestion_control(CongestionControl::Block)
+                        .await
+                    {
+                        warn!(map, "publishing a repair request: {e}");
+                    }
+                }
+            }
+            query = states.recv_async() => {
+                let Ok(query) = query else { break };
+                let progress: Vec<MapProgress> = maps.read().await.values().map(|m| m.progress()).collect();
+                for p in progress {
+                    let key = keys::map_state(&p.map_id);
+                    if query.key_expr().intersects(&zenoh::key_expr::KeyExpr::try_from(key.as_str()).map_err(|e| MergerError::Zenoh(e.to_string()))?)
+                        && let Err(e) = query.reply(key, codec::encode_map_update(&p)).await
+                    {
+                        warn!("answering a map state query: {e}");
+                    }
+                }
+            }
             sample = subscriber.recv_async() => {
                 let Ok(sample) = sample else { break };
                 let bytes = sample.payload().to_bytes();
@@ -162,20 +273,46 @@ pub async fn run_with(
                     }
                 };
                 let (map, seq) = (r.map_id().to_string(), r.map_seq());
-                let stored = config.state_dir.as_ref().map(|d| store(d, &r, &bytes));
-                match apply(&maps, &config.metrics, &session, r).await {
-                    Received::Duplicate => {
-                        config.metrics.merge_ignored.get_or_create(&ReasonLabel { reason: "duplicate".into() }).inc();
+                let (duplicate, incarnation) = {
+                    let maps = maps.read().await;
+                    match maps.get(&map) {
+                        Some(m) => (m.is_duplicate(seq).then(|| m.progress()), None),
+                        None => (None, Some(new_incarnation())),
                     }
-                    Received::Applied(n) => tracing::debug!(map, seq, applied = n, "mesh result"),
+                };
+                if let Some(progress) = duplicate {
+                    config.metrics.merge_ignored.get_or_create(&ReasonLabel { reason: "duplicate".into() }).inc();
+                    // The sender may have missed the watermark: say it again.
+                    publish_progress(&session, &progress).await;
+                    continue;
                 }
-                if let Some(Err(e)) = stored {
-                    warn!("storing mesh result {map}/{seq}: {e}");
+                if let Some(s) = &store {
+                    let (s, m, b) = (s.clone(), map.clone(), bytes.to_vec());
+                    let stored = tokio::task::spawn_blocking(move || s.put(&m, seq, &b, incarnation))
+                        .await
+                        .map_err(|e| e.to_string())
+                        .and_then(|r| r.map_err(|e| e.to_string()));
+                    if let Err(e) = stored {
+                        config.metrics.storage_error("merger_result");
+                        error!(map, seq, "storing a mesh result failed; not applied, ingest will send it again: {e}");
+                        continue;
+                    }
+                }
+                let (received, progress) = apply(&maps, &config.metrics, r, incarnation.unwrap_or(0)).await;
+                if let Received::Applied(n) = received {
+                    tracing::debug!(map, seq, applied = n, "mesh result");
+                    if n > 0 {
+                        publish_progress(&session, &progress).await;
+                    }
                 }
             }
         }
     }
-    let _ = server.await;
+    match server.await {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => error!("merger HTTP server: {e}"),
+        Err(e) => error!("merger HTTP task: {e}"),
+    }
     info!("merger stopped");
     Ok(())
 }

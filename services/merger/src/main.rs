@@ -22,6 +22,7 @@ async fn main() -> Result<()> {
         http_addr,
         state_dir,
         metrics: terrainmesh_runtime::Metrics::new(),
+        ..Default::default()
     };
     terrainmesh_merger::run(config, session, shutdown).await?;
     Ok(())

@@ -1,11 +1,16 @@
-//! Per-map state: mesh results applied in map-sequence order.
+//! Per-map state: mesh results applied in map-sequence order, the durable watermark and
+//! gap detection, and the per-version GLB cache. No zenoh, no storage.
 
 use std::collections::BTreeMap;
+use std::ops::Range;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 use terrainmesh_geometry::merge::{MergeStrategy, SimpleStacking, to_world};
 use terrainmesh_geometry::{TriMesh, gltf};
-use terrainmesh_proto::codec::MeshResult;
+use terrainmesh_proto::codec::{MapProgress, MeshResult};
 
-/// One applied keyframe.
+/// One applied keyframe. Its world mesh is not copied: it is the `vertices` / `faces`
+/// ranges of the stacked map.
 #[derive(Debug, Clone)]
 pub struct FrameRecord {
     pub drone_id: String,
@@ -14,8 +19,8 @@ pub struct FrameRecord {
     pub method: String,
     /// Refinement model id ("" when the mesh was not refined).
     pub model_id: String,
-    /// World-frame local mesh (what went into the map).
-    pub mesh_world_m: TriMesh,
+    pub vertices: Range<usize>,
+    pub faces: Range<usize>,
 }
 
 /// What became of one map sequence number.
@@ -25,11 +30,17 @@ pub enum Applied {
     Failed { reason: String },
 }
 
+/// The largest GLB a map may have (glTF's binary chunk lengths are u32).
+pub const GLB_LIMIT_BYTES: u64 = u32::MAX as u64;
+
 /// One map.
 #[derive(Debug)]
 pub struct MapState {
     pub id: String,
-    /// Next map sequence number to apply.
+    /// Random id of this map's stored state (part of every ETag).
+    pub incarnation: u64,
+    /// Next map sequence number to apply: every seq below it is applied (and, with a
+    /// store, stored): the durable watermark.
     pub next_seq: u64,
     /// Results that arrived before an earlier sequence number.
     pub pending: BTreeMap<u64, MeshResult>,
@@ -37,7 +48,10 @@ pub struct MapState {
     pub strategy: Box<dyn MergeStrategy>,
     /// Increases by one per applied keyframe with a mesh.
     pub version: u64,
-    glb_cache: Option<(u64, Vec<u8>)>,
+    /// When the current gap (pending results behind a missing `next_seq`) was last asked
+    /// for (or first seen).
+    gap_asked: Option<Instant>,
+    glb_cache: Mutex<Option<(u64, Arc<Vec<u8>>)>>,
 }
 
 /// What `receive` did with a result.
@@ -50,22 +64,29 @@ pub enum Received {
 }
 
 impl MapState {
-    pub fn new(id: &str) -> Self {
+    pub fn new(id: &str, incarnation: u64) -> Self {
         Self {
             id: id.to_string(),
+            incarnation,
             next_seq: 0,
             pending: BTreeMap::new(),
             frames: BTreeMap::new(),
             strategy: Box::new(SimpleStacking::default()),
             version: 0,
-            glb_cache: None,
+            gap_asked: None,
+            glb_cache: Mutex::new(None),
         }
+    }
+
+    /// Whether `r` would be a duplicate (already applied or buffered).
+    pub fn is_duplicate(&self, seq: u64) -> bool {
+        seq < self.next_seq || self.pending.contains_key(&seq)
     }
 
     /// Takes one result; applies every result that is now in order.
     pub fn receive(&mut self, r: MeshResult) -> Received {
         let seq = r.map_seq();
-        if seq < self.next_seq || self.pending.contains_key(&seq) {
+        if self.is_duplicate(seq) {
             return Received::Duplicate;
         }
         self.pending.insert(seq, r);
@@ -74,6 +95,7 @@ impl MapState {
             let entry = match r {
                 MeshResult::Mesh(m) => {
                     let world = to_world(&m.mesh_camera_m, &m.world_from_camera);
+                    let (v0, f0) = (self.mesh().vertices.len(), self.mesh().faces.len());
                     self.strategy.add(&world);
                     self.version += 1;
                     Applied::Mesh(FrameRecord {
@@ -82,7 +104,8 @@ impl MapState {
                         worker_id: m.worker_id.clone(),
                         method: m.method.clone(),
                         model_id: m.model_id.clone(),
-                        mesh_world_m: world,
+                        vertices: v0..self.mesh().vertices.len(),
+                        faces: f0..self.mesh().faces.len(),
                     })
                 }
                 MeshResult::Failure { reason, .. } => Applied::Failed { reason },
@@ -91,7 +114,28 @@ impl MapState {
             self.next_seq += 1;
             applied += 1;
         }
+        if applied > 0 {
+            self.gap_asked = None;
+        }
         Received::Applied(applied)
+    }
+
+    /// The missing sequence numbers to ask for, if results wait behind a gap that has
+    /// lasted `after` since it was seen or last asked for (at most `limit`).
+    pub fn missing(&mut self, now: Instant, after: Duration, limit: usize) -> Vec<u64> {
+        let Some((&last, _)) = self.pending.last_key_value() else {
+            self.gap_asked = None;
+            return Vec::new();
+        };
+        let since = *self.gap_asked.get_or_insert(now);
+        if now.duration_since(since) < after {
+            return Vec::new();
+        }
+        self.gap_asked = Some(now);
+        (self.next_seq..last)
+            .filter(|s| !self.pending.contains_key(s))
+            .take(limit)
+            .collect()
     }
 
     pub fn mesh(&self) -> &TriMesh {
@@ -106,15 +150,114 @@ impl MapState {
             .count()
     }
 
-    /// The merged map as GLB, cached per version.
-    pub fn glb(&mut self) -> Result<Vec<u8>, terrainmesh_geometry::GeometryError> {
-        if let Some((v, bytes)) = &self.glb_cache
-            && *v == self.version
-        {
-            return Ok(bytes.clone());
+    /// What the merger publishes of this map.
+    pub fn progress(&self) -> MapProgress {
+        MapProgress {
+            map_id: self.id.clone(),
+            version: self.version,
+            keyframes: self.keyframes() as u64,
+            vertices: self.mesh().vertices.len() as u64,
+            faces: self.mesh().faces.len() as u64,
+            durable_seq: self.next_seq,
+            incarnation: self.incarnation,
         }
-        let bytes = gltf::mesh_to_glb(self.strategy.mesh(), &self.id)?;
-        self.glb_cache = Some((self.version, bytes.clone()));
-        Ok(bytes)
+    }
+
+    /// The ETag of the current version: map id, incarnation and version.
+    pub fn etag(&self) -> String {
+        format!("\"{}-{:016x}-{}\"", self.id, self.incarnation, self.version)
+    }
+
+    /// An upper bound of the GLB size of the merged mesh, bytes.
+    pub fn glb_bytes_estimate(&self) -> u64 {
+        let m = self.mesh();
+        let per_vertex =
+            12 + if m.colors.is_some() { 4 } else { 0 } + if m.uvs.is_some() { 8 } else { 0 };
+        4096 + m.vertices.len() as u64 * per_vertex + m.faces.len() as u64 * 12
+    }
+
+    /// The cached GLB of this version, if encoded already.
+    pub fn cached_glb(&self) -> Option<Arc<Vec<u8>>> {
+        let c = self.glb_cache.lock().unwrap_or_else(|p| p.into_inner());
+        c.as_ref()
+            .filter(|(v, _)| *v == self.version)
+            .map(|(_, b)| b.clone())
+    }
+
+    /// Keeps the GLB encoded for `version` (ignored if the map moved on).
+    pub fn cache_glb(&self, version: u64, bytes: Arc<Vec<u8>>) {
+        if version == self.version {
+            *self.glb_cache.lock().unwrap_or_else(|p| p.into_inner()) = Some((version, bytes));
+        }
+    }
+
+    /// One keyframe's world-frame mesh (its ranges of the stacked map).
+    pub fn frame_mesh(&self, f: &FrameRecord) -> TriMesh {
+        let m = self.mesh();
+        let base = f.vertices.start as u32;
+        fn pick<T: Clone>(a: &Option<Vec<T>>, r: &Range<usize>) -> Option<Vec<T>> {
+            a.as_ref().map(|a| a[r.clone()].to_vec())
+        }
+        TriMesh {
+            vertices: m.vertices[f.vertices.clone()].to_vec(),
+            faces: m.faces[f.faces.clone()]
+                .iter()
+                .map(|t| t.map(|i| i - base))
+                .collect(),
+            colors: pick(&m.colors, &f.vertices),
+            uvs: pick(&m.uvs, &f.vertices),
+            class_scores: pick(&m.class_scores, &f.vertices),
+        }
+    }
+}
+
+/// Encodes a mesh snapshot to GLB (blocking: run it off the async runtime).
+pub fn encode_glb(
+    mesh: &TriMesh,
+    name: &str,
+) -> Result<Vec<u8>, terrainmesh_geometry::GeometryError> {
+    gltf::mesh_to_glb(mesh, name)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use terrainmesh_proto::ErrorCode;
+
+    fn failure(seq: u64) -> MeshResult {
+        MeshResult::Failure {
+            map_id: "m".into(),
+            map_seq: seq,
+            code: ErrorCode::ReconstructionFailed,
+            reason: "test".into(),
+        }
+    }
+
+    #[test]
+    fn a_gap_is_asked_for_after_a_while_and_again_until_filled() {
+        let mut m = MapState::new("m", 1);
+        let t0 = Instant::now();
+        assert_eq!(m.receive(failure(0)), Received::Applied(1));
+        assert_eq!(m.receive(failure(3)), Received::Applied(0));
+        assert_eq!(m.receive(failure(5)), Received::Applied(0));
+        let after = Duration::from_secs(1);
+        assert!(m.missing(t0, after, 100).is_empty(), "just seen");
+        assert_eq!(m.missing(t0 + after, after, 100), vec![1, 2, 4]);
+        assert!(m.missing(t0 + after, after, 100).is_empty(), "just asked");
+        assert_eq!(m.missing(t0 + 2 * after, after, 2), vec![1, 2]);
+        assert_eq!(m.receive(failure(1)), Received::Applied(1));
+        assert_eq!(m.receive(failure(2)), Received::Applied(2));
+        assert_eq!(m.receive(failure(3)), Received::Duplicate);
+        assert_eq!(m.progress().durable_seq, 4);
+        assert_eq!(m.receive(failure(4)), Received::Applied(2));
+        assert!(m.missing(t0 + 9 * after, after, 100).is_empty());
+        assert_eq!(m.progress().durable_seq, 6);
+    }
+
+    #[test]
+    fn etags_differ_between_incarnations_of_one_map() {
+        let (a, b) = (MapState::new("m", 1), MapState::new("m", 2));
+        assert_eq!(a.version, b.version);
+        assert_ne!(a.etag(), b.etag());
     }
 }

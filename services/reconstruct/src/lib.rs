@@ -1,7 +1,11 @@
 //! The reconstruction worker: stateless, run as many as needed. It announces itself with a
 //! liveliness token, serves reconstruction requests on its own queryable, runs the stage
 //! pipeline, publishes the `LocalMesh` (or a `MeshFailure` for a keyframe that cannot be
-//! reconstructed), then answers the request.
+//! reconstructed) with blocking congestion control (never dropped under load), then
+//! answers the request.
+//!
+//! Shutdown drains: the worker stops taking jobs (undeclares its queryable), finishes the
+//! ones it holds, and only then drops its liveliness token.
 
 pub mod pipeline;
 
@@ -65,6 +69,8 @@ pub struct ReconstructConfig {
     /// Keyframes reconstructed at once (each on a blocking thread).
     pub concurrency: usize,
     pub metrics: Metrics,
+    /// Set once the model is loaded and the worker takes jobs (`/readyz`).
+    pub started: Arc<std::sync::atomic::AtomicBool>,
 }
 
 impl Default for ReconstructConfig {
@@ -77,6 +83,7 @@ impl Default for ReconstructConfig {
             backend: BackendConfig::default(),
             concurrency: 1,
             metrics: Metrics::new(),
+            started: Default::default(),
         }
     }
 }
@@ -124,9 +131,15 @@ pub async fn run(
         .declare_token(keys::worker_token(&worker_id))
         .await
         .map_err(z)?;
+    config
+        .started
+        .store(true, std::sync::atomic::Ordering::SeqCst);
     info!(worker = %worker_id, method = %config.method.name(), model = model_id.as_deref().unwrap_or("none"), "reconstruction worker ready");
     let permits = Arc::new(Semaphore::new(config.concurrency.max(1)));
+    let mut running = tokio::task::JoinSet::new();
     loop {
+        // Reap finished jobs as we go (their results are logged inside).
+        while running.try_join_next().is_some() {}
         let query = tokio::select! {
             _ = shutdown.wait() => break,
             q = queryable.recv_async() => match q {
@@ -143,7 +156,7 @@ pub async fn run(
             config.metrics.clone(),
             worker_id.clone(),
         );
-        tokio::spawn(async move {
+        running.spawn(async move {
             let _permit = permit;
             let result = handle(
                 &session,
@@ -159,7 +172,21 @@ pub async fn run(
             }
         });
     }
-    drop(token);
+    if let Err(e) = queryable.undeclare().await {
+        warn!(worker = %worker_id, "undeclaring the work queryable: {e}");
+    }
+    let held = running.len();
+    if held > 0 {
+        info!(worker = %worker_id, held, "draining: finishing the jobs in hand");
+    }
+    while let Some(r) = running.join_next().await {
+        if let Err(e) = r {
+            warn!(worker = %worker_id, "a job task ended abnormally: {e}");
+        }
+    }
+    if let Err(e) = token.undeclare().await {
+        warn!(worker = %worker_id, "undeclaring the liveliness token: {e}");
+    }
     info!(worker = %worker_id, "reconstruction worker stopped");
     Ok(())
 }
@@ -240,6 +267,7 @@ async fn handle(
                 keys::mesh(&kf.id.map_id, job.map_seq),
                 codec::encode_mesh_result(&result),
             )
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .await
             .map_err(|e| format!("publishing the mesh: {e}"))?;
         tracing::debug!(

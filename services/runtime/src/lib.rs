@@ -1,7 +1,9 @@
 //! What every terrainmesh service shares: zenoh session configuration, cooperative
 //! shutdown, and the Prometheus metrics registry.
 
+pub mod http;
 pub mod metrics;
+pub mod store;
 
 use tokio::sync::watch;
 
@@ -131,11 +133,35 @@ pub fn init_tracing() {
         .init();
 }
 
-/// A shutdown signal triggered by Ctrl-C (needs a tokio runtime).
+/// Resolves on Ctrl-C (SIGINT) or SIGTERM (what `docker stop` and systemd send).
+pub async fn termination() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    r = tokio::signal::ctrl_c() => if let Err(e) = r {
+                        tracing::error!("waiting for Ctrl-C: {e}");
+                    },
+                    _ = term.recv() => {},
+                }
+                return;
+            }
+            Err(e) => tracing::error!("cannot wait for SIGTERM: {e}"),
+        }
+    }
+    if let Err(e) = tokio::signal::ctrl_c().await {
+        tracing::error!("waiting for Ctrl-C: {e}");
+    }
+}
+
+/// A shutdown signal triggered by Ctrl-C or SIGTERM (needs a tokio runtime).
 pub fn ctrl_c_shutdown() -> Shutdown {
     let (trigger, shutdown) = shutdown_pair();
     tokio::spawn(async move {
-        let _ = tokio::signal::ctrl_c().await;
+        termination().await;
+        tracing::info!("termination signal: draining");
         trigger.trigger();
     });
     shutdown

@@ -54,6 +54,15 @@ pub struct Metrics {
     pub map_version: Family<MapLabel, Gauge>,
     /// Mesh results the merger ignored (duplicates or undecodable).
     pub merge_ignored: Family<ReasonLabel, Counter>,
+    /// Storage operations that failed, by operation (nothing failed is acknowledged).
+    pub storage_errors: Family<ReasonLabel, Counter>,
+    /// Accepted keyframes ingest still holds: not yet durably in their map.
+    pub retained_keyframes: Gauge,
+    /// Results sent again because the merger had not acknowledged them in time, or
+    /// asked for them (reason label `ack_timeout` or `repair`).
+    pub redeliveries: Family<ReasonLabel, Counter>,
+    /// Sequence numbers the merger asked ingest to send again (gaps in a map).
+    pub repairs_requested: Counter,
 }
 
 impl Default for Metrics {
@@ -82,6 +91,10 @@ impl Metrics {
             merge_pending: Gauge::default(),
             map_version: Family::default(),
             merge_ignored: Family::default(),
+            storage_errors: Family::default(),
+            retained_keyframes: Gauge::default(),
+            redeliveries: Family::default(),
+            repairs_requested: Counter::default(),
         };
         r.register(
             "keyframes_accepted",
@@ -144,6 +157,26 @@ impl Metrics {
             "Mesh results the merger ignored, by reason",
             m.merge_ignored.clone(),
         );
+        r.register(
+            "storage_errors",
+            "Storage operations that failed, by operation",
+            m.storage_errors.clone(),
+        );
+        r.register(
+            "retained_keyframes",
+            "Accepted keyframes ingest holds until the merger has durably applied them",
+            m.retained_keyframes.clone(),
+        );
+        r.register(
+            "redeliveries",
+            "Keyframes dispatched again because their result was not acknowledged (reason label)",
+            m.redeliveries.clone(),
+        );
+        r.register(
+            "repairs_requested",
+            "Map sequence numbers the merger asked to be sent again",
+            m.repairs_requested.clone(),
+        );
         Self {
             registry: Arc::new(Mutex::new(r)),
             ..m
@@ -157,6 +190,15 @@ impl Metrics {
             let _ = prometheus_client::encoding::text::encode(&mut out, &r);
         }
         out
+    }
+
+    /// Counts a failed storage operation.
+    pub fn storage_error(&self, operation: &str) {
+        self.storage_errors
+            .get_or_create(&ReasonLabel {
+                reason: operation.into(),
+            })
+            .inc();
     }
 
     pub fn reject(&self, reason: &str) {

@@ -1,0 +1,683 @@
+//! Ingest's scheduler, without zenoh or storage: the retry table, the per-map counters,
+//! every accepted keyframe until the merger has durably applied it, the dispatch queue,
+//! the live workers and which job each holds.
+//!
+//! A retained keyframe is in one of four states:
+//!
+//! | state | next |
+//! |---|---|
+//! | `Queued` | sent to a worker (`InFlight`) |
+//! | `InFlight` | its worker published the result: `Published`; the worker failed, timed out or left: `Queued` again (or `Failed` once its budget is spent) |
+//! | `Published` | the merger's watermark passes it: forgotten; not acknowledged within `ack_timeout`, or the merger asks for it (repair): `Queued` again |
+//! | `Failed` | no worker could reconstruct it: ingest publishes a `MeshFailure`, again after every `ack_timeout` until the watermark passes it |
+//!
+//! Attempts are spent wisely: a worker that failed a job does not get it back while another
+//! worker is live, and a worker that *left* (died) while holding it costs the keyframe only
+//! its separate, larger `max_worker_losses` budget, not `max_attempts`.
+
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::time::{Duration, Instant};
+use terrainmesh_proto::ErrorCode;
+use terrainmesh_proto::codec::{ReconstructJob, WireError};
+use tokio::sync::watch;
+
+/// What identifies a retry: the same ids with the same content.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct DedupKey {
+    pub map_id: String,
+    pub drone_id: String,
+    pub drone_session: String,
+    pub drone_seq: u64,
+}
+
+/// Per-map sequence counter and retry table (key -> (map_seq, sha256 of the keyframe)).
+#[derive(Debug, Default, Clone)]
+pub struct MapCounter {
+    pub next_seq: u64,
+    pub seen: HashMap<DedupKey, (u64, [u8; 32])>,
+}
+
+/// Scheduler limits.
+#[derive(Debug, Clone)]
+pub struct Limits {
+    /// Keyframes waiting for a worker before new ones are OVERLOADED.
+    pub queue_capacity: usize,
+    /// Keyframes not yet durably in the map before new ones are OVERLOADED.
+    pub retained_capacity: usize,
+    /// Failures (error reply, timeout) before a keyframe is given up.
+    pub max_attempts: u32,
+    /// Worker deaths while holding the keyframe before it is given up.
+    pub max_worker_losses: u32,
+    pub max_in_flight_per_worker: usize,
+    /// A published result not acknowledged by the merger's watermark within this is sent
+    /// again.
+    pub ack_timeout: Duration,
+    /// A repair request for a result published less than this ago is ignored (it may still
+    /// be on its way).
+    pub repair_grace: Duration,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            queue_capacity: 256,
+            retained_capacity: 1024,
+            max_attempts: 4,
+            max_worker_losses: 8,
+            max_in_flight_per_worker: 2,
+            ack_timeout: Duration::from_secs(10),
+            repair_grace: Duration::from_millis(500),
+        }
+    }
+}
+
+/// Where a retained keyframe is (module docs).
+#[derive(Debug, Clone, PartialEq)]
+pub enum JobState {
+    Queued,
+    InFlight { worker: String },
+    Published { at: Instant },
+    Failed { reason: String, at: Instant },
+}
+
+/// One retained keyframe.
+#[derive(Debug, Clone)]
+pub struct Retained {
+    pub job: ReconstructJob,
+    pub state: JobState,
+    pub failures: u32,
+    pub losses: u32,
+    /// The worker that failed it last (not chosen again while another is live).
+    pub avoid: Option<String>,
+}
+
+#[derive(Debug)]
+struct Worker {
+    outstanding: usize,
+    /// Flips to true when the worker's token disappears.
+    gone: watch::Sender<bool>,
+}
+
+/// How a dispatch ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    /// The worker published the result (a mesh or a final failure).
+    Published,
+    /// The worker answered with an error or did not answer in time.
+    Failed(String),
+    /// The worker left (its liveliness token disappeared) while holding the job.
+    WorkerLost(String),
+}
+
+/// A keyframe no worker could reconstruct: publish its `MeshFailure`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GiveUp {
+    pub map_id: String,
+    pub map_seq: u64,
+    pub reason: String,
+}
+
+/// One job handed to one worker.
+#[derive(Debug)]
+pub struct Assignment {
+    pub job: ReconstructJob,
+    pub worker: String,
+    pub gone: watch::Receiver<bool>,
+}
+
+/// The scheduler (module docs).
+#[derive(Debug, Default)]
+pub struct Scheduler {
+    pub limits: Limits,
+    pub maps: HashMap<String, MapCounter>,
+    retained: BTreeMap<(String, u64), Retained>,
+    queue: VecDeque<(String, u64)>,
+    workers: BTreeMap<String, Worker>,
+}
+
+/// How a keyframe's ids relate to what was accepted before.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Admission {
+    /// New: it would get this sequence number.
+    New { map_seq: u64 },
+    /// A retry of an accepted keyframe (same ids, same content): its sequence number.
+    Retry { map_seq: u64 },
+}
+
+impl Scheduler {
+    pub fn new(limits: Limits) -> Self {
+        Self {
+            limits,
+            ..Default::default()
+        }
+    }
+
+    /// Restores the journal's counters and keyframes (all queued).
+    pub fn restore(&mut self, maps: HashMap<String, MapCounter>, jobs: Vec<ReconstructJob>) {
+        self.maps = maps;
+        for mut job in jobs {
+            job.attempt = 0;
+            let key = (job.keyframe.id.map_id.clone(), job.map_seq);
+            let c = self.maps.entry(key.0.clone()).or_default();
+            c.next_seq = c.next_seq.max(job.map_seq + 1);
+            self.queue.push_back(key.clone());
+            self.retained.insert(
+                key,
+                Retained {
+                    job,
+                    state: JobState::Queued,
+                    failures: 0,
+                    losses: 0,
+                    avoid: None,
+                },
+            );
+        }
+    }
+
+    /// Decides whether a keyframe is new, a retry, a conflicting duplicate, or must wait.
+    pub fn admission(&self, key: &DedupKey, digest: &[u8; 32]) -> Result<Admission, WireError> {
+        let counter = self.maps.get(&key.map_id);
+        if let Some((seq, d)) = counter.and_then(|c| c.seen.get(key)) {
+            if d == digest {
+                return Ok(Admission::Retry { map_seq: *seq });
+            }
+            return Err(WireError::new(
+                ErrorCode::Duplicate,
+                format!(
+                    "drone `{}` drone_seq {} (session {:?}) was already accepted as map_seq {seq} \
+                     with other content: a drone that restarts its counter must send a new \
+                     `drone_session`",
+                    key.drone_id, key.drone_seq, key.drone_session
+                ),
+            ));
+        }
+        if self.queue.len() >= self.limits.queue_capacity {
+            return Err(WireError::new(
+                ErrorCode::Overloaded,
+                format!(
+                    "{} keyframes are waiting for a worker (the limit): retry later",
+                    self.queue.len()
+                ),
+            ));
+        }
+        if self.retained.len() >= self.limits.retained_capacity {
+            return Err(WireError::new(
+                ErrorCode::Overloaded,
+                format!(
+                    "{} accepted keyframes are not yet in their maps (the limit): retry later",
+                    self.retained.len()
+                ),
+            ));
+        }
+        Ok(Admission::New {
+            map_seq: counter.map(|c| c.next_seq).unwrap_or(0),
+        })
+    }
+
+    /// Takes a keyframe that was journaled under `job.map_seq` (from [`Self::admission`]).
+    pub fn admit(&mut self, job: ReconstructJob, key: DedupKey, digest: [u8; 32]) {
+        let map_seq = job.map_seq;
+        let c = self.maps.entry(key.map_id.clone()).or_default();
+        c.next_seq = c.next_seq.max(map_seq + 1);
+        let k = (key.map_id.clone(), map_seq);
+        c.seen.insert(key, (map_seq, digest));
+        self.queue.push_back(k.clone());
+        self.retained.insert(
+            k,
+            Retained {
+                job,
+                state: JobState::Queued,
+                failures: 0,
+                losses: 0,
+                avoid: None,
+            },
+        );
+    }
+
+    pub fn worker_joined(&mut self, id: &str) -> bool {
+        if self.workers.contains_key(id) {
+            return false;
+        }
+        self.workers.insert(
+            id.to_string(),
+            Worker {
+                outstanding: 0,
+                gone: watch::channel(false).0,
+            },
+        );
+        true
+    }
+
+    /// Removes a worker; its dispatches see `gone` and end as [`Outcome::WorkerLost`].
+    pub fn worker_left(&mut self, id: &str) -> Option<usize> {
+        let w = self.workers.remove(id)?;
+        // Nobody listening (no job in flight) is fine: the flag is only a wake-up.
+        let _no_listener_is_fine = w.gone.send(true);
+        Some(w.outstanding)
+    }
+
+    /// Hands queued jobs to workers with spare capacity: the least loaded worker (ties:
+    /// smallest id), not the one that failed the job last while another is live.
+    pub fn assignments(&mut self) -> Vec<Assignment> {
+        let mut out = Vec::new();
+        let limit = self.limits.max_in_flight_per_worker;
+        let mut skipped = VecDeque::new();
+        while let Some(key) = self.queue.pop_front() {
+            let Some(r) = self.retained.get_mut(&key) else {
+                continue; // forgotten (acknowledged) while queued
+            };
+            if r.state != JobState::Queued {
+                continue;
+            }
+            let free = |avoid: Option<&String>| {
+                self.workers
+                    .iter()
+                    .filter(|(id, w)| w.outstanding < limit && Some(*id) != avoid)
+                    .min_by_key(|(id, w)| (w.outstanding, (*id).clone()))
+                    .map(|(id, _)| id.clone())
+            };
+            let others_live = self.workers.keys().any(|id| Some(id) != r.avoid.as_ref());
+            let choice = if others_live {
+                free(r.avoid.as_ref())
+            } else {
+                free(None)
+            };
+            let Some(worker) = choice else {
+                if self.workers.values().all(|w| w.outstanding >= limit) {
+                    self.queue.push_front(key);
+                    break;
+                }
+                // Only the worker to avoid has room: let this one wait, try the next.
+                skipped.push_back(key);
+                continue;
+            };
+            let Some(w) = self.workers.get_mut(&worker) else {
+                skipped.push_back(key);
+                continue;
+            };
+            w.outstanding += 1;
+            r.state = JobState::InFlight {
+                worker: worker.clone(),
+            };
+            let mut job = r.job.clone();
+            job.attempt = r.failures + r.losses + 1;
+            out.push(Assignment {
+                job,
+                worker,
+                gone: w.gone.subscribe(),
+            });
+        }
+        while let Some(k) = skipped.pop_back() {
+            self.queue.push_front(k);
+        }
+        out
+    }
+
+    /// Records how a dispatch ended; returns the keyframe to give up on, if any.
+    pub fn finished(
+        &mut self,
+        worker: &str,
+        map_id: &str,
+        map_seq: u64,
+        outcome: Outcome,
+        now: Instant,
+    ) -> Option<GiveUp> {
+        if let Some(w) = self.workers.get_mut(worker) {
+            w.outstanding = w.outstanding.saturating_sub(1);
+        }
+        let key = (map_id.to_string(), map_seq);
+        let r = self.retained.get_mut(&key)?;
+        if r.state
+            != (JobState::InFlight {
+                worker: worker.to_string(),
+            })
+        {
+            return None; // acknowledged meanwhile, or taken over by a redelivery
+        }
+        let reason = match outcome {
+            Outcome::Published => {
+                r.state = JobState::Published { at: now };
+                return None;
+            }
+            Outcome::Failed(reason) => {
+                r.failures += 1;
+                r.avoid = Some(worker.to_string());
+                reason
+            }
+            Outcome::WorkerLost(reason) => {
+                r.losses += 1;
+                reason
+            }
+        };
+        if r.failures >= self.limits.max_attempts || r.losses >= self.limits.max_worker_losses {
+            let reason = format!(
+                "no worker reconstructed it: {} failures, {} worker deaths; last: {reason}",
+                r.failures, r.losses
+            );
+            r.state = JobState::Failed {
+                reason: reason.clone(),
+                at: now,
+            };
+            return Some(GiveUp {
+                map_id: map_id.to_string(),
+                map_seq,
+                reason,
+            });
+        }
+        r.state = JobState::Queued;
+        self.queue.push_front(key);
+        None
+    }
+
+    /// The merger durably applied every `map_seq < durable_seq`: forgets those keyframes;
+    /// returns their sequence numbers (to remove from the journal).
+    pub fn acknowledged(&mut self, map_id: &str, durable_seq: u64) -> Vec<u64> {
+        let keys: Vec<(String, u64)> = self
+            .retained
+            .range((map_id.to_string(), 0)..(map_id.to_string(), durable_seq))
+            .map(|(k, _)| k.clone())
+            .collect();
+        for k in &keys {
+            self.retained.remove(k);
+        }
+        keys.into_iter().map(|(_, s)| s).collect()
+    }
+
+    /// The merger asks for these sequence numbers: published ones (past the grace period)
+    /// are queued again at the front; failed ones are returned to publish again.
+    pub fn repair(&mut self, map_id: &str, seqs: &[u64], now: Instant) -> (usize, Vec<GiveUp>) {
+        let mut requeued = 0;
+        let mut failures = Vec::new();
+        for &seq in seqs.iter().rev() {
+            let key = (map_id.to_string(), seq);
+            let Some(r) = self.retained.get_mut(&key) else {
+                continue;
+            };
+            match &r.state {
+                JobState::Published { at }
+                    if now.duration_since(*at) >= self.limits.repair_grace =>
+                {
+                    r.state = JobState::Queued;
+                    self.queue.push_front(key);
+                    requeued += 1;
+                }
+                JobState::Failed { reason, at }
+                    if now.duration_since(*at) >= self.limits.repair_grace =>
+                {
+                    failures.push(GiveUp {
+                        map_id: map_id.to_string(),
+                        map_seq: seq,
+                        reason: reason.clone(),
+                    });
+                    r.state = JobState::Failed {
+                        reason: reason.clone(),
+                        at: now,
+                    };
+                }
+                _ => {}
+            }
+        }
+        (requeued, failures)
+    }
+
+    /// Results not acknowledged within `ack_timeout`: published ones are queued again
+    /// (count returned), failed ones returned to publish again.
+    pub fn expire(&mut self, now: Instant) -> (usize, Vec<GiveUp>) {
+        let timeout = self.limits.ack_timeout;
+        let mut requeued = Vec::new();
+        let mut failures = Vec::new();
+        for (key, r) in self.retained.iter_mut() {
+            match &r.state {
+                JobState::Published { at } if now.duration_since(*at) >= timeout => {
+                    r.state = JobState::Queued;
+                    requeued.push(key.clone());
+                }
+                JobState::Failed { reason, at } if now.duration_since(*at) >= timeout => {
+                    failures.push(GiveUp {
+                        map_id: key.0.clone(),
+                        map_seq: key.1,
+                        reason: reason.clone(),
+                    });
+                    r.state = JobState::Failed {
+                        reason: reason.clone(),
+                        at: now,
+                    };
+                }
+                _ => {}
+            }
+        }
+        let n = requeued.len();
+        // Oldest first, ahead of new work: the map is waiting for them.
+        for k in requeued.into_iter().rev() {
+            self.queue.push_front(k);
+        }
+        (n, failures)
+    }
+
+    pub fn queue_len(&self) -> usize {
+        self.queue.len()
+    }
+
+    pub fn retained_len(&self) -> usize {
+        self.retained.len()
+    }
+
+    pub fn in_flight(&self) -> usize {
+        self.workers.values().map(|w| w.outstanding).sum()
+    }
+
+    pub fn workers_live(&self) -> usize {
+        self.workers.len()
+    }
+
+    /// A retained keyframe's state (tests, diagnostics).
+    pub fn state_of(&self, map_id: &str, map_seq: u64) -> Option<&Retained> {
+        self.retained.get(&(map_id.to_string(), map_seq))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use terrainmesh_geometry::keyframe::{ImageData, Keyframe, KeyframeId};
+    use terrainmesh_geometry::{Image, Intrinsics, Pose, SparsePoint};
+
+    fn job(seq: u64) -> (ReconstructJob, DedupKey) {
+        let kf = Keyframe {
+            id: KeyframeId {
+                map_id: "m".into(),
+                drone_id: "d".into(),
+                drone_seq: seq,
+            },
+            capture_time_ns: 0,
+            intrinsics: Intrinsics::square(4, 4.0),
+            world_from_camera: Pose::identity(),
+            image: ImageData::Rgb8(Image::filled(4, 4, 3, 9)),
+            keypoints: vec![SparsePoint {
+                u: 1.0,
+                v: 1.0,
+                depth_m: 5.0,
+            }],
+            sigma_m: None,
+            drone_session: String::new(),
+        };
+        let key = DedupKey {
+            map_id: "m".into(),
+            drone_id: "d".into(),
+            drone_session: String::new(),
+            drone_seq: seq,
+        };
+        (
+            ReconstructJob {
+                keyframe: kf,
+                map_seq: seq,
+                attempt: 0,
+            },
+            key,
+        )
+    }
+
+    fn admitted(n: u64) -> Scheduler {
+        let mut s = Scheduler::new(Limits::default());
+        for i in 0..n {
+            let (j, k) = job(i);
+            assert_eq!(
+                s.admission(&k, &[i as u8; 32]).expect("admit"),
+                Admission::New { map_seq: i }
+            );
+            s.admit(j, k, [i as u8; 32]);
+        }
+        s
+    }
+
+    #[test]
+    fn retries_are_recognised_by_content_and_conflicts_rejected() {
+        let s = admitted(2);
+        let (_, k) = job(1);
+        assert_eq!(
+            s.admission(&k, &[1; 32]).expect("retry"),
+            Admission::Retry { map_seq: 1 }
+        );
+        let e = s.admission(&k, &[7; 32]).expect_err("other content");
+        assert_eq!(e.code, ErrorCode::Duplicate);
+        assert!(e.reason.contains("drone_session"), "{}", e.reason);
+        let rebooted = DedupKey {
+            drone_session: "boot-2".into(),
+            ..k
+        };
+        assert_eq!(
+            s.admission(&rebooted, &[7; 32]).expect("new session"),
+            Admission::New { map_seq: 2 }
+        );
+    }
+
+    #[test]
+    fn a_keyframe_is_kept_until_the_watermark_passes_it_and_redelivered_after_the_ack_timeout() {
+        let mut s = admitted(3);
+        s.worker_joined("w1");
+        let t0 = Instant::now();
+        let a = s.assignments();
+        assert_eq!(a.len(), 2, "two in flight per worker");
+        for x in &a {
+            assert!(
+                s.finished("w1", "m", x.job.map_seq, Outcome::Published, t0)
+                    .is_none()
+            );
+        }
+        assert_eq!(s.assignments().len(), 1);
+        assert!(s.finished("w1", "m", 2, Outcome::Published, t0).is_none());
+        assert_eq!(s.retained_len(), 3, "published is not acknowledged");
+        assert_eq!(s.acknowledged("m", 1), vec![0]);
+        // Seq 1 and 2 were never acknowledged (their results were lost): after the ack
+        // timeout they are sent again.
+        let (n, f) = s.expire(t0 + s.limits.ack_timeout);
+        assert_eq!((n, f.len()), (2, 0));
+        let again: Vec<u64> = s.assignments().iter().map(|a| a.job.map_seq).collect();
+        assert_eq!(again, vec![1, 2]);
+        assert_eq!(s.acknowledged("m", 3), vec![1, 2]);
+        assert_eq!(s.retained_len(), 0);
+    }
+
+    #[test]
+    fn a_repair_request_resends_a_published_result_at_once() {
+        let mut s = admitted(2);
+        s.worker_joined("w1");
+        let t0 = Instant::now();
+        for a in s.assignments() {
+            s.finished("w1", "m", a.job.map_seq, Outcome::Published, t0);
+        }
+        assert_eq!(s.repair("m", &[0], t0).0, 0, "within the grace period");
+        let t1 = t0 + s.limits.repair_grace;
+        assert_eq!(s.repair("m", &[0, 5], t1).0, 1, "unknown seq 5 ignored");
+        let a = s.assignments();
+        assert_eq!(a.len(), 1);
+        assert_eq!(a[0].job.map_seq, 0);
+    }
+
+    #[test]
+    fn two_worker_deaths_on_one_keyframe_spend_no_attempts_and_the_job_avoids_a_failing_worker() {
+        let mut s = admitted(1);
+        let t = Instant::now();
+        s.worker_joined("a");
+        s.worker_joined("b");
+        s.worker_joined("c");
+        let x = s.assignments().remove(0);
+        assert_eq!(x.worker, "a");
+        s.worker_left("a");
+        assert!(x.gone.has_changed().unwrap_or(true));
+        assert!(
+            s.finished("a", "m", 0, Outcome::WorkerLost("left".into()), t)
+                .is_none()
+        );
+        let y = s.assignments().remove(0);
+        assert_eq!(y.worker, "b");
+        s.worker_left("b");
+        assert!(
+            s.finished("b", "m", 0, Outcome::WorkerLost("left".into()), t)
+                .is_none()
+        );
+        let z = s.assignments().remove(0);
+        assert_eq!((z.worker.as_str(), z.job.attempt), ("c", 3));
+        let r = s.state_of("m", 0).expect("retained");
+        assert_eq!((r.failures, r.losses), (0, 2));
+        // A worker that fails the job does not get it back while another is live.
+        s.worker_joined("d");
+        assert!(
+            s.finished("c", "m", 0, Outcome::Failed("timeout".into()), t)
+                .is_none()
+        );
+        let next = s.assignments().remove(0);
+        assert_eq!(next.worker, "d", "c failed it last");
+        assert!(s.finished("d", "m", 0, Outcome::Published, t).is_none());
+    }
+
+    #[test]
+    fn a_keyframe_that_fails_everywhere_is_given_up_and_its_failure_repeated_until_acknowledged() {
+        let mut s = admitted(1);
+        let t = Instant::now();
+        s.worker_joined("w");
+        let mut give_up = None;
+        for _ in 0..s.limits.max_attempts {
+            let a = s.assignments().remove(0);
+            assert_eq!(a.worker, "w", "the only worker is used again");
+            give_up = s.finished("w", "m", 0, Outcome::Failed("boom".into()), t);
+        }
+        let g = give_up.expect("given up");
+        assert_eq!(g.map_seq, 0);
+        assert!(s.assignments().is_empty());
+        let (_, again) = s.expire(t + s.limits.ack_timeout);
+        assert_eq!(
+            again.len(),
+            1,
+            "the failure is published again until acknowledged"
+        );
+        assert_eq!(s.acknowledged("m", 1), vec![0]);
+    }
+
+    #[test]
+    fn overloaded_when_the_queue_or_the_retained_set_is_full() {
+        let mut s = admitted(0);
+        s.limits.queue_capacity = 2;
+        s.limits.retained_capacity = 3;
+        for i in 0..2 {
+            let (j, k) = job(i);
+            s.admit(j, k, [0; 32]);
+        }
+        let (_, k) = job(2);
+        assert_eq!(
+            s.admission(&k, &[0; 32]).expect_err("queue").code,
+            ErrorCode::Overloaded
+        );
+        s.worker_joined("w");
+        for a in s.assignments() {
+            s.finished("w", "m", a.job.map_seq, Outcome::Published, Instant::now());
+        }
+        let (j, k) = job(2);
+        s.admit(j, k, [0; 32]);
+        let (_, k) = job(3);
+        assert_eq!(
+            s.admission(&k, &[0; 32]).expect_err("retained").code,
+            ErrorCode::Overloaded
+        );
+    }
+}

@@ -1,0 +1,103 @@
+//! The merger's durable state (a [`Store`], `merger.redb`): every applied mesh result and
+//! each map's incarnation. A result is stored *before* it is applied, so the watermark the
+//! merger publishes never runs ahead of the disk.
+//!
+//! Tables: `results` (map, map_seq) -> encoded `MeshResult`; `maps` map -> incarnation.
+
+use redb::{ReadableTable, TableDefinition};
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+use terrainmesh_runtime::store::{Store, StoreError, fail};
+
+const RESULTS: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("results");
+const MAPS: TableDefinition<&str, u64> = TableDefinition::new("maps");
+
+/// One stored map: its incarnation and its results in sequence order.
+#[derive(Debug, Default)]
+pub struct StoredMap {
+    pub incarnation: u64,
+    pub results: Vec<(u64, Vec<u8>)>,
+}
+
+/// The merger's store (module docs). Blocking: call from `spawn_blocking`.
+#[derive(Debug, Clone)]
+pub struct MergerStore {
+    store: Arc<Store>,
+}
+
+impl MergerStore {
+    pub fn open(dir: &Path) -> Result<Self, StoreError> {
+        Ok(Self {
+            store: Arc::new(Store::open(&dir.join("merger.redb"))?),
+        })
+    }
+
+    pub fn store(&self) -> Arc<Store> {
+        self.store.clone()
+    }
+
+    /// Stores one result (and the map's incarnation when the map is new) in one transaction.
+    pub fn put(
+        &self,
+        map: &str,
+        seq: u64,
+        bytes: &[u8],
+        new_map_incarnation: Option<u64>,
+    ) -> Result<(), StoreError> {
+        let s = &*self.store;
+        s.write(|t| {
+            if let Some(inc) = new_map_incarnation {
+                t.open_table(MAPS)
+                    .map_err(|e| fail(s, e))?
+                    .insert(map, inc)
+                    .map_err(|e| fail(s, e))?;
+            }
+            t.open_table(RESULTS)
+                .map_err(|e| fail(s, e))?
+                .insert((map, seq), bytes)
+                .map_err(|e| fail(s, e))?;
+            Ok(())
+        })
+    }
+
+    /// Every stored map.
+    pub fn load(&self) -> Result<BTreeMap<String, StoredMap>, StoreError> {
+        let s = &*self.store;
+        s.read(|t| {
+            let mut out: BTreeMap<String, StoredMap> = BTreeMap::new();
+            // Tables that were never written do not exist yet: nothing stored.
+            let Ok(maps) = t.open_table(MAPS) else {
+                return Ok(out);
+            };
+            for e in maps.iter().map_err(|e| fail(s, e))? {
+                let (k, v) = e.map_err(|e| fail(s, e))?;
+                out.entry(k.value().to_string()).or_default().incarnation = v.value();
+            }
+            let results = t.open_table(RESULTS).map_err(|e| fail(s, e))?;
+            for e in results.iter().map_err(|e| fail(s, e))? {
+                let (k, v) = e.map_err(|e| fail(s, e))?;
+                let (map, seq) = k.value();
+                out.entry(map.to_string())
+                    .or_default()
+                    .results
+                    .push((seq, v.value().to_vec()));
+            }
+            Ok(out)
+        })
+    }
+}
+
+/// A fresh random incarnation id (the process's random hasher keys, and the clock).
+pub fn new_incarnation() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0),
+    );
+    h.write_u32(std::process::id());
+    h.finish()
+}
