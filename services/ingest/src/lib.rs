@@ -46,6 +46,9 @@ pub struct IngestConfig {
     pub limits: Limits,
     /// How long a worker may take to answer one job.
     pub dispatch_timeout: Duration,
+    /// After a failed dispatch, how long to wait for news that the worker died (then the
+    /// failure is a death: it spends no attempt, and the retry goes elsewhere).
+    pub death_grace: Duration,
     /// Folder of the journal (`ingest.redb`); `None` keeps it in memory only.
     pub state_dir: Option<std::path::PathBuf>,
     /// How long to wait at start for the merger's watermarks before re-dispatching the
@@ -59,6 +62,7 @@ impl Default for IngestConfig {
         Self {
             limits: Limits::default(),
             dispatch_timeout: Duration::from_secs(30),
+            death_grace: Duration::from_millis(500),
             state_dir: None,
             merger_state_wait: Duration::from_secs(2),
             metrics: Metrics::new(),
@@ -291,10 +295,22 @@ async fn dispatch(shared: Arc<Shared>, a: Assignment) {
                 Err(_) => Outcome::Failed("no reply within the dispatch timeout".to_string()),
             }
         };
-        tokio::select! {
+        let outcome = tokio::select! {
             r = answer => r,
-            _ = gone.wait_for(|g| *g) => Outcome::WorkerLost("the worker left".to_string()),
+            _ = gone.wait_for(|g| *g) => return Outcome::WorkerLost("the worker left".to_string()),
+        };
+        // A worker that dies fails its queries at once, a moment before the news of its
+        // departure (its liveliness token) arrives: wait briefly for that news, so a death
+        // is counted as a death (which does not spend the keyframe's attempts) and the
+        // retry does not go to the dead worker.
+        if let Outcome::Failed(reason) = &outcome
+            && tokio::time::timeout(shared.config.death_grace, gone.wait_for(|g| *g))
+                .await
+                .is_ok_and(|r| r.is_ok())
+        {
+            return Outcome::WorkerLost(format!("the worker left ({reason})"));
         }
+        outcome
     }
     .instrument(span)
     .await;
