@@ -88,9 +88,7 @@ fn keyframes(drones: usize, per_drone: usize, map: &str) -> Vec<Keyframe> {
         };
         for (i, pose) in flight_poses(&hf, &s).iter().enumerate() {
             let f = render_frame(&hf, &s, pose, i);
-            out.push(
-                keyframe_from_frame(&f, k, i as u64, map, &format!("drone-{d}")).expect("kf"),
-            );
+            out.push(keyframe_from_frame(&f, k, i as u64, map, &format!("drone-{d}")).expect("kf"));
         }
     }
     out
@@ -246,9 +244,12 @@ async fn a_rebooted_drone_loses_nothing_and_a_reused_drone_seq_with_new_content_
     assert!(e.reason.contains("other content"), "{}", e.reason);
     // Boot 2: the counter restarts at 0 with a new session; nothing is dropped.
     for i in 0..3 {
-        let r = within("send", d.send(&with_session(&kfs[3 + i], "boot-2", i as u64)))
-            .await
-            .expect("send");
+        let r = within(
+            "send",
+            d.send(&with_session(&kfs[3 + i], "boot-2", i as u64)),
+        )
+        .await
+        .expect("send");
         assert_eq!(r.expect("accepted"), 3 + i as u64);
     }
     wait_for_map(&sys, "boot", 6).await;
@@ -257,7 +258,11 @@ async fn a_rebooted_drone_loses_nothing_and_a_reused_drone_seq_with_new_content_
     let ids = frame_ids(&frames);
     assert_eq!(ids.len(), 6);
     let seqs: Vec<u64> = ids.iter().map(|x| x.1).collect();
-    assert_eq!(seqs, vec![0, 1, 2, 0, 1, 2], "both boots' keyframes are in the map");
+    assert_eq!(
+        seqs,
+        vec![0, 1, 2, 0, 1, 2],
+        "both boots' keyframes are in the map"
+    );
     s.close().await.ok();
     within("stop", sys.stop()).await;
 }
@@ -271,9 +276,24 @@ async fn overloaded_keyframes_are_retried_by_the_replay_client_until_delivered()
         "render",
         tokio::task::spawn_blocking(move || {
             common::terrainmesh(&[
-                "dataset", "render", "--scene", "procedural", "--scene-size-m", "200",
-                "--cell-m", "0.5", "--seed", "5", "--out", &seq_s, "--frames", "8",
-                "--points", "300", "--noise", "slam",
+                "dataset",
+                "render",
+                "--scene",
+                "procedural",
+                "--scene-size-m",
+                "200",
+                "--cell-m",
+                "0.5",
+                "--seed",
+                "5",
+                "--out",
+                &seq_s,
+                "--frames",
+                "8",
+                "--points",
+                "300",
+                "--noise",
+                "slam",
             ])
         }),
     )
@@ -289,8 +309,18 @@ async fn overloaded_keyframes_are_retried_by_the_replay_client_until_delivered()
     );
     let replay = tokio::task::spawn_blocking(move || {
         common::terrainmesh(&[
-            "replay", &seq_s, "--map", "busy", "--drone", "d1", "--rate", "0", "--points",
-            "300", "--connect", &endpoint,
+            "replay",
+            &seq_s,
+            "--map",
+            "busy",
+            "--drone",
+            "d1",
+            "--rate",
+            "0",
+            "--points",
+            "300",
+            "--connect",
+            &endpoint,
         ])
     });
     // Wait until ingest has refused some, then bring a worker up.
@@ -408,7 +438,11 @@ async fn two_worker_deaths_on_one_keyframe_spend_none_of_its_attempts() {
     kill2.await;
     within("close 2", fake2.close()).await.ok();
     let m = wait_for_map(&sys, "deaths", 1).await;
-    assert_eq!(m["keyframes"].as_u64(), Some(1), "reconstructed, not given up: {m}");
+    assert_eq!(
+        m["keyframes"].as_u64(),
+        Some(1),
+        "reconstructed, not given up: {m}"
+    );
     assert_eq!(m["failed"].as_u64(), Some(0));
     let (_, _, body) = http_get(sys.http_addr, "/maps/deaths/frames", "").await;
     let frames: serde_json::Value = serde_json::from_slice(&body).expect("json");
@@ -473,7 +507,10 @@ async fn eight_drones_and_fifty_downloads_end_with_every_keyframe_exactly_once()
     let (_, _, body) = http_get(sys.http_addr, "/maps/fleet/frames", "").await;
     let frames: serde_json::Value = serde_json::from_slice(&body).expect("json");
     let got: BTreeSet<(String, u64, u64)> = frame_ids(&frames).into_iter().collect();
-    assert_eq!(got, acks, "every acknowledged keyframe exactly once at its map_seq");
+    assert_eq!(
+        got, acks,
+        "every acknowledged keyframe exactly once at its map_seq"
+    );
     println!("{glbs} of 50 downloads got a map while it grew");
     within("stop", sys.stop()).await;
 }

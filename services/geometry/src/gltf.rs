@@ -7,6 +7,7 @@
 //! mesh has colours), `u32` indices. The bytes are a pure function of the mesh: the JSON is
 //! written with sorted keys and the buffers in a fixed order.
 
+use crate::merge::MapPart;
 use crate::{GeometryError, TriMesh};
 use nalgebra::Vector3;
 use serde_json::{Value, json};
@@ -54,28 +55,80 @@ fn push_aligned(bin: &mut Vec<u8>, bytes: &[u8]) -> (usize, usize) {
 
 /// Encodes a world-frame mesh (ENU, metres) as GLB bytes.
 pub fn mesh_to_glb(mesh: &TriMesh, name: &str) -> Result<Vec<u8>, GeometryError> {
-    if mesh.vertices.is_empty() || mesh.faces.is_empty() {
+    parts_to_glb(
+        &[std::sync::Arc::new(MapPart::from_world(mesh, None))],
+        name,
+    )
+}
+
+/// Area-weighted unit normals of one part (f64 arithmetic on its f32 positions).
+fn part_normals(p: &MapPart) -> Vec<[f32; 3]> {
+    let v = |i: u32| {
+        let q = p.positions_m[i as usize];
+        Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)
+    };
+    let mut n = vec![Vector3::<f64>::zeros(); p.positions_m.len()];
+    for f in p.faces.iter() {
+        let [a, b, c] = f.map(v);
+        let fn_ = (b - a).cross(&(c - a));
+        for &i in f {
+            n[i as usize] += fn_;
+        }
+    }
+    n.into_iter()
+        .map(|v| {
+            let len = v.norm();
+            let u = if len > 1e-12 && len.is_finite() {
+                v / len
+            } else {
+                Vector3::z()
+            };
+            let u32_ = Vector3::new(u.x as f32, u.y as f32, u.z as f32).normalize();
+            [u32_.x, u32_.y, u32_.z]
+        })
+        .collect()
+}
+
+/// Encodes the parts of a merged map (world frame, ENU, metres) as one GLB primitive:
+/// parts concatenated in order, `COLOR_0` only when every part has colours.
+pub fn parts_to_glb(
+    parts: &[std::sync::Arc<MapPart>],
+    name: &str,
+) -> Result<Vec<u8>, GeometryError> {
+    let n: usize = parts.iter().map(|p| p.positions_m.len()).sum();
+    let n_faces: usize = parts.iter().map(|p| p.faces.len()).sum();
+    if n == 0 || n_faces == 0 {
         return Err(GeometryError::EmptyMesh(
             "a glTF mesh needs at least one face",
         ));
     }
-    if let Some(f) = mesh
-        .faces
-        .iter()
-        .find(|f| f.iter().any(|&i| i as usize >= mesh.vertices.len()))
-    {
-        return Err(GeometryError::Mismatch(
-            "mesh",
-            format!("face {f:?} indexes past the vertices"),
-        ));
+    for p in parts {
+        if let Some(f) = p
+            .faces
+            .iter()
+            .find(|f| f.iter().any(|&i| i as usize >= p.positions_m.len()))
+        {
+            return Err(GeometryError::Mismatch(
+                "mesh",
+                format!("face {f:?} indexes past the vertices"),
+            ));
+        }
+        if p.colors
+            .as_ref()
+            .is_some_and(|c| c.len() != p.positions_m.len())
+        {
+            return Err(GeometryError::Mismatch(
+                "mesh",
+                "one colour per vertex expected".into(),
+            ));
+        }
     }
     let mut bin = Vec::new();
     let mut views = Vec::new();
     let mut accessors = Vec::new();
     let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
-    let mut pos = Vec::with_capacity(mesh.vertices.len() * 12);
-    for v in &mesh.vertices {
-        let p = [v.x as f32, v.y as f32, v.z as f32];
+    let mut pos = Vec::with_capacity(n * 12);
+    for p in parts.iter().flat_map(|p| p.positions_m.iter()) {
         if p.iter().any(|x| !x.is_finite()) {
             return Err(GeometryError::Mismatch(
                 "mesh",
@@ -88,7 +141,6 @@ pub fn mesh_to_glb(mesh: &TriMesh, name: &str) -> Result<Vec<u8>, GeometryError>
             pos.extend_from_slice(&p[k].to_le_bytes());
         }
     }
-    let n = mesh.vertices.len();
     let mut attribute = |bin: &mut Vec<u8>,
                          bytes: &[u8],
                          component: u32,
@@ -111,24 +163,22 @@ pub fn mesh_to_glb(mesh: &TriMesh, name: &str) -> Result<Vec<u8>, GeometryError>
         accessors.len() - 1
     };
     let position = attribute(&mut bin, &pos, FLOAT, "VEC3", false, Some((lo, hi)));
-    let normals: Vec<u8> = vertex_normals(mesh)
-        .iter()
-        .flat_map(|v| {
-            let v32 = Vector3::new(v.x as f32, v.y as f32, v.z as f32).normalize();
-            [v32.x, v32.y, v32.z].into_iter().flat_map(f32::to_le_bytes)
-        })
-        .collect();
+    let mut normals: Vec<u8> = Vec::with_capacity(n * 12);
+    for p in parts {
+        normals.extend(
+            part_normals(p)
+                .iter()
+                .flatten()
+                .flat_map(|x| x.to_le_bytes()),
+        );
+    }
     let normal = attribute(&mut bin, &normals, FLOAT, "VEC3", false, None);
     let mut attributes = json!({"POSITION": position, "NORMAL": normal});
-    if let Some(colors) = &mesh.colors {
-        if colors.len() != n {
-            return Err(GeometryError::Mismatch(
-                "mesh",
-                "one colour per vertex expected".into(),
-            ));
-        }
-        let rgba: Vec<u8> = colors
+    if parts.iter().all(|p| p.colors.is_some()) {
+        let rgba: Vec<u8> = parts
             .iter()
+            .filter_map(|p| p.colors.as_ref())
+            .flatten()
             .flat_map(|c| [c[0], c[1], c[2], 255])
             .collect();
         attributes["COLOR_0"] = json!(attribute(
@@ -140,15 +190,20 @@ pub fn mesh_to_glb(mesh: &TriMesh, name: &str) -> Result<Vec<u8>, GeometryError>
             None
         ));
     }
-    let idx: Vec<u8> = mesh
-        .faces
-        .iter()
-        .flatten()
-        .flat_map(|i| i.to_le_bytes())
-        .collect();
+    let mut idx: Vec<u8> = Vec::with_capacity(n_faces * 12);
+    let mut base = 0u32;
+    for p in parts {
+        idx.extend(
+            p.faces
+                .iter()
+                .flatten()
+                .flat_map(|i| (i + base).to_le_bytes()),
+        );
+        base += p.positions_m.len() as u32;
+    }
     let (offset, len) = push_aligned(&mut bin, &idx);
     views.push(json!({"buffer": 0, "byteOffset": offset, "byteLength": len, "target": ELEMENT_ARRAY_BUFFER}));
-    accessors.push(json!({"bufferView": views.len() - 1, "componentType": UNSIGNED_INT, "count": mesh.faces.len() * 3, "type": "SCALAR"}));
+    accessors.push(json!({"bufferView": views.len() - 1, "componentType": UNSIGNED_INT, "count": n_faces * 3, "type": "SCALAR"}));
     let indices = accessors.len() - 1;
     while bin.len() % 4 != 0 {
         bin.push(0);
@@ -219,6 +274,22 @@ mod tests {
         assert_eq!(doc["accessors"][0]["count"], 4);
         assert_eq!(doc["accessors"][0]["max"][2], 2.0);
         assert!(mesh_to_glb(&TriMesh::default(), "e").is_err());
+    }
+
+    #[test]
+    fn parts_encode_like_their_concatenation() {
+        let a = std::sync::Arc::new(MapPart::from_world(&quad(), None));
+        let mut q2 = quad();
+        for v in &mut q2.vertices {
+            v.x += 5.0;
+        }
+        let b = std::sync::Arc::new(MapPart::from_world(&q2, None));
+        let parts = [a, b];
+        let merged = crate::merge::concat_parts(&parts);
+        assert_eq!(
+            parts_to_glb(&parts, "m").expect("parts"),
+            mesh_to_glb(&merged, "m").expect("merged")
+        );
     }
 
     #[test]

@@ -4,7 +4,9 @@
 //! map it is moved to the world frame (`V R^T + 1 p^T`, paper section III) and its winding
 //! reversed so its normals face the camera that saw it (up, for a nadir drone).
 
-use crate::{Pose, TriMesh};
+use crate::{Pose, TriMesh, classes};
+use nalgebra::Vector3;
+use std::sync::Arc;
 
 /// A local mesh in the world frame, normals facing the camera.
 pub fn to_world(local_camera_m: &TriMesh, world_from_camera: &Pose) -> TriMesh {
@@ -15,37 +17,125 @@ pub fn to_world(local_camera_m: &TriMesh, world_from_camera: &Pose) -> TriMesh {
     m
 }
 
+/// One immutable piece of a merged map, shared (`Arc`) between the map, its keyframe
+/// record and any snapshot being encoded. Positions are stored as f32 (what the GLB holds;
+/// 0.1 mm at 1 km from the origin) and faces are shared between parts of the same topology
+/// (every 32 x 32 grid keyframe), so a grid keyframe costs about 15 KiB.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapPart {
+    /// World frame (local ENU), metres.
+    pub positions_m: Vec<[f32; 3]>,
+    /// Vertex indices into this part's positions.
+    pub faces: Arc<Vec<[u32; 3]>>,
+    pub colors: Option<Vec<[u8; 3]>>,
+    pub class_scores: Option<Vec<[f32; classes::COUNT]>>,
+}
+
+impl MapPart {
+    /// A part from a world-frame mesh, reusing `shared_faces` when the topology is equal.
+    pub fn from_world(mesh: &TriMesh, shared_faces: Option<&Arc<Vec<[u32; 3]>>>) -> Self {
+        let faces = match shared_faces {
+            Some(f) if f.as_slice() == mesh.faces.as_slice() => f.clone(),
+            _ => Arc::new(mesh.faces.clone()),
+        };
+        Self {
+            positions_m: mesh
+                .vertices
+                .iter()
+                .map(|v| [v.x as f32, v.y as f32, v.z as f32])
+                .collect(),
+            faces,
+            colors: mesh.colors.clone(),
+            class_scores: mesh.class_scores.clone(),
+        }
+    }
+
+    /// The part as a mesh (f64 positions of the stored f32 ones).
+    pub fn to_mesh(&self) -> TriMesh {
+        TriMesh {
+            vertices: self
+                .positions_m
+                .iter()
+                .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+                .collect(),
+            faces: self.faces.as_ref().clone(),
+            colors: self.colors.clone(),
+            uvs: None,
+            class_scores: self.class_scores.clone(),
+        }
+    }
+
+    /// Heap bytes this part holds on its own (shared faces not counted).
+    pub fn own_heap_bytes(&self) -> usize {
+        self.positions_m.len() * 12
+            + self.colors.as_ref().map_or(0, |c| c.len() * 3)
+            + self
+                .class_scores
+                .as_ref()
+                .map_or(0, |c| c.len() * 4 * classes::COUNT)
+    }
+}
+
+/// The parts of a map as one mesh (attributes kept only when every part has them).
+pub fn concat_parts(parts: &[Arc<MapPart>]) -> TriMesh {
+    let mut out = TriMesh::default();
+    let all_colors = parts.iter().all(|p| p.colors.is_some());
+    let all_scores = parts.iter().all(|p| p.class_scores.is_some());
+    let mut colors = Vec::new();
+    let mut scores = Vec::new();
+    for p in parts {
+        let base = out.vertices.len() as u32;
+        out.vertices.extend(
+            p.positions_m
+                .iter()
+                .map(|q| Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)),
+        );
+        out.faces
+            .extend(p.faces.iter().map(|f| f.map(|i| i + base)));
+        if all_colors && let Some(c) = &p.colors {
+            colors.extend_from_slice(c);
+        }
+        if all_scores && let Some(c) = &p.class_scores {
+            scores.extend_from_slice(c);
+        }
+    }
+    if all_colors && !parts.is_empty() {
+        out.colors = Some(colors);
+    }
+    if all_scores && !parts.is_empty() {
+        out.class_scores = Some(scores);
+    }
+    out
+}
+
 /// How a map grows by one local mesh at a time. Meshes are added in map-sequence order, so
-/// the result depends only on the sequence of meshes.
+/// the result depends only on the sequence of meshes. The merged map is a list of
+/// immutable parts, so a snapshot (for encoding a GLB) is a copy of `Arc`s, never of
+/// vertices.
 pub trait MergeStrategy: Send + Sync + std::fmt::Debug {
     /// Short name for logs and `/maps`.
     fn name(&self) -> &'static str;
-    /// Adds one world-frame local mesh.
-    fn add(&mut self, world_mesh: &TriMesh);
-    /// The merged mesh.
-    fn mesh(&self) -> &TriMesh;
-}
-
-/// Appends a per-vertex attribute; the result has it only if every part had it.
-fn concat_attribute<T: Clone>(
-    merged: Option<Vec<T>>,
-    new: &Option<Vec<T>>,
-    merged_has_vertices: bool,
-) -> Option<Vec<T>> {
-    match (merged, new) {
-        (Some(mut m), Some(n)) => {
-            m.extend_from_slice(n);
-            Some(m)
-        }
-        (None, Some(n)) if !merged_has_vertices => Some(n.clone()),
-        _ => None,
-    }
+    /// Adds one world-frame local mesh; returns the part it became (if any).
+    fn add(&mut self, world_mesh: &TriMesh) -> Option<Arc<MapPart>>;
+    /// The merged map's parts.
+    fn parts(&self) -> &[Arc<MapPart>];
+    fn vertex_count(&self) -> usize;
+    fn face_count(&self) -> usize;
+    /// World-frame bounds (min, max), metres; `None` while empty.
+    fn bounds(&self) -> Option<([f32; 3], [f32; 3])>;
+    /// Heap bytes held by the map (parts and shared faces, each counted once).
+    fn heap_bytes(&self) -> usize;
 }
 
 /// The paper's "simple stacking" baseline: every local mesh is kept side by side.
 #[derive(Debug, Default, Clone)]
 pub struct SimpleStacking {
-    merged: TriMesh,
+    parts: Vec<Arc<MapPart>>,
+    vertices: usize,
+    faces: usize,
+    bounds: Option<([f32; 3], [f32; 3])>,
+    /// Distinct face lists (shared between parts of the same topology).
+    topologies: Vec<Arc<Vec<[u32; 3]>>>,
 }
 
 impl MergeStrategy for SimpleStacking {
@@ -53,38 +143,57 @@ impl MergeStrategy for SimpleStacking {
         "stacking"
     }
 
-    fn add(&mut self, world_mesh: &TriMesh) {
-        let base = self.merged.vertices.len() as u32;
-        let had = !self.merged.vertices.is_empty();
-        let n_new = world_mesh.vertices.len();
-        self.merged.vertices.extend_from_slice(&world_mesh.vertices);
-        self.merged
-            .faces
-            .extend(world_mesh.faces.iter().map(|f| f.map(|i| i + base)));
-        // Attributes are kept only while every part has them.
-        self.merged.colors = concat_attribute(self.merged.colors.take(), &world_mesh.colors, had);
-        self.merged.class_scores = concat_attribute(
-            self.merged.class_scores.take(),
-            &world_mesh.class_scores,
-            had,
-        );
-        debug_assert!(
-            self.merged
-                .colors
-                .as_ref()
-                .is_none_or(|c| c.len() == base as usize + n_new)
-        );
+    fn add(&mut self, world_mesh: &TriMesh) -> Option<Arc<MapPart>> {
+        let shared = self
+            .topologies
+            .iter()
+            .find(|t| t.as_slice() == world_mesh.faces.as_slice());
+        let part = Arc::new(MapPart::from_world(world_mesh, shared));
+        if !self.topologies.iter().any(|t| Arc::ptr_eq(t, &part.faces)) {
+            self.topologies.push(part.faces.clone());
+        }
+        for p in &part.positions_m {
+            let (lo, hi) = self.bounds.get_or_insert((*p, *p));
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        self.vertices += part.positions_m.len();
+        self.faces += part.faces.len();
+        self.parts.push(part.clone());
+        Some(part)
     }
 
-    fn mesh(&self) -> &TriMesh {
-        &self.merged
+    fn parts(&self) -> &[Arc<MapPart>] {
+        &self.parts
+    }
+
+    fn vertex_count(&self) -> usize {
+        self.vertices
+    }
+
+    fn face_count(&self) -> usize {
+        self.faces
+    }
+
+    fn bounds(&self) -> Option<([f32; 3], [f32; 3])> {
+        self.bounds
+    }
+
+    fn heap_bytes(&self) -> usize {
+        self.parts
+            .iter()
+            .map(|p| p.own_heap_bytes() + std::mem::size_of::<MapPart>() + 16)
+            .sum::<usize>()
+            + self.topologies.iter().map(|t| t.len() * 12).sum::<usize>()
+            + self.parts.capacity() * std::mem::size_of::<Arc<MapPart>>()
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::Vector3;
 
     #[test]
     fn stacking_concatenates_and_world_meshes_face_the_camera() {
@@ -116,9 +225,13 @@ mod tests {
         );
         assert!(w.vertices.iter().all(|v| v.z.abs() < 1e-9));
         let mut s = SimpleStacking::default();
-        s.add(&w);
-        s.add(&w);
-        assert_eq!(s.mesh().vertices.len(), 6);
-        assert_eq!(s.mesh().faces[1], [3, 4, 5].map(|i| w.faces[0][i - 3] + 3));
+        let a = s.add(&w).expect("part");
+        let b = s.add(&w).expect("part");
+        assert!(Arc::ptr_eq(&a.faces, &b.faces), "one topology, shared");
+        assert_eq!((s.vertex_count(), s.face_count()), (6, 2));
+        let merged = concat_parts(s.parts());
+        assert_eq!(merged.vertices.len(), 6);
+        assert_eq!(merged.faces[1], [3, 4, 5].map(|i| w.faces[0][i - 3] + 3));
+        assert_eq!(a.to_mesh().faces, w.faces);
     }
 }

@@ -17,8 +17,11 @@ use terrainmesh_runtime::store::{Store, StoreError, fail};
 use tracing::warn;
 
 const JOBS: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("jobs");
-const SEEN: TableDefinition<(&str, &str, &str, u64), (u64, [u8; 32])> =
-    TableDefinition::new("seen");
+/// (map, drone, drone_session, drone_seq).
+type SeenKey<'a> = (&'a str, &'a str, &'a str, u64);
+/// (map_seq, sha256 of the keyframe bytes).
+type SeenValue = (u64, [u8; 32]);
+const SEEN: TableDefinition<SeenKey, SeenValue> = TableDefinition::new("seen");
 const NEXT_SEQ: TableDefinition<&str, u64> = TableDefinition::new("next_seq");
 
 /// What the journal holds at start.

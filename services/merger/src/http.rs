@@ -19,7 +19,7 @@ use axum::routing::get;
 use axum::{Json, Router};
 use serde_json::json;
 use std::sync::Arc;
-use terrainmesh_geometry::gltf::mesh_to_glb;
+use terrainmesh_geometry::gltf::parts_to_glb;
 use terrainmesh_runtime::Metrics;
 use terrainmesh_runtime::http::Readiness;
 
@@ -51,16 +51,17 @@ async fn list(State(s): State<AppState>) -> Response {
     let list: Vec<_> = maps
         .values()
         .map(|m| {
-            let mesh = m.mesh();
-            let bounds = mesh
+            let progress = m.progress();
+            let bounds = m
+                .strategy
                 .bounds()
-                .map(|(lo, hi)| json!({"min_m": [lo.x, lo.y, lo.z], "max_m": [hi.x, hi.y, hi.z]}));
+                .map(|(lo, hi)| json!({"min_m": lo, "max_m": hi}));
             json!({
                 "id": m.id,
                 "version": m.version,
                 "keyframes": m.keyframes(),
-                "vertices": mesh.vertices.len(),
-                "faces": mesh.faces.len(),
+                "vertices": progress.vertices,
+                "faces": progress.faces,
                 "bounds": bounds,
                 "pending": m.pending.len(),
                 "failed": m.frames.len() - m.keyframes(),
@@ -118,8 +119,8 @@ async fn map_glb(
                 ),
             );
         }
-        // A copy of the mesh (fast) under the read lock; the encoding runs without it.
-        (etag, m.version, m.mesh().clone())
+        // A snapshot is a copy of `Arc`s; the encoding runs without the lock.
+        (etag, m.version, m.parts().to_vec())
     };
     let name = map.clone();
     let encoded = tokio::task::spawn_blocking(move || crate::state::encode_glb(&snapshot, &name))
@@ -150,12 +151,16 @@ async fn frame_glb(State(s): State<AppState>, Path((map, seq)): Path<(String, u6
         return error(StatusCode::NOT_FOUND, format!("no map `{map}`"));
     };
     match m.frames.get(&seq) {
-        Some(crate::state::Applied::Mesh(f)) => {
-            match mesh_to_glb(&m.frame_mesh(f), &format!("{map}-{seq}")) {
+        Some(crate::state::Applied::Mesh(f)) => match &f.part {
+            Some(part) => match parts_to_glb(std::slice::from_ref(part), &format!("{map}-{seq}")) {
                 Ok(b) => glb_response(b, None),
                 Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
-            }
-        }
+            },
+            None => error(
+                StatusCode::NOT_FOUND,
+                format!("keyframe {seq} of `{map}` left nothing in the map"),
+            ),
+        },
         Some(crate::state::Applied::Failed { reason }) => error(
             StatusCode::NOT_FOUND,
             format!("keyframe {seq} of `{map}` failed: {reason}"),
@@ -178,7 +183,9 @@ async fn frames(State(s): State<AppState>, Path(map): Path<String>) -> Response 
         .map(|(seq, f)| match f {
             crate::state::Applied::Mesh(r) => json!({
                 "map_seq": seq, "drone_id": r.drone_id, "drone_seq": r.drone_seq, "worker_id": r.worker_id,
-                "method": r.method, "model_id": r.model_id, "vertices": r.vertices.len(), "faces": r.faces.len(),
+                "method": r.method, "model_id": r.model_id,
+                "vertices": r.part.as_ref().map_or(0, |p| p.positions_m.len()),
+                "faces": r.part.as_ref().map_or(0, |p| p.faces.len()),
             }),
             crate::state::Applied::Failed { reason } => json!({"map_seq": seq, "failed": reason}),
         })
@@ -221,12 +228,14 @@ async fn preview(State(s): State<AppState>, Path(map): Path<String>) -> Response
         let Some(m) = maps.get(&map) else {
             return error(StatusCode::NOT_FOUND, format!("no map `{map}`"));
         };
-        m.mesh().clone()
+        m.parts().to_vec()
     };
-    let png = tokio::task::spawn_blocking(move || preview_png(&snapshot, 1024))
-        .await
-        .map_err(|e| e.to_string())
-        .and_then(|r| r);
+    let png = tokio::task::spawn_blocking(move || {
+        preview_png(&terrainmesh_geometry::merge::concat_parts(&snapshot), 1024)
+    })
+    .await
+    .map_err(|e| e.to_string())
+    .and_then(|r| r);
     match png {
         Ok(png) => ([(header::CONTENT_TYPE, "image/png")], png).into_response(),
         Err(e) => error(StatusCode::NOT_FOUND, format!("map `{map}`: {e}")),

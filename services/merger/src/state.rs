@@ -2,15 +2,13 @@
 //! gap detection, and the per-version GLB cache. No zenoh, no storage.
 
 use std::collections::BTreeMap;
-use std::ops::Range;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use terrainmesh_geometry::merge::{MergeStrategy, SimpleStacking, to_world};
-use terrainmesh_geometry::{TriMesh, gltf};
+use terrainmesh_geometry::gltf;
+use terrainmesh_geometry::merge::{MapPart, MergeStrategy, SimpleStacking, to_world};
 use terrainmesh_proto::codec::{MapProgress, MeshResult};
 
-/// One applied keyframe. Its world mesh is not copied: it is the `vertices` / `faces`
-/// ranges of the stacked map.
+/// One applied keyframe. Its world mesh is not copied: it shares the map's part.
 #[derive(Debug, Clone)]
 pub struct FrameRecord {
     pub drone_id: String,
@@ -19,8 +17,8 @@ pub struct FrameRecord {
     pub method: String,
     /// Refinement model id ("" when the mesh was not refined).
     pub model_id: String,
-    pub vertices: Range<usize>,
-    pub faces: Range<usize>,
+    /// The part the keyframe became in the map (`None` if the strategy kept none of it).
+    pub part: Option<Arc<MapPart>>,
 }
 
 /// What became of one map sequence number.
@@ -95,8 +93,7 @@ impl MapState {
             let entry = match r {
                 MeshResult::Mesh(m) => {
                     let world = to_world(&m.mesh_camera_m, &m.world_from_camera);
-                    let (v0, f0) = (self.mesh().vertices.len(), self.mesh().faces.len());
-                    self.strategy.add(&world);
+                    let part = self.strategy.add(&world);
                     self.version += 1;
                     Applied::Mesh(FrameRecord {
                         drone_id: m.id.drone_id.clone(),
@@ -104,8 +101,7 @@ impl MapState {
                         worker_id: m.worker_id.clone(),
                         method: m.method.clone(),
                         model_id: m.model_id.clone(),
-                        vertices: v0..self.mesh().vertices.len(),
-                        faces: f0..self.mesh().faces.len(),
+                        part,
                     })
                 }
                 MeshResult::Failure { reason, .. } => Applied::Failed { reason },
@@ -138,8 +134,26 @@ impl MapState {
             .collect()
     }
 
-    pub fn mesh(&self) -> &TriMesh {
-        self.strategy.mesh()
+    /// The map's parts (a snapshot is a clone of this: `Arc`s only).
+    pub fn parts(&self) -> &[Arc<MapPart>] {
+        self.strategy.parts()
+    }
+
+    /// Heap bytes of the map's geometry and records (an estimate: parts, shared faces,
+    /// frame records; not the allocator's overhead).
+    pub fn heap_bytes(&self) -> usize {
+        self.strategy.heap_bytes()
+            + self.frames.len() * (std::mem::size_of::<Applied>() + 64)
+            + self
+                .frames
+                .values()
+                .map(|f| match f {
+                    Applied::Mesh(r) => {
+                        r.drone_id.len() + r.worker_id.len() + r.method.len() + r.model_id.len()
+                    }
+                    Applied::Failed { reason } => reason.len(),
+                })
+                .sum::<usize>()
     }
 
     /// Keyframes whose mesh is in the map.
@@ -156,8 +170,8 @@ impl MapState {
             map_id: self.id.clone(),
             version: self.version,
             keyframes: self.keyframes() as u64,
-            vertices: self.mesh().vertices.len() as u64,
-            faces: self.mesh().faces.len() as u64,
+            vertices: self.strategy.vertex_count() as u64,
+            faces: self.strategy.face_count() as u64,
             durable_seq: self.next_seq,
             incarnation: self.incarnation,
         }
@@ -170,10 +184,8 @@ impl MapState {
 
     /// An upper bound of the GLB size of the merged mesh, bytes.
     pub fn glb_bytes_estimate(&self) -> u64 {
-        let m = self.mesh();
-        let per_vertex =
-            12 + if m.colors.is_some() { 4 } else { 0 } + if m.uvs.is_some() { 8 } else { 0 };
-        4096 + m.vertices.len() as u64 * per_vertex + m.faces.len() as u64 * 12
+        // Position, normal and RGBA colour per vertex; three u32 per face.
+        4096 + self.strategy.vertex_count() as u64 * 28 + self.strategy.face_count() as u64 * 12
     }
 
     /// The cached GLB of this version, if encoded already.
@@ -190,33 +202,14 @@ impl MapState {
             *self.glb_cache.lock().unwrap_or_else(|p| p.into_inner()) = Some((version, bytes));
         }
     }
-
-    /// One keyframe's world-frame mesh (its ranges of the stacked map).
-    pub fn frame_mesh(&self, f: &FrameRecord) -> TriMesh {
-        let m = self.mesh();
-        let base = f.vertices.start as u32;
-        fn pick<T: Clone>(a: &Option<Vec<T>>, r: &Range<usize>) -> Option<Vec<T>> {
-            a.as_ref().map(|a| a[r.clone()].to_vec())
-        }
-        TriMesh {
-            vertices: m.vertices[f.vertices.clone()].to_vec(),
-            faces: m.faces[f.faces.clone()]
-                .iter()
-                .map(|t| t.map(|i| i - base))
-                .collect(),
-            colors: pick(&m.colors, &f.vertices),
-            uvs: pick(&m.uvs, &f.vertices),
-            class_scores: pick(&m.class_scores, &f.vertices),
-        }
-    }
 }
 
-/// Encodes a mesh snapshot to GLB (blocking: run it off the async runtime).
+/// Encodes a snapshot of a map's parts to GLB (blocking: run it off the async runtime).
 pub fn encode_glb(
-    mesh: &TriMesh,
+    parts: &[Arc<MapPart>],
     name: &str,
 ) -> Result<Vec<u8>, terrainmesh_geometry::GeometryError> {
-    gltf::mesh_to_glb(mesh, name)
+    gltf::parts_to_glb(parts, name)
 }
 
 #[cfg(test)]
