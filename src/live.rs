@@ -134,6 +134,7 @@ impl RunArgs {
                 metrics: metrics.clone(),
                 ..Default::default()
             },
+            glb_limit_bytes: terrainmesh_merger::state::GLB_LIMIT_BYTES,
             metrics,
         })
     }
@@ -472,6 +473,9 @@ pub enum ServiceCommand {
         /// Folder of the map state (`merger.redb`).
         #[arg(long)]
         state: Option<PathBuf>,
+        /// Every this many applied keyframes of a map become one stored snapshot segment.
+        #[arg(long, default_value_t = 256)]
+        segment_keyframes: u64,
     },
 }
 
@@ -550,12 +554,14 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
             common,
             http,
             state,
+            segment_keyframes,
         } => {
             let s = ZenohConfig::client(&common.connect).open().await?;
             let config = terrainmesh_merger::MergerConfig {
                 http_addr: *http,
                 state_dir: state.clone(),
                 metrics: metrics.clone(),
+                segment_keyframes: *segment_keyframes,
                 ..Default::default()
             };
             if common.metrics_addr.is_some() {

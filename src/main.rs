@@ -7,6 +7,7 @@ mod export_cmd;
 mod live;
 mod progress;
 mod render_cmd;
+mod soak;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -82,6 +83,9 @@ enum Command {
         #[arg(long, default_value = "refine")]
         method: String,
     },
+    /// Drones streaming for minutes with GLB downloads: sustained keyframes/s,
+    /// send-to-applied latency, merger memory and state per keyframe, restart time.
+    BenchSoak(soak::SoakArgs),
     /// Offline: render a procedural flight, reconstruct and evaluate every keyframe, write
     /// figures (needs no external data).
     OfflineDemo(demo::DemoArgs),
@@ -161,6 +165,7 @@ fn main() -> Result<()> {
         Command::Demo(args) => runtime()?.block_on(live::demo(&args))?,
         Command::Run(args) => runtime()?.block_on(live::run(&args))?,
         Command::Replay(args) => runtime()?.block_on(live::replay(&args))?,
+        Command::BenchSoak(args) => runtime()?.block_on(soak::run(&args))?,
         Command::Router(args) => runtime()?.block_on(live::router(&args))?,
         Command::Service { command } => runtime()?.block_on(live::service(&command))?,
         Command::BenchSystem {

@@ -28,6 +28,8 @@ pub struct SystemConfig {
     pub guard: Option<terrainmesh_geometry::guard::RefineGuard>,
     pub backend: terrainmesh_refine::BackendConfig,
     pub ingest: terrainmesh_ingest::IngestConfig,
+    /// Maps whose GLB would be larger get 413 from the merger (default: glTF's 4 GiB).
+    pub glb_limit_bytes: u64,
     pub metrics: Metrics,
 }
 
@@ -47,6 +49,7 @@ impl Default for SystemConfig {
                 metrics: metrics.clone(),
                 ..Default::default()
             },
+            glb_limit_bytes: terrainmesh_merger::state::GLB_LIMIT_BYTES,
             metrics,
         }
     }
@@ -92,6 +95,7 @@ impl System {
             http_addr: config.http_addr,
             state_dir: config.state_dir.clone(),
             metrics: config.metrics.clone(),
+            glb_limit_bytes: config.glb_limit_bytes,
             ..Default::default()
         };
         let sd = shutdown.clone();

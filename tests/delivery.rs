@@ -211,6 +211,36 @@ async fn an_etag_never_matches_after_the_state_was_lost() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_map_too_large_for_one_glb_gets_413_naming_the_tiles_not_404() {
+    let kfs = keyframes(1, 2, "big");
+    // A limit between one and two keyframes' GLB (1024 vertices, ~1922 faces each).
+    let mut config = init_system(1);
+    config.glb_limit_bytes = 60_000;
+    let sys = start(config).await;
+    wait_for_workers(&sys, 1).await;
+    let s = session(&sys).await;
+    let d = Drone::new(s.clone(), "big", "drone-0");
+    within("send", d.send(&kfs[0]))
+        .await
+        .expect("send")
+        .expect("accepted");
+    wait_for_map(&sys, "big", 1).await;
+    let (status, _, _) = http_get(sys.http_addr, "/maps/big/mesh.glb", "").await;
+    assert_eq!(status, 200, "one keyframe fits");
+    within("send", d.send(&kfs[1]))
+        .await
+        .expect("send")
+        .expect("accepted");
+    wait_for_map(&sys, "big", 2).await;
+    let (status, _, body) = http_get(sys.http_addr, "/maps/big/mesh.glb", "").await;
+    let body = String::from_utf8_lossy(&body);
+    assert_eq!(status, 413, "{body}");
+    assert!(body.contains("/maps/big/tileset.json"), "{body}");
+    s.close().await.ok();
+    within("stop", sys.stop()).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_rebooted_drone_loses_nothing_and_a_reused_drone_seq_with_new_content_is_refused() {
     let kfs = keyframes(1, 6, "boot");
     let sys = start(init_system(1)).await;

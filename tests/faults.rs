@@ -6,7 +6,8 @@
 //! mounted in CI). After everything: every keyframe the drones were told was accepted is in
 //! the map exactly once at its acknowledged sequence number, nothing is pending, ingest
 //! holds nothing, and the GLB is byte-identical to a fault-free in-process run of the same
-//! keyframes.
+//! keyframes. The merger snapshots every 3 keyframes into a segment, so its restart reads
+//! segments and a tail of results.
 
 mod common;
 
@@ -289,6 +290,8 @@ async fn separate_processes_lose_nothing_acknowledged_through_kill_9_and_a_full_
             "127.0.0.1:0",
             "--state",
             &merger_state.to_string_lossy(),
+            "--segment-keyframes",
+            "3",
         ],
         &fault_env,
         &dir,
@@ -369,7 +372,9 @@ async fn separate_processes_lose_nothing_acknowledged_through_kill_9_and_a_full_
     workers[0].start(None);
     wait_for_map(&http, &acks).await;
 
-    // 3. The merger killed; keyframes keep coming while it is down; restarted from state.
+    // 3. The merger killed (after a heartbeat, so it has snapshot segments); keyframes keep
+    // coming while it is down; restarted from state.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
     merger.kill9();
     acks.extend(stream(&endpoint, &by_drone_seq(4, 6), &policy).await);
     tokio::time::sleep(Duration::from_secs(1)).await;
@@ -377,6 +382,19 @@ async fn separate_processes_lose_nothing_acknowledged_through_kill_9_and_a_full_
         .start(Some("merger http://"))
         .expect("merger address");
     wait_ready(&http).await;
+    let log = std::fs::read_to_string(&merger.log).expect("merger log");
+    let from_segments: u64 = log
+        .lines()
+        .rev()
+        .find_map(|l| {
+            let head = l.split(" keyframes from segments").next()?;
+            (head.len() < l.len()).then(|| head.rsplit(' ').next()?.parse().ok())?
+        })
+        .expect("the merger logs what it restored");
+    assert!(
+        from_segments >= 3,
+        "the restart read segments: {from_segments}\n{log}"
+    );
     wait_for_map(&http, &acks).await;
 
     // 4. Ingest killed while the drones stream (they retry until it is back).

@@ -117,6 +117,8 @@ pub trait MergeStrategy: Send + Sync + std::fmt::Debug {
     fn name(&self) -> &'static str;
     /// Adds one world-frame local mesh; returns the part it became (if any).
     fn add(&mut self, world_mesh: &TriMesh) -> Option<Arc<MapPart>>;
+    /// Puts back a part this strategy made before (restoring a stored map snapshot).
+    fn restore_part(&mut self, part: MapPart) -> Arc<MapPart>;
     /// The merged map's parts.
     fn parts(&self) -> &[Arc<MapPart>];
     fn vertex_count(&self) -> usize;
@@ -144,13 +146,17 @@ impl MergeStrategy for SimpleStacking {
     }
 
     fn add(&mut self, world_mesh: &TriMesh) -> Option<Arc<MapPart>> {
-        let shared = self
+        Some(self.restore_part(MapPart::from_world(world_mesh, None)))
+    }
+
+    fn restore_part(&mut self, mut part: MapPart) -> Arc<MapPart> {
+        match self
             .topologies
             .iter()
-            .find(|t| t.as_slice() == world_mesh.faces.as_slice());
-        let part = Arc::new(MapPart::from_world(world_mesh, shared));
-        if !self.topologies.iter().any(|t| Arc::ptr_eq(t, &part.faces)) {
-            self.topologies.push(part.faces.clone());
+            .find(|t| Arc::ptr_eq(t, &part.faces) || t.as_slice() == part.faces.as_slice())
+        {
+            Some(t) => part.faces = t.clone(),
+            None => self.topologies.push(part.faces.clone()),
         }
         for p in &part.positions_m {
             let (lo, hi) = self.bounds.get_or_insert((*p, *p));
@@ -161,8 +167,9 @@ impl MergeStrategy for SimpleStacking {
         }
         self.vertices += part.positions_m.len();
         self.faces += part.faces.len();
+        let part = Arc::new(part);
         self.parts.push(part.clone());
-        Some(part)
+        part
     }
 
     fn parts(&self) -> &[Arc<MapPart>] {

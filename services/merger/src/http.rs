@@ -28,6 +28,8 @@ pub struct AppState {
     pub maps: Maps,
     pub metrics: Metrics,
     pub readiness: Readiness,
+    /// Maps whose GLB would be larger get 413.
+    pub glb_limit_bytes: u64,
 }
 
 fn error(status: StatusCode, message: String) -> Response {
@@ -109,13 +111,14 @@ async fn map_glb(
             );
         }
         let size = m.glb_bytes_estimate();
-        if size > crate::state::GLB_LIMIT_BYTES {
+        if size > s.glb_limit_bytes {
             return error(
                 StatusCode::PAYLOAD_TOO_LARGE,
                 format!(
-                    "map `{map}` is about {} MiB, more than one GLB can hold (4 GiB): \
+                    "map `{map}` is about {} MiB, more than one GLB may hold here ({} MiB): \
                      download it by tiles from /maps/{map}/tileset.json",
-                    size >> 20
+                    size >> 20,
+                    s.glb_limit_bytes >> 20
                 ),
             );
         }

@@ -13,6 +13,7 @@
 //! again.
 
 pub mod http;
+pub mod segment;
 pub mod state;
 pub mod store;
 
@@ -46,6 +47,11 @@ pub struct MergerConfig {
     pub repair_after: Duration,
     /// Period of the map-update heartbeat.
     pub heartbeat: Duration,
+    /// Maps whose GLB would be larger get 413 (glTF's limit is 4 GiB).
+    pub glb_limit_bytes: u64,
+    /// With a store: every this many applied keyframes become one segment (snapshot) and
+    /// their stored results are dropped.
+    pub segment_keyframes: u64,
     pub metrics: Metrics,
 }
 
@@ -56,6 +62,8 @@ impl Default for MergerConfig {
             state_dir: None,
             repair_after: Duration::from_secs(1),
             heartbeat: Duration::from_secs(1),
+            glb_limit_bytes: state::GLB_LIMIT_BYTES,
+            segment_keyframes: 256,
             metrics: Metrics::new(),
         }
     }
@@ -108,6 +116,56 @@ async fn apply(
     (received, progress)
 }
 
+/// Turns every full run of `segment_keyframes` applied results of each map into a segment
+/// (up to 16 per map per call). A failure keeps the results (nothing is lost).
+async fn compact(store: &MergerStore, maps: &Maps, config: &MergerConfig) {
+    for _ in 0..16 {
+        if !compact_once(store, maps, config).await {
+            break;
+        }
+    }
+}
+
+/// One segment per map that has a full run; whether any was written.
+async fn compact_once(store: &MergerStore, maps: &Maps, config: &MergerConfig) -> bool {
+    let n = config.segment_keyframes.max(1);
+    let work: Vec<(String, u64, Vec<u8>)> = {
+        let maps = maps.read().await;
+        maps.values()
+            .filter(|m| m.next_seq >= m.compacted_to + n)
+            .filter_map(|m| {
+                let entries = m.entries(m.compacted_to, m.compacted_to + n)?;
+                Some((
+                    m.id.clone(),
+                    m.compacted_to,
+                    segment::encode(m.compacted_to, &entries),
+                ))
+            })
+            .collect()
+    };
+    let mut wrote = false;
+    for (map, first, bytes) in work {
+        let (s, m, b) = (store.clone(), map.clone(), bytes);
+        let r = tokio::task::spawn_blocking(move || s.compact(&m, first, first + n, &b))
+            .await
+            .map_err(|e| e.to_string())
+            .and_then(|r| r.map_err(|e| e.to_string()));
+        match r {
+            Ok(()) => {
+                if let Some(m) = maps.write().await.get_mut(&map) {
+                    m.compacted_to = first + n;
+                }
+                wrote = true;
+            }
+            Err(e) => {
+                config.metrics.storage_error("merger_compact");
+                error!(map, first, "compacting stored results into a segment: {e}");
+            }
+        }
+    }
+    wrote
+}
+
 /// Loads the stored maps into `maps`.
 async fn restore(store: &MergerStore, maps: &Maps, metrics: &Metrics) -> Result<(), MergerError> {
     let t = Instant::now();
@@ -115,11 +173,34 @@ async fn restore(store: &MergerStore, maps: &Maps, metrics: &Metrics) -> Result<
     let stored = tokio::task::spawn_blocking(move || s.load())
         .await
         .map_err(|e| MergerError::Thread(e.to_string()))??;
-    let mut n = 0;
+    let (mut n, mut from_segments) = (0, 0);
     for (map, sm) in stored {
-        maps.write()
-            .await
-            .insert(map.clone(), MapState::new(&map, sm.incarnation));
+        let mut m = MapState::new(&map, sm.incarnation);
+        'segments: for (first, bytes) in &sm.segments {
+            match segment::decode(bytes) {
+                Ok((start, entries)) if start == *first => {
+                    for (i, e) in entries.into_iter().enumerate() {
+                        if let Err(e) = m.restore_entry(start + i as u64, e) {
+                            error!("{e}: the rest of the map comes from its results");
+                            break 'segments;
+                        }
+                        from_segments += 1;
+                    }
+                }
+                Ok((start, _)) => {
+                    error!(
+                        map,
+                        first, start, "a segment's key and content disagree; skipped"
+                    );
+                    break;
+                }
+                Err(e) => {
+                    error!(map, first, "a stored segment does not decode: {e}");
+                    break;
+                }
+            }
+        }
+        maps.write().await.insert(map.clone(), m);
         for (seq, bytes) in sm.results {
             match codec::decode_mesh_result(&bytes) {
                 Ok(r) => {
@@ -133,6 +214,7 @@ async fn restore(store: &MergerStore, maps: &Maps, metrics: &Metrics) -> Result<
             }
         }
     }
+    let n = format!("{from_segments} keyframes from segments and {n}");
     info!(
         "restored {n} stored mesh results in {:.2} s",
         t.elapsed().as_secs_f64()
@@ -207,6 +289,7 @@ pub async fn run_with(
         maps: maps.clone(),
         metrics: config.metrics.clone(),
         readiness: readiness.clone(),
+        glb_limit_bytes: config.glb_limit_bytes,
     });
     let mut http_shutdown = shutdown.clone();
     let server = tokio::spawn(async move {
@@ -225,6 +308,11 @@ pub async fn run_with(
                     let mut maps = maps.write().await;
                     let now = Instant::now();
                     let progress: Vec<MapProgress> = maps.values().map(|m| m.progress()).collect();
+                    for m in maps.values() {
+                        config.metrics.map_heap_bytes
+                            .get_or_create(&MapLabel { map: m.id.clone() })
+                            .set(m.heap_bytes() as i64);
+                    }
                     let repairs: Vec<(String, Vec<u64>)> = maps
                         .values_mut()
                         .filter_map(|m| {
@@ -236,6 +324,9 @@ pub async fn run_with(
                 };
                 for p in &progress {
                     publish_progress(&session, p).await;
+                }
+                if let Some(store) = &store {
+                    compact(store, &maps, &config).await;
                 }
                 for (map, seqs) in repairs {
                     config.metrics.repairs_requested.inc_by(seqs.len() as u64);

@@ -46,6 +46,8 @@ pub struct MapState {
     pub strategy: Box<dyn MergeStrategy>,
     /// Increases by one per applied keyframe with a mesh.
     pub version: u64,
+    /// Sequence numbers below this are stored as segments (snapshots), not as results.
+    pub compacted_to: u64,
     /// When the current gap (pending results behind a missing `next_seq`) was last asked
     /// for (or first seen).
     gap_asked: Option<Instant>,
@@ -71,9 +73,37 @@ impl MapState {
             frames: BTreeMap::new(),
             strategy: Box::new(SimpleStacking::default()),
             version: 0,
+            compacted_to: 0,
             gap_asked: None,
             glb_cache: Mutex::new(None),
         }
+    }
+
+    /// Puts back one entry of a stored segment at `seq` (must be the next to apply).
+    pub fn restore_entry(&mut self, seq: u64, entry: crate::segment::Entry) -> Result<(), String> {
+        if seq != self.next_seq {
+            return Err(format!(
+                "segment entry {seq} does not follow {} in map `{}`",
+                self.next_seq, self.id
+            ));
+        }
+        let applied = match entry {
+            crate::segment::Entry::Mesh { mut record, part } => {
+                record.part = part.map(|p| self.strategy.restore_part(p));
+                self.version += 1;
+                Applied::Mesh(record)
+            }
+            crate::segment::Entry::Failed { reason } => Applied::Failed { reason },
+        };
+        self.frames.insert(seq, applied);
+        self.next_seq += 1;
+        self.compacted_to = self.next_seq;
+        Ok(())
+    }
+
+    /// The applied entries `from..to` (for a segment), if all are applied.
+    pub fn entries(&self, from: u64, to: u64) -> Option<Vec<&Applied>> {
+        (from..to).map(|s| self.frames.get(&s)).collect()
     }
 
     /// Whether `r` would be a duplicate (already applied or buffered).

@@ -2,7 +2,9 @@
 //! each map's incarnation. A result is stored *before* it is applied, so the watermark the
 //! merger publishes never runs ahead of the disk.
 //!
-//! Tables: `results` (map, map_seq) -> encoded `MeshResult`; `maps` map -> incarnation.
+//! Tables: `results` (map, map_seq) -> encoded `MeshResult` (the tail); `segments` (map,
+//! first map_seq) -> a [`crate::segment`] snapshot of a run of applied keyframes, which
+//! replaces their results in one transaction; `maps` map -> incarnation.
 
 use redb::{ReadableTable, TableDefinition};
 use std::collections::BTreeMap;
@@ -12,11 +14,13 @@ use terrainmesh_runtime::store::{Store, StoreError, fail};
 
 const RESULTS: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("results");
 const MAPS: TableDefinition<&str, u64> = TableDefinition::new("maps");
+const SEGMENTS: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("segments");
 
-/// One stored map: its incarnation and its results in sequence order.
+/// One stored map: its incarnation, its segments and its results, in sequence order.
 #[derive(Debug, Default)]
 pub struct StoredMap {
     pub incarnation: u64,
+    pub segments: Vec<(u64, Vec<u8>)>,
     pub results: Vec<(u64, Vec<u8>)>,
 }
 
@@ -61,6 +65,28 @@ impl MergerStore {
         })
     }
 
+    /// Replaces the results `first..end` of a map by one segment, in one transaction.
+    pub fn compact(
+        &self,
+        map: &str,
+        first: u64,
+        end: u64,
+        segment: &[u8],
+    ) -> Result<(), StoreError> {
+        let s = &*self.store;
+        s.write(|t| {
+            t.open_table(SEGMENTS)
+                .map_err(|e| fail(s, e))?
+                .insert((map, first), segment)
+                .map_err(|e| fail(s, e))?;
+            let mut results = t.open_table(RESULTS).map_err(|e| fail(s, e))?;
+            for seq in first..end {
+                results.remove((map, seq)).map_err(|e| fail(s, e))?;
+            }
+            Ok(())
+        })
+    }
+
     /// Every stored map.
     pub fn load(&self) -> Result<BTreeMap<String, StoredMap>, StoreError> {
         let s = &*self.store;
@@ -73,6 +99,16 @@ impl MergerStore {
             for e in maps.iter().map_err(|e| fail(s, e))? {
                 let (k, v) = e.map_err(|e| fail(s, e))?;
                 out.entry(k.value().to_string()).or_default().incarnation = v.value();
+            }
+            if let Ok(segments) = t.open_table(SEGMENTS) {
+                for e in segments.iter().map_err(|e| fail(s, e))? {
+                    let (k, v) = e.map_err(|e| fail(s, e))?;
+                    let (map, first) = k.value();
+                    out.entry(map.to_string())
+                        .or_default()
+                        .segments
+                        .push((first, v.value().to_vec()));
+                }
             }
             let results = t.open_table(RESULTS).map_err(|e| fail(s, e))?;
             for e in results.iter().map_err(|e| fail(s, e))? {

@@ -63,6 +63,8 @@ pub struct Metrics {
     pub redeliveries: Family<ReasonLabel, Counter>,
     /// Sequence numbers the merger asked ingest to send again (gaps in a map).
     pub repairs_requested: Counter,
+    /// Heap bytes of each map's geometry and records in the merger (updated every second).
+    pub map_heap_bytes: Family<MapLabel, Gauge>,
 }
 
 impl Default for Metrics {
@@ -95,6 +97,7 @@ impl Metrics {
             retained_keyframes: Gauge::default(),
             redeliveries: Family::default(),
             repairs_requested: Counter::default(),
+            map_heap_bytes: Family::default(),
         };
         r.register(
             "keyframes_accepted",
@@ -176,6 +179,11 @@ impl Metrics {
             "repairs_requested",
             "Map sequence numbers the merger asked to be sent again",
             m.repairs_requested.clone(),
+        );
+        r.register(
+            "map_heap_bytes",
+            "Heap bytes of each map's geometry and frame records in the merger",
+            m.map_heap_bytes.clone(),
         );
         Self {
             registry: Arc::new(Mutex::new(r)),

@@ -18,6 +18,9 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
+/// redb's page cache per database.
+const CACHE_BYTES: usize = 16 << 20;
+
 /// The environment variable of the disk-full fault switch (module docs).
 pub const FAULT_DISK_FULL_ENV: &str = "TERRAINMESH_FAULT_DISK_FULL";
 
@@ -184,7 +187,10 @@ impl Store {
             inner: FileBackend::new(file),
             faults: self.faults.clone(),
         };
+        // A small page cache: the services read their state once, at start (redb's
+        // default would keep up to 1 GiB of written pages in memory).
         Database::builder()
+            .set_cache_size(CACHE_BYTES)
             .create_with_backend(backend)
             .map_err(|e| self.error(e))
     }

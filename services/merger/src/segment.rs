@@ -1,0 +1,331 @@
+//! Compact snapshots of applied keyframes ("segments"): a run of consecutive map sequence
+//! numbers as the merger holds them (frame record + world-frame part), in a versioned
+//! little-endian binary format that decodes at memory speed. The merger replaces every
+//! `segment_keyframes` stored results by one segment, so its state holds a snapshot plus a
+//! short tail of results, and a restart does not decode and re-transform every result.
+//!
+//! Format (version 1): `"TMSG"`, u32 version, u64 first map_seq, u32 topologies, each u32
+//! face count + faces (3 x u32); u32 entries, each u8 kind: 0 mesh (str drone_id, u64
+//! drone_seq, str worker_id, str method, str model_id, u8 has_part; part: u32 vertices,
+//! 3 x f32 each, u32 topology index, u8 has_colors + 3 x u8 each) or 1 failed (str reason).
+//! Strings are u32 length + UTF-8. Class scores are not stored yet (no mesh carries them).
+
+use crate::state::{Applied, FrameRecord};
+use std::sync::Arc;
+use terrainmesh_geometry::merge::MapPart;
+
+const MAGIC: &[u8; 4] = b"TMSG";
+const VERSION: u32 = 1;
+
+/// A segment that does not decode.
+#[derive(Debug, thiserror::Error)]
+#[error("map segment: {0}")]
+pub struct SegmentError(String);
+
+/// One restored entry: the frame record (its part not yet in a map) or a failure.
+#[derive(Debug)]
+pub enum Entry {
+    Mesh {
+        record: FrameRecord,
+        part: Option<MapPart>,
+    },
+    Failed {
+        reason: String,
+    },
+}
+
+fn put_u32(out: &mut Vec<u8>, v: u32) {
+    out.extend_from_slice(&v.to_le_bytes());
+}
+
+fn put_str(out: &mut Vec<u8>, s: &str) {
+    put_u32(out, s.len() as u32);
+    out.extend_from_slice(s.as_bytes());
+}
+
+/// Encodes consecutive entries starting at `first_seq`.
+pub fn encode(first_seq: u64, entries: &[&Applied]) -> Vec<u8> {
+    let mut topologies: Vec<Arc<Vec<[u32; 3]>>> = Vec::new();
+    let mut topo_of = |faces: &Arc<Vec<[u32; 3]>>| -> u32 {
+        if let Some(i) = topologies
+            .iter()
+            .position(|t| Arc::ptr_eq(t, faces) || t.as_slice() == faces.as_slice())
+        {
+            return i as u32;
+        }
+        topologies.push(faces.clone());
+        (topologies.len() - 1) as u32
+    };
+    let mut body = Vec::new();
+    put_u32(&mut body, entries.len() as u32);
+    for e in entries {
+        match e {
+            Applied::Mesh(r) => {
+                body.push(0);
+                put_str(&mut body, &r.drone_id);
+                body.extend_from_slice(&r.drone_seq.to_le_bytes());
+                put_str(&mut body, &r.worker_id);
+                put_str(&mut body, &r.method);
+                put_str(&mut body, &r.model_id);
+                match &r.part {
+                    None => body.push(0),
+                    Some(p) => {
+                        body.push(1);
+                        put_u32(&mut body, p.positions_m.len() as u32);
+                        for q in &p.positions_m {
+                            for x in q {
+                                body.extend_from_slice(&x.to_le_bytes());
+                            }
+                        }
+                        put_u32(&mut body, topo_of(&p.faces));
+                        match &p.colors {
+                            Some(c) if c.len() == p.positions_m.len() => {
+                                body.push(1);
+                                body.extend(c.iter().flatten());
+                            }
+                            _ => body.push(0),
+                        }
+                    }
+                }
+            }
+            Applied::Failed { reason } => {
+                body.push(1);
+                put_str(&mut body, reason);
+            }
+        }
+    }
+    let mut out = Vec::with_capacity(body.len() + 64);
+    out.extend_from_slice(MAGIC);
+    put_u32(&mut out, VERSION);
+    out.extend_from_slice(&first_seq.to_le_bytes());
+    put_u32(&mut out, topologies.len() as u32);
+    for t in &topologies {
+        put_u32(&mut out, t.len() as u32);
+        for f in t.iter() {
+            for i in f {
+                put_u32(&mut out, *i);
+            }
+        }
+    }
+    out.extend_from_slice(&body);
+    out
+}
+
+struct Reader<'a> {
+    b: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], SegmentError> {
+        let end = self
+            .at
+            .checked_add(n)
+            .filter(|e| *e <= self.b.len())
+            .ok_or_else(|| SegmentError(format!("truncated at byte {}", self.at)))?;
+        let s = &self.b[self.at..end];
+        self.at = end;
+        Ok(s)
+    }
+    fn u8(&mut self) -> Result<u8, SegmentError> {
+        Ok(self.take(1)?[0])
+    }
+    fn u32(&mut self) -> Result<u32, SegmentError> {
+        let s = self.take(4)?;
+        Ok(u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
+    }
+    fn u64(&mut self) -> Result<u64, SegmentError> {
+        let s = self.take(8)?;
+        let mut a = [0u8; 8];
+        a.copy_from_slice(s);
+        Ok(u64::from_le_bytes(a))
+    }
+    fn str(&mut self) -> Result<String, SegmentError> {
+        let n = self.u32()? as usize;
+        String::from_utf8(self.take(n)?.to_vec()).map_err(|e| SegmentError(e.to_string()))
+    }
+    /// A count whose items take at least `item_bytes` each (bounds allocations by the
+    /// bytes actually left).
+    fn count(&mut self, item_bytes: usize) -> Result<usize, SegmentError> {
+        let n = self.u32()? as usize;
+        if n.saturating_mul(item_bytes.max(1)) > self.b.len() - self.at {
+            return Err(SegmentError(format!("count {n} exceeds the data")));
+        }
+        Ok(n)
+    }
+}
+
+/// Decodes a segment: (first map_seq, entries in order).
+pub fn decode(bytes: &[u8]) -> Result<(u64, Vec<Entry>), SegmentError> {
+    let mut r = Reader { b: bytes, at: 0 };
+    if r.take(4)? != MAGIC {
+        return Err(SegmentError("not a segment".into()));
+    }
+    let version = r.u32()?;
+    if version != VERSION {
+        return Err(SegmentError(format!("unknown version {version}")));
+    }
+    let first = r.u64()?;
+    let n_topo = r.count(4)?;
+    let mut topologies = Vec::with_capacity(n_topo);
+    for _ in 0..n_topo {
+        let nf = r.count(12)?;
+        let mut faces = Vec::with_capacity(nf);
+        for _ in 0..nf {
+            faces.push([r.u32()?, r.u32()?, r.u32()?]);
+        }
+        topologies.push(Arc::new(faces));
+    }
+    let n = r.count(1)?;
+    let mut entries = Vec::with_capacity(n);
+    for _ in 0..n {
+        entries.push(match r.u8()? {
+            0 => {
+                let drone_id = r.str()?;
+                let drone_seq = r.u64()?;
+                let worker_id = r.str()?;
+                let method = r.str()?;
+                let model_id = r.str()?;
+                let part = match r.u8()? {
+                    0 => None,
+                    _ => {
+                        let nv = r.count(12)?;
+                        let raw = r.take(nv * 12)?;
+                        let positions_m: Vec<[f32; 3]> = raw
+                            .chunks_exact(12)
+                            .map(|c| {
+                                let f = |k: usize| {
+                                    f32::from_le_bytes([c[k], c[k + 1], c[k + 2], c[k + 3]])
+                                };
+                                [f(0), f(4), f(8)]
+                            })
+                            .collect();
+                        let t = r.u32()? as usize;
+                        let faces = topologies
+                            .get(t)
+                            .cloned()
+                            .ok_or_else(|| SegmentError(format!("no topology {t}")))?;
+                        if faces.iter().flatten().any(|&i| i as usize >= nv) {
+                            return Err(SegmentError("a face indexes past its part".into()));
+                        }
+                        let colors = match r.u8()? {
+                            0 => None,
+                            _ => Some(
+                                r.take(nv * 3)?
+                                    .chunks_exact(3)
+                                    .map(|c| [c[0], c[1], c[2]])
+                                    .collect(),
+                            ),
+                        };
+                        Some(MapPart {
+                            positions_m,
+                            faces,
+                            colors,
+                            class_scores: None,
+                        })
+                    }
+                };
+                Entry::Mesh {
+                    record: FrameRecord {
+                        drone_id,
+                        drone_seq,
+                        worker_id,
+                        method,
+                        model_id,
+                        part: None,
+                    },
+                    part,
+                }
+            }
+            1 => Entry::Failed { reason: r.str()? },
+            k => return Err(SegmentError(format!("unknown entry kind {k}"))),
+        });
+    }
+    if r.at != bytes.len() {
+        return Err(SegmentError("trailing bytes".into()));
+    }
+    Ok((first, entries))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::state::MapState;
+    use nalgebra::Vector3;
+    use terrainmesh_geometry::keyframe::{KeyframeId, LocalMesh};
+    use terrainmesh_geometry::{GridMesh, Pose, TriMesh};
+    use terrainmesh_proto::ErrorCode;
+    use terrainmesh_proto::codec::MeshResult;
+
+    fn result(seq: u64) -> MeshResult {
+        if seq == 3 {
+            return MeshResult::Failure {
+                map_id: "m".into(),
+                map_seq: seq,
+                code: ErrorCode::ReconstructionFailed,
+                reason: "no worker".into(),
+            };
+        }
+        let grid = GridMesh::new(4, 64, 64).expect("grid");
+        let vertices: Vec<Vector3<f64>> = (0..16)
+            .map(|i| {
+                Vector3::new(
+                    (i % 4) as f64 + 0.1 * seq as f64,
+                    (i / 4) as f64,
+                    50.0 + (i * 7 % 5) as f64 * 0.37,
+                )
+            })
+            .collect();
+        let mut mesh = TriMesh::new(vertices, grid.faces.clone());
+        mesh.colors = Some((0..16).map(|i| [i as u8, seq as u8, 7]).collect());
+        MeshResult::Mesh(Box::new(LocalMesh {
+            id: KeyframeId {
+                map_id: "m".into(),
+                drone_id: format!("d{}", seq % 2),
+                drone_seq: seq,
+            },
+            map_seq: seq,
+            capture_time_ns: 0,
+            world_from_camera: Pose::identity(),
+            grid_n: 4,
+            mesh_camera_m: mesh,
+            timings: vec![],
+            method: "init_16".into(),
+            worker_id: "w".into(),
+            model_id: String::new(),
+        }))
+    }
+
+    #[test]
+    fn a_map_restored_from_segments_equals_the_map_built_from_its_results() {
+        let mut built = MapState::new("m", 9);
+        for seq in 0..10 {
+            built.receive(result(seq));
+        }
+        let mut restored = MapState::new("m", 9);
+        for (from, to) in [(0u64, 4u64), (4, 10)] {
+            let bytes = encode(from, &built.entries(from, to).expect("applied"));
+            let (first, entries) = decode(&bytes).expect("decode");
+            assert_eq!(first, from);
+            for (i, e) in entries.into_iter().enumerate() {
+                restored.restore_entry(from + i as u64, e).expect("restore");
+            }
+        }
+        assert_eq!(restored.progress(), built.progress());
+        assert_eq!(
+            crate::state::encode_glb(restored.parts(), "m").expect("glb"),
+            crate::state::encode_glb(built.parts(), "m").expect("glb"),
+            "byte-identical GLB"
+        );
+        assert_eq!(restored.keyframes(), 9);
+        // Restored grid parts share one face list.
+        let p = restored.parts();
+        assert!(Arc::ptr_eq(&p[0].faces, &p[8].faces));
+        // Truncated or foreign bytes are errors, not panics.
+        let bytes = encode(0, &built.entries(0, 4).expect("applied"));
+        for cut in [0, 3, 10, bytes.len() - 1] {
+            assert!(decode(&bytes[..cut]).is_err(), "cut at {cut}");
+        }
+        assert!(decode(b"TMSG\x02\0\0\0").is_err());
+    }
+}
