@@ -2,6 +2,46 @@
 #![allow(dead_code)]
 
 use std::path::PathBuf;
+use std::time::Duration;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+/// The limit of every wait in the integration tests.
+pub const TIMEOUT: Duration = Duration::from_secs(120);
+
+/// Awaits `f`, panicking with `what` if it takes longer than [`TIMEOUT`].
+pub async fn within<F: std::future::IntoFuture>(what: &str, f: F) -> F::Output {
+    tokio::time::timeout(TIMEOUT, f.into_future())
+        .await
+        .unwrap_or_else(|_| panic!("{what}: timed out after {TIMEOUT:?}"))
+}
+
+/// Minimal HTTP/1.1 GET with `extra` header lines: (status, head, body).
+pub async fn http_get(
+    addr: impl tokio::net::ToSocketAddrs,
+    path: &str,
+    extra: &str,
+) -> (u16, String, Vec<u8>) {
+    let mut s = within("connect", tokio::net::TcpStream::connect(addr))
+        .await
+        .expect("connect");
+    let req = format!("GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n{extra}\r\n");
+    within("write", s.write_all(req.as_bytes()))
+        .await
+        .expect("write");
+    let mut buf = Vec::new();
+    within("read", s.read_to_end(&mut buf)).await.expect("read");
+    let split = buf
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("header end");
+    let head = String::from_utf8_lossy(&buf[..split]).to_string();
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .expect("status");
+    (status, head, buf[split + 4..].to_vec())
+}
 
 /// The real-data folder, or `None` (after printing why the test is skipped).
 pub fn real_data(sub: &str, test: &str) -> Option<PathBuf> {

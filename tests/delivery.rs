@@ -6,6 +6,7 @@
 
 mod common;
 
+use common::{http_get, within};
 use std::collections::BTreeSet;
 use std::time::Duration;
 use terrainmesh::drone::{Delivery, Drone, RetryPolicy, keyframe_from_frame};
@@ -19,39 +20,6 @@ use terrainmesh_geometry::keyframe::Keyframe;
 use terrainmesh_geometry::reconstruct::Method;
 use terrainmesh_proto::ErrorCode;
 use terrainmesh_runtime::ZenohConfig;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-
-const T: Duration = Duration::from_secs(90);
-
-async fn within<F: std::future::IntoFuture>(what: &str, f: F) -> F::Output {
-    tokio::time::timeout(T, f.into_future())
-        .await
-        .unwrap_or_else(|_| panic!("{what}: timed out after {T:?}"))
-}
-
-/// Minimal HTTP/1.1 GET: (status, head, body).
-async fn http_get(addr: std::net::SocketAddr, path: &str, extra: &str) -> (u16, String, Vec<u8>) {
-    let mut s = within("connect", tokio::net::TcpStream::connect(addr))
-        .await
-        .expect("connect");
-    let req = format!("GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n{extra}\r\n");
-    within("write", s.write_all(req.as_bytes()))
-        .await
-        .expect("write");
-    let mut buf = Vec::new();
-    within("read", s.read_to_end(&mut buf)).await.expect("read");
-    let split = buf
-        .windows(4)
-        .position(|w| w == b"\r\n\r\n")
-        .expect("header end");
-    let head = String::from_utf8_lossy(&buf[..split]).to_string();
-    let status = head
-        .split_whitespace()
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .expect("status");
-    (status, head, buf[split + 4..].to_vec())
-}
 
 fn etag_of(head: &str) -> String {
     head.lines()

@@ -11,6 +11,7 @@
 
 mod common;
 
+use common::within;
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
@@ -24,15 +25,8 @@ use terrainmesh_dataset::sparse::NoiseModel;
 use terrainmesh_geometry::Intrinsics;
 use terrainmesh_geometry::keyframe::Keyframe;
 use terrainmesh_runtime::ZenohConfig;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-const T: Duration = Duration::from_secs(120);
-
-async fn within<F: std::future::IntoFuture>(what: &str, f: F) -> F::Output {
-    tokio::time::timeout(T, f.into_future())
-        .await
-        .unwrap_or_else(|_| panic!("{what}: timed out after {T:?}"))
-}
+const T: Duration = common::TIMEOUT;
 
 /// One service process; its stderr goes to a log file beside the state.
 struct Service {
@@ -109,28 +103,10 @@ impl Drop for Service {
     }
 }
 
-/// Minimal HTTP/1.1 GET: (status, body).
+/// GET: (status, body).
 async fn http_get(addr: &str, path: &str) -> (u16, Vec<u8>) {
-    let mut s = within("connect", tokio::net::TcpStream::connect(addr))
-        .await
-        .expect("connect");
-    let req = format!("GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n");
-    within("write", s.write_all(req.as_bytes()))
-        .await
-        .expect("write");
-    let mut buf = Vec::new();
-    within("read", s.read_to_end(&mut buf)).await.expect("read");
-    let split = buf
-        .windows(4)
-        .position(|w| w == b"\r\n\r\n")
-        .expect("header end");
-    let head = String::from_utf8_lossy(&buf[..split]).to_string();
-    let status = head
-        .split_whitespace()
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .expect("status");
-    (status, buf[split + 4..].to_vec())
+    let (status, _, body) = common::http_get(addr, path, "").await;
+    (status, body)
 }
 
 fn keyframes(per_drone: usize) -> Vec<Keyframe> {

@@ -24,15 +24,23 @@ const UNSIGNED_INT: u32 = 5125;
 /// Area-weighted unit vertex normals (faces' winding gives the direction); vertices on no
 /// face, or only on degenerate ones, get +z.
 pub fn vertex_normals(mesh: &TriMesh) -> Vec<Vector3<f64>> {
-    let mut n = vec![Vector3::zeros(); mesh.vertices.len()];
-    for f in &mesh.faces {
-        let [a, b, c] = f.map(|i| mesh.vertices[i as usize]);
+    area_weighted_normals(mesh.vertices.len(), &mesh.faces, |i| mesh.vertices[i])
+}
+
+fn area_weighted_normals(
+    n: usize,
+    faces: &[[u32; 3]],
+    vertex: impl Fn(usize) -> Vector3<f64>,
+) -> Vec<Vector3<f64>> {
+    let mut acc = vec![Vector3::zeros(); n];
+    for f in faces {
+        let [a, b, c] = f.map(|i| vertex(i as usize));
         let fn_ = (b - a).cross(&(c - a));
         for &i in f {
-            n[i as usize] += fn_;
+            acc[i as usize] += fn_;
         }
     }
-    n.into_iter()
+    acc.into_iter()
         .map(|v| {
             let len = v.norm();
             if len > 1e-12 && len.is_finite() {
@@ -61,32 +69,18 @@ pub fn mesh_to_glb(mesh: &TriMesh, name: &str) -> Result<Vec<u8>, GeometryError>
     )
 }
 
-/// Area-weighted unit normals of one part (f64 arithmetic on its f32 positions).
+/// Area-weighted unit normals of one part (f64 arithmetic on its f32 positions), in f32.
 fn part_normals(p: &MapPart) -> Vec<[f32; 3]> {
-    let v = |i: u32| {
-        let q = p.positions_m[i as usize];
+    area_weighted_normals(p.positions_m.len(), &p.faces, |i| {
+        let q = p.positions_m[i];
         Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)
-    };
-    let mut n = vec![Vector3::<f64>::zeros(); p.positions_m.len()];
-    for f in p.faces.iter() {
-        let [a, b, c] = f.map(v);
-        let fn_ = (b - a).cross(&(c - a));
-        for &i in f {
-            n[i as usize] += fn_;
-        }
-    }
-    n.into_iter()
-        .map(|v| {
-            let len = v.norm();
-            let u = if len > 1e-12 && len.is_finite() {
-                v / len
-            } else {
-                Vector3::z()
-            };
-            let u32_ = Vector3::new(u.x as f32, u.y as f32, u.z as f32).normalize();
-            [u32_.x, u32_.y, u32_.z]
-        })
-        .collect()
+    })
+    .into_iter()
+    .map(|u| {
+        let u32_ = Vector3::new(u.x as f32, u.y as f32, u.z as f32).normalize();
+        [u32_.x, u32_.y, u32_.z]
+    })
+    .collect()
 }
 
 /// Encodes the parts of a merged map (world frame, ENU, metres) as one GLB primitive:

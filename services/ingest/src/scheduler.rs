@@ -91,6 +91,19 @@ pub struct Retained {
     pub avoid: Option<String>,
 }
 
+impl Retained {
+    /// A keyframe waiting for its first dispatch.
+    fn queued(job: ReconstructJob) -> Self {
+        Self {
+            job,
+            state: JobState::Queued,
+            failures: 0,
+            losses: 0,
+            avoid: None,
+        }
+    }
+}
+
 #[derive(Debug)]
 struct Worker {
     outstanding: usize,
@@ -161,16 +174,7 @@ impl Scheduler {
             let c = self.maps.entry(key.0.clone()).or_default();
             c.next_seq = c.next_seq.max(job.map_seq + 1);
             self.queue.push_back(key.clone());
-            self.retained.insert(
-                key,
-                Retained {
-                    job,
-                    state: JobState::Queued,
-                    failures: 0,
-                    losses: 0,
-                    avoid: None,
-                },
-            );
+            self.retained.insert(key, Retained::queued(job));
         }
     }
 
@@ -222,16 +226,7 @@ impl Scheduler {
         let k = (key.map_id.clone(), map_seq);
         c.seen.insert(key, (map_seq, digest));
         self.queue.push_back(k.clone());
-        self.retained.insert(
-            k,
-            Retained {
-                job,
-                state: JobState::Queued,
-                failures: 0,
-                losses: 0,
-                avoid: None,
-            },
-        );
+        self.retained.insert(k, Retained::queued(job));
     }
 
     pub fn worker_joined(&mut self, id: &str) -> bool {
