@@ -52,15 +52,6 @@ fn area_weighted_normals(
         .collect()
 }
 
-fn push_aligned(bin: &mut Vec<u8>, bytes: &[u8]) -> (usize, usize) {
-    while bin.len() % 4 != 0 {
-        bin.push(0);
-    }
-    let offset = bin.len();
-    bin.extend_from_slice(bytes);
-    (offset, bytes.len())
-}
-
 /// Encodes a world-frame mesh (ENU, metres) as GLB bytes.
 pub fn mesh_to_glb(mesh: &TriMesh, name: &str) -> Result<Vec<u8>, GeometryError> {
     parts_to_glb(
@@ -117,11 +108,7 @@ pub fn parts_to_glb(
             ));
         }
     }
-    let mut bin = Vec::new();
-    let mut views = Vec::new();
-    let mut accessors = Vec::new();
     let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
-    let mut pos = Vec::with_capacity(n * 12);
     for p in parts.iter().flat_map(|p| p.positions_m.iter()) {
         if p.iter().any(|x| !x.is_finite()) {
             return Err(GeometryError::Mismatch(
@@ -132,76 +119,37 @@ pub fn parts_to_glb(
         for k in 0..3 {
             lo[k] = lo[k].min(p[k]);
             hi[k] = hi[k].max(p[k]);
-            pos.extend_from_slice(&p[k].to_le_bytes());
         }
     }
-    let mut attribute = |bin: &mut Vec<u8>,
-                         bytes: &[u8],
-                         component: u32,
-                         kind: &str,
-                         normalized: bool,
-                         minmax: Option<([f32; 3], [f32; 3])>| {
-        let (offset, len) = push_aligned(bin, bytes);
-        views.push(
-            json!({"buffer": 0, "byteOffset": offset, "byteLength": len, "target": ARRAY_BUFFER}),
-        );
-        let mut acc = json!({"bufferView": views.len() - 1, "componentType": component, "count": n, "type": kind});
-        if normalized {
-            acc["normalized"] = json!(true);
-        }
-        if let Some((lo, hi)) = minmax {
-            acc["min"] = json!(lo);
-            acc["max"] = json!(hi);
-        }
-        accessors.push(acc);
-        accessors.len() - 1
-    };
-    let position = attribute(&mut bin, &pos, FLOAT, "VEC3", false, Some((lo, hi)));
-    let mut normals: Vec<u8> = Vec::with_capacity(n * 12);
-    for p in parts {
-        normals.extend(
-            part_normals(p)
-                .iter()
-                .flatten()
-                .flat_map(|x| x.to_le_bytes()),
-        );
+    // Every section is a multiple of 4 bytes, so they follow each other unpadded; the
+    // output is allocated once, at its final size, and written section by section.
+    let has_colors = parts.iter().all(|p| p.colors.is_some());
+    let (pos_len, nor_len) = (n * 12, n * 12);
+    let col_len = if has_colors { n * 4 } else { 0 };
+    let idx_len = n_faces * 12;
+    let bin_len = pos_len + nor_len + col_len + idx_len;
+    let view = |offset: usize, len: usize, target: u32| json!({"buffer": 0, "byteOffset": offset, "byteLength": len, "target": target});
+    let mut views = vec![
+        view(0, pos_len, ARRAY_BUFFER),
+        view(pos_len, nor_len, ARRAY_BUFFER),
+    ];
+    let mut accessors = vec![
+        json!({"bufferView": 0, "componentType": FLOAT, "count": n, "type": "VEC3", "min": lo, "max": hi}),
+        json!({"bufferView": 1, "componentType": FLOAT, "count": n, "type": "VEC3"}),
+    ];
+    let mut attributes = json!({"POSITION": 0, "NORMAL": 1});
+    if has_colors {
+        views.push(view(pos_len + nor_len, col_len, ARRAY_BUFFER));
+        accessors.push(json!({"bufferView": 2, "componentType": UNSIGNED_BYTE, "count": n, "type": "VEC4", "normalized": true}));
+        attributes["COLOR_0"] = json!(2);
     }
-    let normal = attribute(&mut bin, &normals, FLOAT, "VEC3", false, None);
-    let mut attributes = json!({"POSITION": position, "NORMAL": normal});
-    if parts.iter().all(|p| p.colors.is_some()) {
-        let rgba: Vec<u8> = parts
-            .iter()
-            .filter_map(|p| p.colors.as_ref())
-            .flatten()
-            .flat_map(|c| [c[0], c[1], c[2], 255])
-            .collect();
-        attributes["COLOR_0"] = json!(attribute(
-            &mut bin,
-            &rgba,
-            UNSIGNED_BYTE,
-            "VEC4",
-            true,
-            None
-        ));
-    }
-    let mut idx: Vec<u8> = Vec::with_capacity(n_faces * 12);
-    let mut base = 0u32;
-    for p in parts {
-        idx.extend(
-            p.faces
-                .iter()
-                .flatten()
-                .flat_map(|i| (i + base).to_le_bytes()),
-        );
-        base += p.positions_m.len() as u32;
-    }
-    let (offset, len) = push_aligned(&mut bin, &idx);
-    views.push(json!({"buffer": 0, "byteOffset": offset, "byteLength": len, "target": ELEMENT_ARRAY_BUFFER}));
+    views.push(view(
+        pos_len + nor_len + col_len,
+        idx_len,
+        ELEMENT_ARRAY_BUFFER,
+    ));
     accessors.push(json!({"bufferView": views.len() - 1, "componentType": UNSIGNED_INT, "count": n_faces * 3, "type": "SCALAR"}));
     let indices = accessors.len() - 1;
-    while bin.len() % 4 != 0 {
-        bin.push(0);
-    }
     let half = std::f32::consts::FRAC_1_SQRT_2;
     let doc: Value = json!({
         "asset": {"version": "2.0", "generator": "terrainmesh"},
@@ -211,14 +159,14 @@ pub fn parts_to_glb(
         "meshes": [{"name": name, "primitives": [{"attributes": attributes, "indices": indices, "mode": 4}]}],
         "accessors": accessors,
         "bufferViews": views,
-        "buffers": [{"byteLength": bin.len()}],
+        "buffers": [{"byteLength": bin_len}],
     });
     let mut json_bytes =
         serde_json::to_vec(&doc).map_err(|e| GeometryError::Mismatch("gltf", e.to_string()))?;
     while json_bytes.len() % 4 != 0 {
         json_bytes.push(b' ');
     }
-    let total = 12 + 8 + json_bytes.len() + 8 + bin.len();
+    let total = 12 + 8 + json_bytes.len() + 8 + bin_len;
     let total = u32::try_from(total)
         .map_err(|_| GeometryError::Mismatch("gltf", "mesh too large for GLB".into()))?;
     let mut out = Vec::with_capacity(total as usize);
@@ -228,9 +176,33 @@ pub fn parts_to_glb(
     out.extend_from_slice(&(json_bytes.len() as u32).to_le_bytes());
     out.extend_from_slice(&CHUNK_JSON.to_le_bytes());
     out.extend_from_slice(&json_bytes);
-    out.extend_from_slice(&(bin.len() as u32).to_le_bytes());
+    out.extend_from_slice(&(bin_len as u32).to_le_bytes());
     out.extend_from_slice(&CHUNK_BIN.to_le_bytes());
-    out.extend_from_slice(&bin);
+    for p in parts.iter().flat_map(|p| p.positions_m.iter()) {
+        for x in p {
+            out.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    for p in parts {
+        for v in part_normals(p) {
+            for x in v {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+    }
+    if has_colors {
+        for c in parts.iter().filter_map(|p| p.colors.as_ref()).flatten() {
+            out.extend_from_slice(&[c[0], c[1], c[2], 255]);
+        }
+    }
+    let mut base = 0u32;
+    for p in parts {
+        for i in p.faces.iter().flatten() {
+            out.extend_from_slice(&(i + base).to_le_bytes());
+        }
+        base += p.positions_m.len() as u32;
+    }
+    debug_assert_eq!(out.len(), total as usize);
     Ok(out)
 }
 

@@ -378,6 +378,12 @@ pub async fn run_with(
     let mut scheduler = Scheduler::new(config.limits.clone());
     let journal = match &config.state_dir {
         Some(d) => {
+            if d.join("ingest").is_dir() {
+                warn!(
+                    "{} holds a journal of the old file format (before ingest.redb); it is not read",
+                    d.join("ingest").display()
+                );
+            }
             let (journal, loaded) = loop {
                 let d = d.clone();
                 let opened = tokio::task::spawn_blocking(move || {

@@ -3,7 +3,7 @@
 //! | route | answer |
 //! |---|---|
 //! | `GET /maps` | JSON list: id, version, keyframes, vertices, faces, bounds, pending, failed, strategy |
-//! | `GET /maps/{map}/mesh.glb` | the merged map (GLB), encoded once per version off the async runtime and outside the map lock; `ETag` from map id, incarnation and version, `If-None-Match` gives 304; unknown map 404 with a JSON error; a map too large for one GLB (4 GiB) 413 naming the tiled endpoint |
+//! | `GET /maps/{map}/mesh.glb` | the merged map (GLB), encoded off the async runtime and outside the map lock, once per version for concurrent downloads (shared bytes, not kept between downloads); `ETag` from map id, incarnation and version, `If-None-Match` gives 304; unknown map 404 with a JSON error; a map too large for one GLB (4 GiB) 413 naming the tiled endpoint |
 //! | `GET /maps/{map}/preview.png` | a 1024-pixel top-down picture of the merged map (north up) |
 //! | `GET /maps/{map}/frames` | JSON list of applied keyframes: map_seq, drone, drone_seq, worker, method, refinement model id, sizes (or the failure) |
 //! | `GET /maps/{map}/frames/{seq}/mesh.glb` | one keyframe's world-frame local mesh |
@@ -134,7 +134,7 @@ async fn map_glb(
         Ok(bytes) => {
             let bytes = Arc::new(bytes);
             if let Some(m) = s.maps.read().await.get(&map) {
-                m.cache_glb(version, bytes.clone());
+                m.cache_glb(version, &bytes);
             }
             glb_response(
                 axum::body::Body::from(bytes::Bytes::from_owner(SharedBytes(bytes))),

@@ -2,7 +2,7 @@
 //! gap detection, and the per-version GLB cache. No zenoh, no storage.
 
 use std::collections::BTreeMap;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, Weak};
 use std::time::{Duration, Instant};
 use terrainmesh_geometry::gltf;
 use terrainmesh_geometry::merge::{MapPart, MergeStrategy, SimpleStacking, to_world};
@@ -51,7 +51,9 @@ pub struct MapState {
     /// When the current gap (pending results behind a missing `next_seq`) was last asked
     /// for (or first seen).
     gap_asked: Option<Instant>,
-    glb_cache: Mutex<Option<(u64, Arc<Vec<u8>>)>>,
+    /// The GLB of a version while any download of it is in flight (weak: shared by
+    /// concurrent downloads, freed when the last one ends, never held between them).
+    glb_cache: Mutex<Option<(u64, Weak<Vec<u8>>)>>,
 }
 
 /// What `receive` did with a result.
@@ -218,18 +220,20 @@ impl MapState {
         4096 + self.strategy.vertex_count() as u64 * 28 + self.strategy.face_count() as u64 * 12
     }
 
-    /// The cached GLB of this version, if encoded already.
+    /// The GLB of this version, if a download of it is still in flight.
     pub fn cached_glb(&self) -> Option<Arc<Vec<u8>>> {
         let c = self.glb_cache.lock().unwrap_or_else(|p| p.into_inner());
         c.as_ref()
             .filter(|(v, _)| *v == self.version)
-            .map(|(_, b)| b.clone())
+            .and_then(|(_, b)| b.upgrade())
     }
 
-    /// Keeps the GLB encoded for `version` (ignored if the map moved on).
-    pub fn cache_glb(&self, version: u64, bytes: Arc<Vec<u8>>) {
+    /// Shares the GLB encoded for `version` with concurrent downloads (ignored if the map
+    /// moved on).
+    pub fn cache_glb(&self, version: u64, bytes: &Arc<Vec<u8>>) {
         if version == self.version {
-            *self.glb_cache.lock().unwrap_or_else(|p| p.into_inner()) = Some((version, bytes));
+            *self.glb_cache.lock().unwrap_or_else(|p| p.into_inner()) =
+                Some((version, Arc::downgrade(&bytes)));
         }
     }
 }
