@@ -233,7 +233,7 @@ impl MapState {
     pub fn cache_glb(&self, version: u64, bytes: &Arc<Vec<u8>>) {
         if version == self.version {
             *self.glb_cache.lock().unwrap_or_else(|p| p.into_inner()) =
-                Some((version, Arc::downgrade(&bytes)));
+                Some((version, Arc::downgrade(bytes)));
         }
     }
 }
