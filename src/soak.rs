@@ -56,8 +56,8 @@ pub struct SoakArgs {
     pub json: bool,
 }
 
-/// GET `path`: (status, body length, milliseconds).
-async fn http_get(addr: SocketAddr, path: &str) -> Result<(u16, usize, f64)> {
+/// GET `path`: (status, body, milliseconds).
+async fn http_get(addr: SocketAddr, path: &str) -> Result<(u16, Vec<u8>, f64)> {
     let t = Instant::now();
     let mut s = tokio::net::TcpStream::connect(addr).await?;
     let req = format!("GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n");
@@ -73,20 +73,14 @@ async fn http_get(addr: SocketAddr, path: &str) -> Result<(u16, usize, f64)> {
         .nth(1)
         .and_then(|s| s.parse().ok())
         .context("no HTTP status")?;
-    Ok((
-        status,
-        buf.len() - split - 4,
-        t.elapsed().as_secs_f64() * 1e3,
-    ))
+    let body = buf.split_off(split + 4);
+    Ok((status, body, t.elapsed().as_secs_f64() * 1e3))
 }
 
+/// One sample of the Prometheus text at `/metrics`.
 async fn metric(addr: SocketAddr, name: &str) -> Result<Option<f64>> {
-    let mut s = tokio::net::TcpStream::connect(addr).await?;
-    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n")
-        .await?;
-    let mut buf = String::new();
-    s.read_to_string(&mut buf).await?;
-    Ok(buf.lines().find_map(|l| {
+    let (_, body, _) = http_get(addr, "/metrics").await?;
+    Ok(String::from_utf8_lossy(&body).lines().find_map(|l| {
         let (k, v) = l.split_once(' ')?;
         (k == name).then(|| v.trim().parse().ok())?
     }))
@@ -254,7 +248,7 @@ pub async fn run(a: &SoakArgs) -> Result<()> {
             while start.elapsed() < duration {
                 tick.tick().await;
                 match http_get(http, "/maps/soak/mesh.glb").await {
-                    Ok((200, bytes, ms)) => out.push((bytes, ms)),
+                    Ok((200, body, ms)) => out.push((body.len(), ms)),
                     Ok((status, _, _)) => tracing::warn!("GLB download: HTTP {status}"),
                     Err(e) => tracing::warn!("GLB download: {e}"),
                 }
@@ -309,7 +303,7 @@ pub async fn run(a: &SoakArgs) -> Result<()> {
         // Serving again: the restored map answers with every applied keyframe.
         loop {
             let (status, body, _) = http_get(sys.http_addr, "/maps").await?;
-            if status == 200 && body > 2 {
+            if status == 200 && body.len() > 2 {
                 break;
             }
             tokio::time::sleep(Duration::from_millis(5)).await;

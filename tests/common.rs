@@ -79,3 +79,57 @@ pub fn terrainmesh(args: &[&str]) -> String {
     );
     String::from_utf8(out.stdout).expect("utf8")
 }
+
+/// A zenoh client session to the system's router.
+pub async fn session(sys: &terrainmesh::system::System) -> zenoh::Session {
+    within(
+        "session",
+        terrainmesh_runtime::ZenohConfig::client(&sys.router_endpoint).open(),
+    )
+    .await
+    .expect("session")
+}
+
+/// Waits for ingest to see `n` live workers (liveliness reaches it asynchronously).
+pub async fn wait_for_workers(sys: &terrainmesh::system::System, n: usize) {
+    within("workers", async {
+        while !sys
+            .metrics
+            .render()
+            .contains(&format!("terrainmesh_workers_live {n}"))
+        {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await
+}
+
+/// Waits until map `map` at the merger's HTTP `addr` has applied `n` sequence numbers with
+/// nothing pending; returns its `/maps` entry. A timeout names the last entry seen.
+pub async fn wait_for_map(
+    addr: impl tokio::net::ToSocketAddrs + Copy,
+    map: &str,
+    n: u64,
+) -> serde_json::Value {
+    let mut last = String::from("(no such map yet)");
+    let done = tokio::time::timeout(TIMEOUT, async {
+        loop {
+            let (status, _, body) = http_get(addr, "/maps", "").await;
+            if status == 200 {
+                let maps: serde_json::Value = serde_json::from_slice(&body).expect("json");
+                if let Some(m) = maps
+                    .as_array()
+                    .and_then(|a| a.iter().find(|m| m["id"] == map))
+                {
+                    last = m.to_string();
+                    if m["next_seq"].as_u64() == Some(n) && m["pending"].as_u64() == Some(0) {
+                        return m.clone();
+                    }
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    })
+    .await;
+    done.unwrap_or_else(|_| panic!("map `{map}` did not reach {n} keyframes: {last}"))
+}

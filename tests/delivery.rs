@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{http_get, within};
+use common::{http_get, session, wait_for_map, wait_for_workers, within};
 use std::collections::BTreeSet;
 use std::time::Duration;
 use terrainmesh::drone::{Delivery, Drone, RetryPolicy, keyframe_from_frame};
@@ -19,7 +19,6 @@ use terrainmesh_geometry::Intrinsics;
 use terrainmesh_geometry::keyframe::Keyframe;
 use terrainmesh_geometry::reconstruct::Method;
 use terrainmesh_proto::ErrorCode;
-use terrainmesh_runtime::ZenohConfig;
 
 fn etag_of(head: &str) -> String {
     head.lines()
@@ -78,48 +77,6 @@ async fn start(config: SystemConfig) -> System {
         .expect("system")
 }
 
-async fn session(sys: &System) -> zenoh::Session {
-    within("session", ZenohConfig::client(&sys.router_endpoint).open())
-        .await
-        .expect("session")
-}
-
-async fn map_json(sys: &System, map: &str) -> Option<serde_json::Value> {
-    let (status, _, body) = http_get(sys.http_addr, "/maps", "").await;
-    assert_eq!(status, 200);
-    let maps: serde_json::Value = serde_json::from_slice(&body).expect("json");
-    maps.as_array()?.iter().find(|m| m["id"] == map).cloned()
-}
-
-/// Waits until the map has applied `n` sequence numbers with nothing pending.
-async fn wait_for_map(sys: &System, map: &str, n: u64) -> serde_json::Value {
-    within("map completion", async {
-        loop {
-            if let Some(m) = map_json(sys, map).await
-                && m["next_seq"].as_u64() == Some(n)
-                && m["pending"].as_u64() == Some(0)
-            {
-                return m;
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-    })
-    .await
-}
-
-async fn wait_for_workers(sys: &System, n: usize) {
-    within("workers", async {
-        while !sys
-            .metrics
-            .render()
-            .contains(&format!("terrainmesh_workers_live {n}"))
-        {
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-    })
-    .await
-}
-
 fn frame_ids(frames: &serde_json::Value) -> Vec<(String, u64, u64)> {
     frames
         .as_array()
@@ -150,7 +107,7 @@ async fn an_etag_never_matches_after_the_state_was_lost() {
                 .expect("send")
                 .expect("accepted");
         }
-        wait_for_map(&sys, "etag", 2).await;
+        wait_for_map(sys.http_addr, "etag", 2).await;
         let (status, head, _) = http_get(sys.http_addr, "/maps/etag/mesh.glb", "").await;
         assert_eq!(status, 200);
         let etag = etag_of(&head);
@@ -192,14 +149,14 @@ async fn a_map_too_large_for_one_glb_gets_413_naming_the_tiles_not_404() {
         .await
         .expect("send")
         .expect("accepted");
-    wait_for_map(&sys, "big", 1).await;
+    wait_for_map(sys.http_addr, "big", 1).await;
     let (status, _, _) = http_get(sys.http_addr, "/maps/big/mesh.glb", "").await;
     assert_eq!(status, 200, "one keyframe fits");
     within("send", d.send(&kfs[1]))
         .await
         .expect("send")
         .expect("accepted");
-    wait_for_map(&sys, "big", 2).await;
+    wait_for_map(sys.http_addr, "big", 2).await;
     let (status, _, body) = http_get(sys.http_addr, "/maps/big/mesh.glb", "").await;
     let body = String::from_utf8_lossy(&body);
     assert_eq!(status, 413, "{body}");
@@ -250,7 +207,7 @@ async fn a_rebooted_drone_loses_nothing_and_a_reused_drone_seq_with_new_content_
         .expect("send");
         assert_eq!(r.expect("accepted"), 3 + i as u64);
     }
-    wait_for_map(&sys, "boot", 6).await;
+    wait_for_map(sys.http_addr, "boot", 6).await;
     let (_, _, body) = http_get(sys.http_addr, "/maps/boot/frames", "").await;
     let frames: serde_json::Value = serde_json::from_slice(&body).expect("json");
     let ids = frame_ids(&frames);
@@ -350,7 +307,7 @@ async fn overloaded_keyframes_are_retried_by_the_replay_client_until_delivered()
         out.contains("8 keyframes accepted, 0 rejected, 0 not delivered"),
         "{out}"
     );
-    let m = wait_for_map(&sys, "busy", 8).await;
+    let m = wait_for_map(sys.http_addr, "busy", 8).await;
     assert_eq!(m["keyframes"].as_u64(), Some(8));
     trigger.trigger();
     within("worker", worker)
@@ -435,7 +392,7 @@ async fn two_worker_deaths_on_one_keyframe_spend_none_of_its_attempts() {
     .await;
     kill2.await;
     within("close 2", fake2.close()).await.ok();
-    let m = wait_for_map(&sys, "deaths", 1).await;
+    let m = wait_for_map(sys.http_addr, "deaths", 1).await;
     assert_eq!(
         m["keyframes"].as_u64(),
         Some(1),
@@ -501,7 +458,7 @@ async fn eight_drones_and_fifty_downloads_end_with_every_keyframe_exactly_once()
     }
     let glbs = within("downloads", downloads).await.expect("downloads");
     assert_eq!(acks.len(), 64);
-    wait_for_map(&sys, "fleet", 64).await;
+    wait_for_map(sys.http_addr, "fleet", 64).await;
     let (_, _, body) = http_get(sys.http_addr, "/maps/fleet/frames", "").await;
     let frames: serde_json::Value = serde_json::from_slice(&body).expect("json");
     let got: BTreeSet<(String, u64, u64)> = frame_ids(&frames).into_iter().collect();

@@ -26,8 +26,6 @@ use terrainmesh_geometry::Intrinsics;
 use terrainmesh_geometry::keyframe::Keyframe;
 use terrainmesh_runtime::ZenohConfig;
 
-const T: Duration = common::TIMEOUT;
-
 /// One service process; its stderr goes to a log file beside the state.
 struct Service {
     name: String,
@@ -182,28 +180,9 @@ async fn stream(
 /// and nothing is pending; returns the frames listing.
 async fn wait_for_map(http: &str, acks: &BTreeMap<(String, u64), u64>) -> serde_json::Value {
     let n = acks.len() as u64;
-    let mut last = String::new();
-    let r = tokio::time::timeout(T, async {
-        loop {
-            let (status, body) = http_get(http, "/maps").await;
-            if status == 200 {
-                let maps: serde_json::Value = serde_json::from_slice(&body).expect("json");
-                if let Some(m) = maps
-                    .as_array()
-                    .and_then(|a| a.iter().find(|m| m["id"] == "valley"))
-                {
-                    last = m.to_string();
-                    if m["next_seq"].as_u64() == Some(n) && m["pending"].as_u64() == Some(0) {
-                        let (_, body) = http_get(http, "/maps/valley/frames").await;
-                        return serde_json::from_slice::<serde_json::Value>(&body).expect("json");
-                    }
-                }
-            }
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
-    })
-    .await;
-    let frames = r.unwrap_or_else(|_| panic!("the map did not complete: {last}"));
+    common::wait_for_map(http, "valley", n).await;
+    let (_, body) = http_get(http, "/maps/valley/frames").await;
+    let frames: serde_json::Value = serde_json::from_slice(&body).expect("json");
     let list = frames.as_array().expect("frames");
     assert_eq!(list.len() as u64, n, "one frame per acknowledged keyframe");
     let mut seen = BTreeMap::new();

@@ -4,9 +4,8 @@
 
 mod common;
 
-use common::{http_get, within};
+use common::{http_get, wait_for_map, wait_for_workers, within};
 use std::collections::BTreeSet;
-use std::time::Duration;
 use terrainmesh::drone::{Drone, keyframe_from_frame};
 use terrainmesh::system::{System, SystemConfig};
 use terrainmesh_dataset::flight::FlightPlan;
@@ -84,13 +83,7 @@ async fn start(workers: usize) -> System {
 }
 
 async fn drone(sys: &System, id: &str) -> Drone {
-    let s = within(
-        "drone session",
-        ZenohConfig::client(&sys.router_endpoint).open(),
-    )
-    .await
-    .expect("session");
-    Drone::new(s, "valley", id)
+    Drone::new(common::session(sys).await, "valley", id)
 }
 
 /// The distinct (drone, drone_seq) pairs of a `/maps/{map}/frames` listing.
@@ -104,38 +97,6 @@ fn keyframe_ids(frames: &[serde_json::Value]) -> BTreeSet<(String, u64)> {
             )
         })
         .collect()
-}
-
-/// Waits until the map has applied `n` keyframes.
-async fn wait_for_keyframes(sys: &System, map: &str, n: u64) -> serde_json::Value {
-    within("map completion", async {
-        loop {
-            let maps = get_json(sys.http_addr, "/maps").await;
-            if let Some(m) = maps
-                .as_array()
-                .and_then(|a| a.iter().find(|m| m["id"] == map))
-                && m["next_seq"].as_u64() == Some(n)
-            {
-                return m.clone();
-            }
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
-    })
-    .await
-}
-
-/// Waits for ingest to see `n` live workers (liveliness reaches it asynchronously).
-async fn wait_for_workers(sys: &System, n: usize) {
-    within("workers", async {
-        while !sys
-            .metrics
-            .render()
-            .contains(&format!("terrainmesh_workers_live {n}"))
-        {
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-    })
-    .await
 }
 
 async fn run_flight(
@@ -153,7 +114,7 @@ async fn run_flight(
         let seq = r.unwrap_or_else(|e| panic!("rejected: {e}"));
         assert!(accepted.insert(seq), "map_seq {seq} assigned twice");
     }
-    let map = wait_for_keyframes(&sys, "valley", kfs.len() as u64).await;
+    let map = wait_for_map(sys.http_addr, "valley", kfs.len() as u64).await;
     let (status, head, glb) = http_get(sys.http_addr, "/maps/valley/mesh.glb", "").await;
     assert_eq!(status, 200);
     let etag = head
@@ -417,7 +378,7 @@ async fn bad_input_gets_specific_rejections_and_hurts_nothing() {
             .expect("accepted again"),
         1
     );
-    let map = wait_for_keyframes(&sys, "valley", 2).await;
+    let map = wait_for_map(sys.http_addr, "valley", 2).await;
     assert_eq!(map["keyframes"], 2);
     let metrics = sys.metrics.render();
     for reason in [
@@ -489,7 +450,7 @@ async fn keyframes_of_a_dying_worker_are_redispatched() {
     drop(token);
     drop(held);
     within("fake close", fake.close()).await.expect("close");
-    let map = wait_for_keyframes(&sys, "valley", kfs.len() as u64).await;
+    let map = wait_for_map(sys.http_addr, "valley", kfs.len() as u64).await;
     assert_eq!(map["keyframes"].as_u64(), Some(kfs.len() as u64));
     let frames = get_json(sys.http_addr, "/maps/valley/frames").await;
     let frames = frames.as_array().expect("frames");
@@ -532,7 +493,7 @@ async fn a_restart_keeps_the_map_and_the_sequence_numbers() {
             .expect("send")
             .expect("accepted");
     }
-    wait_for_keyframes(&sys, "valley", 6).await;
+    wait_for_map(sys.http_addr, "valley", 6).await;
     let (_, _, glb_before) = http_get(sys.http_addr, "/maps/valley/mesh.glb", "").await;
     within("close", a.session.close()).await.ok();
     within("close", b.session.close()).await.ok();
@@ -541,7 +502,7 @@ async fn a_restart_keeps_the_map_and_the_sequence_numbers() {
     let sys = within("restart", System::start(config()))
         .await
         .expect("system");
-    let map = wait_for_keyframes(&sys, "valley", 6).await;
+    let map = wait_for_map(sys.http_addr, "valley", 6).await;
     assert_eq!(map["keyframes"], 6);
     let (_, _, glb_after) = http_get(sys.http_addr, "/maps/valley/mesh.glb", "").await;
     assert!(glb_before == glb_after, "the replayed map differs");
@@ -565,7 +526,7 @@ async fn a_restart_keeps_the_map_and_the_sequence_numbers() {
         );
     }
     assert_eq!(seqs, vec![6, 7]);
-    let map = wait_for_keyframes(&sys, "valley", 8).await;
+    let map = wait_for_map(sys.http_addr, "valley", 8).await;
     assert_eq!(map["keyframes"], 8);
     within("close", a.session.close()).await.ok();
     within("close", b.session.close()).await.ok();
@@ -627,7 +588,7 @@ async fn the_replay_command_flies_a_recorded_sequence() {
     .await
     .expect("replay");
     assert!(out.contains("5 keyframes accepted, 0 rejected"), "{out}");
-    let map = wait_for_keyframes(&sys, "rec", 5).await;
+    let map = wait_for_map(sys.http_addr, "rec", 5).await;
     assert_eq!(map["vertices"].as_u64(), Some(5 * 1024));
     within("stop", sys.stop()).await;
     let _ = std::fs::remove_dir_all(&dir);

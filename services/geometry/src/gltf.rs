@@ -54,10 +54,7 @@ fn area_weighted_normals(
 
 /// Encodes a world-frame mesh (ENU, metres) as GLB bytes.
 pub fn mesh_to_glb(mesh: &TriMesh, name: &str) -> Result<Vec<u8>, GeometryError> {
-    parts_to_glb(
-        &[std::sync::Arc::new(MapPart::from_world(mesh, None))],
-        name,
-    )
+    parts_to_glb(&[std::sync::Arc::new(MapPart::from_world(mesh))], name)
 }
 
 /// Area-weighted unit normals of one part (f64 arithmetic on its f32 positions), in f32.
@@ -244,12 +241,12 @@ mod tests {
 
     #[test]
     fn parts_encode_like_their_concatenation() {
-        let a = std::sync::Arc::new(MapPart::from_world(&quad(), None));
+        let a = std::sync::Arc::new(MapPart::from_world(&quad()));
         let mut q2 = quad();
         for v in &mut q2.vertices {
             v.x += 5.0;
         }
-        let b = std::sync::Arc::new(MapPart::from_world(&q2, None));
+        let b = std::sync::Arc::new(MapPart::from_world(&q2));
         let parts = [a, b];
         let merged = crate::merge::concat_parts(&parts);
         assert_eq!(

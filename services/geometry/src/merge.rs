@@ -32,19 +32,16 @@ pub struct MapPart {
 }
 
 impl MapPart {
-    /// A part from a world-frame mesh, reusing `shared_faces` when the topology is equal.
-    pub fn from_world(mesh: &TriMesh, shared_faces: Option<&Arc<Vec<[u32; 3]>>>) -> Self {
-        let faces = match shared_faces {
-            Some(f) if f.as_slice() == mesh.faces.as_slice() => f.clone(),
-            _ => Arc::new(mesh.faces.clone()),
-        };
+    /// A part from a world-frame mesh (faces not yet shared; [`MergeStrategy::restore_part`]
+    /// shares them).
+    pub fn from_world(mesh: &TriMesh) -> Self {
         Self {
             positions_m: mesh
                 .vertices
                 .iter()
                 .map(|v| [v.x as f32, v.y as f32, v.z as f32])
                 .collect(),
-            faces,
+            faces: Arc::new(mesh.faces.clone()),
             colors: mesh.colors.clone(),
             class_scores: mesh.class_scores.clone(),
         }
@@ -146,7 +143,7 @@ impl MergeStrategy for SimpleStacking {
     }
 
     fn add(&mut self, world_mesh: &TriMesh) -> Option<Arc<MapPart>> {
-        Some(self.restore_part(MapPart::from_world(world_mesh, None)))
+        Some(self.restore_part(MapPart::from_world(world_mesh)))
     }
 
     fn restore_part(&mut self, mut part: MapPart) -> Arc<MapPart> {

@@ -126,10 +126,12 @@ async fn map_glb(
         (etag, m.version, m.parts().to_vec())
     };
     let name = map.clone();
-    let encoded = tokio::task::spawn_blocking(move || crate::state::encode_glb(&snapshot, &name))
-        .await
-        .map_err(|e| e.to_string())
-        .and_then(|r| r.map_err(|e| e.to_string()));
+    let encoded = tokio::task::spawn_blocking(move || {
+        terrainmesh_geometry::gltf::parts_to_glb(&snapshot, &name)
+    })
+    .await
+    .map_err(|e| e.to_string())
+    .and_then(|r| r.map_err(|e| e.to_string()));
     match encoded {
         Ok(bytes) => {
             let bytes = Arc::new(bytes);

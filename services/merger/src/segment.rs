@@ -313,8 +313,8 @@ mod tests {
         }
         assert_eq!(restored.progress(), built.progress());
         assert_eq!(
-            crate::state::encode_glb(restored.parts(), "m").expect("glb"),
-            crate::state::encode_glb(built.parts(), "m").expect("glb"),
+            terrainmesh_geometry::gltf::parts_to_glb(restored.parts(), "m").expect("glb"),
+            terrainmesh_geometry::gltf::parts_to_glb(built.parts(), "m").expect("glb"),
             "byte-identical GLB"
         );
         assert_eq!(restored.keyframes(), 9);

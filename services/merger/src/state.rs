@@ -4,7 +4,6 @@
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, Weak};
 use std::time::{Duration, Instant};
-use terrainmesh_geometry::gltf;
 use terrainmesh_geometry::merge::{MapPart, MergeStrategy, SimpleStacking, to_world};
 use terrainmesh_proto::codec::{MapProgress, MeshResult};
 
@@ -188,12 +187,9 @@ impl MapState {
                 .sum::<usize>()
     }
 
-    /// Keyframes whose mesh is in the map.
+    /// Keyframes whose mesh is in the map (one version per applied mesh).
     pub fn keyframes(&self) -> usize {
-        self.frames
-            .values()
-            .filter(|f| matches!(f, Applied::Mesh(_)))
-            .count()
+        self.version as usize
     }
 
     /// What the merger publishes of this map.
@@ -236,14 +232,6 @@ impl MapState {
                 Some((version, Arc::downgrade(bytes)));
         }
     }
-}
-
-/// Encodes a snapshot of a map's parts to GLB (blocking: run it off the async runtime).
-pub fn encode_glb(
-    parts: &[Arc<MapPart>],
-    name: &str,
-) -> Result<Vec<u8>, terrainmesh_geometry::GeometryError> {
-    gltf::parts_to_glb(parts, name)
 }
 
 #[cfg(test)]

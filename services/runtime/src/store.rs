@@ -245,11 +245,6 @@ impl Store {
     pub fn writable(&self) -> bool {
         self.write(|_| Ok(())).is_ok()
     }
-
-    /// Database file size, bytes.
-    pub fn file_bytes(&self) -> u64 {
-        std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0)
-    }
 }
 
 /// Converts any displayable error into a [`StoreError`] for `store` (inside transactions).
