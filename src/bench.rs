@@ -90,6 +90,36 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
     let frame_ms = median_ms(frame_repeats, || {
         std::hint::black_box(pipeline.run(&kf).ok());
     });
+    // Non-rigid CPD on the fixture's point sets (tests/fixtures/cpd: the same sets pycpd
+    // registered; its script prints pycpd's time on them).
+    let fixture: serde_json::Value =
+        serde_json::from_str(include_str!("../tests/fixtures/cpd/cpd_pycpd.json"))?;
+    let mut cpd_ms = Vec::new();
+    for case in fixture["cases"].as_array().context("cpd fixture cases")? {
+        let params: terrainmesh_geometry::cpd::CpdParams =
+            serde_json::from_value(case["params"].clone())?;
+        let pts = |v: &serde_json::Value| -> Result<Vec<nalgebra::Vector3<f64>>> {
+            v.as_array()
+                .context("points")?
+                .iter()
+                .map(|p| {
+                    let p: [f64; 3] = serde_json::from_value(p.clone())?;
+                    Ok(nalgebra::Vector3::new(p[0], p[1], p[2]))
+                })
+                .collect()
+        };
+        let (source, target) = (pts(&case["source"])?, pts(&case["target"])?);
+        cpd_ms.push((
+            source.len(),
+            target.len(),
+            median_ms(repeats, || {
+                std::hint::black_box(
+                    terrainmesh_geometry::cpd::register(&source, &target, &params).ok(),
+                );
+            }),
+            case["pycpd_ms"].as_f64().unwrap_or(f64::NAN),
+        ));
+    }
     let frame_key = match terrainmesh_refine::backend_name() {
         "tract" => "frame_ms",
         _ => "frame_ms_onnxruntime",
@@ -103,6 +133,8 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
         "edt_ms": edt_ms,
         "sdtri_ms": sdtri_ms,
         "chamfer_ms": chamfer_ms,
+        "cpd_ms": cpd_ms.last().map(|c| c.2),
+        "cpd": cpd_ms.iter().map(|c| json!({"source": c.0, "target": c.1, "rust_ms": c.2, "pycpd_ms_when_fixture_made": c.3})).collect::<Vec<_>>(),
         "points": points.len(),
         "grid_vertices": solver.grid().vertex_count(),
         "repeats": repeats,
@@ -119,6 +151,11 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
         println!("edt_ms     {edt_ms:8.3}  (512x512)");
         println!("sdtri_ms   {sdtri_ms:8.3}  ({} points)", points.len());
         println!("chamfer_ms {chamfer_ms:8.3}  (10,000 vs 10,000, both directions, k-d trees)");
+        for (m, n, ms, py) in &cpd_ms {
+            println!(
+                "cpd_ms     {ms:8.3}  (non-rigid, {m} source x {n} target points; pycpd {py:.1} ms on the same sets)"
+            );
+        }
         println!(
             "{frame_key:<10} {frame_ms:8.3}  (whole worker pipeline, 512x512 PNG keyframe, model {}, {} backend, median of {frame_repeats})",
             refiner.model_id(),

@@ -61,6 +61,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         max_frames: None,
         seed: 0,
         sigma: crate::evaluate::SigmaUse::None,
+        merge: false,
+        every: 10,
     })?;
     println!("figures in {}", figures.display());
     Ok(())

@@ -196,6 +196,14 @@ pub struct EvalArgs {
     /// `Sigmas_N/`, as a drone that reports them).
     #[arg(long, default_value = "none")]
     pub sigma: SigmaUse,
+    /// Evaluate global maps instead: build one per merge strategy (stacking, the paper
+    /// merge with and without fusion) from every `--every`-th keyframe with the first of
+    /// `--methods`, and render each into every keyframe of the flight.
+    #[arg(long)]
+    pub merge: bool,
+    /// With `--merge`: use every this many keyframes (the paper used about 10 %).
+    #[arg(long, default_value_t = 10)]
+    pub every: usize,
 }
 
 /// Whether the evaluated keyframes carry their keypoints' sigmas.

@@ -72,6 +72,31 @@ pub struct RunArgs {
     pub listen: String,
     #[command(flatten)]
     pub worker: WorkerArgs,
+    #[command(flatten)]
+    pub merge: MergeArgs,
+}
+
+/// How the merger builds each map.
+#[derive(clap::Args, Debug, Clone)]
+pub struct MergeArgs {
+    /// Merge strategy of new maps: `paper` (one global mesh: duplicates skipped by
+    /// coverage, CPD, cut and constrained-Delaunay stitch) or `stacking` (every local mesh
+    /// side by side).
+    #[arg(long, default_value = "paper")]
+    pub merge: terrainmesh_geometry::merge::MergeKind,
+    /// The paper merge: keep the paper's behaviour (CPD moves vertices the whole way;
+    /// duplicates change nothing) instead of fusing repeated observations.
+    #[arg(long)]
+    pub no_fuse: bool,
+}
+
+impl MergeArgs {
+    pub fn paper(&self) -> terrainmesh_geometry::merge::PaperMergeConfig {
+        terrainmesh_geometry::merge::PaperMergeConfig {
+            fuse: !self.no_fuse,
+            ..Default::default()
+        }
+    }
 }
 
 /// What the reconstruction workers run.
@@ -135,6 +160,8 @@ impl RunArgs {
                 ..Default::default()
             },
             glb_limit_bytes: terrainmesh_merger::state::GLB_LIMIT_BYTES,
+            merge: self.merge.merge,
+            paper: self.merge.paper(),
             metrics,
         })
     }
@@ -311,6 +338,8 @@ pub struct DemoArgs {
     pub exit: bool,
     #[command(flatten)]
     pub worker: WorkerArgs,
+    #[command(flatten)]
+    pub merge: MergeArgs,
 }
 
 /// Renders each drone's flight (keyframes are made on the fly, as a drone would).
@@ -369,6 +398,7 @@ pub async fn demo(a: &DemoArgs) -> Result<()> {
         workers: a.workers,
         listen: a.listen.clone(),
         worker: a.worker.clone(),
+        merge: a.merge.clone(),
     };
     let sys = System::start(run.config()?).await?;
     println!(
@@ -476,6 +506,8 @@ pub enum ServiceCommand {
         /// Every this many applied keyframes of a map become one stored snapshot segment.
         #[arg(long, default_value_t = 256)]
         segment_keyframes: u64,
+        #[command(flatten)]
+        merge: MergeArgs,
     },
 }
 
@@ -555,6 +587,7 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
             http,
             state,
             segment_keyframes,
+            merge,
         } => {
             let s = ZenohConfig::client(&common.connect).open().await?;
             let config = terrainmesh_merger::MergerConfig {
@@ -562,6 +595,8 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
                 state_dir: state.clone(),
                 metrics: metrics.clone(),
                 segment_keyframes: *segment_keyframes,
+                merge: merge.merge,
+                paper: merge.paper(),
                 ..Default::default()
             };
             if common.metrics_addr.is_some() {

@@ -1,7 +1,9 @@
 //! The `terrainmesh` command line.
 
 mod bench;
+mod bench_merge;
 mod demo;
+mod eval_merge;
 mod evaluate;
 mod export_cmd;
 mod live;
@@ -120,6 +122,13 @@ enum Command {
         /// Repetitions per measurement.
         #[arg(long, default_value_t = 30)]
         repeats: usize,
+        /// Instead: the paper merge over synthetic flights that fly one area repeatedly
+        /// (cost per keyframe first and last, size, memory).
+        #[arg(long)]
+        merge: bool,
+        /// Flight sizes for `--merge`, keyframes.
+        #[arg(long, value_delimiter = ',', default_value = "100,1000,5000")]
+        flights: Vec<usize>,
     },
 }
 
@@ -174,7 +183,11 @@ fn main() -> Result<()> {
             method,
         } => runtime()?.block_on(live::bench_system(&workers, frames, &method))?,
         Command::Eval(args) => {
-            evaluate::eval_dataset(&args)?;
+            if args.merge {
+                eval_merge::eval_merge(&args, args.every)?;
+            } else {
+                evaluate::eval_dataset(&args)?;
+            }
         }
         Command::Dataset {
             command: DatasetCommand::Render(args),
@@ -182,7 +195,18 @@ fn main() -> Result<()> {
         Command::Dataset {
             command: DatasetCommand::ExportTraining(args),
         } => export_cmd::run(&args)?,
-        Command::Bench { json, repeats } => bench::run(json, repeats)?,
+        Command::Bench {
+            json,
+            repeats,
+            merge,
+            flights,
+        } => {
+            if merge {
+                bench_merge::run(json, &flights)?
+            } else {
+                bench::run(json, repeats)?
+            }
+        }
     }
     Ok(())
 }

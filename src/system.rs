@@ -30,6 +30,9 @@ pub struct SystemConfig {
     pub ingest: terrainmesh_ingest::IngestConfig,
     /// Maps whose GLB would be larger get 413 from the merger (default: glTF's 4 GiB).
     pub glb_limit_bytes: u64,
+    /// The merge strategy of new maps.
+    pub merge: terrainmesh_geometry::merge::MergeKind,
+    pub paper: terrainmesh_geometry::merge::PaperMergeConfig,
     pub metrics: Metrics,
 }
 
@@ -50,6 +53,8 @@ impl Default for SystemConfig {
                 ..Default::default()
             },
             glb_limit_bytes: terrainmesh_merger::state::GLB_LIMIT_BYTES,
+            merge: Default::default(),
+            paper: Default::default(),
             metrics,
         }
     }
@@ -96,6 +101,8 @@ impl System {
             state_dir: config.state_dir.clone(),
             metrics: config.metrics.clone(),
             glb_limit_bytes: config.glb_limit_bytes,
+            merge: config.merge,
+            paper: config.paper,
             ..Default::default()
         };
         let sd = shutdown.clone();

@@ -14,6 +14,7 @@ use terrainmesh_dataset::procedural::{SceneParams, procedural_scene};
 use terrainmesh_dataset::sparse::NoiseModel;
 use terrainmesh_geometry::Intrinsics;
 use terrainmesh_geometry::keyframe::Keyframe;
+use terrainmesh_geometry::merge::MergeKind;
 use terrainmesh_proto::ErrorCode;
 use terrainmesh_runtime::ZenohConfig;
 
@@ -71,15 +72,45 @@ fn flights_over(
 }
 
 async fn start(workers: usize) -> System {
+    start_merging(workers, MergeKind::Paper).await
+}
+
+async fn start_merging(workers: usize, merge: MergeKind) -> System {
     within(
         "start",
         System::start(SystemConfig {
             workers,
+            merge,
             ..Default::default()
         }),
     )
     .await
     .expect("system")
+}
+
+/// The mesh of a GLB, parsed independently (positions and triangles).
+fn glb_mesh(glb: &[u8]) -> terrainmesh_geometry::TriMesh {
+    let doc = gltf::Gltf::from_slice(glb).expect("gltf parse");
+    let blob = doc.blob.clone().expect("binary chunk");
+    let prim = doc
+        .meshes()
+        .next()
+        .expect("mesh")
+        .primitives()
+        .next()
+        .expect("primitive");
+    let reader = prim.reader(|_| Some(&blob));
+    let vertices = reader
+        .read_positions()
+        .expect("positions")
+        .map(|p| nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .collect();
+    let indices: Vec<u32> = reader.read_indices().expect("indices").into_u32().collect();
+    let faces = indices
+        .chunks_exact(3)
+        .map(|f| [f[0], f[1], f[2]])
+        .collect();
+    terrainmesh_geometry::TriMesh::new(vertices, faces)
 }
 
 async fn drone(sys: &System, id: &str) -> Drone {
@@ -133,10 +164,10 @@ async fn run_flight(
     .await;
     assert_eq!(status, 304);
     let frames = get_json(sys.http_addr, "/maps/valley/frames").await;
-    let (status, _, one) = http_get(sys.http_addr, "/maps/valley/frames/0/mesh.glb", "").await;
-    assert_eq!(status, 200);
-    assert!(one.starts_with(b"glTF"));
-    save_glb(&format!("frame-{workers}-workers.glb"), &one);
+    // The paper merge keeps one global mesh, not one per keyframe.
+    let (status, _, body) = http_get(sys.http_addr, "/maps/valley/frames/0/mesh.glb", "").await;
+    assert_eq!(status, 404);
+    assert!(String::from_utf8_lossy(&body).contains("no separate mesh"));
     let (status, head, png) = http_get(sys.http_addr, "/maps/valley/preview.png", "").await;
     assert_eq!(status, 200);
     assert!(head.to_ascii_lowercase().contains("image/png"));
@@ -212,19 +243,51 @@ async fn two_drones_two_workers_one_map_and_one_worker_gives_the_same_bytes() {
     };
     assert_eq!(outcome("fallback"), fallbacks, "{metrics}");
     assert_eq!(outcome("accepted") + outcome("fallback"), 40, "{metrics}");
-    // Parse the GLB independently and check it against the flight.
-    let doc = gltf::Gltf::from_slice(&glb).expect("gltf parse");
-    let blob = doc.blob.clone().expect("binary chunk");
-    let mesh = doc.meshes().next().expect("mesh");
-    let prim = mesh.primitives().next().expect("primitive");
-    let reader = prim.reader(|_| Some(&blob));
-    let positions: Vec<[f32; 3]> = reader.read_positions().expect("positions").collect();
-    assert_eq!(positions.len(), 2 * per_drone * 1024);
+    // Parse the GLB independently and check it against the flight: one layer, far fewer
+    // vertices than stacking's 1024 per keyframe, a valid oriented manifold, no double
+    // layer in any keyframe's view.
+    let mesh = glb_mesh(&glb);
+    let positions = &mesh.vertices;
     assert_eq!(map["vertices"].as_u64(), Some(positions.len() as u64));
-    let indices: Vec<u32> = reader.read_indices().expect("indices").into_u32().collect();
-    assert_eq!(indices.len(), 2 * per_drone * 2 * 31 * 31 * 3);
+    assert_eq!(map["strategy"].as_str(), Some("paper"), "{map}");
+    let stacked = 2 * per_drone * 1024;
+    assert!(
+        positions.len() * 2 < stacked,
+        "{} vertices merged vs {stacked} stacked",
+        positions.len()
+    );
+    let topo = terrainmesh_geometry::mesh_check::check_topology(&mesh);
+    assert!(topo.is_valid(), "{topo:?}");
+    let merged = frames.iter().filter(|f| f["merge"] == "merged").count();
+    let duplicates = frames.iter().filter(|f| f["duplicate"] == true).count();
+    assert_eq!(merged + duplicates, frames.len(), "{frames:?}");
+    assert!(
+        merged >= 2 && duplicates >= 1,
+        "{merged} merged, {duplicates} duplicates"
+    );
+    let mut worst = 0.0f64;
+    for kf in &kfs {
+        let r = terrainmesh_geometry::mesh_check::image_overlap(
+            &mesh,
+            &kf.intrinsics,
+            &kf.world_from_camera,
+            0.05,
+            Some(0.05),
+        );
+        worst = worst.max(r.overlap_area_px / (kf.intrinsics.width * kf.intrinsics.height) as f64);
+    }
+    // The merge's own guarantee is exact in the view it stitches in (the geometry crate's
+    // tests check it); in the other views, seams stitched elsewhere leave slivers
+    // (parallax, and CPD moving vertices later). Stacking layers over 300 % of an image on
+    // such flights (`terrainmesh eval --merge`).
+    assert!(
+        worst < 0.05,
+        "double layer over {:.3} % of a keyframe's image",
+        worst * 100.0
+    );
     let (x0, y0, x1, y1) = extent;
-    for p in &positions {
+    for p in positions {
+        let p = [p.x as f32, p.y as f32, p.z as f32];
         // World frame (ENU): inside the scene (plus the overhang of border frames) and
         // near the ground, far below the 100 m flight altitude.
         assert!(
@@ -269,21 +332,19 @@ async fn two_drones_fly_the_autzen_lidar() {
     save_glb("autzen-two-workers.glb", &glb);
     assert_eq!(frames.as_array().map(|f| f.len()), Some(2 * per_drone));
     assert_eq!(map["keyframes"].as_u64(), Some(2 * per_drone as u64));
-    let doc = gltf::Gltf::from_slice(&glb).expect("gltf parse");
-    let blob = doc.blob.clone().expect("binary chunk");
-    let prim = doc
-        .meshes()
-        .next()
-        .expect("mesh")
-        .primitives()
-        .next()
-        .expect("primitive");
-    let positions: Vec<[f32; 3]> = prim
-        .reader(|_| Some(&blob))
-        .read_positions()
-        .expect("positions")
+    let mesh = glb_mesh(&glb);
+    let topo = terrainmesh_geometry::mesh_check::check_topology(&mesh);
+    assert!(topo.is_valid(), "{topo:?}");
+    let positions: Vec<[f32; 3]> = mesh
+        .vertices
+        .iter()
+        .map(|p| [p.x as f32, p.y as f32, p.z as f32])
         .collect();
-    assert_eq!(positions.len(), 2 * per_drone * 1024);
+    assert!(
+        positions.len() < 2 * per_drone * 1024,
+        "{} vertices: no fewer than stacking",
+        positions.len()
+    );
     // Mostly over the LiDAR tile, at its heights (SLAM noise and the grid overhang aside).
     let inside = positions
         .iter()
@@ -562,7 +623,8 @@ async fn the_replay_command_flies_a_recorded_sequence() {
         ])
     });
     within("render", render).await.expect("render");
-    let sys = start(1).await;
+    // Stacking (still selectable) keeps every keyframe's mesh whole.
+    let sys = start_merging(1, MergeKind::Stacking).await;
     wait_for_workers(&sys, 1).await;
     let (endpoint, seq_s) = (
         sys.router_endpoint.clone(),
@@ -590,6 +652,20 @@ async fn the_replay_command_flies_a_recorded_sequence() {
     assert!(out.contains("5 keyframes accepted, 0 rejected"), "{out}");
     let map = wait_for_map(sys.http_addr, "rec", 5).await;
     assert_eq!(map["vertices"].as_u64(), Some(5 * 1024));
+    assert_eq!(map["strategy"].as_str(), Some("stacking"));
+    let frames = get_json(sys.http_addr, "/maps/rec/frames").await;
+    assert!(
+        frames
+            .as_array()
+            .expect("frames")
+            .iter()
+            .all(|f| f["merge"] == "stacked" && f["added_faces"] == 1922),
+        "{frames}"
+    );
+    let (status, _, one) = http_get(sys.http_addr, "/maps/rec/frames/0/mesh.glb", "").await;
+    assert_eq!(status, 200);
+    assert!(one.starts_with(b"glTF"));
+    save_glb("replay-frame-0.glb", &one);
     within("stop", sys.stop()).await;
     let _ = std::fs::remove_dir_all(&dir);
 }

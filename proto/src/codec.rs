@@ -479,6 +479,7 @@ pub fn local_mesh_to_wire(m: &LocalMesh) -> pb::LocalMesh {
         map_seq: m.map_seq,
         capture_time_ns: m.capture_time_ns,
         world_from_camera: Some(pose_to_wire(&m.world_from_camera)),
+        intrinsics: Some(intrinsics_to_wire(&m.intrinsics)),
         grid_n: m.grid_n,
         vertices_camera_m: mesh
             .vertices
@@ -519,6 +520,7 @@ pub fn local_mesh_from_wire(m: pb::LocalMesh) -> Result<LocalMesh, WireError> {
         ));
     }
     let world_from_camera = pose_from_wire(m.world_from_camera.as_ref(), "world_from_camera")?;
+    let intrinsics = intrinsics_from_wire(m.intrinsics.as_ref(), "intrinsics")?;
     if m.vertices_camera_m.len() % 3 != 0 || m.faces.len() % 3 != 0 {
         return Err(bad(
             "`vertices_camera_m` and `faces` need three values per element".into(),
@@ -583,6 +585,7 @@ pub fn local_mesh_from_wire(m: pb::LocalMesh) -> Result<LocalMesh, WireError> {
         map_seq: m.map_seq,
         capture_time_ns: m.capture_time_ns,
         world_from_camera,
+        intrinsics,
         grid_n: m.grid_n,
         mesh_camera_m: mesh,
         timings: m
@@ -858,6 +861,7 @@ mod tests {
             map_seq: 9,
             capture_time_ns: 1,
             world_from_camera: Pose::identity(),
+            intrinsics: Intrinsics::square(8, 8.0),
             grid_n: 0,
             mesh_camera_m: mesh,
             timings: vec![StageTiming {

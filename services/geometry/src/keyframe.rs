@@ -52,6 +52,8 @@ pub struct LocalMesh {
     pub map_seq: u64,
     pub capture_time_ns: u64,
     pub world_from_camera: Pose,
+    /// The keyframe's camera (the merge projects the map into its image).
+    pub intrinsics: Intrinsics,
     /// Vertices per grid side (0 for meshes that are not grids).
     pub grid_n: u32,
     /// Camera-frame mesh, metres, faces wound away from the camera; optional per-vertex

@@ -13,6 +13,7 @@
 //! - Poses are `world_from_camera`: `p_world = R * p_camera + t`.
 
 pub mod camera;
+pub mod cpd;
 pub mod edt;
 pub mod error;
 pub mod gltf;
@@ -23,6 +24,7 @@ pub mod init;
 pub mod keyframe;
 pub mod merge;
 pub mod mesh;
+pub mod mesh_check;
 pub mod metrics;
 pub mod raster;
 pub mod reconstruct;

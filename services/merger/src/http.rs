@@ -5,13 +5,14 @@
 //! | `GET /maps` | JSON list: id, version, keyframes, vertices, faces, bounds, pending, failed, strategy |
 //! | `GET /maps/{map}/mesh.glb` | the merged map (GLB), encoded off the async runtime and outside the map lock, once per version for concurrent downloads (shared bytes, not kept between downloads); `ETag` from map id, incarnation and version, `If-None-Match` gives 304; unknown map 404 with a JSON error; a map too large for one GLB (4 GiB) 413 naming the tiled endpoint |
 //! | `GET /maps/{map}/preview.png` | a 1024-pixel top-down picture of the merged map (north up) |
-//! | `GET /maps/{map}/frames` | JSON list of applied keyframes: map_seq, drone, drone_seq, worker, method, refinement model id, sizes (or the failure) |
-//! | `GET /maps/{map}/frames/{seq}/mesh.glb` | one keyframe's world-frame local mesh |
+//! | `GET /maps/{map}/frames` | JSON list of applied keyframes: map_seq, drone, drone_seq, worker, method, refinement model id, what the merge did (`merge`: stacked, merged, duplicate or rejected; `duplicate`; `coverage`; `added_faces`), part sizes (stacking), or the failure |
+//! | `GET /maps/{map}/frames/{seq}/mesh.glb` | one keyframe's world-frame local mesh (stacking maps only: the paper merge keeps one global mesh) |
 //! | `GET /healthz` | `ok` (the process is alive) |
 //! | `GET /readyz` | `ready`, or 503 with what is not (zenoh router, storage writes) |
 //! | `GET /metrics` | Prometheus text |
 
 use crate::Maps;
+use crate::state::FrameOutcome;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -163,7 +164,11 @@ async fn frame_glb(State(s): State<AppState>, Path((map, seq)): Path<(String, u6
             },
             None => error(
                 StatusCode::NOT_FOUND,
-                format!("keyframe {seq} of `{map}` left nothing in the map"),
+                format!(
+                    "keyframe {seq} of `{map}` was {} into the map's one mesh ({} merge): no separate mesh is kept",
+                    f.outcome.name(),
+                    m.strategy.name()
+                ),
             ),
         },
         Some(crate::state::Applied::Failed { reason }) => error(
@@ -186,12 +191,23 @@ async fn frames(State(s): State<AppState>, Path(map): Path<String>) -> Response 
         .frames
         .iter()
         .map(|(seq, f)| match f {
-            crate::state::Applied::Mesh(r) => json!({
-                "map_seq": seq, "drone_id": r.drone_id, "drone_seq": r.drone_seq, "worker_id": r.worker_id,
-                "method": r.method, "model_id": r.model_id,
-                "vertices": r.part.as_ref().map_or(0, |p| p.positions_m.len()),
-                "faces": r.part.as_ref().map_or(0, |p| p.faces.len()),
-            }),
+            crate::state::Applied::Mesh(r) => {
+                let (coverage, added_faces, rejected) = match &r.outcome {
+                    FrameOutcome::Stacked => (None, r.part.as_ref().map(|p| p.faces.len() as u32), None),
+                    FrameOutcome::Merged { coverage, added_faces } => (Some(*coverage), Some(*added_faces), None),
+                    FrameOutcome::Duplicate { coverage } => (Some(*coverage), Some(0), None),
+                    FrameOutcome::Rejected { reason } => (None, Some(0), Some(reason.clone())),
+                };
+                json!({
+                    "map_seq": seq, "drone_id": r.drone_id, "drone_seq": r.drone_seq, "worker_id": r.worker_id,
+                    "method": r.method, "model_id": r.model_id,
+                    "merge": r.outcome.name(),
+                    "duplicate": matches!(r.outcome, FrameOutcome::Duplicate { .. }),
+                    "coverage": coverage, "added_faces": added_faces, "rejected": rejected,
+                    "vertices": r.part.as_ref().map_or(0, |p| p.positions_m.len()),
+                    "faces": r.part.as_ref().map_or(0, |p| p.faces.len()),
+                })
+            }
             crate::state::Applied::Failed { reason } => json!({"map_seq": seq, "failed": reason}),
         })
         .collect();

@@ -1,7 +1,8 @@
 //! The global-map merger: keeps one map per map id, applies local meshes in map-sequence
 //! order (buffering out-of-order arrivals, so the map does not depend on how many workers
-//! ran or how fast), and serves the maps over HTTP ([`http`]). Today's merge strategy is
-//! the paper's "simple stacking" baseline.
+//! ran or how fast), and serves the maps over HTTP ([`http`]). The merge strategy is the
+//! paper's merge (`terrainmesh_geometry::merge::paper`) or, selectable, the paper's
+//! "simple stacking" baseline; a map keeps the strategy it was made with across restarts.
 //!
 //! Delivery: each result is stored ([`store`], with a state folder) *before* it is applied;
 //! after every change, and once a second for every map, the merger publishes the map's
@@ -24,6 +25,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use store::{MergerStore, new_incarnation};
+use terrainmesh_geometry::merge::{MergeKind, PaperMergeConfig};
 use terrainmesh_proto::codec::{self, MapProgress, MeshResult};
 use terrainmesh_proto::keys;
 use terrainmesh_runtime::metrics::{MapLabel, ReasonLabel};
@@ -52,6 +54,9 @@ pub struct MergerConfig {
     /// With a store: every this many applied keyframes become one segment (snapshot) and
     /// their stored results are dropped.
     pub segment_keyframes: u64,
+    /// The strategy of new maps.
+    pub merge: MergeKind,
+    pub paper: PaperMergeConfig,
     pub metrics: Metrics,
 }
 
@@ -64,6 +69,8 @@ impl Default for MergerConfig {
             heartbeat: Duration::from_secs(1),
             glb_limit_bytes: state::GLB_LIMIT_BYTES,
             segment_keyframes: 256,
+            merge: MergeKind::default(),
+            paper: PaperMergeConfig::default(),
             metrics: Metrics::new(),
         }
     }
@@ -95,15 +102,16 @@ async fn publish_progress(session: &zenoh::Session, p: &MapProgress) {
 /// Applies one (stored) result; returns what happened and the map's progress.
 async fn apply(
     maps: &Maps,
-    metrics: &Metrics,
+    config: &MergerConfig,
     r: MeshResult,
     incarnation: u64,
 ) -> (Received, MapProgress) {
+    let metrics = &config.metrics;
     let map_id = r.map_id().to_string();
     let mut maps = maps.write().await;
-    let m = maps
-        .entry(map_id.clone())
-        .or_insert_with(|| MapState::new(&map_id, incarnation));
+    let m = maps.entry(map_id.clone()).or_insert_with(|| {
+        MapState::new(&map_id, incarnation, config.merge.strategy(&config.paper))
+    });
     let received = m.receive(r);
     let progress = m.progress();
     metrics
@@ -129,31 +137,43 @@ async fn compact(store: &MergerStore, maps: &Maps, config: &MergerConfig) {
 /// One segment per map that has a full run; whether any was written.
 async fn compact_once(store: &MergerStore, maps: &Maps, config: &MergerConfig) -> bool {
     let n = config.segment_keyframes.max(1);
-    let work: Vec<(String, u64, Vec<u8>)> = {
+    // A strategy with a state (the paper merge) is snapshotted where it is, so its
+    // segment runs to the map's next_seq; stacking's segments are runs of `n`.
+    type Work = (String, u64, u64, Vec<u8>, Option<Vec<u8>>);
+    let work: Vec<Work> = {
         let maps = maps.read().await;
         maps.values()
             .filter(|m| m.next_seq >= m.compacted_to + n)
             .filter_map(|m| {
-                let entries = m.entries(m.compacted_to, m.compacted_to + n)?;
+                let state = m.strategy.encode_state();
+                let end = if state.is_some() {
+                    m.next_seq
+                } else {
+                    m.compacted_to + n
+                };
+                let entries = m.entries(m.compacted_to, end)?;
                 Some((
                     m.id.clone(),
                     m.compacted_to,
+                    end,
                     segment::encode(m.compacted_to, &entries),
+                    state,
                 ))
             })
             .collect()
     };
     let mut wrote = false;
-    for (map, first, bytes) in work {
+    for (map, first, end, bytes, state) in work {
         let (s, m, b) = (store.clone(), map.clone(), bytes);
-        let r = tokio::task::spawn_blocking(move || s.compact(&m, first, first + n, &b))
-            .await
-            .map_err(|e| e.to_string())
-            .and_then(|r| r.map_err(|e| e.to_string()));
+        let r =
+            tokio::task::spawn_blocking(move || s.compact(&m, first, end, &b, state.as_deref()))
+                .await
+                .map_err(|e| e.to_string())
+                .and_then(|r| r.map_err(|e| e.to_string()));
         match r {
             Ok(()) => {
                 if let Some(m) = maps.write().await.get_mut(&map) {
-                    m.compacted_to = first + n;
+                    m.compacted_to = end;
                 }
                 wrote = true;
             }
@@ -167,7 +187,11 @@ async fn compact_once(store: &MergerStore, maps: &Maps, config: &MergerConfig) -
 }
 
 /// Loads the stored maps into `maps`.
-async fn restore(store: &MergerStore, maps: &Maps, metrics: &Metrics) -> Result<(), MergerError> {
+async fn restore(
+    store: &MergerStore,
+    maps: &Maps,
+    config: &MergerConfig,
+) -> Result<(), MergerError> {
     let t = Instant::now();
     let s = store.clone();
     let stored = tokio::task::spawn_blocking(move || s.load())
@@ -175,7 +199,21 @@ async fn restore(store: &MergerStore, maps: &Maps, metrics: &Metrics) -> Result<
         .map_err(|e| MergerError::Thread(e.to_string()))??;
     let (mut n, mut from_segments) = (0, 0);
     for (map, sm) in stored {
-        let mut m = MapState::new(&map, sm.incarnation);
+        // A map keeps its strategy: a stored state is the paper merge's, segments without
+        // one are stacking's, and a map with only results takes the configured one.
+        let kind = match (&sm.state, sm.segments.is_empty()) {
+            (Some(_), _) => MergeKind::Paper,
+            (None, false) => MergeKind::Stacking,
+            (None, true) => config.merge,
+        };
+        let mut m = MapState::new(&map, sm.incarnation, kind.strategy(&config.paper));
+        if let Some((at, bytes)) = &sm.state
+            && let Err(e) = m.strategy.restore_state(bytes)
+        {
+            // Not restorable: the map cannot be rebuilt from segments (they hold records
+            // only), so say so loudly; the results after it still apply.
+            error!(map, at, "the stored merge state does not decode: {e}");
+        }
         'segments: for (first, bytes) in &sm.segments {
             match segment::decode(bytes) {
                 Ok((start, entries)) if start == *first => {
@@ -200,11 +238,21 @@ async fn restore(store: &MergerStore, maps: &Maps, metrics: &Metrics) -> Result<
                 }
             }
         }
+        if let Some((at, _)) = &sm.state
+            && *at != m.next_seq
+        {
+            error!(
+                map,
+                at,
+                segments_end = m.next_seq,
+                "the stored merge state and the segments disagree"
+            );
+        }
         maps.write().await.insert(map.clone(), m);
         for (seq, bytes) in sm.results {
             match codec::decode_mesh_result(&bytes) {
                 Ok(r) => {
-                    apply(maps, metrics, r, sm.incarnation).await;
+                    apply(maps, config, r, sm.incarnation).await;
                     n += 1;
                 }
                 Err(e) => warn!(
@@ -250,7 +298,7 @@ pub async fn run_with(
                     }
                 }
             };
-            match restore(&s, &maps, &config.metrics).await {
+            match restore(&s, &maps, &config).await {
                 Ok(()) => break Some(s),
                 Err(e) => {
                     maps.write().await.clear();
@@ -389,7 +437,7 @@ pub async fn run_with(
                         continue;
                     }
                 }
-                let (received, progress) = apply(&maps, &config.metrics, r, incarnation.unwrap_or(0)).await;
+                let (received, progress) = apply(&maps, &config, r, incarnation.unwrap_or(0)).await;
                 if let Received::Applied(n) = received {
                     tracing::debug!(map, seq, applied = n, "mesh result");
                     if n > 0 {

@@ -4,18 +4,22 @@
 //! `segment_keyframes` stored results by one segment, so its state holds a snapshot plus a
 //! short tail of results, and a restart does not decode and re-transform every result.
 //!
-//! Format (version 1): `"TMSG"`, u32 version, u64 first map_seq, u32 topologies, each u32
+//! Format (version 2): `"TMSG"`, u32 version, u64 first map_seq, u32 topologies, each u32
 //! face count + faces (3 x u32); u32 entries, each u8 kind: 0 mesh (str drone_id, u64
-//! drone_seq, str worker_id, str method, str model_id, u8 has_part; part: u32 vertices,
+//! drone_seq, str worker_id, str method, str model_id, outcome (u8: 0 stacked, 1 merged +
+//! f32 coverage + u32 added faces, 2 duplicate + f32 coverage, 3 rejected + str reason;
+//! absent in version 1, which is read as stacked), u8 has_part; part: u32 vertices,
 //! 3 x f32 each, u32 topology index, u8 has_colors + 3 x u8 each) or 1 failed (str reason).
 //! Strings are u32 length + UTF-8. Class scores are not stored yet (no mesh carries them).
+//! The paper merge's map is one mesh, not parts: its segments hold the records only, and
+//! the mesh is stored beside them as a strategy state ([`crate::store`]).
 
-use crate::state::{Applied, FrameRecord};
+use crate::state::{Applied, FrameOutcome, FrameRecord};
 use std::sync::Arc;
 use terrainmesh_geometry::merge::MapPart;
 
 const MAGIC: &[u8; 4] = b"TMSG";
-const VERSION: u32 = 1;
+const VERSION: u32 = 2;
 
 /// A segment that does not decode.
 #[derive(Debug, thiserror::Error)]
@@ -67,6 +71,25 @@ pub fn encode(first_seq: u64, entries: &[&Applied]) -> Vec<u8> {
                 put_str(&mut body, &r.worker_id);
                 put_str(&mut body, &r.method);
                 put_str(&mut body, &r.model_id);
+                match &r.outcome {
+                    FrameOutcome::Stacked => body.push(0),
+                    FrameOutcome::Merged {
+                        coverage,
+                        added_faces,
+                    } => {
+                        body.push(1);
+                        body.extend_from_slice(&coverage.to_le_bytes());
+                        put_u32(&mut body, *added_faces);
+                    }
+                    FrameOutcome::Duplicate { coverage } => {
+                        body.push(2);
+                        body.extend_from_slice(&coverage.to_le_bytes());
+                    }
+                    FrameOutcome::Rejected { reason } => {
+                        body.push(3);
+                        put_str(&mut body, reason);
+                    }
+                }
                 match &r.part {
                     None => body.push(0),
                     Some(p) => {
@@ -162,7 +185,7 @@ pub fn decode(bytes: &[u8]) -> Result<(u64, Vec<Entry>), SegmentError> {
         return Err(SegmentError("not a segment".into()));
     }
     let version = r.u32()?;
-    if version != VERSION {
+    if version != VERSION && version != 1 {
         return Err(SegmentError(format!("unknown version {version}")));
     }
     let first = r.u64()?;
@@ -186,6 +209,22 @@ pub fn decode(bytes: &[u8]) -> Result<(u64, Vec<Entry>), SegmentError> {
                 let worker_id = r.str()?;
                 let method = r.str()?;
                 let model_id = r.str()?;
+                let outcome = if version == 1 {
+                    FrameOutcome::Stacked
+                } else {
+                    match r.u8()? {
+                        0 => FrameOutcome::Stacked,
+                        1 => FrameOutcome::Merged {
+                            coverage: f32::from_bits(r.u32()?),
+                            added_faces: r.u32()?,
+                        },
+                        2 => FrameOutcome::Duplicate {
+                            coverage: f32::from_bits(r.u32()?),
+                        },
+                        3 => FrameOutcome::Rejected { reason: r.str()? },
+                        k => return Err(SegmentError(format!("unknown outcome {k}"))),
+                    }
+                };
                 let part = match r.u8()? {
                     0 => None,
                     _ => {
@@ -233,6 +272,7 @@ pub fn decode(bytes: &[u8]) -> Result<(u64, Vec<Entry>), SegmentError> {
                         method,
                         model_id,
                         part: None,
+                        outcome,
                     },
                     part,
                 }
@@ -287,6 +327,7 @@ mod tests {
             map_seq: seq,
             capture_time_ns: 0,
             world_from_camera: Pose::identity(),
+            intrinsics: terrainmesh_geometry::Intrinsics::square(64, 64.0),
             grid_n: 4,
             mesh_camera_m: mesh,
             timings: vec![],
@@ -298,11 +339,12 @@ mod tests {
 
     #[test]
     fn a_map_restored_from_segments_equals_the_map_built_from_its_results() {
-        let mut built = MapState::new("m", 9);
+        let stacking = || Box::new(terrainmesh_geometry::merge::SimpleStacking::default());
+        let mut built = MapState::new("m", 9, stacking());
         for seq in 0..10 {
             built.receive(result(seq));
         }
-        let mut restored = MapState::new("m", 9);
+        let mut restored = MapState::new("m", 9, stacking());
         for (from, to) in [(0u64, 4u64), (4, 10)] {
             let bytes = encode(from, &built.entries(from, to).expect("applied"));
             let (first, entries) = decode(&bytes).expect("decode");
@@ -313,8 +355,8 @@ mod tests {
         }
         assert_eq!(restored.progress(), built.progress());
         assert_eq!(
-            terrainmesh_geometry::gltf::parts_to_glb(restored.parts(), "m").expect("glb"),
-            terrainmesh_geometry::gltf::parts_to_glb(built.parts(), "m").expect("glb"),
+            terrainmesh_geometry::gltf::parts_to_glb(&restored.parts(), "m").expect("glb"),
+            terrainmesh_geometry::gltf::parts_to_glb(&built.parts(), "m").expect("glb"),
             "byte-identical GLB"
         );
         assert_eq!(restored.keyframes(), 9);
@@ -326,6 +368,6 @@ mod tests {
         for cut in [0, 3, 10, bytes.len() - 1] {
             assert!(decode(&bytes[..cut]).is_err(), "cut at {cut}");
         }
-        assert!(decode(b"TMSG\x02\0\0\0").is_err());
+        assert!(decode(b"TMSG\x03\0\0\0").is_err());
     }
 }

@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, Weak};
 use std::time::{Duration, Instant};
-use terrainmesh_geometry::merge::{MapPart, MergeStrategy, SimpleStacking, to_world};
+use terrainmesh_geometry::merge::{MapPart, MergeOutcome, MergeStrategy, Observation};
 use terrainmesh_proto::codec::{MapProgress, MeshResult};
 
 /// One applied keyframe. Its world mesh is not copied: it shares the map's part.
@@ -16,8 +16,34 @@ pub struct FrameRecord {
     pub method: String,
     /// Refinement model id ("" when the mesh was not refined).
     pub model_id: String,
-    /// The part the keyframe became in the map (`None` if the strategy kept none of it).
+    /// The part the keyframe became in the map (stacking; `None` for the paper merge,
+    /// whose map is one mesh).
     pub part: Option<Arc<MapPart>>,
+    pub outcome: FrameOutcome,
+}
+
+/// What merging did with a keyframe's mesh (listed in `/maps/{map}/frames`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum FrameOutcome {
+    /// Kept whole, beside the others (stacking).
+    Stacked,
+    /// Merged in: `added_faces` new faces (kept local ones and the stitch).
+    Merged { coverage: f32, added_faces: u32 },
+    /// The map already covered `coverage` of its image: nothing added.
+    Duplicate { coverage: f32 },
+    /// Nothing of it could be used.
+    Rejected { reason: String },
+}
+
+impl FrameOutcome {
+    pub fn name(&self) -> &'static str {
+        match self {
+            FrameOutcome::Stacked => "stacked",
+            FrameOutcome::Merged { .. } => "merged",
+            FrameOutcome::Duplicate { .. } => "duplicate",
+            FrameOutcome::Rejected { .. } => "rejected",
+        }
+    }
 }
 
 /// What became of one map sequence number.
@@ -65,14 +91,15 @@ pub enum Received {
 }
 
 impl MapState {
-    pub fn new(id: &str, incarnation: u64) -> Self {
+    /// A new, empty map merged by `strategy`.
+    pub fn new(id: &str, incarnation: u64, strategy: Box<dyn MergeStrategy>) -> Self {
         Self {
             id: id.to_string(),
             incarnation,
             next_seq: 0,
             pending: BTreeMap::new(),
             frames: BTreeMap::new(),
-            strategy: Box::new(SimpleStacking::default()),
+            strategy,
             version: 0,
             compacted_to: 0,
             gap_asked: None,
@@ -90,7 +117,10 @@ impl MapState {
         }
         let applied = match entry {
             crate::segment::Entry::Mesh { mut record, part } => {
-                record.part = part.map(|p| self.strategy.restore_part(p));
+                record.part = match part {
+                    Some(p) => Some(self.strategy.restore_part(p)?),
+                    None => None,
+                };
                 self.version += 1;
                 Applied::Mesh(record)
             }
@@ -123,8 +153,34 @@ impl MapState {
         while let Some(r) = self.pending.remove(&self.next_seq) {
             let entry = match r {
                 MeshResult::Mesh(m) => {
-                    let world = to_world(&m.mesh_camera_m, &m.world_from_camera);
-                    let part = self.strategy.add(&world);
+                    let _span = tracing::debug_span!(
+                        "merge",
+                        map = %self.id,
+                        seq = self.next_seq,
+                        strategy = self.strategy.name()
+                    )
+                    .entered();
+                    let outcome = self.strategy.add(&Observation {
+                        mesh_camera_m: &m.mesh_camera_m,
+                        world_from_camera: &m.world_from_camera,
+                        intrinsics: &m.intrinsics,
+                    });
+                    let part = outcome.part();
+                    let outcome = match outcome {
+                        MergeOutcome::Part(_) => FrameOutcome::Stacked,
+                        MergeOutcome::Merged {
+                            coverage,
+                            added_faces,
+                            ..
+                        } => FrameOutcome::Merged {
+                            coverage: coverage as f32,
+                            added_faces,
+                        },
+                        MergeOutcome::Duplicate { coverage, .. } => FrameOutcome::Duplicate {
+                            coverage: coverage as f32,
+                        },
+                        MergeOutcome::Rejected { reason } => FrameOutcome::Rejected { reason },
+                    };
                     self.version += 1;
                     Applied::Mesh(FrameRecord {
                         drone_id: m.id.drone_id.clone(),
@@ -133,6 +189,7 @@ impl MapState {
                         method: m.method.clone(),
                         model_id: m.model_id.clone(),
                         part,
+                        outcome,
                     })
                 }
                 MeshResult::Failure { reason, .. } => Applied::Failed { reason },
@@ -165,8 +222,8 @@ impl MapState {
             .collect()
     }
 
-    /// The map's parts (a snapshot is a clone of this: `Arc`s only).
-    pub fn parts(&self) -> &[Arc<MapPart>] {
+    /// The map's parts (a snapshot: `Arc`s only).
+    pub fn parts(&self) -> Vec<Arc<MapPart>> {
         self.strategy.parts()
     }
 
@@ -237,6 +294,7 @@ impl MapState {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use terrainmesh_geometry::merge::SimpleStacking;
     use terrainmesh_proto::ErrorCode;
 
     fn failure(seq: u64) -> MeshResult {
@@ -250,7 +308,7 @@ mod tests {
 
     #[test]
     fn a_gap_is_asked_for_after_a_while_and_again_until_filled() {
-        let mut m = MapState::new("m", 1);
+        let mut m = MapState::new("m", 1, Box::new(SimpleStacking::default()));
         let t0 = Instant::now();
         assert_eq!(m.receive(failure(0)), Received::Applied(1));
         assert_eq!(m.receive(failure(3)), Received::Applied(0));
@@ -271,7 +329,11 @@ mod tests {
 
     #[test]
     fn etags_differ_between_incarnations_of_one_map() {
-        let (a, b) = (MapState::new("m", 1), MapState::new("m", 2));
+        let stacking = || Box::new(SimpleStacking::default());
+        let (a, b) = (
+            MapState::new("m", 1, stacking()),
+            MapState::new("m", 2, stacking()),
+        );
         assert_eq!(a.version, b.version);
         assert_ne!(a.etag(), b.etag());
     }

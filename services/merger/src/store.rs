@@ -4,7 +4,9 @@
 //!
 //! Tables: `results` (map, map_seq) -> encoded `MeshResult` (the tail); `segments` (map,
 //! first map_seq) -> a [`crate::segment`] snapshot of a run of applied keyframes, which
-//! replaces their results in one transaction; `maps` map -> incarnation.
+//! replaces their results in one transaction; `states` map -> a u64 map_seq (little-endian)
+//! followed by the merge strategy's state after every keyframe below it (the paper merge's
+//! global mesh, written with each of its segments); `maps` map -> incarnation.
 
 use redb::{ReadableTable, TableDefinition};
 use std::collections::BTreeMap;
@@ -15,6 +17,7 @@ use terrainmesh_runtime::store::{Store, StoreError, fail};
 const RESULTS: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("results");
 const MAPS: TableDefinition<&str, u64> = TableDefinition::new("maps");
 const SEGMENTS: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("segments");
+const STATES: TableDefinition<&str, &[u8]> = TableDefinition::new("states");
 
 /// One stored map: its incarnation, its segments and its results, in sequence order.
 #[derive(Debug, Default)]
@@ -22,6 +25,8 @@ pub struct StoredMap {
     pub incarnation: u64,
     pub segments: Vec<(u64, Vec<u8>)>,
     pub results: Vec<(u64, Vec<u8>)>,
+    /// The strategy's state and the map_seq it is at (every seq below is in it).
+    pub state: Option<(u64, Vec<u8>)>,
 }
 
 /// The merger's store (module docs). Blocking: call from `spawn_blocking`.
@@ -65,16 +70,27 @@ impl MergerStore {
         })
     }
 
-    /// Replaces the results `first..end` of a map by one segment, in one transaction.
+    /// Replaces the results `first..end` of a map by one segment (and, for strategies
+    /// with one, the strategy's state at `end`), in one transaction.
     pub fn compact(
         &self,
         map: &str,
         first: u64,
         end: u64,
         segment: &[u8],
+        state: Option<&[u8]>,
     ) -> Result<(), StoreError> {
         let s = &*self.store;
         s.write(|t| {
+            if let Some(state) = state {
+                let mut value = Vec::with_capacity(8 + state.len());
+                value.extend_from_slice(&end.to_le_bytes());
+                value.extend_from_slice(state);
+                t.open_table(STATES)
+                    .map_err(|e| fail(s, e))?
+                    .insert(map, value.as_slice())
+                    .map_err(|e| fail(s, e))?;
+            }
             t.open_table(SEGMENTS)
                 .map_err(|e| fail(s, e))?
                 .insert((map, first), segment)
@@ -108,6 +124,18 @@ impl MergerStore {
                         .or_default()
                         .segments
                         .push((first, v.value().to_vec()));
+                }
+            }
+            if let Ok(states) = t.open_table(STATES) {
+                for e in states.iter().map_err(|e| fail(s, e))? {
+                    let (k, v) = e.map_err(|e| fail(s, e))?;
+                    let v = v.value();
+                    if v.len() >= 8 {
+                        let mut seq = [0u8; 8];
+                        seq.copy_from_slice(&v[..8]);
+                        out.entry(k.value().to_string()).or_default().state =
+                            Some((u64::from_le_bytes(seq), v[8..].to_vec()));
+                    }
                 }
             }
             let results = t.open_table(RESULTS).map_err(|e| fail(s, e))?;

@@ -243,6 +243,7 @@ async fn handle(
                     map_seq: job.map_seq,
                     capture_time_ns: kf.capture_time_ns,
                     world_from_camera: kf.world_from_camera,
+                    intrinsics: kf.intrinsics,
                     grid_n,
                     mesh_camera_m: mesh,
                     timings,

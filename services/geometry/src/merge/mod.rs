@@ -4,9 +4,98 @@
 //! map it is moved to the world frame (`V R^T + 1 p^T`, paper section III) and its winding
 //! reversed so its normals face the camera that saw it (up, for a nadir drone).
 
-use crate::{Pose, TriMesh, classes};
+use crate::{Intrinsics, Pose, TriMesh, classes};
 use nalgebra::Vector3;
 use std::sync::Arc;
+
+pub mod paper;
+
+pub use paper::{PaperMerge, PaperMergeConfig};
+
+/// One keyframe's local mesh as a merge strategy sees it.
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    /// Camera frame, metres, faces wound away from the camera.
+    pub mesh_camera_m: &'a TriMesh,
+    pub world_from_camera: &'a Pose,
+    pub intrinsics: &'a Intrinsics,
+}
+
+/// What merging one keyframe did to the map.
+#[derive(Debug, Clone, PartialEq)]
+pub enum MergeOutcome {
+    /// Stacking: the mesh became this part of the map.
+    Part(Arc<MapPart>),
+    /// The paper merge took part of the mesh in.
+    Merged {
+        /// Fraction of the image the global mesh covered before.
+        coverage: f64,
+        added_vertices: u32,
+        /// Kept local faces plus stitch faces.
+        added_faces: u32,
+        stitched_faces: u32,
+        removed_local_faces: u32,
+        /// Global vertices CPD moved.
+        moved_vertices: u32,
+        /// Boundary edges the stitch could not constrain (they crossed another).
+        skipped_constraints: u32,
+    },
+    /// The global mesh already covered the keyframe (nothing added).
+    Duplicate { coverage: f64, moved_vertices: u32 },
+    /// Nothing of the mesh could be used.
+    Rejected { reason: String },
+}
+
+impl MergeOutcome {
+    /// The part the mesh became, for strategies that keep parts per keyframe.
+    pub fn part(&self) -> Option<Arc<MapPart>> {
+        match self {
+            MergeOutcome::Part(p) => Some(p.clone()),
+            _ => None,
+        }
+    }
+}
+
+/// Which strategy a map uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MergeKind {
+    /// Every local mesh side by side (the paper's baseline).
+    Stacking,
+    /// The paper's merge ([`PaperMerge`]).
+    #[default]
+    Paper,
+}
+
+impl MergeKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            MergeKind::Stacking => "stacking",
+            MergeKind::Paper => "paper",
+        }
+    }
+
+    /// A fresh strategy of this kind.
+    pub fn strategy(self, paper: &PaperMergeConfig) -> Box<dyn MergeStrategy> {
+        match self {
+            MergeKind::Stacking => Box::new(SimpleStacking::default()),
+            MergeKind::Paper => Box::new(PaperMerge::new(*paper)),
+        }
+    }
+}
+
+impl std::str::FromStr for MergeKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "stacking" => Ok(MergeKind::Stacking),
+            "paper" | "merge" => Ok(MergeKind::Paper),
+            other => Err(format!(
+                "unknown merge strategy `{other}` (stacking or paper)"
+            )),
+        }
+    }
+}
 
 /// A local mesh in the world frame, normals facing the camera.
 pub fn to_world(local_camera_m: &TriMesh, world_from_camera: &Pose) -> TriMesh {
@@ -112,12 +201,28 @@ pub fn concat_parts(parts: &[Arc<MapPart>]) -> TriMesh {
 pub trait MergeStrategy: Send + Sync + std::fmt::Debug {
     /// Short name for logs and `/maps`.
     fn name(&self) -> &'static str;
-    /// Adds one world-frame local mesh; returns the part it became (if any).
-    fn add(&mut self, world_mesh: &TriMesh) -> Option<Arc<MapPart>>;
-    /// Puts back a part this strategy made before (restoring a stored map snapshot).
-    fn restore_part(&mut self, part: MapPart) -> Arc<MapPart>;
-    /// The merged map's parts.
-    fn parts(&self) -> &[Arc<MapPart>];
+    /// Merges one keyframe's local mesh.
+    fn add(&mut self, obs: &Observation) -> MergeOutcome;
+    /// Puts back a part this strategy made before (restoring stored per-keyframe parts);
+    /// an error for strategies that do not keep parts per keyframe.
+    fn restore_part(&mut self, part: MapPart) -> Result<Arc<MapPart>, String> {
+        drop(part);
+        Err(format!(
+            "the {} merge keeps no per-keyframe parts",
+            self.name()
+        ))
+    }
+    /// The whole state as bytes, for strategies whose map is not a list of per-keyframe
+    /// parts (`None`: the parts are the state).
+    fn encode_state(&self) -> Option<Vec<u8>> {
+        None
+    }
+    /// Replaces the map by a state [`MergeStrategy::encode_state`] made.
+    fn restore_state(&mut self, _bytes: &[u8]) -> Result<(), String> {
+        Err(format!("the {} merge has no state snapshot", self.name()))
+    }
+    /// The merged map's parts (shared, cheap to clone).
+    fn parts(&self) -> Vec<Arc<MapPart>>;
     fn vertex_count(&self) -> usize;
     fn face_count(&self) -> usize;
     /// World-frame bounds (min, max), metres; `None` while empty.
@@ -142,35 +247,17 @@ impl MergeStrategy for SimpleStacking {
         "stacking"
     }
 
-    fn add(&mut self, world_mesh: &TriMesh) -> Option<Arc<MapPart>> {
-        Some(self.restore_part(MapPart::from_world(world_mesh)))
+    fn add(&mut self, obs: &Observation) -> MergeOutcome {
+        let world = to_world(obs.mesh_camera_m, obs.world_from_camera);
+        MergeOutcome::Part(self.insert_part(MapPart::from_world(&world)))
     }
 
-    fn restore_part(&mut self, mut part: MapPart) -> Arc<MapPart> {
-        match self
-            .topologies
-            .iter()
-            .find(|t| Arc::ptr_eq(t, &part.faces) || t.as_slice() == part.faces.as_slice())
-        {
-            Some(t) => part.faces = t.clone(),
-            None => self.topologies.push(part.faces.clone()),
-        }
-        for p in &part.positions_m {
-            let (lo, hi) = self.bounds.get_or_insert((*p, *p));
-            for k in 0..3 {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
-        self.vertices += part.positions_m.len();
-        self.faces += part.faces.len();
-        let part = Arc::new(part);
-        self.parts.push(part.clone());
-        part
+    fn restore_part(&mut self, part: MapPart) -> Result<Arc<MapPart>, String> {
+        Ok(self.insert_part(part))
     }
 
-    fn parts(&self) -> &[Arc<MapPart>] {
-        &self.parts
+    fn parts(&self) -> Vec<Arc<MapPart>> {
+        self.parts.clone()
     }
 
     fn vertex_count(&self) -> usize {
@@ -192,6 +279,31 @@ impl MergeStrategy for SimpleStacking {
             .sum::<usize>()
             + self.topologies.iter().map(|t| t.len() * 12).sum::<usize>()
             + self.parts.capacity() * std::mem::size_of::<Arc<MapPart>>()
+    }
+}
+
+impl SimpleStacking {
+    fn insert_part(&mut self, mut part: MapPart) -> Arc<MapPart> {
+        match self
+            .topologies
+            .iter()
+            .find(|t| Arc::ptr_eq(t, &part.faces) || t.as_slice() == part.faces.as_slice())
+        {
+            Some(t) => part.faces = t.clone(),
+            None => self.topologies.push(part.faces.clone()),
+        }
+        for p in &part.positions_m {
+            let (lo, hi) = self.bounds.get_or_insert((*p, *p));
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        self.vertices += part.positions_m.len();
+        self.faces += part.faces.len();
+        let part = Arc::new(part);
+        self.parts.push(part.clone());
+        part
     }
 }
 
@@ -229,11 +341,17 @@ mod tests {
         );
         assert!(w.vertices.iter().all(|v| v.z.abs() < 1e-9));
         let mut s = SimpleStacking::default();
-        let a = s.add(&w).expect("part");
-        let b = s.add(&w).expect("part");
+        let k = Intrinsics::square(64, 64.0);
+        let obs = Observation {
+            mesh_camera_m: &local,
+            world_from_camera: &pose,
+            intrinsics: &k,
+        };
+        let a = s.add(&obs).part().expect("part");
+        let b = s.add(&obs).part().expect("part");
         assert!(Arc::ptr_eq(&a.faces, &b.faces), "one topology, shared");
         assert_eq!((s.vertex_count(), s.face_count()), (6, 2));
-        let merged = concat_parts(s.parts());
+        let merged = concat_parts(&s.parts());
         assert_eq!(merged.vertices.len(), 6);
         assert_eq!(merged.faces[1], [3, 4, 5].map(|i| w.faces[0][i - 3] + 3));
         assert_eq!(a.to_mesh().faces, w.faces);

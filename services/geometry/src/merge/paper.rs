@@ -1,0 +1,1411 @@
+//! The paper's merge (TerrainMesh section V-D, Fig. 4-5): one global mesh per map that
+//! grows only where keyframes see new ground.
+//!
+//! For each local mesh, in map order:
+//! 1. **Coverage.** The global faces near the keyframe (a uniform grid over world x-y
+//!    indexes every face by the cell of its centroid) are projected into its camera and
+//!    rasterized (front-facing faces only, z-buffered, at most
+//!    [`PaperMergeConfig::coverage_raster_px`] pixels on a side). If they cover at least
+//!    [`PaperMergeConfig::duplicate_coverage`] of the image, the keyframe is a duplicate.
+//! 2. **Refinement.** The visible global vertices (the source) are registered to points
+//!    sampled on the local faces that the global projection covers (the target) by
+//!    non-rigid CPD ([`crate::cpd`]); the field moves every global vertex near the
+//!    keyframe. With [`PaperMergeConfig::fuse`] (beyond the paper), a vertex moves by
+//!    `d / (n + 1)`, where `n` counts the keyframes that have seen it: its position is the
+//!    running mean of its registered observations, so the map improves as drones fly over
+//!    it again; duplicates refine the map too. Without it, vertices move by `d` (the
+//!    paper) and duplicates change nothing.
+//! 3. **Cut.** Local faces whose projection overlaps the (deformed) global projection by
+//!    more than [`OVERLAP_EPS_PX2`] are removed, so the two meshes no longer intersect
+//!    in the image plane.
+//! 4. **Stitch.** The boundary vertices and edges of both meshes (in the image plane) go
+//!    into spade's constrained Delaunay triangulation, the boundary edges as constraints.
+//!    A triangle of it becomes a new face when it lies in the region of the removed local
+//!    faces, outside both meshes, overlaps neither, keeps the mesh an oriented manifold,
+//!    and has no edge longer than [`PaperMergeConfig::max_stitch_edge_depth_frac`] of the
+//!    keyframe's median depth (no curtains across depth jumps). Its vertices already have
+//!    3D positions (global vertices, or local ones lifted by their depths and the pose).
+//!
+//! Everything is deterministic: candidate faces are processed in id order, the target
+//! sample is seeded by the map's size, and no hash map is iterated for output.
+
+use super::{MapPart, MergeOutcome, MergeStrategy, Observation};
+use crate::cpd::{self, CpdParams};
+use crate::mesh_check::{Pixel, cross2, inside_triangle, intersection_area};
+use crate::raster::{NO_FACE, Raster, rasterize_projected};
+use crate::{TriMesh, classes};
+use nalgebra::Vector3;
+use rand::SeedableRng;
+use spade::{ConstrainedDelaunayTriangulation, HasPosition, Point2, Triangulation};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+/// Two projected faces overlap when their intersection is larger than this, pixels^2.
+pub const OVERLAP_EPS_PX2: f64 = 1e-3;
+
+/// Tuning of the paper merge. Depth-relative lengths scale with the keyframe's median
+/// depth, so the merge behaves the same at every altitude.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PaperMergeConfig {
+    /// A keyframe whose image the global mesh covers at least this much is a duplicate
+    /// (the paper's 70 %).
+    pub duplicate_coverage: f64,
+    /// Longest side of the coverage raster, pixels.
+    pub coverage_raster_px: u32,
+    /// CPD's regularisation, outlier weight, tolerance and iterations (its `beta` and
+    /// initial `sigma^2` come from the depth-relative fields below).
+    pub cpd: CpdParams,
+    /// CPD kernel width as a fraction of the median depth (8 m at 100 m).
+    pub cpd_beta_depth_frac: f64,
+    /// Initial CPD `sigma` as a fraction of the median depth (3 m at 100 m): the meshes
+    /// are already aligned by the poses, so EM starts near the answer.
+    pub cpd_sigma_depth_frac: f64,
+    /// At most this many visible global vertices are CPD's source (evenly subsampled;
+    /// the field then moves every vertex).
+    pub cpd_source_points: usize,
+    /// Points sampled on the overlapped local faces as CPD's target.
+    pub cpd_target_points: usize,
+    /// Fuse repeated observations (running mean); see the module docs.
+    pub fuse: bool,
+    /// Side of the spatial index's cells, metres.
+    pub cell_m: f64,
+    /// New stitch faces with a 3D edge longer than this fraction of the median depth are
+    /// not made.
+    pub max_stitch_edge_depth_frac: f64,
+}
+
+impl Default for PaperMergeConfig {
+    fn default() -> Self {
+        Self {
+            duplicate_coverage: 0.7,
+            coverage_raster_px: 128,
+            cpd: CpdParams {
+                beta_m: 8.0,
+                lambda: 2.0,
+                w: 0.1,
+                tolerance_m2: 1e-4,
+                max_iterations: 40,
+                sigma2_init_m2: None,
+            },
+            cpd_beta_depth_frac: 0.08,
+            cpd_sigma_depth_frac: 0.03,
+            cpd_source_points: 64,
+            cpd_target_points: 128,
+            fuse: true,
+            cell_m: 16.0,
+            max_stitch_edge_depth_frac: 0.15,
+        }
+    }
+}
+
+/// The global mesh and its spatial index.
+#[derive(Debug)]
+pub struct PaperMerge {
+    config: PaperMergeConfig,
+    /// World frame, metres.
+    vertices: Vec<Vector3<f64>>,
+    /// Keyframes that observed each vertex (the fusion weight).
+    observations: Vec<u32>,
+    /// Total distance each vertex has moved since it was added, metres (bounds how far a
+    /// face may be from its index cell).
+    drift_m: Vec<f32>,
+    colors: Vec<[u8; 3]>,
+    /// Whether every merged mesh had colours (else the map has none).
+    colors_complete: bool,
+    class_scores: Vec<[f32; classes::COUNT]>,
+    scores_complete: bool,
+    faces: Vec<[u32; 3]>,
+    /// The index cell of each face (its centroid's cell when it was added).
+    face_cell: Vec<[i32; 2]>,
+    grid: HashMap<[i32; 2], Vec<u32>>,
+    /// Largest x-y extent of any face, metres.
+    max_face_extent_m: f64,
+    max_drift_m: f64,
+    bounds: Option<([f32; 3], [f32; 3])>,
+    /// The map as one part, built on demand, dropped on every change.
+    snapshot: Mutex<Option<Arc<MapPart>>>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+enum Source {
+    Global(u32),
+    Local(u32),
+}
+
+#[derive(Debug, Clone, Copy)]
+struct StitchVertex {
+    position: Point2<f64>,
+    source: Source,
+}
+
+impl HasPosition for StitchVertex {
+    type Scalar = f64;
+    fn position(&self) -> Point2<f64> {
+        self.position
+    }
+}
+
+/// Buckets of projected triangles over the image plane, for overlap queries.
+struct Buckets {
+    size_px: f64,
+    cols: i64,
+    rows: i64,
+    origin: Pixel,
+    cells: Vec<Vec<u32>>,
+}
+
+impl Buckets {
+    fn new(lo: Pixel, hi: Pixel, size_px: f64) -> Self {
+        let cols = (((hi[0] - lo[0]) / size_px).ceil() as i64).clamp(1, 4096);
+        let rows = (((hi[1] - lo[1]) / size_px).ceil() as i64).clamp(1, 4096);
+        Self {
+            size_px,
+            cols,
+            rows,
+            origin: lo,
+            cells: vec![Vec::new(); (cols * rows) as usize],
+        }
+    }
+
+    fn range(&self, t: &[Pixel; 3]) -> Option<(i64, i64, i64, i64)> {
+        let lo = [
+            t[0][0].min(t[1][0]).min(t[2][0]),
+            t[0][1].min(t[1][1]).min(t[2][1]),
+        ];
+        let hi = [
+            t[0][0].max(t[1][0]).max(t[2][0]),
+            t[0][1].max(t[1][1]).max(t[2][1]),
+        ];
+        let c0 = ((lo[0] - self.origin[0]) / self.size_px).floor() as i64;
+        let c1 = ((hi[0] - self.origin[0]) / self.size_px).floor() as i64;
+        let r0 = ((lo[1] - self.origin[1]) / self.size_px).floor() as i64;
+        let r1 = ((hi[1] - self.origin[1]) / self.size_px).floor() as i64;
+        if c1 < 0 || r1 < 0 || c0 >= self.cols || r0 >= self.rows {
+            return None;
+        }
+        Some((
+            c0.max(0),
+            c1.min(self.cols - 1),
+            r0.max(0),
+            r1.min(self.rows - 1),
+        ))
+    }
+
+    fn insert(&mut self, id: u32, t: &[Pixel; 3]) {
+        if let Some((c0, c1, r0, r1)) = self.range(t) {
+            for r in r0..=r1 {
+                for c in c0..=c1 {
+                    self.cells[(r * self.cols + c) as usize].push(id);
+                }
+            }
+        }
+    }
+
+    /// Ids whose bucket ranges meet `t`'s (sorted, deduplicated).
+    fn near(&self, t: &[Pixel; 3], out: &mut Vec<u32>) {
+        out.clear();
+        if let Some((c0, c1, r0, r1)) = self.range(t) {
+            for r in r0..=r1 {
+                for c in c0..=c1 {
+                    out.extend_from_slice(&self.cells[(r * self.cols + c) as usize]);
+                }
+            }
+        }
+        out.sort_unstable();
+        out.dedup();
+    }
+}
+
+fn overlaps_any(t: &[Pixel; 3], tris: &[[Pixel; 3]], b: &Buckets, scratch: &mut Vec<u32>) -> bool {
+    b.near(t, scratch);
+    scratch
+        .iter()
+        .any(|&i| intersection_area(*t, tris[i as usize]) > OVERLAP_EPS_PX2)
+}
+
+fn inside_any(p: Pixel, tris: &[[Pixel; 3]], b: &Buckets, scratch: &mut Vec<u32>) -> bool {
+    b.near(&[p, p, p], scratch);
+    scratch
+        .iter()
+        .any(|&i| inside_triangle(p, tris[i as usize]))
+}
+
+fn edge_key(a: u32, b: u32) -> [u32; 2] {
+    [a.min(b), a.max(b)]
+}
+
+impl PaperMerge {
+    pub fn new(config: PaperMergeConfig) -> Self {
+        Self {
+            config,
+            vertices: Vec::new(),
+            observations: Vec::new(),
+            drift_m: Vec::new(),
+            colors: Vec::new(),
+            colors_complete: true,
+            class_scores: Vec::new(),
+            scores_complete: true,
+            faces: Vec::new(),
+            face_cell: Vec::new(),
+            grid: HashMap::new(),
+            max_face_extent_m: 0.0,
+            max_drift_m: 0.0,
+            bounds: None,
+            snapshot: Mutex::new(None),
+        }
+    }
+
+    pub fn config(&self) -> &PaperMergeConfig {
+        &self.config
+    }
+
+    /// The global mesh (world frame; attributes only when every merged mesh had them).
+    pub fn mesh(&self) -> TriMesh {
+        TriMesh {
+            vertices: self.vertices.clone(),
+            faces: self.faces.clone(),
+            colors: (self.colors_complete && !self.vertices.is_empty())
+                .then(|| self.colors.clone()),
+            uvs: None,
+            class_scores: (self.scores_complete && !self.vertices.is_empty())
+                .then(|| self.class_scores.clone()),
+        }
+    }
+
+    fn cell_of(&self, p: &Vector3<f64>) -> [i32; 2] {
+        [
+            (p.x / self.config.cell_m).floor() as i32,
+            (p.y / self.config.cell_m).floor() as i32,
+        ]
+    }
+
+    fn index_face(&mut self, fi: u32) {
+        let f = self.faces[fi as usize];
+        let [a, b, c] = f.map(|i| self.vertices[i as usize]);
+        let centroid = (a + b + c) / 3.0;
+        let extent = (a.x.max(b.x).max(c.x) - a.x.min(b.x).min(c.x))
+            .max(a.y.max(b.y).max(c.y) - a.y.min(b.y).min(c.y));
+        self.max_face_extent_m = self.max_face_extent_m.max(extent);
+        let cell = self.cell_of(&centroid);
+        self.face_cell.push(cell);
+        self.grid.entry(cell).or_default().push(fi);
+    }
+
+    /// Faces whose centroid cell meets the x-y box `lo..hi` (sorted by id).
+    fn faces_in(&self, lo: [f64; 2], hi: [f64; 2]) -> Vec<u32> {
+        let c0 = [
+            (lo[0] / self.config.cell_m).floor() as i64,
+            (lo[1] / self.config.cell_m).floor() as i64,
+        ];
+        let c1 = [
+            (hi[0] / self.config.cell_m).floor() as i64,
+            (hi[1] / self.config.cell_m).floor() as i64,
+        ];
+        let span = (c1[0] - c0[0] + 1).max(0) as u64 * (c1[1] - c0[1] + 1).max(0) as u64;
+        let mut out = Vec::new();
+        if span > self.grid.len() as u64 {
+            for (cell, faces) in &self.grid {
+                let (x, y) = (cell[0] as i64, cell[1] as i64);
+                if x >= c0[0] && x <= c1[0] && y >= c0[1] && y <= c1[1] {
+                    out.extend_from_slice(faces);
+                }
+            }
+        } else {
+            for x in c0[0]..=c1[0] {
+                for y in c0[1]..=c1[1] {
+                    if let Some(f) = self.grid.get(&[x as i32, y as i32]) {
+                        out.extend_from_slice(f);
+                    }
+                }
+            }
+        }
+        out.sort_unstable();
+        out
+    }
+
+    fn grow_bounds(&mut self, p: &Vector3<f64>) {
+        let q = [p.x as f32, p.y as f32, p.z as f32];
+        let (lo, hi) = self.bounds.get_or_insert((q, q));
+        for k in 0..3 {
+            lo[k] = lo[k].min(q[k]);
+            hi[k] = hi[k].max(q[k]);
+        }
+    }
+
+    fn recompute_bounds(&mut self) {
+        self.bounds = None;
+        for i in 0..self.vertices.len() {
+            let p = self.vertices[i];
+            self.grow_bounds(&p);
+        }
+    }
+
+    fn merge(&mut self, obs: &Observation) -> MergeOutcome {
+        let cfg = self.config;
+        let k = obs.intrinsics;
+        let pose = obs.world_from_camera;
+        let local = obs.mesh_camera_m;
+        let (w_px, h_px) = (k.width as f64, k.height as f64);
+        let project = |c: &Vector3<f64>| -> Option<[f64; 3]> {
+            (c.z > crate::raster::NEAR_PLANE_M && c.x.is_finite() && c.y.is_finite())
+                .then(|| [k.cx + k.fx * c.x / c.z, k.cy + k.fy * c.y / c.z, c.z])
+        };
+        // The local mesh in the world and in its image, faces wound to face the camera
+        // (front-facing: negative cross2 in image coordinates).
+        let local_world: Vec<Vector3<f64>> = local
+            .vertices
+            .iter()
+            .map(|v| pose.world_from_camera(v))
+            .collect();
+        let local_px: Vec<Option<[f64; 3]>> = local.vertices.iter().map(project).collect();
+        let mut local_faces: Vec<[u32; 3]> = Vec::new();
+        let mut local_tris: Vec<[Pixel; 3]> = Vec::new();
+        for f in &local.faces {
+            let f = [f[0], f[2], f[1]];
+            let p = f.map(|i| local_px.get(i as usize).copied().flatten());
+            if let [Some(a), Some(b), Some(c)] = p {
+                let t = [[a[0], a[1]], [b[0], b[1]], [c[0], c[1]]];
+                if cross2(t[0], t[1], t[2]) < -1e-9 {
+                    local_faces.push(f);
+                    local_tris.push(t);
+                }
+            }
+        }
+        if local_faces.is_empty() {
+            return MergeOutcome::Rejected {
+                reason: "no face of the local mesh is in front of its camera".into(),
+            };
+        }
+        let mut depths: Vec<f64> = local_px.iter().flatten().map(|p| p[2]).collect();
+        depths.sort_by(f64::total_cmp);
+        let depth_m = depths[depths.len() / 2];
+
+        // 1. Coverage: the global faces near the keyframe, projected.
+        let Some((lo, hi)) = bounds_xy(&local_world) else {
+            return MergeOutcome::Rejected {
+                reason: "the local mesh has no vertices".into(),
+            };
+        };
+        let margin = 2.0 * self.max_face_extent_m + self.max_drift_m + self.config.cell_m;
+        let candidates = self.faces_in(
+            [lo[0] - margin, lo[1] - margin],
+            [hi[0] + margin, hi[1] + margin],
+        );
+        // Candidate vertices (slots in first-seen order of sorted faces).
+        let mut slot_of: HashMap<u32, u32> = HashMap::new();
+        let mut slot_vertex: Vec<u32> = Vec::new();
+        for &fi in &candidates {
+            for &v in &self.faces[fi as usize] {
+                slot_of.entry(v).or_insert_with(|| {
+                    slot_vertex.push(v);
+                    (slot_vertex.len() - 1) as u32
+                });
+            }
+        }
+        let project_slots = |vertices: &[Vector3<f64>]| -> Vec<Option<[f64; 3]>> {
+            slot_vertex
+                .iter()
+                .map(|&v| project(&pose.camera_from_world(&vertices[v as usize])))
+                .collect()
+        };
+        let mut slot_px = project_slots(&self.vertices);
+        let front = |faces: &[[u32; 3]], slot_px: &[Option<[f64; 3]>]| {
+            front_faces(faces, &candidates, &slot_of, slot_px, [w_px, h_px])
+        };
+        let front_before = front(&self.faces, &slot_px);
+        let scale = (cfg.coverage_raster_px as f64 / w_px.max(h_px)).min(1.0);
+        let (rw, rh) = (
+            ((w_px * scale).ceil() as u32).max(1),
+            ((h_px * scale).ceil() as u32).max(1),
+        );
+        let mut raster = Raster::new(rw, rh);
+        let scaled: Vec<[f64; 3]> = slot_px
+            .iter()
+            .map(|p| match p {
+                Some(p) => [p[0] * scale, p[1] * scale, 1.0 / p[2]],
+                None => [f64::NAN; 3],
+            })
+            .collect();
+        let raster_faces: Vec<[u32; 3]> = front_before.iter().map(|f| f.2).collect();
+        rasterize_projected(&scaled, &raster_faces, 0, &mut raster);
+        let coverage = raster.coverage();
+        let duplicate = coverage >= cfg.duplicate_coverage;
+
+        // 2. Refinement by CPD.
+        let mut moved_vertices = 0u32;
+        if !raster_faces.is_empty() && (!duplicate || cfg.fuse) {
+            moved_vertices = self.refine(
+                &raster,
+                scale,
+                &slot_px,
+                &slot_vertex,
+                depth_m,
+                &local_world,
+                &local_tris,
+                &local_faces,
+            );
+            if moved_vertices > 0 {
+                slot_px = project_slots(&self.vertices);
+            }
+        }
+        if duplicate {
+            if moved_vertices > 0 {
+                self.invalidate();
+            }
+            return MergeOutcome::Duplicate {
+                coverage,
+                moved_vertices,
+            };
+        }
+
+        // 3. Cut: local faces overlapping the (deformed) global projection go.
+        let front_now = front(&self.faces, &slot_px);
+        let global_tris: Vec<[Pixel; 3]> = front_now.iter().map(|f| f.1).collect();
+        let view_lo = [-w_px, -h_px];
+        let view_hi = [2.0 * w_px, 2.0 * h_px];
+        let bucket_px = (w_px.max(h_px) / 32.0).max(4.0);
+        let mut global_buckets = Buckets::new(view_lo, view_hi, bucket_px);
+        for (i, t) in global_tris.iter().enumerate() {
+            global_buckets.insert(i as u32, t);
+        }
+        let mut scratch = Vec::new();
+        let mut kept = Vec::new();
+        let mut removed = Vec::new();
+        for (i, t) in local_tris.iter().enumerate() {
+            if overlaps_any(t, &global_tris, &global_buckets, &mut scratch) {
+                removed.push(i);
+            } else {
+                kept.push(i);
+            }
+        }
+
+        // 4. Stitch in the image plane.
+        let mut new_faces: Vec<[Source; 3]> = Vec::new();
+        let mut skipped_constraints = 0u32;
+        if !removed.is_empty() && !kept.is_empty() && !global_tris.is_empty() {
+            let (faces, skipped) = self.stitch(
+                &front_now,
+                &candidates,
+                &slot_px,
+                &slot_of,
+                &local_faces,
+                &local_tris,
+                &local_px,
+                &local_world,
+                &kept,
+                &removed,
+                &global_tris,
+                &global_buckets,
+                depth_m,
+                [w_px, h_px],
+            );
+            new_faces = faces;
+            skipped_constraints = skipped;
+        }
+
+        // Append the kept local faces and the stitch.
+        let mut local_to_global: HashMap<u32, u32> = HashMap::new();
+        let colors_ok = local
+            .colors
+            .as_ref()
+            .is_some_and(|c| c.len() == local.vertices.len());
+        let scores_ok = local
+            .class_scores
+            .as_ref()
+            .is_some_and(|c| c.len() == local.vertices.len());
+        if self.vertices.is_empty() {
+            self.colors_complete = colors_ok;
+            self.scores_complete = scores_ok;
+        } else {
+            self.colors_complete &= colors_ok;
+            self.scores_complete &= scores_ok;
+        }
+        let first_new_face = self.faces.len() as u32;
+        let mut map_local = |this: &mut Self, l: u32| -> u32 {
+            *local_to_global.entry(l).or_insert_with(|| {
+                let p = local_world[l as usize];
+                this.vertices.push(p);
+                this.observations.push(1);
+                this.drift_m.push(0.0);
+                this.colors.push(
+                    local
+                        .colors
+                        .as_ref()
+                        .filter(|_| colors_ok)
+                        .map_or([0; 3], |c| c[l as usize]),
+                );
+                this.class_scores.push(
+                    local
+                        .class_scores
+                        .as_ref()
+                        .filter(|_| scores_ok)
+                        .map_or([0.0; classes::COUNT], |c| c[l as usize]),
+                );
+                this.grow_bounds(&p);
+                (this.vertices.len() - 1) as u32
+            })
+        };
+        for &i in &kept {
+            let f = local_faces[i].map(|l| map_local(self, l));
+            self.faces.push(f);
+        }
+        let stitched = new_faces.len() as u32;
+        for f in &new_faces {
+            let g = f.map(|s| match s {
+                Source::Global(v) => v,
+                Source::Local(l) => map_local(self, l),
+            });
+            self.faces.push(g);
+        }
+        for fi in first_new_face..self.faces.len() as u32 {
+            self.index_face(fi);
+        }
+        self.invalidate();
+        MergeOutcome::Merged {
+            coverage,
+            added_vertices: local_to_global.len() as u32,
+            added_faces: kept.len() as u32 + stitched,
+            stitched_faces: stitched,
+            removed_local_faces: removed.len() as u32,
+            moved_vertices,
+            skipped_constraints,
+        }
+    }
+
+    /// CPD from the visible global vertices to samples of the overlapped local faces, then
+    /// the field applied to every candidate vertex. Returns how many moved.
+    #[allow(clippy::too_many_arguments)]
+    fn refine(
+        &mut self,
+        raster: &Raster,
+        scale: f64,
+        slot_px: &[Option<[f64; 3]>],
+        slot_vertex: &[u32],
+        depth_m: f64,
+        local_world: &[Vector3<f64>],
+        local_tris: &[[Pixel; 3]],
+        local_faces: &[[u32; 3]],
+    ) -> u32 {
+        let cfg = self.config;
+        let (rw, rh) = (raster.width as i64, raster.height as i64);
+        let covered_depth = |p: Pixel| -> Option<f32> {
+            let (c, r) = ((p[0] * scale).floor() as i64, (p[1] * scale).floor() as i64);
+            if c < 0 || r < 0 || c >= rw || r >= rh {
+                return None;
+            }
+            let i = (r * rw + c) as usize;
+            (raster.face[i] != NO_FACE).then_some(raster.depth_m[i])
+        };
+        // Source: global vertices in the image, not hidden behind other global faces.
+        let mut visible: Vec<u32> = Vec::new();
+        for (s, p) in slot_px.iter().enumerate() {
+            if let Some(p) = p
+                && let Some(d) = covered_depth([p[0], p[1]])
+                && p[2] <= d as f64 * 1.02 + 0.05
+            {
+                visible.push(s as u32);
+            }
+        }
+        // Target: points on the local faces that the global projection covers.
+        let overlapped: Vec<usize> = local_tris
+            .iter()
+            .enumerate()
+            .filter(|(_, t)| {
+                let c = [
+                    (t[0][0] + t[1][0] + t[2][0]) / 3.0,
+                    (t[0][1] + t[1][1] + t[2][1]) / 3.0,
+                ];
+                covered_depth(c).is_some()
+            })
+            .map(|(i, _)| i)
+            .collect();
+        if visible.len() < 4 || overlapped.is_empty() {
+            return 0;
+        }
+        let mut overlap_mesh = TriMesh::new(
+            local_world.to_vec(),
+            overlapped.iter().map(|&i| local_faces[i]).collect(),
+        );
+        overlap_mesh.vertices.shrink_to_fit();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+            0x7e44a1 ^ (self.vertices.len() as u64) << 20 ^ self.faces.len() as u64,
+        );
+        let Ok(samples) = overlap_mesh.sample_surface(cfg.cpd_target_points, &mut rng) else {
+            return 0;
+        };
+        let target: Vec<Vector3<f64>> = samples
+            .iter()
+            .map(|p| Vector3::new(p[0], p[1], p[2]))
+            .collect();
+        let stride = visible.len().div_ceil(cfg.cpd_source_points.max(1));
+        let source: Vec<Vector3<f64>> = visible
+            .iter()
+            .step_by(stride.max(1))
+            .map(|&s| self.vertices[slot_vertex[s as usize] as usize])
+            .collect();
+        let params = CpdParams {
+            beta_m: cfg.cpd_beta_depth_frac * depth_m,
+            sigma2_init_m2: Some((cfg.cpd_sigma_depth_frac * depth_m).powi(2)),
+            ..cfg.cpd
+        };
+        let Ok(field) = cpd::register(&source, &target, &params) else {
+            return 0;
+        };
+        let mut moved = 0;
+        let mut is_visible = vec![false; slot_vertex.len()];
+        for &s in &visible {
+            is_visible[s as usize] = true;
+        }
+        for (s, &v) in slot_vertex.iter().enumerate() {
+            let v = v as usize;
+            let d = field.displacement(&self.vertices[v]);
+            let step = if cfg.fuse {
+                d / (self.observations[v] as f64 + 1.0)
+            } else {
+                d
+            };
+            let len = step.norm();
+            if !(len > 1e-9) || !len.is_finite() {
+                continue;
+            }
+            self.vertices[v] += step;
+            self.drift_m[v] += len as f32;
+            self.max_drift_m = self.max_drift_m.max(self.drift_m[v] as f64);
+            if is_visible[s] {
+                self.observations[v] = self.observations[v].saturating_add(1);
+            }
+            moved += 1;
+        }
+        if moved > 0 {
+            // Bounds only grow on the fly; a moved vertex may leave them.
+            self.recompute_bounds();
+        }
+        moved
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn stitch(
+        &self,
+        front: &[(u32, [Pixel; 3], [u32; 3])],
+        candidates: &[u32],
+        slot_px: &[Option<[f64; 3]>],
+        slot_of: &HashMap<u32, u32>,
+        local_faces: &[[u32; 3]],
+        local_tris: &[[Pixel; 3]],
+        local_px: &[Option<[f64; 3]>],
+        local_world: &[Vector3<f64>],
+        kept: &[usize],
+        removed: &[usize],
+        global_tris: &[[Pixel; 3]],
+        global_buckets: &Buckets,
+        depth_m: f64,
+        image_px: [f64; 2],
+    ) -> (Vec<[Source; 3]>, u32) {
+        let (w_px, h_px) = (image_px[0], image_px[1]);
+        // Directed and undirected edges of the global candidates and the kept local faces.
+        let mut directed: HashMap<(Source, Source), ()> = HashMap::new();
+        let mut undirected_global: HashMap<[u32; 2], u32> = HashMap::new();
+        for &fi in candidates {
+            let f = self.faces[fi as usize];
+            for e in 0..3 {
+                let (a, b) = (f[e], f[(e + 1) % 3]);
+                directed.insert((Source::Global(a), Source::Global(b)), ());
+                *undirected_global.entry(edge_key(a, b)).or_default() += 1;
+            }
+        }
+        let mut undirected_local: HashMap<[u32; 2], u32> = HashMap::new();
+        for &i in kept {
+            let f = local_faces[i];
+            for e in 0..3 {
+                let (a, b) = (f[e], f[(e + 1) % 3]);
+                directed.insert((Source::Local(a), Source::Local(b)), ());
+                *undirected_local.entry(edge_key(a, b)).or_default() += 1;
+            }
+        }
+        // Boundary edges in this view, in a deterministic order: edges of one front face
+        // only (the mesh's boundary, and silhouettes where the neighbour faces away; the
+        // latter are constraints but no stitch face attaches to them, see below).
+        let mut undirected_front: HashMap<[u32; 2], u32> = HashMap::new();
+        for &(fi, _, _) in front {
+            let f = self.faces[fi as usize];
+            for e in 0..3 {
+                *undirected_front
+                    .entry(edge_key(f[e], f[(e + 1) % 3]))
+                    .or_default() += 1;
+            }
+        }
+        let mut global_boundary: Vec<[u32; 2]> = Vec::new();
+        for &(fi, _, _) in front {
+            let f = self.faces[fi as usize];
+            for e in 0..3 {
+                let (a, b) = (f[e], f[(e + 1) % 3]);
+                if undirected_front[&edge_key(a, b)] == 1 {
+                    global_boundary.push([a, b]);
+                }
+            }
+        }
+        let mut local_boundary: Vec<[u32; 2]> = Vec::new();
+        for &i in kept {
+            let f = local_faces[i];
+            for e in 0..3 {
+                let (a, b) = (f[e], f[(e + 1) % 3]);
+                if undirected_local[&edge_key(a, b)] == 1 {
+                    local_boundary.push([a, b]);
+                }
+            }
+        }
+        // Only the global boundary near the image matters.
+        let pad = 0.25 * w_px.max(h_px);
+        let near_image =
+            |p: Pixel| p[0] > -pad && p[0] < w_px + pad && p[1] > -pad && p[1] < h_px + pad;
+        let gpx = |v: u32| -> Pixel {
+            let p = slot_px[slot_of[&v] as usize].unwrap_or([f64::NAN; 3]);
+            [p[0], p[1]]
+        };
+        let lpx = |l: u32| -> Pixel {
+            let p = local_px[l as usize].unwrap_or([f64::NAN; 3]);
+            [p[0], p[1]]
+        };
+        global_boundary.retain(|e| near_image(gpx(e[0])) || near_image(gpx(e[1])));
+
+        let mut cdt = ConstrainedDelaunayTriangulation::<StitchVertex>::new();
+        let mut handle_of: HashMap<(bool, u32), spade::handles::FixedVertexHandle> = HashMap::new();
+        let mut conflicted: Vec<bool> = Vec::new();
+        let mut insert = |cdt: &mut ConstrainedDelaunayTriangulation<StitchVertex>,
+                          conflicted: &mut Vec<bool>,
+                          source: Source,
+                          p: Pixel| {
+            let key = match source {
+                Source::Global(v) => (true, v),
+                Source::Local(l) => (false, l),
+            };
+            if let Some(h) = handle_of.get(&key) {
+                return Some(*h);
+            }
+            let before = cdt.num_vertices();
+            let h = cdt
+                .insert(StitchVertex {
+                    position: Point2::new(p[0], p[1]),
+                    source,
+                })
+                .ok()?;
+            if cdt.num_vertices() == before {
+                // Same position as a vertex of another source: faces using it are unusable.
+                if conflicted.len() <= h.index() {
+                    conflicted.resize(h.index() + 1, false);
+                }
+                conflicted[h.index()] = true;
+            }
+            handle_of.insert(key, h);
+            Some(h)
+        };
+        let mut edges: Vec<(
+            spade::handles::FixedVertexHandle,
+            spade::handles::FixedVertexHandle,
+        )> = Vec::new();
+        for e in &global_boundary {
+            let a = insert(&mut cdt, &mut conflicted, Source::Global(e[0]), gpx(e[0]));
+            let b = insert(&mut cdt, &mut conflicted, Source::Global(e[1]), gpx(e[1]));
+            if let (Some(a), Some(b)) = (a, b) {
+                edges.push((a, b));
+            }
+        }
+        for e in &local_boundary {
+            let a = insert(&mut cdt, &mut conflicted, Source::Local(e[0]), lpx(e[0]));
+            let b = insert(&mut cdt, &mut conflicted, Source::Local(e[1]), lpx(e[1]));
+            if let (Some(a), Some(b)) = (a, b) {
+                edges.push((a, b));
+            }
+        }
+        let mut skipped = 0u32;
+        for (a, b) in edges {
+            if a != b && cdt.try_add_constraint(a, b).is_empty() && !cdt.exists_constraint(a, b) {
+                skipped += 1;
+            }
+        }
+        // Region tests.
+        let kept_tris: Vec<[Pixel; 3]> = kept.iter().map(|&i| local_tris[i]).collect();
+        let removed_tris: Vec<[Pixel; 3]> = removed.iter().map(|&i| local_tris[i]).collect();
+        let lo = [-w_px, -h_px];
+        let hi = [2.0 * w_px, 2.0 * h_px];
+        let bucket_px = (w_px.max(h_px) / 32.0).max(4.0);
+        let mut kept_buckets = Buckets::new(lo, hi, bucket_px);
+        for (i, t) in kept_tris.iter().enumerate() {
+            kept_buckets.insert(i as u32, t);
+        }
+        let mut removed_buckets = Buckets::new(lo, hi, bucket_px);
+        for (i, t) in removed_tris.iter().enumerate() {
+            removed_buckets.insert(i as u32, t);
+        }
+        let world_of = |s: Source| -> Vector3<f64> {
+            match s {
+                Source::Global(v) => self.vertices[v as usize],
+                Source::Local(l) => local_world[l as usize],
+            }
+        };
+        let max_edge_m = self.config.max_stitch_edge_depth_frac * depth_m;
+        let mut out = Vec::new();
+        let mut scratch = Vec::new();
+        let mut undirected_new: HashMap<(Source, Source), u32> = HashMap::new();
+        let ukey = |a: Source, b: Source| {
+            let rank = |s: Source| match s {
+                Source::Global(v) => (0u8, v),
+                Source::Local(l) => (1u8, l),
+            };
+            if rank(a) <= rank(b) { (a, b) } else { (b, a) }
+        };
+        let existing_count = |a: Source, b: Source| -> u32 {
+            match (a, b) {
+                (Source::Global(x), Source::Global(y)) => {
+                    undirected_global.get(&edge_key(x, y)).copied().unwrap_or(0)
+                }
+                (Source::Local(x), Source::Local(y)) => {
+                    undirected_local.get(&edge_key(x, y)).copied().unwrap_or(0)
+                }
+                _ => 0,
+            }
+        };
+        let mut faces: Vec<_> = cdt.inner_faces().collect();
+        faces.sort_by_key(|f| f.fix().index());
+        for face in faces {
+            let vs = face.vertices();
+            if vs
+                .iter()
+                .any(|v| conflicted.get(v.fix().index()).copied().unwrap_or(false))
+            {
+                continue;
+            }
+            // spade's counter-clockwise (x right, y up) is clockwise on screen: reverse it
+            // to face the camera.
+            let src = [
+                vs[0].data().source,
+                vs[2].data().source,
+                vs[1].data().source,
+            ];
+            let t = [
+                [vs[0].position().x, vs[0].position().y],
+                [vs[2].position().x, vs[2].position().y],
+                [vs[1].position().x, vs[1].position().y],
+            ];
+            if !(cross2(t[0], t[1], t[2]) < -1e-9) {
+                continue;
+            }
+            let centroid = [
+                (t[0][0] + t[1][0] + t[2][0]) / 3.0,
+                (t[0][1] + t[1][1] + t[2][1]) / 3.0,
+            ];
+            if !inside_any(centroid, &removed_tris, &removed_buckets, &mut scratch)
+                || overlaps_any(&t, global_tris, global_buckets, &mut scratch)
+                || overlaps_any(&t, &kept_tris, &kept_buckets, &mut scratch)
+            {
+                continue;
+            }
+            let p = src.map(world_of);
+            if (0..3).any(|e| (p[e] - p[(e + 1) % 3]).norm() > max_edge_m) {
+                continue;
+            }
+            // Orientation and manifoldness: no directed edge twice, at most two faces an edge.
+            let ok = (0..3).all(|e| {
+                let (a, b) = (src[e], src[(e + 1) % 3]);
+                !directed.contains_key(&(a, b))
+                    && existing_count(a, b) + undirected_new.get(&ukey(a, b)).copied().unwrap_or(0)
+                        < 2
+            });
+            if !ok {
+                continue;
+            }
+            for e in 0..3 {
+                let (a, b) = (src[e], src[(e + 1) % 3]);
+                directed.insert((a, b), ());
+                *undirected_new.entry(ukey(a, b)).or_default() += 1;
+            }
+            out.push(src);
+        }
+        // A stitch face that touches a vertex only at its corner would glue two fans at it
+        // (a bowtie): drop the new faces at such vertices until every vertex is manifold.
+        let mut incident: HashMap<Source, Vec<[Source; 3]>> = HashMap::new();
+        for f in &out {
+            for v in f {
+                incident.entry(*v).or_default();
+            }
+        }
+        let existing_faces = candidates
+            .iter()
+            .map(|&fi| self.faces[fi as usize].map(Source::Global))
+            .chain(kept.iter().map(|&i| local_faces[i].map(Source::Local)));
+        for f in existing_faces {
+            for v in &f {
+                if let Some(list) = incident.get_mut(v) {
+                    list.push(f);
+                }
+            }
+        }
+        loop {
+            let mut bad: Vec<Source> = Vec::new();
+            let mut touched: Vec<Source> = out.iter().flatten().copied().collect();
+            touched.sort_by_key(|s| match s {
+                Source::Global(v) => (0u8, *v),
+                Source::Local(l) => (1u8, *l),
+            });
+            touched.dedup();
+            for v in touched {
+                let fan: Vec<[Source; 3]> = incident[&v]
+                    .iter()
+                    .copied()
+                    .chain(out.iter().copied().filter(|f| f.contains(&v)))
+                    .collect();
+                if !single_fan(v, &fan) {
+                    bad.push(v);
+                }
+            }
+            if bad.is_empty() {
+                break;
+            }
+            out.retain(|f| !f.iter().any(|v| bad.contains(v)));
+        }
+        (out, skipped)
+    }
+
+    fn invalidate(&mut self) {
+        *self.snapshot.lock().unwrap_or_else(|p| p.into_inner()) = None;
+    }
+}
+
+/// Whether the faces around vertex `v` form one fan (their opposite edges make one path
+/// or one cycle).
+fn single_fan(v: Source, faces: &[[Source; 3]]) -> bool {
+    let mut links: Vec<(Source, Source)> = Vec::new();
+    for f in faces {
+        if let Some(k) = f.iter().position(|x| *x == v) {
+            links.push((f[(k + 1) % 3], f[(k + 2) % 3]));
+        }
+    }
+    let mut nodes: Vec<Source> = links.iter().flat_map(|(a, b)| [*a, *b]).collect();
+    let rank = |s: &Source| match s {
+        Source::Global(x) => (0u8, *x),
+        Source::Local(x) => (1u8, *x),
+    };
+    nodes.sort_by_key(rank);
+    nodes.dedup();
+    let at = |s: &Source| nodes.binary_search_by_key(&rank(s), rank).unwrap_or(0);
+    let mut degree = vec![0u32; nodes.len()];
+    let mut parent: Vec<usize> = (0..nodes.len()).collect();
+    fn root(p: &mut [usize], mut i: usize) -> usize {
+        while p[i] != i {
+            p[i] = p[p[i]];
+            i = p[i];
+        }
+        i
+    }
+    for (a, b) in &links {
+        let (i, j) = (at(a), at(b));
+        degree[i] += 1;
+        degree[j] += 1;
+        let (ri, rj) = (root(&mut parent, i), root(&mut parent, j));
+        parent[ri] = rj;
+    }
+    if degree.iter().any(|d| *d > 2) {
+        return false;
+    }
+    let first = root(&mut parent, 0);
+    (1..nodes.len()).all(|i| root(&mut parent, i) == first)
+}
+
+/// The candidate faces that face the camera with every vertex in front of it and some
+/// of them near the image: (face id, projected triangle, vertex slots).
+fn front_faces(
+    faces: &[[u32; 3]],
+    candidates: &[u32],
+    slot_of: &HashMap<u32, u32>,
+    slot_px: &[Option<[f64; 3]>],
+    image_px: [f64; 2],
+) -> Vec<(u32, [Pixel; 3], [u32; 3])> {
+    let [w, h] = image_px;
+    let mut out = Vec::new();
+    for &fi in candidates {
+        let s = faces[fi as usize].map(|v| slot_of[&v]);
+        if let [Some(a), Some(b), Some(c)] = s.map(|i| slot_px[i as usize]) {
+            let t = [[a[0], a[1]], [b[0], b[1]], [c[0], c[1]]];
+            let in_view = t.iter().any(|p| p[0] > -w && p[0] < 2.0 * w)
+                && t.iter().any(|p| p[1] > -h && p[1] < 2.0 * h);
+            if in_view && cross2(t[0], t[1], t[2]) < -1e-9 {
+                out.push((fi, t, s));
+            }
+        }
+    }
+    out
+}
+
+fn bounds_xy(points: &[Vector3<f64>]) -> Option<([f64; 2], [f64; 2])> {
+    let first = points.first()?;
+    let mut lo = [first.x, first.y];
+    let mut hi = lo;
+    for p in points {
+        lo = [lo[0].min(p.x), lo[1].min(p.y)];
+        hi = [hi[0].max(p.x), hi[1].max(p.y)];
+    }
+    Some((lo, hi))
+}
+
+impl MergeStrategy for PaperMerge {
+    fn name(&self) -> &'static str {
+        "paper"
+    }
+
+    fn add(&mut self, obs: &Observation) -> MergeOutcome {
+        self.merge(obs)
+    }
+
+    fn parts(&self) -> Vec<Arc<MapPart>> {
+        if self.faces.is_empty() {
+            return Vec::new();
+        }
+        let mut snap = self.snapshot.lock().unwrap_or_else(|p| p.into_inner());
+        let part = snap.get_or_insert_with(|| Arc::new(MapPart::from_world(&self.mesh())));
+        vec![part.clone()]
+    }
+
+    fn vertex_count(&self) -> usize {
+        self.vertices.len()
+    }
+
+    fn face_count(&self) -> usize {
+        self.faces.len()
+    }
+
+    fn bounds(&self) -> Option<([f32; 3], [f32; 3])> {
+        self.bounds
+    }
+
+    fn heap_bytes(&self) -> usize {
+        let per_vertex = 24 + 4 + 4 + 3 + 4 * classes::COUNT;
+        let per_face = 12 + 8 + 4;
+        self.vertices.capacity() * per_vertex
+            + self.faces.capacity() * per_face
+            + self.grid.len() * 48
+            + self
+                .snapshot
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .as_ref()
+                .map_or(0, |p| p.own_heap_bytes() + p.faces.len() * 12)
+    }
+
+    fn encode_state(&self) -> Option<Vec<u8>> {
+        Some(self.encode())
+    }
+
+    fn restore_state(&mut self, bytes: &[u8]) -> Result<(), String> {
+        self.decode(bytes)
+    }
+}
+
+const STATE_MAGIC: &[u8; 4] = b"TMPM";
+const STATE_VERSION: u32 = 1;
+
+impl PaperMerge {
+    /// The global mesh, exactly (f64 positions, fusion weights, index cells), in a
+    /// little-endian binary format: `"TMPM"`, u32 version, u8 colors_complete, u8
+    /// scores_complete, f64 max_face_extent, f64 max_drift, u32 vertices, each 3 x f64 +
+    /// u32 observations + f32 drift + 3 x u8 colour + 5 x f32 scores, u32 faces, each 3 x
+    /// u32 + 2 x i32 cell.
+    pub fn encode(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(64 + self.vertices.len() * 63 + self.faces.len() * 20);
+        out.extend_from_slice(STATE_MAGIC);
+        out.extend_from_slice(&STATE_VERSION.to_le_bytes());
+        out.push(self.colors_complete as u8);
+        out.push(self.scores_complete as u8);
+        out.extend_from_slice(&self.max_face_extent_m.to_le_bytes());
+        out.extend_from_slice(&self.max_drift_m.to_le_bytes());
+        out.extend_from_slice(&(self.vertices.len() as u32).to_le_bytes());
+        for i in 0..self.vertices.len() {
+            for x in self.vertices[i].iter() {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+            out.extend_from_slice(&self.observations[i].to_le_bytes());
+            out.extend_from_slice(&self.drift_m[i].to_le_bytes());
+            out.extend_from_slice(&self.colors[i]);
+            for s in &self.class_scores[i] {
+                out.extend_from_slice(&s.to_le_bytes());
+            }
+        }
+        out.extend_from_slice(&(self.faces.len() as u32).to_le_bytes());
+        for (f, c) in self.faces.iter().zip(&self.face_cell) {
+            for i in f {
+                out.extend_from_slice(&i.to_le_bytes());
+            }
+            for x in c {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        out
+    }
+
+    /// Replaces the global mesh by one [`PaperMerge::encode`] made.
+    pub fn decode(&mut self, bytes: &[u8]) -> Result<(), String> {
+        let mut r = Reader { bytes, at: 0 };
+        if r.take(4)? != STATE_MAGIC {
+            return Err("not a paper-merge state".into());
+        }
+        let version = r.u32()?;
+        if version != STATE_VERSION {
+            return Err(format!(
+                "paper-merge state version {version} is not {STATE_VERSION}"
+            ));
+        }
+        let mut m = PaperMerge::new(self.config);
+        m.colors_complete = r.take(1)?[0] != 0;
+        m.scores_complete = r.take(1)?[0] != 0;
+        m.max_face_extent_m = r.f64()?;
+        m.max_drift_m = r.f64()?;
+        let nv = r.u32()? as usize;
+        if nv.saturating_mul(63) > bytes.len() {
+            return Err(format!("{nv} vertices do not fit in {} bytes", bytes.len()));
+        }
+        for _ in 0..nv {
+            let p = Vector3::new(r.f64()?, r.f64()?, r.f64()?);
+            m.vertices.push(p);
+            m.observations.push(r.u32()?);
+            m.drift_m.push(f32::from_bits(r.u32()?));
+            let c = r.take(3)?;
+            m.colors.push([c[0], c[1], c[2]]);
+            let mut s = [0.0f32; classes::COUNT];
+            for x in &mut s {
+                *x = f32::from_bits(r.u32()?);
+            }
+            m.class_scores.push(s);
+        }
+        let nf = r.u32()? as usize;
+        if nf.saturating_mul(20) > bytes.len() {
+            return Err(format!("{nf} faces do not fit in {} bytes", bytes.len()));
+        }
+        for fi in 0..nf {
+            let f = [r.u32()?, r.u32()?, r.u32()?];
+            if f.iter().any(|i| *i as usize >= nv) {
+                return Err(format!("face {fi} refers to a vertex beyond {nv}"));
+            }
+            let cell = [r.u32()? as i32, r.u32()? as i32];
+            m.faces.push(f);
+            m.face_cell.push(cell);
+            m.grid.entry(cell).or_default().push(fi as u32);
+        }
+        if r.at != bytes.len() {
+            return Err(format!("{} bytes after the state", bytes.len() - r.at));
+        }
+        m.recompute_bounds();
+        *self = m;
+        Ok(())
+    }
+}
+
+struct Reader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+        let end = self.at.checked_add(n).filter(|e| *e <= self.bytes.len());
+        let Some(end) = end else {
+            return Err(format!(
+                "paper-merge state ends at byte {}",
+                self.bytes.len()
+            ));
+        };
+        let s = &self.bytes[self.at..end];
+        self.at = end;
+        Ok(s)
+    }
+    fn u32(&mut self) -> Result<u32, String> {
+        let b = self.take(4)?;
+        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+    fn f64(&mut self) -> Result<f64, String> {
+        let b = self.take(8)?;
+        let mut a = [0u8; 8];
+        a.copy_from_slice(b);
+        Ok(f64::from_le_bytes(a))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh_check::{check_topology, image_overlap};
+    use crate::{Intrinsics, Pose};
+    use nalgebra::Matrix3;
+
+    fn height(x: f64, y: f64) -> f64 {
+        3.0 * (x / 17.0).sin() + 2.0 * (y / 11.0).cos() + 0.05 * x
+    }
+
+    /// A nadir camera at (x, y, altitude), image up = north, yawed by `yaw` radians.
+    fn camera(x: f64, y: f64, altitude_m: f64, yaw: f64) -> Pose {
+        let (c, s) = (yaw.cos(), yaw.sin());
+        let right = Vector3::new(c, s, 0.0);
+        let down = Vector3::new(s, -c, 0.0);
+        Pose::from_axes(
+            Vector3::new(x, y, altitude_m),
+            Matrix3::from_columns(&[right, down, Vector3::new(0.0, 0.0, -1.0)]),
+        )
+    }
+
+    /// A 32 x 32 grid mesh of the height field seen by `pose` (what initialization gives
+    /// with dense exact depths): each vertex on its pixel's ray, at the surface.
+    pub(crate) fn local_grid(k: &Intrinsics, pose: &Pose, n: usize, noise_m: f64) -> TriMesh {
+        let mut vertices = Vec::new();
+        for r in 0..n {
+            for c in 0..n {
+                let u = c as f64 / (n - 1) as f64 * k.width as f64;
+                let v = r as f64 / (n - 1) as f64 * k.height as f64;
+                let ray_c = k.ray(u, v);
+                let ray_w =
+                    pose.world_from_camera(&ray_c) - pose.world_from_camera(&Vector3::zeros());
+                let o = pose.translation_m;
+                let mut t = 1.0;
+                for _ in 0..30 {
+                    let p = o + ray_w * t;
+                    // Solve o.z + t ray.z = height(p.x, p.y) for t by fixed point.
+                    t = (height(p.x, p.y) - o.z) / ray_w.z;
+                }
+                let wobble = noise_m * ((r * 7 + c * 13) as f64).sin();
+                vertices.push(ray_c * (t + wobble));
+            }
+        }
+        let mut faces = Vec::new();
+        for r in 0..n - 1 {
+            for c in 0..n - 1 {
+                let i = (r * n + c) as u32;
+                let m = n as u32;
+                faces.push([i, i + 1, i + m + 1]);
+                faces.push([i, i + m + 1, i + m]);
+            }
+        }
+        let mut m = TriMesh::new(vertices, faces);
+        m.colors = Some(vec![[100, 150, 200]; n * n]);
+        m
+    }
+
+    fn flight() -> Vec<Pose> {
+        // Two overlapping strips of 8 keyframes at 60 m, 18 m apart along track.
+        let mut poses = Vec::new();
+        for strip in 0..2 {
+            for i in 0..8 {
+                poses.push(camera(
+                    i as f64 * 18.0,
+                    strip as f64 * 30.0,
+                    60.0,
+                    0.1 * strip as f64,
+                ));
+            }
+        }
+        poses
+    }
+
+    /// Merges the keyframes; checks after each that the map has no double layer in the
+    /// image plane of the keyframe just merged (the merge's own guarantee).
+    fn merge_flight(m: &mut PaperMerge, k: &Intrinsics, poses: &[Pose]) -> Vec<MergeOutcome> {
+        poses
+            .iter()
+            .enumerate()
+            .map(|(i, pose)| {
+                let local = local_grid(k, pose, 32, 0.2);
+                let first_new = m.face_count() as u32;
+                let out = m.add(&Observation {
+                    mesh_camera_m: &local,
+                    world_from_camera: pose,
+                    intrinsics: k,
+                });
+                if matches!(out, MergeOutcome::Merged { .. }) {
+                    let mut r = image_overlap(&m.mesh(), k, pose, OVERLAP_EPS_PX2, None);
+                    r.overlapping_pairs.retain(|p| p.1 >= first_new);
+                    assert!(
+                        r.overlapping_pairs.is_empty(),
+                        "keyframe {i}: {} px^2 overlap in its own view: {:?}",
+                        r.overlap_area_px,
+                        &r.overlapping_pairs[..r.overlapping_pairs.len().min(5)]
+                    );
+                }
+                out
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_flight_merges_into_one_valid_layer() {
+        let k = Intrinsics::square(256, 256.0);
+        let poses = flight();
+        let mut m = PaperMerge::new(PaperMergeConfig::default());
+        let outcomes = merge_flight(&mut m, &k, &poses);
+        let merged = outcomes
+            .iter()
+            .filter(|o| matches!(o, MergeOutcome::Merged { .. }))
+            .count();
+        assert!(merged >= 8, "{outcomes:?}");
+        let stitched: u32 = outcomes
+            .iter()
+            .map(|o| match o {
+                MergeOutcome::Merged { stitched_faces, .. } => *stitched_faces,
+                _ => 0,
+            })
+            .sum();
+        assert!(stitched > 0, "the stitch made no faces: {outcomes:?}");
+        let mesh = m.mesh();
+        let topo = check_topology(&mesh);
+        assert!(topo.is_valid(), "{topo:?}");
+        // Fewer vertices than stacking's 16 x 1024.
+        assert!(
+            mesh.vertices.len() < poses.len() * 1024 * 2 / 3,
+            "{}",
+            mesh.vertices.len()
+        );
+        // In the other contributing views, seams leave slivers (parallax: faces that do not
+        // overlap where they were stitched can overlap slightly from elsewhere, and CPD
+        // moves vertices later): bounded far below stacking's double layer.
+        let mut stacking = crate::merge::SimpleStacking::default();
+        for pose in &poses {
+            let local = local_grid(&k, pose, 32, 0.2);
+            stacking.add(&Observation {
+                mesh_camera_m: &local,
+                world_from_camera: pose,
+                intrinsics: &k,
+            });
+        }
+        let stacked = crate::merge::concat_parts(&stacking.parts());
+        let image_px2 = (k.width * k.height) as f64;
+        for (i, pose) in poses.iter().enumerate() {
+            let merged = image_overlap(&mesh, &k, pose, 0.05, None).overlap_area_px;
+            let layered = image_overlap(&stacked, &k, pose, 0.05, None).overlap_area_px;
+            assert!(
+                merged < 1e-3 * image_px2 && merged * 100.0 < layered,
+                "keyframe {i}: {merged} px^2 of double layer (stacking {layered})"
+            );
+        }
+        // Flying the same keyframes again adds nothing.
+        let (v, f) = (m.vertex_count(), m.face_count());
+        let again = merge_flight(&mut m, &k, &poses);
+        assert!(
+            again
+                .iter()
+                .all(|o| matches!(o, MergeOutcome::Duplicate { .. })),
+            "{again:?}"
+        );
+        assert_eq!((m.vertex_count(), m.face_count()), (v, f));
+    }
+
+    #[test]
+    fn the_state_round_trips_exactly() {
+        let k = Intrinsics::square(256, 256.0);
+        let poses = flight();
+        let mut a = PaperMerge::new(PaperMergeConfig::default());
+        merge_flight(&mut a, &k, &poses[..9]);
+        let mut b = PaperMerge::new(PaperMergeConfig::default());
+        b.decode(&a.encode()).expect("decode");
+        assert_eq!(a.encode(), b.encode());
+        // Both continue identically.
+        merge_flight(&mut a, &k, &poses[9..]);
+        merge_flight(&mut b, &k, &poses[9..]);
+        assert_eq!(a.encode(), b.encode());
+        assert!(b.decode(&a.encode()[..100]).is_err());
+    }
+}
