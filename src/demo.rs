@@ -63,6 +63,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         sigma: crate::evaluate::SigmaUse::None,
         merge: false,
         every: 10,
+        duplicate_coverage: 0.85,
     })?;
     println!("figures in {}", figures.display());
     Ok(())

@@ -57,6 +57,141 @@ struct Strategy {
     merge: Box<dyn MergeStrategy>,
     merge_ms: Vec<f64>,
     duplicates: usize,
+    /// Per merged keyframe: the fraction of its image its own local mesh covers that the
+    /// map does not, right after the merge (holes the stitch left).
+    holes: Vec<f64>,
+}
+
+/// Fraction of pixels covered by `local` (camera frame) but not by `world` seen from
+/// the same camera.
+fn hole_fraction(
+    world: &TriMesh,
+    local: &TriMesh,
+    k: &terrainmesh_geometry::Intrinsics,
+    pose: &Pose,
+) -> f64 {
+    let map = visible_in_camera(world, k, pose);
+    let a = terrainmesh_geometry::raster::rasterize(k, &map);
+    let b = terrainmesh_geometry::raster::rasterize(k, local);
+    let covered = b
+        .face
+        .iter()
+        .filter(|f| **f != terrainmesh_geometry::raster::NO_FACE)
+        .count();
+    let holes = a
+        .face
+        .iter()
+        .zip(&b.face)
+        .filter(|(m, l)| {
+            **m == terrainmesh_geometry::raster::NO_FACE
+                && **l != terrainmesh_geometry::raster::NO_FACE
+        })
+        .count();
+    holes as f64 / covered.max(1) as f64
+}
+
+/// Chamfer (m^2) between points of the rendered depth (what the camera sees of the map:
+/// `samples` pixels drawn uniformly, unprojected) and the ground-truth samples.
+fn rendered_surface_chamfer(
+    k: &terrainmesh_geometry::Intrinsics,
+    raster: &terrainmesh_geometry::raster::Raster,
+    gts: &GroundTruthSamples,
+    s: &EvalSettings,
+) -> Result<f64> {
+    use rand::{Rng, SeedableRng};
+    let drawn: Vec<usize> = (0..raster.depth_m.len())
+        .filter(|&i| raster.depth_m[i] > 0.0)
+        .collect();
+    if drawn.is_empty() {
+        bail!("the map covers no pixel of this keyframe");
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(s.seed);
+    let w = raster.width as usize;
+    let points: Vec<[f64; 3]> = (0..s.samples)
+        .map(|_| {
+            let i = drawn[rng.random_range(0..drawn.len())];
+            let (u, v) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+            let p = k.unproject(u, v, raster.depth_m[i] as f64);
+            [p.x, p.y, p.z]
+        })
+        .collect();
+    Ok(
+        terrainmesh_geometry::metrics::point_metrics(&points, &gts.points, s.threshold_m)?
+            .chamfer_m2,
+    )
+}
+
+/// Per pixel, how many front-facing surfaces of the map lie within
+/// [`DOUBLE_LAYER_DEPTH_GAP`] of the nearest one (black none, green one, yellow two, red
+/// three or more): a picture of double layers from one keyframe.
+fn layer_image(
+    world: &TriMesh,
+    k: &terrainmesh_geometry::Intrinsics,
+    pose: &Pose,
+) -> terrainmesh_geometry::Image<u8> {
+    use terrainmesh_geometry::mesh_check::{cross2, depth_in_triangle};
+    let cam = visible_in_camera(world, k, pose);
+    let all = TriMesh::new(cam.vertices.clone(), world.faces.clone());
+    let nearest = terrainmesh_geometry::raster::rasterize(k, &all);
+    let (w, h) = (k.width as usize, k.height as usize);
+    let mut count = vec![0u8; w * h];
+    let proj: Vec<Option<[f64; 3]>> = cam
+        .vertices
+        .iter()
+        .map(|c| (c.z > 1e-3).then(|| [k.cx + k.fx * c.x / c.z, k.cy + k.fy * c.y / c.z, c.z]))
+        .collect();
+    for f in &world.faces {
+        let [Some(a), Some(b), Some(c)] = f.map(|i| proj[i as usize]) else {
+            continue;
+        };
+        let t = [[a[0], a[1]], [b[0], b[1]], [c[0], c[1]]];
+        if !(cross2(t[0], t[1], t[2]) < 0.0) {
+            continue;
+        }
+        let c0 = t
+            .iter()
+            .map(|p| p[0])
+            .fold(f64::INFINITY, f64::min)
+            .max(0.0) as usize;
+        let c1 = (t
+            .iter()
+            .map(|p| p[0])
+            .fold(f64::NEG_INFINITY, f64::max)
+            .min(w as f64 - 1.0))
+        .max(0.0) as usize;
+        let r0 = t
+            .iter()
+            .map(|p| p[1])
+            .fold(f64::INFINITY, f64::min)
+            .max(0.0) as usize;
+        let r1 = (t
+            .iter()
+            .map(|p| p[1])
+            .fold(f64::NEG_INFINITY, f64::max)
+            .min(h as f64 - 1.0))
+        .max(0.0) as usize;
+        for r in r0..=r1 {
+            for col in c0..=c1 {
+                let p = [col as f64 + 0.5, r as f64 + 0.5];
+                if let Some(z) = depth_in_triangle(t, [a[2], b[2], c[2]], p) {
+                    let zn = nearest.depth_m[r * w + col] as f64;
+                    if zn > 0.0 && (z - zn).abs() < DOUBLE_LAYER_DEPTH_GAP * zn {
+                        count[r * w + col] = count[r * w + col].saturating_add(1);
+                    }
+                }
+            }
+        }
+    }
+    let palette = [[0, 0, 0], [40, 170, 60], [240, 210, 40], [220, 40, 40]];
+    terrainmesh_geometry::Image {
+        width: k.width,
+        height: k.height,
+        channels: 3,
+        data: count
+            .iter()
+            .flat_map(|c| palette[(*c as usize).min(3)])
+            .collect(),
+    }
 }
 
 /// `eval --merge`: see the module docs.
@@ -91,21 +226,28 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             merge: Box::new(SimpleStacking::default()),
             merge_ms: Vec::new(),
             duplicates: 0,
+            holes: Vec::new(),
         },
         Strategy {
             key: "merge",
-            merge: Box::new(PaperMerge::new(PaperMergeConfig::default())),
+            merge: Box::new(PaperMerge::new(PaperMergeConfig {
+                duplicate_coverage: a.duplicate_coverage,
+                ..Default::default()
+            })),
             merge_ms: Vec::new(),
             duplicates: 0,
+            holes: Vec::new(),
         },
         Strategy {
             key: "merge_no_fuse",
             merge: Box::new(PaperMerge::new(PaperMergeConfig {
                 fuse: false,
+                duplicate_coverage: a.duplicate_coverage,
                 ..Default::default()
             })),
             merge_ms: Vec::new(),
             duplicates: 0,
+            holes: Vec::new(),
         },
     ];
     // Local meshes of the used keyframes, each evaluated in its own frame too.
@@ -131,6 +273,10 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             });
             st.merge_ms.push(t.elapsed().as_secs_f64() * 1e3);
             st.duplicates += matches!(outcome, MergeOutcome::Duplicate { .. }) as usize;
+            if !matches!(outcome, MergeOutcome::Duplicate { .. }) {
+                let world = concat_parts(&st.merge.parts());
+                st.holes.push(hole_fraction(&world, &out.mesh, &k, &pose));
+            }
         }
     }
     pb.finish_and_clear();
@@ -140,6 +286,9 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
         .collect();
     // Render every global mesh into every keyframe of the flight.
     let mut metrics: Vec<Vec<FrameMetrics>> = vec![Vec::new(); strategies.len()];
+    // Chamfer of the surface the view sees (rendered pixels), beside the one of whole
+    // visible faces (`FrameMetrics::chamfer_m2`), which counts hidden layers too.
+    let mut rendered_chamfer: Vec<Vec<f64>> = vec![Vec::new(); strategies.len()];
     let mut layers: Vec<Vec<f64>> = vec![Vec::new(); strategies.len()];
     let mut skipped = Vec::new();
     let pb = crate::progress::bar(n, "rendering the maps into every keyframe");
@@ -154,11 +303,27 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             }
         };
         let pose = seq.frames[i].world_from_camera;
-        for (m, mesh) in meshes.iter().enumerate() {
-            let (fm, _) = eval_mesh(&k, &visible_in_camera(mesh, &k, &pose), &gt, &gts, &s)?;
-            metrics[m].push(fm);
-            let r = image_overlap(mesh, &k, &pose, 0.05, Some(DOUBLE_LAYER_DEPTH_GAP));
-            layers[m].push(r.overlap_area_px / (k.width * k.height) as f64);
+        // A keyframe one of the maps does not reach (sparse --every, low altitude) is
+        // skipped for all of them, so every strategy is measured on the same keyframes.
+        let results: Result<Vec<_>> = meshes
+            .iter()
+            .map(|mesh| {
+                let (fm, raster) =
+                    eval_mesh(&k, &visible_in_camera(mesh, &k, &pose), &gt, &gts, &s)?;
+                let chamfer = rendered_surface_chamfer(&k, &raster, &gts, &s)?;
+                let r = image_overlap(mesh, &k, &pose, 0.05, Some(DOUBLE_LAYER_DEPTH_GAP));
+                Ok((fm, chamfer, r.overlap_area_px / (k.width * k.height) as f64))
+            })
+            .collect();
+        match results {
+            Ok(results) => {
+                for (m, (fm, chamfer, layer)) in results.into_iter().enumerate() {
+                    metrics[m].push(fm);
+                    rendered_chamfer[m].push(chamfer);
+                    layers[m].push(layer);
+                }
+            }
+            Err(e) => skipped.push(format!("{}: {e}", seq.frames[i].name)),
         }
     }
     pb.finish_and_clear();
@@ -172,10 +337,11 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
         pipeline_name(&spec, refiner.as_deref(), a.grid)
     );
     println!(
-        "{:<14} {:>8} {:>10} {:>9} {:>9} {:>8} {:>9} {:>9} {:>10} {:>10}",
+        "{:<14} {:>8} {:>10} {:>10} {:>9} {:>9} {:>8} {:>9} {:>9} {:>10} {:>10}",
         "strategy",
         "l2 m",
         "Chamfer",
+        "Ch faces",
         "worst l2",
         "worst Ch",
         "verts",
@@ -187,16 +353,19 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
     for (m, st) in strategies.iter().enumerate() {
         let mean = FrameMetrics::mean(&metrics[m]);
         let worst_l2 = metrics[m].iter().map(|f| f.l1_m).fold(0.0, f64::max);
-        let worst_ch = metrics[m].iter().map(|f| f.chamfer_m2).fold(0.0, f64::max);
+        let chamfer =
+            rendered_chamfer[m].iter().sum::<f64>() / rendered_chamfer[m].len().max(1) as f64;
+        let worst_ch = rendered_chamfer[m].iter().copied().fold(0.0, f64::max);
         let layer_mean = layers[m].iter().sum::<f64>() / layers[m].len().max(1) as f64;
         let layer_max = layers[m].iter().copied().fold(0.0, f64::max);
         let mut ms = st.merge_ms.clone();
         ms.sort_by(f64::total_cmp);
         let topo = check_topology(&meshes[m]);
         println!(
-            "{:<14} {:>8.3} {:>10.3} {:>9.3} {:>9.3} {:>8} {:>9} {:>9} {:>9.2}% {:>9.2}%",
+            "{:<14} {:>8.3} {:>10.3} {:>10.3} {:>9.3} {:>9.3} {:>8} {:>9} {:>9} {:>9.2}% {:>9.2}%",
             st.key,
             mean.l1_m,
+            chamfer,
             mean.chamfer_m2,
             worst_l2,
             worst_ch,
@@ -207,6 +376,8 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             layer_max * 100.0
         );
         let mut v = metrics_json(&mean);
+        v["chamfer_faces_m2"] = v["chamfer_m2"].clone();
+        v["chamfer_m2"] = json!(chamfer);
         v["worst_l1_m"] = json!(worst_l2);
         v["worst_chamfer_m2"] = json!(worst_ch);
         v["vertices"] = json!(meshes[m].vertices.len());
@@ -217,6 +388,9 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
         v["merge_ms_median"] = json!(ms[ms.len() / 2]);
         v["merge_ms_max"] = json!(ms[ms.len() - 1]);
         v["topology_valid"] = json!(topo.is_valid());
+        v["own_view_holes_mean_frac"] =
+            json!(st.holes.iter().sum::<f64>() / st.holes.len().max(1) as f64);
+        v["own_view_holes_max_frac"] = json!(st.holes.iter().copied().fold(0.0, f64::max));
         v["boundary_edges"] = json!(topo.boundary_edges);
         out.insert(st.key.into(), v);
     }
@@ -240,6 +414,7 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
     out.insert("chamfer_change_merge".into(), json!(merge_change));
     out.insert("chamfer_change_merge_no_fuse".into(), json!(no_fuse_change));
     out.insert("every".into(), json!(every));
+    out.insert("duplicate_coverage".into(), json!(a.duplicate_coverage));
     out.insert("keyframes_used".into(), json!(used.len()));
     out.insert("frames_rendered".into(), json!(metrics[0].len()));
     out.insert(
@@ -248,6 +423,12 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
     );
     out.insert("points".into(), json!(a.points));
     out.insert("dataset".into(), json!(a.dataset.display().to_string()));
+    if !skipped.is_empty() {
+        println!(
+            "{} keyframes skipped (a map covers none of them, or no ground truth)",
+            skipped.len()
+        );
+    }
     out.insert("skipped".into(), json!(skipped));
     let result = Value::Object(out);
     if let Some(p) = &a.json {
@@ -261,6 +442,27 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
                 std::fs::write(dir.join(format!("map_{}.png", st.key)), png)?;
             }
         }
+        // Layers seen from a few keyframes of the flight.
+        let mut rows = Vec::new();
+        for i in (0..n)
+            .step_by((n / a.figure_frames.max(1)).max(1))
+            .take(a.figure_frames)
+        {
+            let pose = seq.frames[i].world_from_camera;
+            let rgb = seq.rgb(i)?;
+            let layers: Vec<_> = meshes.iter().map(|m| layer_image(m, &k, &pose)).collect();
+            let mut panels: Vec<(&str, &terrainmesh_geometry::Image<u8>)> = vec![("RGB", &rgb)];
+            for (st, img) in strategies.iter().zip(&layers) {
+                panels.push((st.key, img));
+            }
+            rows.push(terrainmesh_dataset::viz::panel_row(&panels));
+        }
+        let path = dir.join("layers.png");
+        terrainmesh_dataset::io::write_rgb(&path, &terrainmesh_dataset::viz::stack_rows(&rows))?;
+        eprintln!(
+            "figures: {} (surfaces within 5 % of the nearest: black 0, green 1, yellow 2, red 3+), map_*.png",
+            path.display()
+        );
     }
     Ok(result)
 }

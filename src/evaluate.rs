@@ -204,6 +204,10 @@ pub struct EvalArgs {
     /// With `--merge`: use every this many keyframes (the paper used about 10 %).
     #[arg(long, default_value_t = 10)]
     pub every: usize,
+    /// With `--merge`: the paper merge's duplicate threshold (image fraction the map
+    /// already covers).
+    #[arg(long, default_value_t = 0.85)]
+    pub duplicate_coverage: f64,
 }
 
 /// Whether the evaluated keyframes carry their keypoints' sigmas.

@@ -88,12 +88,17 @@ pub struct MergeArgs {
     /// duplicates change nothing) instead of fusing repeated observations.
     #[arg(long)]
     pub no_fuse: bool,
+    /// The paper merge: a keyframe whose image the map already covers this much is a
+    /// duplicate (nothing of it is added).
+    #[arg(long, default_value_t = 0.85)]
+    pub duplicate_coverage: f64,
 }
 
 impl MergeArgs {
     pub fn paper(&self) -> terrainmesh_geometry::merge::PaperMergeConfig {
         terrainmesh_geometry::merge::PaperMergeConfig {
             fuse: !self.no_fuse,
+            duplicate_coverage: self.duplicate_coverage,
             ..Default::default()
         }
     }
@@ -455,9 +460,31 @@ pub async fn demo(a: &DemoArgs) -> Result<()> {
         {
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
+        match get_text(sys.http_addr, "/maps").await {
+            Ok(body) => println!("{body}"),
+            Err(e) => tracing::warn!("reading /maps: {e}"),
+        }
     }
     sys.stop().await;
     Ok(())
+}
+
+/// The body of a plain HTTP/1.0 GET (for the demo's summary).
+async fn get_text(addr: SocketAddr, path: &str) -> Result<String> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let fetch = async {
+        let mut s = tokio::net::TcpStream::connect(addr).await?;
+        s.write_all(format!("GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").as_bytes())
+            .await?;
+        let mut raw = Vec::new();
+        s.read_to_end(&mut raw).await?;
+        anyhow::Ok(raw)
+    };
+    let raw = tokio::time::timeout(Duration::from_secs(10), fetch).await??;
+    let text = String::from_utf8_lossy(&raw).to_string();
+    Ok(text
+        .split_once("\r\n\r\n")
+        .map_or(text.clone(), |(_, body)| body.to_string()))
 }
 
 /// The flags every service shares.

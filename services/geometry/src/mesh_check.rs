@@ -70,6 +70,24 @@ pub fn intersection(a: [Pixel; 3], b: [Pixel; 3]) -> Option<(f64, Pixel)> {
     ))
 }
 
+/// The depth at image point `p` of a projected triangle with per-vertex depths `z`, if
+/// `p` is inside it (or on its edges).
+pub fn depth_in_triangle(t: [Pixel; 3], z: [f64; 3], p: Pixel) -> Option<f64> {
+    let area = cross2(t[0], t[1], t[2]);
+    if area == 0.0 {
+        return None;
+    }
+    let b0 = cross2(t[1], t[2], p) / area;
+    let b1 = cross2(t[2], t[0], p) / area;
+    let b2 = 1.0 - b0 - b1;
+    let eps = -1e-9;
+    if b0 < eps || b1 < eps || b2 < eps {
+        return None;
+    }
+    let d = 1.0 / (b0 / z[0] + b1 / z[1] + b2 / z[2]);
+    d.is_finite().then_some(d)
+}
+
 /// Depth at image point `p` of the plane of a projected triangle with per-vertex depths
 /// (1/z is affine in the image).
 fn depth_at(t: [Pixel; 3], z: [f64; 3], p: Pixel) -> f64 {

@@ -371,3 +371,106 @@ mod tests {
         assert!(decode(b"TMSG\x03\0\0\0").is_err());
     }
 }
+
+#[cfg(test)]
+mod paper_tests {
+    use super::*;
+    use crate::state::MapState;
+    use nalgebra::Vector3;
+    use terrainmesh_geometry::keyframe::{KeyframeId, LocalMesh};
+    use terrainmesh_geometry::merge::MergeKind;
+    use terrainmesh_geometry::{GridMesh, Intrinsics, Pose, TriMesh};
+    use terrainmesh_proto::codec::MeshResult;
+
+    /// A nadir keyframe over a tilted plane, 8 m further east each time.
+    fn result(seq: u64) -> MeshResult {
+        let k = Intrinsics::square(64, 64.0);
+        let grid = GridMesh::new(8, 64, 64).expect("grid");
+        let vertices: Vec<Vector3<f64>> = grid
+            .pixels
+            .iter()
+            .map(|p| {
+                let ray = k.ray(p[0], p[1]);
+                ray * (40.0 + 0.02 * p[0] + 0.3 * ((p[1] + seq as f64) * 0.4).sin())
+            })
+            .collect();
+        let mut mesh = TriMesh::new(vertices, grid.faces.clone());
+        mesh.colors = Some(vec![[seq as u8, 1, 2]; 64]);
+        let pose = Pose::from_axes(
+            Vector3::new(8.0 * seq as f64, 0.0, 40.0),
+            nalgebra::Matrix3::from_columns(&[
+                Vector3::new(1.0, 0.0, 0.0),
+                Vector3::new(0.0, -1.0, 0.0),
+                Vector3::new(0.0, 0.0, -1.0),
+            ]),
+        );
+        MeshResult::Mesh(Box::new(LocalMesh {
+            id: KeyframeId {
+                map_id: "m".into(),
+                drone_id: "d".into(),
+                drone_seq: seq,
+            },
+            map_seq: seq,
+            capture_time_ns: 0,
+            world_from_camera: pose,
+            intrinsics: k,
+            grid_n: 8,
+            mesh_camera_m: mesh,
+            timings: vec![],
+            method: "init_64".into(),
+            worker_id: "w".into(),
+            model_id: String::new(),
+        }))
+    }
+
+    fn paper_map() -> MapState {
+        MapState::new("m", 5, MergeKind::Paper.strategy(&Default::default()))
+    }
+
+    /// What the merger stores for a paper map (segment of records + the strategy state)
+    /// and replays (the tail) rebuilds it exactly.
+    #[test]
+    fn a_paper_map_restored_from_records_state_and_tail_equals_the_built_one() {
+        let mut built = paper_map();
+        for seq in 0..12 {
+            built.receive(result(seq));
+        }
+        let mut at = paper_map();
+        for seq in 0..7 {
+            at.receive(result(seq));
+        }
+        let segment = encode(0, &at.entries(0, 7).expect("applied"));
+        let state = at.strategy.encode_state().expect("paper state");
+        let mut restored = paper_map();
+        restored.strategy.restore_state(&state).expect("state");
+        let (_, entries) = decode(&segment).expect("segment");
+        for (i, e) in entries.into_iter().enumerate() {
+            restored.restore_entry(i as u64, e).expect("record");
+        }
+        for seq in 7..12 {
+            restored.receive(result(seq));
+        }
+        assert_eq!(restored.progress(), built.progress());
+        let glb =
+            |m: &MapState| terrainmesh_geometry::gltf::parts_to_glb(&m.parts(), "m").expect("glb");
+        assert_eq!(glb(&restored), glb(&built), "byte-identical GLB");
+        let outcomes = |m: &MapState| -> Vec<String> {
+            m.frames
+                .values()
+                .map(|f| match f {
+                    Applied::Mesh(r) => format!("{:?}", r.outcome),
+                    Applied::Failed { reason } => reason.clone(),
+                })
+                .collect()
+        };
+        assert_eq!(outcomes(&restored), outcomes(&built));
+        assert!(
+            outcomes(&built).iter().any(|o| o.starts_with("Merged")),
+            "{:?}",
+            outcomes(&built)
+        );
+        // A paper map keeps no per-keyframe parts; stacking's restore of one is an error.
+        let mut stacking = MapState::new("m", 5, MergeKind::Stacking.strategy(&Default::default()));
+        assert!(stacking.strategy.restore_state(&state).is_err());
+    }
+}

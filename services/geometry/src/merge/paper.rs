@@ -10,11 +10,16 @@
 //! 2. **Refinement.** The visible global vertices (the source) are registered to points
 //!    sampled on the local faces that the global projection covers (the target) by
 //!    non-rigid CPD ([`crate::cpd`]); the field moves every global vertex near the
-//!    keyframe. With [`PaperMergeConfig::fuse`] (beyond the paper), a vertex moves by
-//!    `d / (n + 1)`, where `n` counts the keyframes that have seen it: its position is the
-//!    running mean of its registered observations, so the map improves as drones fly over
-//!    it again; duplicates refine the map too. Without it, vertices move by `d` (the
-//!    paper) and duplicates change nothing.
+//!    keyframe. With [`PaperMergeConfig::fuse`] (beyond the paper), each visible global
+//!    vertex then also takes the local surface's point on its ray (where the depths agree
+//!    within [`PaperMergeConfig::fusion_gate_depth_frac`]) into an uncertainty-weighted
+//!    running mean: an observation weighs `1 / ((r0 + r^2) (z / 100 m)^2)`, where `r` is
+//!    its distance from the image centre (0 centre, 1 corner) and `z` its depth, since a
+//!    local mesh is best near the centre of its image and errors grow with depth. A
+//!    vertex first placed by the border of one image moves most of the way to the surface
+//!    a later keyframe sees near its centre, so the map improves as drones fly over it
+//!    again; duplicates refine the map too. Without it, CPD's move is all (the paper) and
+//!    duplicates change nothing.
 //! 3. **Cut.** Local faces whose projection overlaps the (deformed) global projection by
 //!    more than [`OVERLAP_EPS_PX2`] are removed, so the two meshes no longer intersect
 //!    in the image plane.
@@ -47,8 +52,10 @@ pub const OVERLAP_EPS_PX2: f64 = 1e-3;
 /// depth, so the merge behaves the same at every altitude.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PaperMergeConfig {
-    /// A keyframe whose image the global mesh covers at least this much is a duplicate
-    /// (the paper's 70 %).
+    /// A keyframe whose image the global mesh covers at least this much is a duplicate.
+    /// The paper's example is 70 %; 85 % maps more of what drones see when keyframes are
+    /// sparse (a duplicate's uncovered rest is never added), and gave lower Chamfer on
+    /// three of the four evaluation flights (README, "The global map").
     pub duplicate_coverage: f64,
     /// Longest side of the coverage raster, pixels.
     pub coverage_raster_px: u32,
@@ -65,8 +72,13 @@ pub struct PaperMergeConfig {
     pub cpd_source_points: usize,
     /// Points sampled on the overlapped local faces as CPD's target.
     pub cpd_target_points: usize,
-    /// Fuse repeated observations (running mean); see the module docs.
+    /// Fuse repeated observations (weighted running mean); see the module docs.
     pub fuse: bool,
+    /// `r0` of the observation weight (the centre weighs `1 / r0` times a corner... about).
+    pub fusion_r0: f64,
+    /// Observations whose depth differs from the vertex's by more than this fraction are
+    /// another surface (not fused).
+    pub fusion_gate_depth_frac: f64,
     /// Side of the spatial index's cells, metres.
     pub cell_m: f64,
     /// New stitch faces with a 3D edge longer than this fraction of the median depth are
@@ -77,7 +89,7 @@ pub struct PaperMergeConfig {
 impl Default for PaperMergeConfig {
     fn default() -> Self {
         Self {
-            duplicate_coverage: 0.7,
+            duplicate_coverage: 0.85,
             coverage_raster_px: 128,
             cpd: CpdParams {
                 beta_m: 8.0,
@@ -92,6 +104,8 @@ impl Default for PaperMergeConfig {
             cpd_source_points: 64,
             cpd_target_points: 128,
             fuse: true,
+            fusion_r0: 0.05,
+            fusion_gate_depth_frac: 0.1,
             cell_m: 16.0,
             max_stitch_edge_depth_frac: 0.15,
         }
@@ -104,8 +118,8 @@ pub struct PaperMerge {
     config: PaperMergeConfig,
     /// World frame, metres.
     vertices: Vec<Vector3<f64>>,
-    /// Keyframes that observed each vertex (the fusion weight).
-    observations: Vec<u32>,
+    /// Sum of the weights of the observations fused into each vertex.
+    weight: Vec<f32>,
     /// Total distance each vertex has moved since it was added, metres (bounds how far a
     /// face may be from its index cell).
     drift_m: Vec<f32>,
@@ -239,7 +253,7 @@ impl PaperMerge {
         Self {
             config,
             vertices: Vec::new(),
-            observations: Vec::new(),
+            weight: Vec::new(),
             drift_m: Vec::new(),
             colors: Vec::new(),
             colors_complete: true,
@@ -358,6 +372,11 @@ impl PaperMerge {
             .map(|v| pose.world_from_camera(v))
             .collect();
         let local_px: Vec<Option<[f64; 3]>> = local.vertices.iter().map(project).collect();
+        let weigh = |p: &[f64; 3]| observation_weight(&cfg, [w_px, h_px], p);
+        let local_weight: Vec<f32> = local_px
+            .iter()
+            .map(|p| p.as_ref().map_or(0.0, |p| weigh(p) as f32))
+            .collect();
         let mut local_faces: Vec<[u32; 3]> = Vec::new();
         let mut local_tris: Vec<[Pixel; 3]> = Vec::new();
         for f in &local.faces {
@@ -443,6 +462,8 @@ impl PaperMerge {
                 &local_world,
                 &local_tris,
                 &local_faces,
+                &local_px,
+                obs,
             );
             if moved_vertices > 0 {
                 slot_px = project_slots(&self.vertices);
@@ -525,7 +546,7 @@ impl PaperMerge {
             *local_to_global.entry(l).or_insert_with(|| {
                 let p = local_world[l as usize];
                 this.vertices.push(p);
-                this.observations.push(1);
+                this.weight.push(local_weight[l as usize]);
                 this.drift_m.push(0.0);
                 this.colors.push(
                     local
@@ -585,6 +606,8 @@ impl PaperMerge {
         local_world: &[Vector3<f64>],
         local_tris: &[[Pixel; 3]],
         local_faces: &[[u32; 3]],
+        local_px: &[Option<[f64; 3]>],
+        obs: &Observation,
     ) -> u32 {
         let cfg = self.config;
         let (rw, rh) = (raster.width as i64, raster.height as i64);
@@ -651,36 +674,78 @@ impl PaperMerge {
         let Ok(field) = cpd::register(&source, &target, &params) else {
             return 0;
         };
-        let mut moved = 0;
-        let mut is_visible = vec![false; slot_vertex.len()];
-        for &s in &visible {
-            is_visible[s as usize] = true;
-        }
+        // The paper moves every vertex by the field; with fusion, a vertex moves by the
+        // share of this keyframe in its weight (the field is this keyframe's observation).
+        let mut moved = vec![false; slot_vertex.len()];
+        let size = [obs.intrinsics.width as f64, obs.intrinsics.height as f64];
         for (s, &v) in slot_vertex.iter().enumerate() {
-            let v = v as usize;
-            let d = field.displacement(&self.vertices[v]);
-            let step = if cfg.fuse {
-                d / (self.observations[v] as f64 + 1.0)
-            } else {
-                d
-            };
-            let len = step.norm();
-            if !(len > 1e-9) || !len.is_finite() {
-                continue;
+            let mut step = field.displacement(&self.vertices[v as usize]);
+            if cfg.fuse {
+                let share = match slot_px[s] {
+                    Some(p) => {
+                        let w = observation_weight(&cfg, size, &p);
+                        w / (w + self.weight[v as usize] as f64)
+                    }
+                    None => 0.0,
+                };
+                step *= share;
             }
-            self.vertices[v] += step;
-            self.drift_m[v] += len as f32;
-            self.max_drift_m = self.max_drift_m.max(self.drift_m[v] as f64);
-            if is_visible[s] {
-                self.observations[v] = self.observations[v].saturating_add(1);
-            }
-            moved += 1;
+            moved[s] = self.move_vertex(v as usize, step);
         }
+        if cfg.fuse {
+            // The local surface's point on each visible vertex's ray, fused by weight.
+            let (k, pose) = (obs.intrinsics, obs.world_from_camera);
+            let mut buckets =
+                Buckets::new([0.0, 0.0], size, (size[0].max(size[1]) / 32.0).max(4.0));
+            for (i, t) in local_tris.iter().enumerate() {
+                buckets.insert(i as u32, t);
+            }
+            let mut scratch = Vec::new();
+            for &s in &visible {
+                let v = slot_vertex[s as usize] as usize;
+                let c = pose.camera_from_world(&self.vertices[v]);
+                if !(c.z > crate::raster::NEAR_PLANE_M) {
+                    continue;
+                }
+                let p = [k.cx + k.fx * c.x / c.z, k.cy + k.fy * c.y / c.z];
+                buckets.near(&[p, p, p], &mut scratch);
+                let Some(z) = scratch.iter().find_map(|&i| {
+                    let t = local_tris[i as usize];
+                    let f = local_faces[i as usize];
+                    let z = f.map(|l| local_px[l as usize].map_or(f64::NAN, |q| q[2]));
+                    crate::mesh_check::depth_in_triangle(t, z, p)
+                }) else {
+                    continue;
+                };
+                if !((z - c.z).abs() < cfg.fusion_gate_depth_frac * c.z) {
+                    continue;
+                }
+                let w = observation_weight(&cfg, size, &[p[0], p[1], z]);
+                let total = self.weight[v] as f64 + w;
+                let target = pose.world_from_camera(&k.unproject(p[0], p[1], z));
+                let step = (target - self.vertices[v]) * (w / total);
+                moved[s as usize] |= self.move_vertex(v, step);
+                self.weight[v] = total as f32;
+            }
+        }
+        let moved = moved.iter().filter(|m| **m).count() as u32;
         if moved > 0 {
             // Bounds only grow on the fly; a moved vertex may leave them.
             self.recompute_bounds();
         }
         moved
+    }
+
+    /// Moves a vertex by `step` (keeping its drift bound); whether it moved.
+    fn move_vertex(&mut self, v: usize, step: Vector3<f64>) -> bool {
+        let len = step.norm();
+        if !(len > 1e-9) || !len.is_finite() {
+            return false;
+        }
+        self.vertices[v] += step;
+        self.drift_m[v] += len as f32;
+        self.max_drift_m = self.max_drift_m.max(self.drift_m[v] as f64);
+        true
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -971,6 +1036,16 @@ impl PaperMerge {
     }
 }
 
+/// The fusion weight of an observation at pixel `(u, v)` and depth `z` (`p`) of an image
+/// of `size` pixels: see the module docs.
+fn observation_weight(cfg: &PaperMergeConfig, size: [f64; 2], p: &[f64; 3]) -> f64 {
+    let x = (p[0] - 0.5 * size[0]) / (0.5 * size[0]);
+    let y = (p[1] - 0.5 * size[1]) / (0.5 * size[1]);
+    let r2 = 0.5 * (x * x + y * y);
+    let z = p[2] / 100.0;
+    1.0 / ((cfg.fusion_r0 + r2) * z * z).max(1e-12)
+}
+
 /// Whether the faces around vertex `v` form one fan (their opposite edges make one path
 /// or one cycle).
 fn single_fan(v: Source, faces: &[[Source; 3]]) -> bool {
@@ -1107,7 +1182,7 @@ impl PaperMerge {
     /// The global mesh, exactly (f64 positions, fusion weights, index cells), in a
     /// little-endian binary format: `"TMPM"`, u32 version, u8 colors_complete, u8
     /// scores_complete, f64 max_face_extent, f64 max_drift, u32 vertices, each 3 x f64 +
-    /// u32 observations + f32 drift + 3 x u8 colour + 5 x f32 scores, u32 faces, each 3 x
+    /// f32 fusion weight + f32 drift + 3 x u8 colour + 5 x f32 scores, u32 faces, each 3 x
     /// u32 + 2 x i32 cell.
     pub fn encode(&self) -> Vec<u8> {
         let mut out = Vec::with_capacity(64 + self.vertices.len() * 63 + self.faces.len() * 20);
@@ -1122,7 +1197,7 @@ impl PaperMerge {
             for x in self.vertices[i].iter() {
                 out.extend_from_slice(&x.to_le_bytes());
             }
-            out.extend_from_slice(&self.observations[i].to_le_bytes());
+            out.extend_from_slice(&self.weight[i].to_le_bytes());
             out.extend_from_slice(&self.drift_m[i].to_le_bytes());
             out.extend_from_slice(&self.colors[i]);
             for s in &self.class_scores[i] {
@@ -1165,7 +1240,7 @@ impl PaperMerge {
         for _ in 0..nv {
             let p = Vector3::new(r.f64()?, r.f64()?, r.f64()?);
             m.vertices.push(p);
-            m.observations.push(r.u32()?);
+            m.weight.push(f32::from_bits(r.u32()?));
             m.drift_m.push(f32::from_bits(r.u32()?));
             let c = r.take(3)?;
             m.colors.push([c[0], c[1], c[2]]);
@@ -1252,7 +1327,13 @@ mod tests {
 
     /// A 32 x 32 grid mesh of the height field seen by `pose` (what initialization gives
     /// with dense exact depths): each vertex on its pixel's ray, at the surface.
-    pub(crate) fn local_grid(k: &Intrinsics, pose: &Pose, n: usize, noise_m: f64) -> TriMesh {
+    pub(crate) fn local_grid(
+        k: &Intrinsics,
+        pose: &Pose,
+        n: usize,
+        noise_m: f64,
+        seed: f64,
+    ) -> TriMesh {
         let mut vertices = Vec::new();
         for r in 0..n {
             for c in 0..n {
@@ -1268,7 +1349,7 @@ mod tests {
                     // Solve o.z + t ray.z = height(p.x, p.y) for t by fixed point.
                     t = (height(p.x, p.y) - o.z) / ray_w.z;
                 }
-                let wobble = noise_m * ((r * 7 + c * 13) as f64).sin();
+                let wobble = noise_m * ((r * 7 + c * 13) as f64 + seed).sin();
                 vertices.push(ray_c * (t + wobble));
             }
         }
@@ -1309,7 +1390,7 @@ mod tests {
             .iter()
             .enumerate()
             .map(|(i, pose)| {
-                let local = local_grid(k, pose, 32, 0.2);
+                let local = local_grid(k, pose, 32, 0.2, 0.0);
                 let first_new = m.face_count() as u32;
                 let out = m.add(&Observation {
                     mesh_camera_m: &local,
@@ -1364,7 +1445,7 @@ mod tests {
         // moves vertices later): bounded far below stacking's double layer.
         let mut stacking = crate::merge::SimpleStacking::default();
         for pose in &poses {
-            let local = local_grid(&k, pose, 32, 0.2);
+            let local = local_grid(&k, pose, 32, 0.2, 0.0);
             stacking.add(&Observation {
                 mesh_camera_m: &local,
                 world_from_camera: pose,
@@ -1391,6 +1472,53 @@ mod tests {
             "{again:?}"
         );
         assert_eq!((m.vertex_count(), m.face_count()), (v, f));
+    }
+
+    /// Flying the area again with independent noise: fusion brings the map closer to the
+    /// true surface; the paper's merge (no fusion) leaves duplicates out.
+    #[test]
+    fn fusion_improves_the_map_on_repeated_flights() {
+        let k = Intrinsics::square(256, 256.0);
+        let poses = flight();
+        let error = |m: &PaperMerge| {
+            let mesh = m.mesh();
+            mesh.vertices
+                .iter()
+                .map(|v| (v.z - height(v.x, v.y)).abs())
+                .sum::<f64>()
+                / mesh.vertices.len() as f64
+        };
+        let fly = |m: &mut PaperMerge, pass: usize| {
+            for (i, pose) in poses.iter().enumerate() {
+                let local = local_grid(&k, pose, 32, 1.0, (pass * 100 + i) as f64 * 0.7);
+                m.add(&Observation {
+                    mesh_camera_m: &local,
+                    world_from_camera: pose,
+                    intrinsics: &k,
+                });
+            }
+        };
+        let mut fused = PaperMerge::new(PaperMergeConfig::default());
+        let mut paper = PaperMerge::new(PaperMergeConfig {
+            fuse: false,
+            ..Default::default()
+        });
+        fly(&mut fused, 0);
+        fly(&mut paper, 0);
+        let (first_fused, first_paper) = (error(&fused), error(&paper));
+        for pass in 1..4 {
+            fly(&mut fused, pass);
+            fly(&mut paper, pass);
+        }
+        let (fused_after, paper_after) = (error(&fused), error(&paper));
+        assert!(
+            fused_after < 0.8 * first_fused,
+            "fusion: {first_fused:.3} m -> {fused_after:.3} m"
+        );
+        assert!(fused_after < paper_after, "{fused_after} vs {paper_after}");
+        // Without fusion, the duplicates change nothing.
+        assert!((paper_after - first_paper).abs() < 0.05 * first_paper);
+        assert!(check_topology(&fused.mesh()).is_valid());
     }
 
     #[test]
