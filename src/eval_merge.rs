@@ -388,6 +388,16 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
         v["merge_ms_median"] = json!(ms[ms.len() / 2]);
         v["merge_ms_max"] = json!(ms[ms.len() - 1]);
         v["topology_valid"] = json!(topo.is_valid());
+        v["topology"] = json!({
+            "degenerate_faces": topo.degenerate_faces.len(),
+            "duplicate_faces": topo.duplicate_faces.len(),
+            "repeated_directed_edges": topo.repeated_directed_edges.len(),
+            "non_manifold_edges": topo.non_manifold_edges.len(),
+            "non_manifold_vertices": topo.non_manifold_vertices.len(),
+        });
+        if !topo.is_valid() {
+            println!("  {}: topology {}", st.key, v["topology"]);
+        }
         v["own_view_holes_mean_frac"] =
             json!(st.holes.iter().sum::<f64>() / st.holes.len().max(1) as f64);
         v["own_view_holes_max_frac"] = json!(st.holes.iter().copied().fold(0.0, f64::max));

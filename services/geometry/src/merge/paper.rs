@@ -346,14 +346,6 @@ impl PaperMerge {
         }
     }
 
-    fn recompute_bounds(&mut self) {
-        self.bounds = None;
-        for i in 0..self.vertices.len() {
-            let p = self.vertices[i];
-            self.grow_bounds(&p);
-        }
-    }
-
     fn merge(&mut self, obs: &Observation) -> MergeOutcome {
         let cfg = self.config;
         let k = obs.intrinsics;
@@ -499,6 +491,31 @@ impl PaperMerge {
                 kept.push(i);
             }
         }
+        // The cut may leave a local vertex with two separate fans of kept faces (a bowtie):
+        // those faces go too, and the stitch fills the gap.
+        loop {
+            let mut fans: HashMap<u32, Vec<[Source; 3]>> = HashMap::new();
+            for &i in &kept {
+                let f = local_faces[i];
+                for v in f {
+                    fans.entry(v).or_default().push(f.map(Source::Local));
+                }
+            }
+            let bad: std::collections::HashSet<u32> = fans
+                .iter()
+                .filter(|(v, fan)| !single_fan(Source::Local(**v), fan))
+                .map(|(v, _)| *v)
+                .collect();
+            if bad.is_empty() {
+                break;
+            }
+            let (gone, stay): (Vec<usize>, Vec<usize>) = kept
+                .iter()
+                .partition(|&&i| local_faces[i].iter().any(|v| bad.contains(v)));
+            kept = stay;
+            removed.extend(gone);
+        }
+        removed.sort_unstable();
 
         // 4. Stitch in the image plane.
         let mut new_faces: Vec<[Source; 3]> = Vec::new();
@@ -728,21 +745,19 @@ impl PaperMerge {
                 self.weight[v] = total as f32;
             }
         }
-        let moved = moved.iter().filter(|m| **m).count() as u32;
-        if moved > 0 {
-            // Bounds only grow on the fly; a moved vertex may leave them.
-            self.recompute_bounds();
-        }
-        moved
+        moved.iter().filter(|m| **m).count() as u32
     }
 
-    /// Moves a vertex by `step` (keeping its drift bound); whether it moved.
+    /// Moves a vertex by `step` (keeping its drift bound; the map's bounds grow to it and
+    /// never shrink, so they may be a little larger than the vertices); whether it moved.
     fn move_vertex(&mut self, v: usize, step: Vector3<f64>) -> bool {
         let len = step.norm();
         if !(len > 1e-9) || !len.is_finite() {
             return false;
         }
         self.vertices[v] += step;
+        let p = self.vertices[v];
+        self.grow_bounds(&p);
         self.drift_m[v] += len as f32;
         self.max_drift_m = self.max_drift_m.max(self.drift_m[v] as f64);
         true
@@ -1181,7 +1196,8 @@ const STATE_VERSION: u32 = 1;
 impl PaperMerge {
     /// The global mesh, exactly (f64 positions, fusion weights, index cells), in a
     /// little-endian binary format: `"TMPM"`, u32 version, u8 colors_complete, u8
-    /// scores_complete, f64 max_face_extent, f64 max_drift, u32 vertices, each 3 x f64 +
+    /// scores_complete, f64 max_face_extent, f64 max_drift, u8 has_bounds + 6 x f32 (min,
+    /// max; they only grow), u32 vertices, each 3 x f64 +
     /// f32 fusion weight + f32 drift + 3 x u8 colour + 5 x f32 scores, u32 faces, each 3 x
     /// u32 + 2 x i32 cell.
     pub fn encode(&self) -> Vec<u8> {
@@ -1192,6 +1208,15 @@ impl PaperMerge {
         out.push(self.scores_complete as u8);
         out.extend_from_slice(&self.max_face_extent_m.to_le_bytes());
         out.extend_from_slice(&self.max_drift_m.to_le_bytes());
+        match self.bounds {
+            None => out.push(0),
+            Some((lo, hi)) => {
+                out.push(1);
+                for x in lo.iter().chain(&hi) {
+                    out.extend_from_slice(&x.to_le_bytes());
+                }
+            }
+        }
         out.extend_from_slice(&(self.vertices.len() as u32).to_le_bytes());
         for i in 0..self.vertices.len() {
             for x in self.vertices[i].iter() {
@@ -1233,6 +1258,13 @@ impl PaperMerge {
         m.scores_complete = r.take(1)?[0] != 0;
         m.max_face_extent_m = r.f64()?;
         m.max_drift_m = r.f64()?;
+        if r.take(1)?[0] != 0 {
+            let mut b = [0.0f32; 6];
+            for x in &mut b {
+                *x = f32::from_bits(r.u32()?);
+            }
+            m.bounds = Some(([b[0], b[1], b[2]], [b[3], b[4], b[5]]));
+        }
         let nv = r.u32()? as usize;
         if nv.saturating_mul(63) > bytes.len() {
             return Err(format!("{nv} vertices do not fit in {} bytes", bytes.len()));
@@ -1267,7 +1299,6 @@ impl PaperMerge {
         if r.at != bytes.len() {
             return Err(format!("{} bytes after the state", bytes.len() - r.at));
         }
-        m.recompute_bounds();
         *self = m;
         Ok(())
     }
