@@ -1,8 +1,9 @@
 //! `terrainmesh bench --merge`: the paper merge over synthetic flights that fly the same
 //! area again and again, to show cost and size bounded by area, not time.
 //!
-//! The scene is the built-in procedural one (300 m x 300 m); keyframes are nadir 512 x 512
-//! cameras at 100 m on lawnmower passes whose lanes are shifted and turned on every pass.
+//! The scene is the built-in procedural one (480 m x 480 m); keyframes are nadir 512 x 512
+//! cameras 120 m up on lawnmower passes over its central 300 m x 300 m, whose lanes are
+//! shifted and whose headings turned on every pass.
 //! Each local mesh is the 32 x 32 grid of what the camera sees (ray-marched in the height
 //! field), with a smooth 1 % depth error and 0.5 % noise, like an initialized mesh.
 
@@ -34,10 +35,12 @@ fn poses(hf: &Heightfield, count: usize) -> Vec<Pose> {
             Vector3::new(s, -c, 0.0),
             Vector3::new(0.0, 0.0, -1.0),
         ]);
-        let mut lane = y0 + 30.0 + offset;
-        while lane < y1 - 30.0 && out.len() < count {
-            let mut t = x0 + 30.0;
-            while t < x1 - 30.0 && out.len() < count {
+        // Camera centres stay 90 m inside the scene, so every view (120 m footprint, any
+        // heading) sees only scene.
+        let mut lane = y0 + 90.0 + offset;
+        while lane < y1 - 90.0 && out.len() < count {
+            let mut t = x0 + 90.0;
+            while t < x1 - 90.0 && out.len() < count {
                 let (x, y) = if along_x { (t, lane) } else { (lane, t) };
                 out.push(Pose::from_axes(Vector3::new(x, y, 100.0 + 20.0), rotation));
                 t += 15.0;
@@ -168,7 +171,7 @@ fn flight(hf: &Heightfield, count: usize, config: PaperMergeConfig) -> Result<Va
 /// `bench --merge`: flights of the given sizes.
 pub fn run(json_out: bool, sizes: &[usize]) -> Result<()> {
     let hf = procedural_scene(&SceneParams {
-        size_m: 300.0,
+        size_m: 480.0,
         cell_m: 0.25,
         seed: 0,
     });
@@ -190,7 +193,7 @@ pub fn run(json_out: bool, sizes: &[usize]) -> Result<()> {
         }
         flights.insert(n.to_string(), r);
     }
-    let result = json!({"scene": "procedural seed 0, 300 m", "camera": "512x512 f 512, nadir, 120 m", "threads": 1, "flights": flights});
+    let result = json!({"scene": "procedural seed 0, 480 m, flown over its central 300 m", "camera": "512x512 f 512, nadir, 120 m", "threads": 1, "flights": flights});
     if json_out {
         println!("{}", serde_json::to_string_pretty(&result)?);
     }

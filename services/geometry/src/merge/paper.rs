@@ -42,7 +42,51 @@ use crate::{TriMesh, classes};
 use nalgebra::Vector3;
 use rand::SeedableRng;
 use spade::{ConstrainedDelaunayTriangulation, HasPosition, Point2, Triangulation};
-use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
+
+/// Hash maps of small integer keys with a fast, fixed (unseeded) hash: the merge hashes
+/// edge and vertex ids millions of times a second, and SipHash cost a tenth of its time.
+/// No map is iterated for output, so the hash does not affect the result.
+type HashMap<K, V> = std::collections::HashMap<K, V, BuildHasherDefault<FastHasher>>;
+type HashSet<K> = std::collections::HashSet<K, BuildHasherDefault<FastHasher>>;
+
+/// The multiply-rotate hash of rustc's `FxHasher`.
+#[derive(Debug, Default, Clone, Copy)]
+struct FastHasher(u64);
+
+impl Hasher for FastHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        for chunk in bytes.chunks(8) {
+            let mut b = [0u8; 8];
+            b[..chunk.len()].copy_from_slice(chunk);
+            self.add(u64::from_le_bytes(b));
+        }
+    }
+    fn write_u8(&mut self, i: u8) {
+        self.add(i as u64);
+    }
+    fn write_u32(&mut self, i: u32) {
+        self.add(i as u64);
+    }
+    fn write_u64(&mut self, i: u64) {
+        self.add(i);
+    }
+    fn write_usize(&mut self, i: usize) {
+        self.add(i as u64);
+    }
+    fn write_i32(&mut self, i: i32) {
+        self.add(i as u32 as u64);
+    }
+    fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
+impl FastHasher {
+    fn add(&mut self, x: u64) {
+        self.0 = (self.0.rotate_left(5) ^ x).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+}
 use std::sync::{Arc, Mutex};
 
 /// Two projected faces overlap when their intersection is larger than this, pixels^2.
@@ -261,7 +305,7 @@ impl PaperMerge {
             scores_complete: true,
             faces: Vec::new(),
             face_cell: Vec::new(),
-            grid: HashMap::new(),
+            grid: HashMap::default(),
             max_face_extent_m: 0.0,
             max_drift_m: 0.0,
             bounds: None,
@@ -403,7 +447,7 @@ impl PaperMerge {
             [hi[0] + margin, hi[1] + margin],
         );
         // Candidate vertices (slots in first-seen order of sorted faces).
-        let mut slot_of: HashMap<u32, u32> = HashMap::new();
+        let mut slot_of: HashMap<u32, u32> = HashMap::default();
         let mut slot_vertex: Vec<u32> = Vec::new();
         for &fi in &candidates {
             for &v in &self.faces[fi as usize] {
@@ -494,14 +538,14 @@ impl PaperMerge {
         // The cut may leave a local vertex with two separate fans of kept faces (a bowtie):
         // those faces go too, and the stitch fills the gap.
         loop {
-            let mut fans: HashMap<u32, Vec<[Source; 3]>> = HashMap::new();
+            let mut fans: HashMap<u32, Vec<[Source; 3]>> = HashMap::default();
             for &i in &kept {
                 let f = local_faces[i];
                 for v in f {
                     fans.entry(v).or_default().push(f.map(Source::Local));
                 }
             }
-            let bad: std::collections::HashSet<u32> = fans
+            let bad: HashSet<u32> = fans
                 .iter()
                 .filter(|(v, fan)| !single_fan(Source::Local(**v), fan))
                 .map(|(v, _)| *v)
@@ -542,7 +586,7 @@ impl PaperMerge {
         }
 
         // Append the kept local faces and the stitch.
-        let mut local_to_global: HashMap<u32, u32> = HashMap::new();
+        let mut local_to_global: HashMap<u32, u32> = HashMap::default();
         let colors_ok = local
             .colors
             .as_ref()
@@ -783,8 +827,8 @@ impl PaperMerge {
     ) -> (Vec<[Source; 3]>, u32) {
         let (w_px, h_px) = (image_px[0], image_px[1]);
         // Directed and undirected edges of the global candidates and the kept local faces.
-        let mut directed: HashMap<(Source, Source), ()> = HashMap::new();
-        let mut undirected_global: HashMap<[u32; 2], u32> = HashMap::new();
+        let mut directed: HashMap<(Source, Source), ()> = HashMap::default();
+        let mut undirected_global: HashMap<[u32; 2], u32> = HashMap::default();
         for &fi in candidates {
             let f = self.faces[fi as usize];
             for e in 0..3 {
@@ -793,7 +837,7 @@ impl PaperMerge {
                 *undirected_global.entry(edge_key(a, b)).or_default() += 1;
             }
         }
-        let mut undirected_local: HashMap<[u32; 2], u32> = HashMap::new();
+        let mut undirected_local: HashMap<[u32; 2], u32> = HashMap::default();
         for &i in kept {
             let f = local_faces[i];
             for e in 0..3 {
@@ -805,7 +849,7 @@ impl PaperMerge {
         // Boundary edges in this view, in a deterministic order: edges of one front face
         // only (the mesh's boundary, and silhouettes where the neighbour faces away; the
         // latter are constraints but no stitch face attaches to them, see below).
-        let mut undirected_front: HashMap<[u32; 2], u32> = HashMap::new();
+        let mut undirected_front: HashMap<[u32; 2], u32> = HashMap::default();
         for &(fi, _, _) in front {
             let f = self.faces[fi as usize];
             for e in 0..3 {
@@ -849,7 +893,8 @@ impl PaperMerge {
         global_boundary.retain(|e| near_image(gpx(e[0])) || near_image(gpx(e[1])));
 
         let mut cdt = ConstrainedDelaunayTriangulation::<StitchVertex>::new();
-        let mut handle_of: HashMap<(bool, u32), spade::handles::FixedVertexHandle> = HashMap::new();
+        let mut handle_of: HashMap<(bool, u32), spade::handles::FixedVertexHandle> =
+            HashMap::default();
         let mut conflicted: Vec<bool> = Vec::new();
         let mut insert = |cdt: &mut ConstrainedDelaunayTriangulation<StitchVertex>,
                           conflicted: &mut Vec<bool>,
@@ -926,7 +971,7 @@ impl PaperMerge {
         let max_edge_m = self.config.max_stitch_edge_depth_frac * depth_m;
         let mut out = Vec::new();
         let mut scratch = Vec::new();
-        let mut undirected_new: HashMap<(Source, Source), u32> = HashMap::new();
+        let mut undirected_new: HashMap<(Source, Source), u32> = HashMap::default();
         let ukey = |a: Source, b: Source| {
             let rank = |s: Source| match s {
                 Source::Global(v) => (0u8, v),
@@ -1003,7 +1048,7 @@ impl PaperMerge {
         }
         // A stitch face that touches a vertex only at its corner would glue two fans at it
         // (a bowtie): drop the new faces at such vertices until every vertex is manifold.
-        let mut incident: HashMap<Source, Vec<[Source; 3]>> = HashMap::new();
+        let mut incident: HashMap<Source, Vec<[Source; 3]>> = HashMap::default();
         for f in &out {
             for v in f {
                 incident.entry(*v).or_default();
