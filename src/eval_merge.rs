@@ -21,6 +21,25 @@ use terrainmesh_geometry::{Pose, TriMesh};
 /// fraction (a surface occluding another is not one).
 const DOUBLE_LAYER_DEPTH_GAP: f64 = 0.05;
 
+/// A world mesh in a camera's frame and its z-buffer there.
+fn render_in_camera(
+    world: &TriMesh,
+    k: &terrainmesh_geometry::Intrinsics,
+    world_from_camera: &Pose,
+) -> (
+    Vec<nalgebra::Vector3<f64>>,
+    terrainmesh_geometry::raster::Raster,
+) {
+    let cam: Vec<_> = world
+        .vertices
+        .iter()
+        .map(|v| world_from_camera.camera_from_world(v))
+        .collect();
+    let mut r = terrainmesh_geometry::raster::Raster::new(k.width, k.height);
+    terrainmesh_geometry::raster::rasterize_into(k, &cam, &world.faces, &mut r);
+    (cam, r)
+}
+
 /// The part of a world mesh a camera sees, in its frame: the faces that win a pixel of
 /// its z-buffer (the depth metrics render it; the Chamfer distance samples its surface,
 /// which must not include the rest of the map).
@@ -29,13 +48,7 @@ fn visible_in_camera(
     k: &terrainmesh_geometry::Intrinsics,
     world_from_camera: &Pose,
 ) -> TriMesh {
-    let cam: Vec<_> = world
-        .vertices
-        .iter()
-        .map(|v| world_from_camera.camera_from_world(v))
-        .collect();
-    let mut r = terrainmesh_geometry::raster::Raster::new(k.width, k.height);
-    terrainmesh_geometry::raster::rasterize_into(k, &cam, &world.faces, &mut r);
+    let (cam, r) = render_in_camera(world, k, world_from_camera);
     let mut seen = vec![false; world.faces.len()];
     for &f in &r.face {
         if f != terrainmesh_geometry::raster::NO_FACE {
@@ -70,8 +83,7 @@ fn hole_fraction(
     k: &terrainmesh_geometry::Intrinsics,
     pose: &Pose,
 ) -> f64 {
-    let map = visible_in_camera(world, k, pose);
-    let a = terrainmesh_geometry::raster::rasterize(k, &map);
+    let (_, a) = render_in_camera(world, k, pose);
     let b = terrainmesh_geometry::raster::rasterize(k, local);
     let covered = b
         .face
@@ -129,14 +141,11 @@ fn layer_image(
     k: &terrainmesh_geometry::Intrinsics,
     pose: &Pose,
 ) -> terrainmesh_geometry::Image<u8> {
-    use terrainmesh_geometry::mesh_check::{cross2, depth_in_triangle};
-    let cam = visible_in_camera(world, k, pose);
-    let all = TriMesh::new(cam.vertices.clone(), world.faces.clone());
-    let nearest = terrainmesh_geometry::raster::rasterize(k, &all);
+    use terrainmesh_geometry::mesh_check::{cross2, depth_in_triangle, triangle_bounds};
+    let (cam, nearest) = render_in_camera(world, k, pose);
     let (w, h) = (k.width as usize, k.height as usize);
     let mut count = vec![0u8; w * h];
     let proj: Vec<Option<[f64; 3]>> = cam
-        .vertices
         .iter()
         .map(|c| (c.z > 1e-3).then(|| [k.cx + k.fx * c.x / c.z, k.cy + k.fy * c.y / c.z, c.z]))
         .collect();
@@ -148,28 +157,17 @@ fn layer_image(
         if !(cross2(t[0], t[1], t[2]) < 0.0) {
             continue;
         }
-        let c0 = t
-            .iter()
-            .map(|p| p[0])
-            .fold(f64::INFINITY, f64::min)
-            .max(0.0) as usize;
-        let c1 = (t
-            .iter()
-            .map(|p| p[0])
-            .fold(f64::NEG_INFINITY, f64::max)
-            .min(w as f64 - 1.0))
-        .max(0.0) as usize;
-        let r0 = t
-            .iter()
-            .map(|p| p[1])
-            .fold(f64::INFINITY, f64::min)
-            .max(0.0) as usize;
-        let r1 = (t
-            .iter()
-            .map(|p| p[1])
-            .fold(f64::NEG_INFINITY, f64::max)
-            .min(h as f64 - 1.0))
-        .max(0.0) as usize;
+        let (lo, hi) = triangle_bounds(&t);
+        let col_max = (w as f64 - 1.0).max(0.0);
+        let row_max = (h as f64 - 1.0).max(0.0);
+        let (c0, c1) = (
+            lo[0].max(0.0) as usize,
+            hi[0].min(col_max).max(0.0) as usize,
+        );
+        let (r0, r1) = (
+            lo[1].max(0.0) as usize,
+            hi[1].min(row_max).max(0.0) as usize,
+        );
         for r in r0..=r1 {
             for col in c0..=c1 {
                 let p = [col as f64 + 0.5, r as f64 + 0.5];

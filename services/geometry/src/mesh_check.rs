@@ -16,6 +16,19 @@ pub fn cross2(a: Pixel, b: Pixel, c: Pixel) -> f64 {
     (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
 }
 
+/// The bounding box `(min, max)` of a triangle of the plane.
+pub fn triangle_bounds(t: &[Pixel; 3]) -> (Pixel, Pixel) {
+    let lo = [
+        t[0][0].min(t[1][0]).min(t[2][0]),
+        t[0][1].min(t[1][1]).min(t[2][1]),
+    ];
+    let hi = [
+        t[0][0].max(t[1][0]).max(t[2][0]),
+        t[0][1].max(t[1][1]).max(t[2][1]),
+    ];
+    (lo, hi)
+}
+
 /// Area of the intersection of two triangles of the plane (any winding), exactly (up to
 /// rounding) by clipping one by the other's half-planes (Sutherland-Hodgman).
 pub fn intersection_area(a: [Pixel; 3], b: [Pixel; 3]) -> f64 {
@@ -114,6 +127,37 @@ pub fn inside_triangle(p: Pixel, t: [Pixel; 3]) -> bool {
     d.iter().all(|x| *x > eps)
 }
 
+/// Whether a vertex whose link edges (the edge opposite it in each incident face) are
+/// `links` is manifold: the link is one path or one cycle (connected, no link vertex of
+/// degree above two). One fan of faces, not two glued at the vertex (a bowtie).
+pub fn is_single_fan<T: Copy + Ord>(links: &[[T; 2]]) -> bool {
+    let mut nodes: Vec<T> = links.iter().flatten().copied().collect();
+    nodes.sort_unstable();
+    nodes.dedup();
+    let at = |x: &T| nodes.binary_search(x).unwrap_or(0);
+    let mut degree = vec![0u32; nodes.len()];
+    let mut parent: Vec<usize> = (0..nodes.len()).collect();
+    fn root(p: &mut [usize], mut i: usize) -> usize {
+        while p[i] != i {
+            p[i] = p[p[i]];
+            i = p[i];
+        }
+        i
+    }
+    for [a, b] in links {
+        let (i, j) = (at(a), at(b));
+        degree[i] += 1;
+        degree[j] += 1;
+        let (ri, rj) = (root(&mut parent, i), root(&mut parent, j));
+        parent[ri] = rj;
+    }
+    if degree.iter().any(|d| *d > 2) {
+        return false;
+    }
+    let first = root(&mut parent, 0);
+    (1..nodes.len()).all(|i| root(&mut parent, i) == first)
+}
+
 /// What is wrong with a mesh's topology (empty when nothing is).
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
 pub struct TopologyReport {
@@ -176,50 +220,20 @@ pub fn check_topology(mesh: &TriMesh) -> TopologyReport {
                 .push([f[(k + 1) % 3], f[(k + 2) % 3]]);
         }
     }
-    let mut rep: Vec<[u32; 2]> = directed
-        .iter()
-        .filter(|(_, c)| **c > 1)
-        .map(|(e, _)| *e)
-        .collect();
-    rep.sort_unstable();
-    r.repeated_directed_edges = rep;
-    let mut nm: Vec<[u32; 2]> = undirected
-        .iter()
-        .filter(|(_, c)| **c > 2)
-        .map(|(e, _)| *e)
-        .collect();
-    nm.sort_unstable();
-    r.non_manifold_edges = nm;
+    let edges_used_more_than = |counts: &HashMap<[u32; 2], u32>, n: u32| {
+        let mut e: Vec<[u32; 2]> = counts
+            .iter()
+            .filter(|(_, c)| **c > n)
+            .map(|(e, _)| *e)
+            .collect();
+        e.sort_unstable();
+        e
+    };
+    r.repeated_directed_edges = edges_used_more_than(&directed, 1);
+    r.non_manifold_edges = edges_used_more_than(&undirected, 2);
     r.boundary_edges = undirected.values().filter(|c| **c == 1).count();
-    // A vertex is manifold when its link (a graph over its neighbours) is one path or one
-    // cycle: connected, every link vertex of degree at most two.
     for (v, edges) in &link {
-        let mut degree: BTreeMap<u32, u32> = BTreeMap::new();
-        for e in edges {
-            *degree.entry(e[0]).or_default() += 1;
-            *degree.entry(e[1]).or_default() += 1;
-        }
-        if degree.values().any(|d| *d > 2) {
-            r.non_manifold_vertices.push(*v);
-            continue;
-        }
-        // Connectivity by union-find over the link vertices.
-        let ids: Vec<u32> = degree.keys().copied().collect();
-        let mut parent: Vec<usize> = (0..ids.len()).collect();
-        fn root(parent: &mut [usize], mut i: usize) -> usize {
-            while parent[i] != i {
-                parent[i] = parent[parent[i]];
-                i = parent[i];
-            }
-            i
-        }
-        let pos = |x: u32| ids.binary_search(&x).unwrap_or(0);
-        for e in edges {
-            let (a, b) = (root(&mut parent, pos(e[0])), root(&mut parent, pos(e[1])));
-            parent[a] = b;
-        }
-        let first = root(&mut parent, 0);
-        if (1..ids.len()).any(|i| root(&mut parent, i) != first) {
+        if !is_single_fan(edges) {
             r.non_manifold_vertices.push(*v);
         }
     }
@@ -285,8 +299,7 @@ pub fn image_overlap(
         if !(cross2(a, b, c) < 0.0) {
             continue;
         }
-        let lo = [a[0].min(b[0]).min(c[0]), a[1].min(b[1]).min(c[1])];
-        let hi = [a[0].max(b[0]).max(c[0]), a[1].max(b[1]).max(c[1])];
+        let (lo, hi) = triangle_bounds(&[a, b, c]);
         if hi[0] < 0.0 || hi[1] < 0.0 || lo[0] > w || lo[1] > h {
             continue;
         }
@@ -362,16 +375,8 @@ mod tests {
                 v.push(Vector3::new(c as f64, r as f64, 0.0));
             }
         }
-        let mut f = Vec::new();
-        for r in 0..n - 1 {
-            for c in 0..n - 1 {
-                let i = (r * n + c) as u32;
-                let n = n as u32;
-                f.push([i, i + 1, i + n + 1]);
-                f.push([i, i + n + 1, i + n]);
-            }
-        }
-        TriMesh::new(v, f)
+        let grid = crate::GridMesh::new(n, 64, 64).expect("grid");
+        TriMesh::new(v, grid.faces)
     }
 
     #[test]

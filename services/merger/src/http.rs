@@ -124,7 +124,7 @@ async fn map_glb(
             );
         }
         // A snapshot is a copy of `Arc`s; the encoding runs without the lock.
-        (etag, m.version, m.parts().to_vec())
+        (etag, m.version, m.parts())
     };
     let name = map.clone();
     let encoded = tokio::task::spawn_blocking(move || {
@@ -249,7 +249,7 @@ async fn preview(State(s): State<AppState>, Path(map): Path<String>) -> Response
         let Some(m) = maps.get(&map) else {
             return error(StatusCode::NOT_FOUND, format!("no map `{map}`"));
         };
-        m.parts().to_vec()
+        m.parts()
     };
     let png = tokio::task::spawn_blocking(move || {
         preview_png(&terrainmesh_geometry::merge::concat_parts(&snapshot), 1024)

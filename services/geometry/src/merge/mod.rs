@@ -68,13 +68,6 @@ pub enum MergeKind {
 }
 
 impl MergeKind {
-    pub fn name(self) -> &'static str {
-        match self {
-            MergeKind::Stacking => "stacking",
-            MergeKind::Paper => "paper",
-        }
-    }
-
     /// A fresh strategy of this kind.
     pub fn strategy(self, paper: &PaperMergeConfig) -> Box<dyn MergeStrategy> {
         match self {

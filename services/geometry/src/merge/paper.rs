@@ -36,7 +36,7 @@
 
 use super::{MapPart, MergeOutcome, MergeStrategy, Observation};
 use crate::cpd::{self, CpdParams};
-use crate::mesh_check::{Pixel, cross2, inside_triangle, intersection_area};
+use crate::mesh_check::{Pixel, cross2, inside_triangle, intersection_area, triangle_bounds};
 use crate::raster::{NO_FACE, Raster, rasterize_projected};
 use crate::{TriMesh, classes};
 use nalgebra::Vector3;
@@ -184,7 +184,8 @@ pub struct PaperMerge {
     snapshot: Mutex<Option<Arc<MapPart>>>,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+/// Where a stitch vertex comes from (ordered: global vertices first, then by id).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 enum Source {
     Global(u32),
     Local(u32),
@@ -203,6 +204,11 @@ impl HasPosition for StitchVertex {
     }
 }
 
+/// Bucket side for an image of `image_px` pixels: 1/32 of its longer side, at least 4.
+fn bucket_size(image_px: [f64; 2]) -> f64 {
+    (image_px[0].max(image_px[1]) / 32.0).max(4.0)
+}
+
 /// Buckets of projected triangles over the image plane, for overlap queries.
 struct Buckets {
     size_px: f64,
@@ -213,6 +219,22 @@ struct Buckets {
 }
 
 impl Buckets {
+    /// Buckets over the view of an image of `image_px` pixels (and one image beyond each
+    /// side), holding `tris` by index.
+    fn over_view(image_px: [f64; 2], tris: &[[Pixel; 3]]) -> Self {
+        let [w, h] = image_px;
+        Self::holding([-w, -h], [2.0 * w, 2.0 * h], bucket_size(image_px), tris)
+    }
+
+    /// Buckets over `lo..hi` holding `tris` by index.
+    fn holding(lo: Pixel, hi: Pixel, size_px: f64, tris: &[[Pixel; 3]]) -> Self {
+        let mut b = Self::new(lo, hi, size_px);
+        for (i, t) in tris.iter().enumerate() {
+            b.insert(i as u32, t);
+        }
+        b
+    }
+
     fn new(lo: Pixel, hi: Pixel, size_px: f64) -> Self {
         let cols = (((hi[0] - lo[0]) / size_px).ceil() as i64).clamp(1, 4096);
         let rows = (((hi[1] - lo[1]) / size_px).ceil() as i64).clamp(1, 4096);
@@ -226,14 +248,7 @@ impl Buckets {
     }
 
     fn range(&self, t: &[Pixel; 3]) -> Option<(i64, i64, i64, i64)> {
-        let lo = [
-            t[0][0].min(t[1][0]).min(t[2][0]),
-            t[0][1].min(t[1][1]).min(t[2][1]),
-        ];
-        let hi = [
-            t[0][0].max(t[1][0]).max(t[2][0]),
-            t[0][1].max(t[1][1]).max(t[2][1]),
-        ];
+        let (lo, hi) = triangle_bounds(t);
         let c0 = ((lo[0] - self.origin[0]) / self.size_px).floor() as i64;
         let c1 = ((hi[0] - self.origin[0]) / self.size_px).floor() as i64;
         let r0 = ((lo[1] - self.origin[1]) / self.size_px).floor() as i64;
@@ -311,10 +326,6 @@ impl PaperMerge {
             bounds: None,
             snapshot: Mutex::new(None),
         }
-    }
-
-    pub fn config(&self) -> &PaperMergeConfig {
-        &self.config
     }
 
     /// The global mesh (world frame; attributes only when every merged mesh had them).
@@ -518,13 +529,7 @@ impl PaperMerge {
         // 3. Cut: local faces overlapping the (deformed) global projection go.
         let front_now = front(&self.faces, &slot_px);
         let global_tris: Vec<[Pixel; 3]> = front_now.iter().map(|f| f.1).collect();
-        let view_lo = [-w_px, -h_px];
-        let view_hi = [2.0 * w_px, 2.0 * h_px];
-        let bucket_px = (w_px.max(h_px) / 32.0).max(4.0);
-        let mut global_buckets = Buckets::new(view_lo, view_hi, bucket_px);
-        for (i, t) in global_tris.iter().enumerate() {
-            global_buckets.insert(i as u32, t);
-        }
+        let global_buckets = Buckets::over_view([w_px, h_px], &global_tris);
         let mut scratch = Vec::new();
         let mut kept = Vec::new();
         let mut removed = Vec::new();
@@ -756,11 +761,8 @@ impl PaperMerge {
         if cfg.fuse {
             // The local surface's point on each visible vertex's ray, fused by weight.
             let (k, pose) = (obs.intrinsics, obs.world_from_camera);
-            let mut buckets =
-                Buckets::new([0.0, 0.0], size, (size[0].max(size[1]) / 32.0).max(4.0));
-            for (i, t) in local_tris.iter().enumerate() {
-                buckets.insert(i as u32, t);
-            }
+            // Over the image only: a vertex projecting outside it is not fused.
+            let buckets = Buckets::holding([0.0, 0.0], size, bucket_size(size), local_tris);
             let mut scratch = Vec::new();
             for &s in &visible {
                 let v = slot_vertex[s as usize] as usize;
@@ -951,17 +953,8 @@ impl PaperMerge {
         // Region tests.
         let kept_tris: Vec<[Pixel; 3]> = kept.iter().map(|&i| local_tris[i]).collect();
         let removed_tris: Vec<[Pixel; 3]> = removed.iter().map(|&i| local_tris[i]).collect();
-        let lo = [-w_px, -h_px];
-        let hi = [2.0 * w_px, 2.0 * h_px];
-        let bucket_px = (w_px.max(h_px) / 32.0).max(4.0);
-        let mut kept_buckets = Buckets::new(lo, hi, bucket_px);
-        for (i, t) in kept_tris.iter().enumerate() {
-            kept_buckets.insert(i as u32, t);
-        }
-        let mut removed_buckets = Buckets::new(lo, hi, bucket_px);
-        for (i, t) in removed_tris.iter().enumerate() {
-            removed_buckets.insert(i as u32, t);
-        }
+        let kept_buckets = Buckets::over_view([w_px, h_px], &kept_tris);
+        let removed_buckets = Buckets::over_view([w_px, h_px], &removed_tris);
         let world_of = |s: Source| -> Vector3<f64> {
             match s {
                 Source::Global(v) => self.vertices[v as usize],
@@ -972,13 +965,7 @@ impl PaperMerge {
         let mut out = Vec::new();
         let mut scratch = Vec::new();
         let mut undirected_new: HashMap<(Source, Source), u32> = HashMap::default();
-        let ukey = |a: Source, b: Source| {
-            let rank = |s: Source| match s {
-                Source::Global(v) => (0u8, v),
-                Source::Local(l) => (1u8, l),
-            };
-            if rank(a) <= rank(b) { (a, b) } else { (b, a) }
-        };
+        let ukey = |a: Source, b: Source| (a.min(b), a.max(b));
         let existing_count = |a: Source, b: Source| -> u32 {
             match (a, b) {
                 (Source::Global(x), Source::Global(y)) => {
@@ -1068,10 +1055,7 @@ impl PaperMerge {
         loop {
             let mut bad: Vec<Source> = Vec::new();
             let mut touched: Vec<Source> = out.iter().flatten().copied().collect();
-            touched.sort_by_key(|s| match s {
-                Source::Global(v) => (0u8, *v),
-                Source::Local(l) => (1u8, *l),
-            });
+            touched.sort_unstable();
             touched.dedup();
             for v in touched {
                 let fan: Vec<[Source; 3]> = incident[&v]
@@ -1109,41 +1093,14 @@ fn observation_weight(cfg: &PaperMergeConfig, size: [f64; 2], p: &[f64; 3]) -> f
 /// Whether the faces around vertex `v` form one fan (their opposite edges make one path
 /// or one cycle).
 fn single_fan(v: Source, faces: &[[Source; 3]]) -> bool {
-    let mut links: Vec<(Source, Source)> = Vec::new();
-    for f in faces {
-        if let Some(k) = f.iter().position(|x| *x == v) {
-            links.push((f[(k + 1) % 3], f[(k + 2) % 3]));
-        }
-    }
-    let mut nodes: Vec<Source> = links.iter().flat_map(|(a, b)| [*a, *b]).collect();
-    let rank = |s: &Source| match s {
-        Source::Global(x) => (0u8, *x),
-        Source::Local(x) => (1u8, *x),
-    };
-    nodes.sort_by_key(rank);
-    nodes.dedup();
-    let at = |s: &Source| nodes.binary_search_by_key(&rank(s), rank).unwrap_or(0);
-    let mut degree = vec![0u32; nodes.len()];
-    let mut parent: Vec<usize> = (0..nodes.len()).collect();
-    fn root(p: &mut [usize], mut i: usize) -> usize {
-        while p[i] != i {
-            p[i] = p[p[i]];
-            i = p[i];
-        }
-        i
-    }
-    for (a, b) in &links {
-        let (i, j) = (at(a), at(b));
-        degree[i] += 1;
-        degree[j] += 1;
-        let (ri, rj) = (root(&mut parent, i), root(&mut parent, j));
-        parent[ri] = rj;
-    }
-    if degree.iter().any(|d| *d > 2) {
-        return false;
-    }
-    let first = root(&mut parent, 0);
-    (1..nodes.len()).all(|i| root(&mut parent, i) == first)
+    let links: Vec<[Source; 2]> = faces
+        .iter()
+        .filter_map(|f| {
+            let k = f.iter().position(|x| *x == v)?;
+            Some([f[(k + 1) % 3], f[(k + 2) % 3]])
+        })
+        .collect();
+    crate::mesh_check::is_single_fan(&links)
 }
 
 /// The candidate faces that face the camera with every vertex in front of it and some
@@ -1196,7 +1153,19 @@ impl MergeStrategy for PaperMerge {
             return Vec::new();
         }
         let mut snap = self.snapshot.lock().unwrap_or_else(|p| p.into_inner());
-        let part = snap.get_or_insert_with(|| Arc::new(MapPart::from_world(&self.mesh())));
+        let part = snap.get_or_insert_with(|| {
+            let complete = |c: bool| c && !self.vertices.is_empty();
+            Arc::new(MapPart {
+                positions_m: self
+                    .vertices
+                    .iter()
+                    .map(|v| [v.x as f32, v.y as f32, v.z as f32])
+                    .collect(),
+                faces: Arc::new(self.faces.clone()),
+                colors: complete(self.colors_complete).then(|| self.colors.clone()),
+                class_scores: complete(self.scores_complete).then(|| self.class_scores.clone()),
+            })
+        });
         vec![part.clone()]
     }
 
@@ -1429,16 +1398,8 @@ mod tests {
                 vertices.push(ray_c * (t + wobble));
             }
         }
-        let mut faces = Vec::new();
-        for r in 0..n - 1 {
-            for c in 0..n - 1 {
-                let i = (r * n + c) as u32;
-                let m = n as u32;
-                faces.push([i, i + 1, i + m + 1]);
-                faces.push([i, i + m + 1, i + m]);
-            }
-        }
-        let mut m = TriMesh::new(vertices, faces);
+        let grid = crate::GridMesh::new(n, k.width, k.height).expect("grid");
+        let mut m = TriMesh::new(vertices, grid.faces);
         m.colors = Some(vec![[100, 150, 200]; n * n]);
         m
     }
