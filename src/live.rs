@@ -120,9 +120,15 @@ pub struct RunArgs {
     /// Reconstruction workers in this process.
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
-    /// zenoh router endpoint to listen on (drones connect here).
-    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
-    pub listen: String,
+    /// zenoh router endpoint to listen on (drones connect here) [default:
+    /// tcp/127.0.0.1:7447, with `--secure` tls/127.0.0.1:7447].
+    #[arg(long)]
+    pub listen: Option<String>,
+    /// Secured: a folder written by `terrainmesh deploy acl` (TLS, passwords and the
+    /// fleet's access control for the router; each in-process service uses its role's
+    /// credentials; the HTTP API requires the viewers' bearer tokens).
+    #[arg(long)]
+    pub secure: Option<PathBuf>,
     #[command(flatten)]
     pub worker: WorkerArgs,
     #[command(flatten)]
@@ -245,8 +251,20 @@ impl RunArgs {
             guard,
             backend,
         } = self.worker.settings()?;
+        let listen = self.listen.clone().unwrap_or_else(|| match self.secure {
+            Some(_) => "tls/127.0.0.1:7447".into(),
+            None => terrainmesh_runtime::DEFAULT_ROUTER_ENDPOINT.into(),
+        });
+        let http_tokens = match &self.secure {
+            Some(dir) => Some(terrainmesh_merger::auth::HttpTokens::from_file(
+                &dir.join("http-tokens.txt"),
+            )?),
+            None => None,
+        };
         Ok(SystemConfig {
-            router_endpoint: Some(self.listen.clone()),
+            router_endpoint: Some(listen),
+            security: self.secure.clone(),
+            http_tokens,
             http_addr: self.http,
             state_dir: self.state.clone(),
             workers: self.workers,
@@ -514,7 +532,8 @@ pub async fn demo(a: &DemoArgs) -> Result<()> {
         http: a.http,
         state: None,
         workers: a.workers,
-        listen: a.listen.clone(),
+        listen: Some(a.listen.clone()),
+        secure: None,
         worker: a.worker.clone(),
         merge: a.merge.clone(),
         limits: IngestLimitArgs::default(),

@@ -127,6 +127,11 @@ enum Command {
         #[arg(long, default_value = "fuzz-crashes")]
         crash_dir: PathBuf,
     },
+    /// Securing a deployment: certificates, credentials, zenoh access control.
+    Deploy {
+        #[command(subcommand)]
+        command: DeployCommand,
+    },
     /// Single-threaded micro-benchmarks (median of repeated runs).
     Bench {
         /// Print JSON.
@@ -143,6 +148,28 @@ enum Command {
         #[arg(long, value_delimiter = ',', default_value = "100,1000,5000")]
         flights: Vec<usize>,
     },
+}
+
+#[derive(Subcommand, Debug)]
+enum DeployCommand {
+    /// From a fleet list: a CA, the router's TLS certificate, a password (and with
+    /// `mutual_tls` a client certificate) per client, zenoh configuration files for the
+    /// router and every role with the fleet's access control, and HTTP bearer tokens.
+    /// Run again after editing the fleet: the CA and existing secrets are kept.
+    Acl {
+        /// The fleet (TOML: `listen`, `connect`, `router_names`, `mutual_tls`,
+        /// `[[drones]] id, maps`, `[[viewers]] id, maps`).
+        #[arg(long)]
+        fleet: PathBuf,
+        /// Output folder (keep it secret: it holds the CA key and every password).
+        #[arg(long, default_value = "terrainmesh-secrets")]
+        out: PathBuf,
+        /// Where the folder will be at run time (overrides the fleet's `installed_at`).
+        #[arg(long)]
+        installed_at: Option<PathBuf>,
+    },
+    /// Print the role table the generated access control enforces.
+    Roles,
 }
 
 #[derive(Subcommand, Debug)]
@@ -231,6 +258,34 @@ fn main() -> Result<()> {
                 );
             }
         }
+        Command::Deploy {
+            command:
+                DeployCommand::Acl {
+                    fleet,
+                    out,
+                    installed_at,
+                },
+        } => {
+            let text = std::fs::read_to_string(&fleet)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", fleet.display()))?;
+            let mut f = terrainmesh::deploy::Fleet::from_toml(&text)?;
+            if installed_at.is_some() {
+                f.installed_at = installed_at;
+            }
+            let g = terrainmesh::deploy::generate(&f, &out)?;
+            println!("wrote {} (roles.md has the role table)", g.dir.display());
+            println!("router: --zenoh-config {}", g.router.display());
+            for (name, path) in &g.clients {
+                println!("{name}: --zenoh-config {}", path.display());
+            }
+            println!("merger: --http-tokens {}", g.http_tokens.display());
+            if !g.new_credentials.is_empty() {
+                println!("new credentials: {}", g.new_credentials.join(", "));
+            }
+        }
+        Command::Deploy {
+            command: DeployCommand::Roles,
+        } => print!("{}", terrainmesh::deploy::role_table()?),
         Command::Bench {
             json,
             repeats,

@@ -37,6 +37,12 @@ pub struct SystemConfig {
     pub cors_allow_origin: Option<String>,
     /// Configured geodetic origins of maps (others take their first keyframe's).
     pub origins: std::collections::BTreeMap<String, terrainmesh_geometry::geodesy::GeodeticOrigin>,
+    /// A folder written by `terrainmesh deploy acl`: the router uses its `router.json5`
+    /// (TLS, passwords, access control) and every service its own role's file, so the
+    /// in-process system is held to the same policy as a split deployment.
+    pub security: Option<PathBuf>,
+    /// Bearer tokens the merger's HTTP API requires (none: open).
+    pub http_tokens: Option<terrainmesh_merger::auth::HttpTokens>,
     pub metrics: Metrics,
 }
 
@@ -62,6 +68,8 @@ impl Default for SystemConfig {
             origins: Default::default(),
             tiles: Default::default(),
             cors_allow_origin: None,
+            security: None,
+            http_tokens: None,
             metrics,
         }
     }
@@ -70,7 +78,7 @@ impl Default for SystemConfig {
 /// A started system.
 #[derive(Debug)]
 pub struct System {
-    /// Endpoint drones (and more workers) connect to.
+    /// Endpoint the router listens on (drones and more workers connect here).
     pub router_endpoint: String,
     /// Where the HTTP API listens.
     pub http_addr: SocketAddr,
@@ -87,7 +95,10 @@ fn concrete_endpoint(endpoint: &str) -> Result<String> {
     let Some((prefix, port)) = endpoint.rsplit_once(':') else {
         return Ok(endpoint.to_owned());
     };
-    let Some(host) = prefix.strip_prefix("tcp/") else {
+    let Some((protocol, host)) = ["tcp/", "tls/"]
+        .iter()
+        .find_map(|p| Some((p, prefix.strip_prefix(p)?)))
+    else {
         return Ok(endpoint.to_owned());
     };
     if port != "0" {
@@ -95,7 +106,15 @@ fn concrete_endpoint(endpoint: &str) -> Result<String> {
     }
     let bound = std::net::TcpListener::bind((host.trim_matches(['[', ']']), 0))
         .with_context(|| format!("finding a free port for {endpoint}"))?;
-    Ok(format!("tcp/{host}:{}", bound.local_addr()?.port()))
+    Ok(format!("{protocol}{host}:{}", bound.local_addr()?.port()))
+}
+
+/// Where in-process services reach a router listening on `endpoint`: a wildcard address
+/// (`0.0.0.0`, `[::]`) is reached over loopback, which the router certificate names.
+fn loopback_of(endpoint: &str) -> String {
+    endpoint
+        .replacen("/0.0.0.0:", "/127.0.0.1:", 1)
+        .replacen("/[::]:", "/[::1]:", 1)
 }
 
 impl System {
@@ -106,22 +125,41 @@ impl System {
             Some(r) => terrainmesh_reconstruct::RefineMode::Loaded(r),
             None => terrainmesh_reconstruct::RefineMode::Off,
         };
+        let default_endpoint = match config.security {
+            Some(_) => "tls/127.0.0.1:0",
+            None => "tcp/127.0.0.1:0",
+        };
         let endpoint = concrete_endpoint(
             config
                 .router_endpoint
                 .as_deref()
-                .unwrap_or("tcp/127.0.0.1:0"),
+                .unwrap_or(default_endpoint),
         )?;
-        let router = ZenohConfig::router(&endpoint)
+        let file = |name: &str| -> Result<Option<PathBuf>> {
+            let Some(dir) = &config.security else {
+                return Ok(None);
+            };
+            let path = dir.join(format!("{name}.json5"));
+            anyhow::ensure!(
+                path.is_file(),
+                "{} is missing: run `terrainmesh deploy acl` for this folder",
+                path.display()
+            );
+            Ok(Some(path))
+        };
+        let router = ZenohConfig::router_from(Some(&endpoint), file("router")?)
             .open()
             .await
             .context("starting the zenoh router")?;
         let (trigger, shutdown) = shutdown_pair();
         let mut tasks = Vec::new();
-        let client = ZenohConfig::client(&endpoint);
+        let local = loopback_of(&endpoint);
+        let client = |role: &str| -> Result<ZenohConfig> {
+            Ok(ZenohConfig::client_from(Some(&local), file(role)?))
+        };
         // Merger first, so no mesh result is published before it subscribes.
         let (tx, rx) = tokio::sync::oneshot::channel();
-        let merger_session = client.open().await?;
+        let merger_session = client("merger")?.open().await?;
         let merger_config = terrainmesh_merger::MergerConfig {
             http_addr: config.http_addr,
             state_dir: config.state_dir.clone(),
@@ -132,6 +170,7 @@ impl System {
             origins: config.origins.clone(),
             tiles: config.tiles,
             cors_allow_origin: config.cors_allow_origin.clone(),
+            http_tokens: config.http_tokens.clone(),
             ..Default::default()
         };
         let sd = shutdown.clone();
@@ -147,8 +186,9 @@ impl System {
         let http_addr = rx
             .await
             .context("the merger did not start its HTTP server")?;
+        let worker = client("worker")?;
         for i in 0..config.workers {
-            let session = client.open().await?;
+            let session = worker.open().await?;
             let wc = terrainmesh_reconstruct::ReconstructConfig {
                 worker_id: Some(format!("worker-{i}")),
                 method: config.method,
@@ -167,7 +207,7 @@ impl System {
                 let _ = session.close().await;
             }));
         }
-        let session = client.open().await?;
+        let session = client("ingest")?.open().await?;
         let mut ic = config.ingest.clone();
         if ic.state_dir.is_none() {
             ic.state_dir = config.state_dir.clone();
@@ -207,7 +247,14 @@ impl System {
 
 #[cfg(test)]
 mod tests {
-    use super::concrete_endpoint;
+    use super::{concrete_endpoint, loopback_of};
+
+    #[test]
+    fn wildcard_listeners_are_reached_over_loopback() {
+        assert_eq!(loopback_of("tls/0.0.0.0:7447"), "tls/127.0.0.1:7447");
+        assert_eq!(loopback_of("tcp/[::]:7447"), "tcp/[::1]:7447");
+        assert_eq!(loopback_of("tcp/10.0.0.2:7447"), "tcp/10.0.0.2:7447");
+    }
 
     #[test]
     fn port_zero_becomes_a_port_that_can_be_bound() {
@@ -225,6 +272,11 @@ mod tests {
         assert_eq!(
             concrete_endpoint("udp/127.0.0.1:0").expect("endpoint"),
             "udp/127.0.0.1:0"
+        );
+        assert!(
+            concrete_endpoint("tls/127.0.0.1:0")
+                .expect("endpoint")
+                .starts_with("tls/127.0.0.1:")
         );
         assert!(
             concrete_endpoint("tcp/[::1]:0")

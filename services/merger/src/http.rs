@@ -49,6 +49,10 @@ pub struct AppState {
     pub cors_allow_origin: Option<HeaderValue>,
     /// Ingest's latest queues and when they arrived (`None` until ingest is heard).
     pub ingest: IngestSeen,
+    /// Bearer tokens required for map data ([`crate::auth`]); none: open.
+    pub tokens: Option<crate::auth::HttpTokens>,
+    /// Serve `/metrics` here (false: the merger serves it on its own metrics address).
+    pub metrics_here: bool,
 }
 
 /// Ingest's latest `IngestStatus` and its arrival time, written by the merger's loop.
@@ -213,9 +217,16 @@ fn summary(m: &crate::state::MapState) -> serde_json::Value {
     j
 }
 
-async fn list(State(s): State<AppState>) -> Response {
+async fn list(
+    State(s): State<AppState>,
+    access: Option<axum::Extension<crate::auth::Access>>,
+) -> Response {
     let maps = s.maps.read().await;
-    let list: Vec<_> = maps.values().map(summary).collect();
+    let list: Vec<_> = maps
+        .values()
+        .filter(|m| access.as_ref().is_none_or(|a| a.allows(&m.id)))
+        .map(summary)
+        .collect();
     Json(json!(list)).into_response()
 }
 
@@ -640,9 +651,17 @@ async fn preview(State(s): State<AppState>, JsonPath(map): JsonPath<String>) -> 
 }
 
 pub fn router(state: AppState) -> Router {
-    let service =
+    let mut service =
         terrainmesh_runtime::http::service_routes(state.metrics.clone(), state.readiness.clone());
+    if !state.metrics_here {
+        service = terrainmesh_runtime::http::health_routes(state.readiness.clone());
+    }
     let cors = state.cors_allow_origin.clone();
+    let auth = state.tokens.clone().map(|tokens| crate::auth::AuthState {
+        tokens,
+        metrics: state.metrics.clone(),
+    });
+    let metrics = state.metrics.clone();
     let routes = Router::new()
         .route("/", get(index_page))
         .route("/maps", get(list))
@@ -660,6 +679,17 @@ pub fn router(state: AppState) -> Router {
         .merge(service)
         .fallback(no_route)
         .method_not_allowed_fallback(read_only);
+    let routes = match auth {
+        Some(a) => routes.layer(axum::middleware::from_fn_with_state(
+            a,
+            crate::auth::require_token,
+        )),
+        None => routes,
+    };
+    let routes = routes.layer(axum::middleware::from_fn_with_state(
+        metrics,
+        crate::auth::guard_request,
+    ));
     match cors {
         Some(origin) => routes.layer(axum::middleware::map_response(move |mut r: Response| {
             let origin = origin.clone();

@@ -13,6 +13,7 @@
 //! cannot be stored is not applied: the watermark does not pass it, and ingest sends it
 //! again.
 
+pub mod auth;
 pub mod http;
 pub mod segment;
 pub mod state;
@@ -68,6 +69,13 @@ pub struct MergerConfig {
     /// its first keyframe's). A map that already has an origin keeps it.
     pub origins: BTreeMap<String, GeodeticOrigin>,
     pub paper: PaperMergeConfig,
+    /// Bearer tokens the HTTP API requires ([`auth`]); none: open to whoever reaches it.
+    pub http_tokens: Option<auth::HttpTokens>,
+    /// Timeouts, head size and connection limits of the HTTP server.
+    pub http_limits: terrainmesh_runtime::http::HttpLimits,
+    /// Serve `/metrics`, `/healthz` and `/readyz` on this address instead of the API's
+    /// (e.g. an internal interface for Prometheus; port 0: any free port).
+    pub metrics_addr: Option<SocketAddr>,
     pub metrics: Metrics,
 }
 
@@ -85,6 +93,9 @@ impl Default for MergerConfig {
             tiles: Default::default(),
             cors_allow_origin: None,
             paper: PaperMergeConfig::default(),
+            http_tokens: None,
+            http_limits: Default::default(),
+            metrics_addr: None,
             metrics: Metrics::new(),
         }
     }
@@ -370,6 +381,16 @@ pub async fn run_with(
         store.as_ref().map(|s| s.store()),
     );
     let (changes, changes_rx) = tokio::sync::watch::channel(0u64);
+    if let Some(addr) = config.metrics_addr {
+        let (bound, _task) = terrainmesh_runtime::http::spawn_service_http(
+            addr,
+            config.metrics.clone(),
+            readiness.clone(),
+            shutdown.clone(),
+        )
+        .await?;
+        info!("merger metrics on http://{bound}/metrics");
+    }
     let app = http::router(http::AppState {
         maps: maps.clone(),
         metrics: config.metrics.clone(),
@@ -379,6 +400,8 @@ pub async fn run_with(
         shutdown: shutdown.clone(),
         tiles: config.tiles,
         ingest: ingest_seen.clone(),
+        tokens: config.http_tokens.clone(),
+        metrics_here: config.metrics_addr.is_none(),
         cors_allow_origin: match &config.cors_allow_origin {
             Some(o) => Some(
                 axum::http::HeaderValue::from_str(o)
@@ -387,12 +410,13 @@ pub async fn run_with(
             None => None,
         },
     });
-    let mut http_shutdown = shutdown.clone();
-    let server = tokio::spawn(async move {
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async move { http_shutdown.wait().await })
-            .await
-    });
+    let server = tokio::spawn(terrainmesh_runtime::http::serve_router(
+        listener,
+        app,
+        config.http_limits,
+        config.metrics.clone(),
+        shutdown.clone(),
+    ));
     readiness.set_started();
     let mut heartbeat = tokio::time::interval(config.heartbeat);
     heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);

@@ -9,6 +9,15 @@ import * as THREE from 'three';
 import { GLTFLoader } from '/static/three/examples/jsm/loaders/GLTFLoader.js';
 import { OrbitControls } from '/static/three/examples/jsm/controls/OrbitControls.js';
 
+// A map server with bearer tokens: open the page as /maps/{map}/view#access_token=TOKEN
+// (a fragment never reaches the server or its logs); the token is kept for this tab and
+// sent as the `access_token` query parameter, which event streams and the glTF loader
+// can carry (they cannot set an Authorization header).
+const token = new URLSearchParams(location.hash.slice(1)).get('access_token')
+  || sessionStorage.getItem('terrainmesh_access_token');
+if (token) sessionStorage.setItem('terrainmesh_access_token', token);
+const authed = (url) => token ? `${url}${url.includes('?') ? '&' : '?'}access_token=${encodeURIComponent(token)}` : url;
+
 const mapId = decodeURIComponent(location.pathname.split('/')[2] || '');
 const base = `/maps/${encodeURIComponent(mapId)}`;
 const params = new URLSearchParams(location.search);
@@ -63,7 +72,7 @@ function tileUriList(tile, out) {
 function requestTile(uri) {
   if (state.tiles.has(uri)) return;
   state.tiles.set(uri, { loading: true });
-  loader.load(`${base}/${uri}`, (gltf) => {
+  loader.load(authed(`${base}/${uri}`), (gltf) => {
     let faces = 0, vertices = 0;
     gltf.scene.traverse((o) => {
       if (o.isMesh) {
@@ -184,7 +193,7 @@ async function refreshTileset() {
   state.tilesetDirty = false;
   try {
     const headers = state.tilesetEtag ? { 'If-None-Match': state.tilesetEtag } : {};
-    const r = await fetch(`${base}/tileset.json`, { headers });
+    const r = await fetch(authed(`${base}/tileset.json`), { headers });
     if (r.status === 200) {
       state.tilesetEtag = r.headers.get('ETag');
       state.tileset = await r.json();
@@ -288,7 +297,7 @@ async function refreshFrames() {
   state.framesBusy = true;
   state.framesDirty = false;
   try {
-    const r = await fetch(`${base}/frames?since=${state.nextFrame}`);
+    const r = await fetch(authed(`${base}/frames?since=${state.nextFrame}`));
     if (r.ok) {
       const list = await r.json();
       for (const f of list) {
@@ -403,13 +412,13 @@ let pollTimer = null;
 function startPolling() {
   if (pollTimer) return;
   pollTimer = setInterval(async () => {
-    try { const r = await fetch(base); if (r.ok) onSummary(await r.json()); } catch (e) { /* the merger is down: keep trying */ }
+    try { const r = await fetch(authed(base)); if (r.ok) onSummary(await r.json()); } catch (e) { /* the merger is down: keep trying */ }
   }, 2000);
 }
 function stopPolling() { if (pollTimer) { clearInterval(pollTimer); pollTimer = null; } }
 
 const link = document.getElementById('link');
-const events = new EventSource(`${base}/events`);
+const events = new EventSource(authed(`${base}/events`));
 events.addEventListener('map', (e) => { stopPolling(); onSummary(JSON.parse(e.data)); });
 events.onopen = () => { link.textContent = 'live'; link.className = 'status-live'; setData('link', 'live'); };
 events.onerror = () => { link.textContent = 'reconnecting (polling)'; link.className = 'status-down'; setData('link', 'polling'); startPolling(); };

@@ -65,6 +65,9 @@ pub struct Metrics {
     pub repairs_requested: Counter,
     /// Heap bytes of each map's geometry and records in the merger (updated every second).
     pub map_heap_bytes: Family<MapLabel, Gauge>,
+    /// HTTP requests refused before any handler ran, by reason (`no_token`,
+    /// `invalid_token`, `forbidden_map`, `too_large`, `timeout`, `connections`).
+    pub http_refused: Family<ReasonLabel, Counter>,
 }
 
 impl Default for Metrics {
@@ -98,6 +101,7 @@ impl Metrics {
             redeliveries: Family::default(),
             repairs_requested: Counter::default(),
             map_heap_bytes: Family::default(),
+            http_refused: Family::default(),
         };
         r.register(
             "keyframes_accepted",
@@ -185,6 +189,11 @@ impl Metrics {
             "Heap bytes of each map's geometry and frame records in the merger",
             m.map_heap_bytes.clone(),
         );
+        r.register(
+            "http_refused",
+            "HTTP requests refused before any handler ran, by reason",
+            m.http_refused.clone(),
+        );
         Self {
             registry: Arc::new(Mutex::new(r)),
             ..m
@@ -205,6 +214,15 @@ impl Metrics {
         self.storage_errors
             .get_or_create(&ReasonLabel {
                 reason: operation.into(),
+            })
+            .inc();
+    }
+
+    /// Counts an HTTP request refused for `reason`.
+    pub fn http_refuse(&self, reason: &str) {
+        self.http_refused
+            .get_or_create(&ReasonLabel {
+                reason: reason.into(),
             })
             .inc();
     }
