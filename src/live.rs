@@ -130,6 +130,8 @@ pub struct RunArgs {
     #[arg(long)]
     pub secure: Option<PathBuf>,
     #[command(flatten)]
+    pub http_security: HttpSecurityArgs,
+    #[command(flatten)]
     pub worker: WorkerArgs,
     #[command(flatten)]
     pub merge: MergeArgs,
@@ -255,16 +257,18 @@ impl RunArgs {
             Some(_) => "tls/127.0.0.1:7447".into(),
             None => terrainmesh_runtime::DEFAULT_ROUTER_ENDPOINT.into(),
         });
-        let http_tokens = match &self.secure {
-            Some(dir) => Some(terrainmesh_merger::auth::HttpTokens::from_file(
+        let http_tokens = match (self.http_security.tokens()?, &self.secure) {
+            (Some(t), _) => Some(t),
+            (None, Some(dir)) => Some(terrainmesh_merger::auth::HttpTokens::from_file(
                 &dir.join("http-tokens.txt"),
             )?),
-            None => None,
+            (None, None) => None,
         };
         Ok(SystemConfig {
             router_endpoint: Some(listen),
             security: self.secure.clone(),
             http_tokens,
+            http_limits: self.http_security.limits()?,
             http_addr: self.http,
             state_dir: self.state.clone(),
             workers: self.workers,
@@ -534,6 +538,7 @@ pub async fn demo(a: &DemoArgs) -> Result<()> {
         workers: a.workers,
         listen: Some(a.listen.clone()),
         secure: None,
+        http_security: Default::default(),
         worker: a.worker.clone(),
         merge: a.merge.clone(),
         limits: IngestLimitArgs::default(),
@@ -639,10 +644,65 @@ pub struct ServiceArgs {
     /// overrides its endpoints.
     #[arg(long)]
     pub zenoh_config: Option<PathBuf>,
-    /// Where `/metrics`, `/healthz` and `/readyz` listen (port 0: any free port; the
-    /// merger serves them on `--http` as well).
+    /// Where `/metrics`, `/healthz` and `/readyz` listen (port 0: any free port; without
+    /// it the merger serves them on `--http`).
     #[arg(long)]
     pub metrics_addr: Option<SocketAddr>,
+}
+
+/// Who may read the merger's HTTP API and how long a client may hold it.
+#[derive(clap::Args, Debug, Clone)]
+pub struct HttpSecurityArgs {
+    /// Bearer tokens required for map data: `ID TOKEN MAPS` lines (`MAPS`: `*` or a
+    /// comma list), as `terrainmesh deploy acl` writes to `http-tokens.txt`.
+    #[arg(long)]
+    pub http_tokens: Option<PathBuf>,
+    /// Most HTTP connections at once (more are closed as they arrive).
+    #[arg(long, default_value_t = HttpSecurityArgs::default().http_max_connections)]
+    pub http_max_connections: usize,
+    /// Seconds a client has to send a request head (slow clients are disconnected).
+    #[arg(long, default_value_t = HttpSecurityArgs::default().http_header_timeout_s)]
+    pub http_header_timeout_s: f64,
+    /// Seconds a handler may take to start its answer (then 503; streamed bodies are not
+    /// cut).
+    #[arg(long, default_value_t = HttpSecurityArgs::default().http_handler_timeout_s)]
+    pub http_handler_timeout_s: f64,
+}
+
+impl Default for HttpSecurityArgs {
+    /// What the command line gives when no flag is set.
+    fn default() -> Self {
+        let l = terrainmesh_runtime::http::HttpLimits::default();
+        Self {
+            http_tokens: None,
+            http_max_connections: l.max_connections,
+            http_header_timeout_s: l.header_read_timeout.as_secs_f64(),
+            http_handler_timeout_s: l.handler_timeout.as_secs_f64(),
+        }
+    }
+}
+
+impl HttpSecurityArgs {
+    pub fn tokens(&self) -> Result<Option<terrainmesh_merger::auth::HttpTokens>> {
+        self.http_tokens
+            .as_deref()
+            .map(terrainmesh_merger::auth::HttpTokens::from_file)
+            .transpose()
+            .map_err(Into::into)
+    }
+
+    pub fn limits(&self) -> Result<terrainmesh_runtime::http::HttpLimits> {
+        let seconds = |s: f64, what: &str| {
+            std::time::Duration::try_from_secs_f64(s)
+                .map_err(|e| anyhow::anyhow!("{what} {s}: {e}"))
+        };
+        Ok(terrainmesh_runtime::http::HttpLimits {
+            max_connections: self.http_max_connections,
+            header_read_timeout: seconds(self.http_header_timeout_s, "--http-header-timeout-s")?,
+            handler_timeout: seconds(self.http_handler_timeout_s, "--http-handler-timeout-s")?,
+            ..Default::default()
+        })
+    }
 }
 
 #[derive(clap::Subcommand, Debug, Clone)]
@@ -683,6 +743,8 @@ pub enum ServiceCommand {
         segment_keyframes: u64,
         #[command(flatten)]
         merge: MergeArgs,
+        #[command(flatten)]
+        http_security: HttpSecurityArgs,
     },
 }
 
@@ -773,6 +835,7 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
             state,
             segment_keyframes,
             merge,
+            http_security,
         } => {
             let s =
                 ZenohConfig::client_from(common.connect.as_deref(), common.zenoh_config.clone())
@@ -787,13 +850,13 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
                 paper: merge.paper(),
                 origins: merge.origins(),
                 cors_allow_origin: merge.cors_allow_origin.clone(),
+                http_tokens: http_security.tokens()?,
+                http_limits: http_security.limits()?,
+                // `/metrics` moves there (an internal interface for Prometheus); without
+                // it, the API's port serves it (with tokens: to a token for every map).
+                metrics_addr: common.metrics_addr,
                 ..Default::default()
             };
-            if common.metrics_addr.is_some() {
-                let readiness = terrainmesh_runtime::http::Readiness::new(s.clone(), None);
-                readiness.set_started();
-                service_http(common, &metrics, &readiness, &shutdown).await?;
-            }
             let (tx, rx) = tokio::sync::oneshot::channel();
             let run = tokio::spawn(terrainmesh_merger::run_with(
                 config,

@@ -43,6 +43,7 @@ pub struct SystemConfig {
     pub security: Option<PathBuf>,
     /// Bearer tokens the merger's HTTP API requires (none: open).
     pub http_tokens: Option<terrainmesh_merger::auth::HttpTokens>,
+    pub http_limits: terrainmesh_runtime::http::HttpLimits,
     pub metrics: Metrics,
 }
 
@@ -70,6 +71,7 @@ impl Default for SystemConfig {
             cors_allow_origin: None,
             security: None,
             http_tokens: None,
+            http_limits: Default::default(),
             metrics,
         }
     }
@@ -171,6 +173,7 @@ impl System {
             tiles: config.tiles,
             cors_allow_origin: config.cors_allow_origin.clone(),
             http_tokens: config.http_tokens.clone(),
+            http_limits: config.http_limits,
             ..Default::default()
         };
         let sd = shutdown.clone();
