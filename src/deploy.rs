@@ -617,7 +617,7 @@ pub fn generate(fleet: &Fleet, dir: &Path) -> Result<Generated> {
         if fleet.mutual_tls {
             let (cert, key) = leaf(
                 &issuer,
-                &[c.name.clone()],
+                std::slice::from_ref(&c.name),
                 &c.name,
                 rcgen::ExtendedKeyUsagePurpose::ClientAuth,
             )?;

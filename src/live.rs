@@ -80,6 +80,10 @@ pub struct IngestLimitArgs {
     /// Do not decode images at ingest (a truncated PNG/JPEG then fails at a worker).
     #[arg(long)]
     pub no_verify_images: bool,
+    /// Keyframes per map the retry table remembers; an older keyframe is refused as a
+    /// stale DUPLICATE instead of being taken twice [default: 65536].
+    #[arg(long)]
+    pub retry_window: Option<usize>,
 }
 
 impl IngestLimitArgs {
@@ -97,6 +101,10 @@ impl IngestLimitArgs {
                 max_keypoints: self.max_keypoints.unwrap_or(d.max_keypoints),
             },
             verify_images: !self.no_verify_images,
+            limits: terrainmesh_ingest::scheduler::Limits {
+                retry_window: self.retry_window.unwrap_or(base.limits.retry_window).max(1),
+                ..base.limits.clone()
+            },
             rate_limit: match self.max_rate_hz.unwrap_or(rate.per_second) {
                 hz if hz > 0.0 => Some(terrainmesh_ingest::limits::RateLimit {
                     per_second: hz,

@@ -4,10 +4,11 @@
 //! durably applied (its watermark passed it).
 //!
 //! Tables: `jobs` (map, map_seq) -> encoded `ReconstructRequest`; `seen` (map, drone,
-//! drone_session, drone_seq) -> (map_seq, sha256 of the keyframe bytes); `next_seq` map ->
-//! the next sequence number.
+//! drone_session, drone_seq) -> (map_seq, sha256 of the keyframe bytes), bounded to each
+//! map's retry window; `forgotten` (map, drone, drone_session) -> (highest drone_seq that
+//! left the window, its map_seq); `next_seq` map -> the next sequence number.
 
-use crate::scheduler::{DedupKey, MapCounter};
+use crate::scheduler::{DedupKey, Evictions, MapCounter};
 use redb::{ReadableTable, TableDefinition};
 use std::collections::HashMap;
 use std::path::Path;
@@ -23,6 +24,9 @@ type SeenKey<'a> = (&'a str, &'a str, &'a str, u64);
 type SeenValue = (u64, [u8; 32]);
 const SEEN: TableDefinition<SeenKey, SeenValue> = TableDefinition::new("seen");
 const NEXT_SEQ: TableDefinition<&str, u64> = TableDefinition::new("next_seq");
+/// (map, drone, drone_session) -> (highest forgotten drone_seq, its map_seq).
+const FORGOTTEN: TableDefinition<(&str, &str, &str), (u64, u64)> =
+    TableDefinition::new("forgotten");
 
 /// What the journal holds at start.
 #[derive(Debug, Default)]
@@ -52,12 +56,14 @@ impl Journal {
         self.store.clone()
     }
 
-    /// Records one accepted keyframe (job, retry entry, counter) in one transaction.
+    /// Records one accepted keyframe (job, retry entry, counter) and what the retry table
+    /// forgets for it, in one transaction.
     pub fn accept(
         &self,
         job: &ReconstructJob,
         key: &DedupKey,
         digest: [u8; 32],
+        evicted: &Evictions,
     ) -> Result<(), StoreError> {
         let s = &*self.store;
         let bytes = codec::encode_request(job);
@@ -83,6 +89,30 @@ impl Journal {
                 .map_err(|e| fail(s, e))?
                 .insert(map, job.map_seq + 1)
                 .map_err(|e| fail(s, e))?;
+            if evicted.seen.is_empty() && evicted.sessions_dropped.is_empty() {
+                return Ok(());
+            }
+            let mut seen = t.open_table(SEEN).map_err(|e| fail(s, e))?;
+            let mut forgotten = t.open_table(FORGOTTEN).map_err(|e| fail(s, e))?;
+            for (k, map_seq) in &evicted.seen {
+                let (drone, session) = (k.drone_id.as_str(), k.drone_session.as_str());
+                seen.remove((map, drone, session, k.drone_seq))
+                    .map_err(|e| fail(s, e))?;
+                let before = forgotten
+                    .get((map, drone, session))
+                    .map_err(|e| fail(s, e))?
+                    .map(|v| v.value());
+                if before.is_none_or(|(dseq, _)| k.drone_seq >= dseq) {
+                    forgotten
+                        .insert((map, drone, session), (k.drone_seq, *map_seq))
+                        .map_err(|e| fail(s, e))?;
+                }
+            }
+            for (drone, session) in &evicted.sessions_dropped {
+                forgotten
+                    .remove((map, drone.as_str(), session.as_str()))
+                    .map_err(|e| fail(s, e))?;
+            }
             Ok(())
         })
     }
@@ -120,15 +150,28 @@ impl Journal {
                 let (k, v) = e.map_err(|e| fail(s, e))?;
                 let (map, drone, session, dseq) = k.value();
                 let (seq, digest) = v.value();
-                out.maps.entry(map.to_string()).or_default().seen.insert(
+                out.maps.entry(map.to_string()).or_default().remember(
                     DedupKey {
                         map_id: map.to_string(),
                         drone_id: drone.to_string(),
                         drone_session: session.to_string(),
                         drone_seq: dseq,
                     },
-                    (seq, digest),
+                    seq,
+                    digest,
                 );
+            }
+            // Written only once something left a window (journals of older versions lack it).
+            if let Ok(forgotten) = t.open_table(FORGOTTEN) {
+                for e in forgotten.iter().map_err(|e| fail(s, e))? {
+                    let (k, v) = e.map_err(|e| fail(s, e))?;
+                    let (map, drone, session) = k.value();
+                    out.maps
+                        .entry(map.to_string())
+                        .or_default()
+                        .forgotten
+                        .insert((drone.to_string(), session.to_string()), v.value());
+                }
             }
             let jobs = t.open_table(JOBS).map_err(|e| fail(s, e))?;
             for e in jobs.iter().map_err(|e| fail(s, e))? {
@@ -144,5 +187,86 @@ impl Journal {
             }
             Ok(out)
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scheduler::Scheduler;
+    use terrainmesh_geometry::keyframe::{ImageData, Keyframe, KeyframeId};
+    use terrainmesh_geometry::{Image, Intrinsics, Pose, SparsePoint};
+
+    fn job(seq: u64) -> (ReconstructJob, DedupKey) {
+        let kf = Keyframe {
+            id: KeyframeId {
+                map_id: "m".into(),
+                drone_id: "d".into(),
+                drone_seq: seq,
+            },
+            capture_time_ns: 0,
+            intrinsics: Intrinsics::square(4, 4.0),
+            world_from_camera: Pose::identity(),
+            image: ImageData::Rgb8(Image::filled(4, 4, 3, 9)),
+            keypoints: vec![SparsePoint {
+                u: 1.0,
+                v: 1.0,
+                depth_m: 5.0,
+            }],
+            sigma_m: None,
+            drone_session: String::new(),
+            geodetic_origin: None,
+        };
+        let key = DedupKey {
+            map_id: "m".into(),
+            drone_id: "d".into(),
+            drone_session: String::new(),
+            drone_seq: seq,
+        };
+        (
+            ReconstructJob {
+                keyframe: kf,
+                map_seq: seq,
+                attempt: 0,
+            },
+            key,
+        )
+    }
+
+    #[test]
+    fn the_bounded_retry_table_survives_a_restart() {
+        let dir = std::env::temp_dir().join(format!("tm-journal-window-{}", std::process::id()));
+        let _fresh = std::fs::remove_dir_all(&dir); // absent is fine
+        std::fs::create_dir_all(&dir).expect("dir");
+        let journal = Journal::open(&dir).expect("open");
+        let limits = crate::scheduler::Limits {
+            retry_window: 3,
+            ..Default::default()
+        };
+        let mut live = Scheduler::new(limits.clone());
+        for i in 0..8 {
+            let (j, k) = job(i);
+            let e = live.evictions("m");
+            journal.accept(&j, &k, [i as u8; 32], &e).expect("accept");
+            live.admit(j, k, [i as u8; 32], &e);
+        }
+        drop(journal);
+        let loaded = Journal::open(&dir).expect("reopen").load().expect("load");
+        let (a, b) = (&loaded.maps["m"], &live.maps["m"]);
+        assert_eq!(a.seen, b.seen);
+        assert_eq!(a.by_seq, b.by_seq);
+        assert_eq!(a.forgotten, b.forgotten);
+        assert_eq!(a.seen.len(), 3);
+        let mut restored = Scheduler::new(limits);
+        restored.restore(loaded.maps, loaded.jobs);
+        assert!(
+            restored.admission(&job(4).1, &[4; 32]).is_err(),
+            "stale after restart"
+        );
+        assert!(
+            restored.admission(&job(7).1, &[7; 32]).is_ok(),
+            "a retry after restart"
+        );
+        let _cleanup = std::fs::remove_dir_all(&dir); // best effort
     }
 }

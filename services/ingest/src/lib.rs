@@ -190,10 +190,13 @@ impl Shared {
         };
         // Only this task admits keyframes, so the sequence number read here is still free
         // after the journal write below.
-        let map_seq = match self.lock().admission(&dedup, &digest) {
-            Ok(Admission::Retry { map_seq }) => return (id, Ok(map_seq)),
-            Ok(Admission::New { map_seq }) => map_seq,
-            Err(e) => return (id, Err(e)),
+        let (map_seq, evicted) = {
+            let s = self.lock();
+            match s.admission(&dedup, &digest) {
+                Ok(Admission::Retry { map_seq }) => return (id, Ok(map_seq)),
+                Ok(Admission::New { map_seq }) => (map_seq, s.evictions(&id.map_id)),
+                Err(e) => return (id, Err(e)),
+            }
         };
         // New content only (a retry was verified when first accepted): decode the pixels
         // off the async runtime.
@@ -225,8 +228,8 @@ impl Shared {
             attempt: 0,
         };
         if let Some(j) = &self.journal {
-            let (j, job, dedup) = (j.clone(), job.clone(), dedup.clone());
-            let stored = tokio::task::spawn_blocking(move || j.accept(&job, &dedup, digest))
+            let (j, job, dedup, ev) = (j.clone(), job.clone(), dedup.clone(), evicted.clone());
+            let stored = tokio::task::spawn_blocking(move || j.accept(&job, &dedup, digest, &ev))
                 .await
                 .map_err(|e| e.to_string())
                 .and_then(|r| r.map_err(|e| e.to_string()));
@@ -243,7 +246,7 @@ impl Shared {
             }
         }
         let mut s = self.lock();
-        s.admit(job, dedup, digest);
+        s.admit(job, dedup, digest, &evicted);
         self.publish_depths(&s);
         (id, Ok(map_seq))
     }

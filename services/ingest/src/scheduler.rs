@@ -31,10 +31,95 @@ pub struct DedupKey {
 }
 
 /// Per-map sequence counter and retry table (key -> (map_seq, sha256 of the keyframe)).
+///
+/// The table is bounded: it remembers the map's latest [`Limits::retry_window`]
+/// keyframes. An older entry is forgotten, and for its drone and `drone_session` the
+/// highest forgotten `drone_seq` is kept instead (at most [`MAX_FORGOTTEN_SESSIONS`] per
+/// map, the oldest dropped), so a keyframe that old is refused as stale rather than
+/// accepted a second time.
 #[derive(Debug, Default, Clone)]
 pub struct MapCounter {
     pub next_seq: u64,
     pub seen: HashMap<DedupKey, (u64, [u8; 32])>,
+    /// The keys of `seen` by their map_seq (oldest first).
+    pub by_seq: BTreeMap<u64, DedupKey>,
+    /// (drone, drone_session) -> (highest forgotten drone_seq, its map_seq).
+    pub forgotten: HashMap<(String, String), (u64, u64)>,
+}
+
+/// Drone sessions whose forgotten high-water mark a map keeps.
+pub const MAX_FORGOTTEN_SESSIONS: usize = 4096;
+
+/// What admitting one more keyframe into a map makes the retry table forget (the
+/// journal removes the same in the same transaction).
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Evictions {
+    /// Entries leaving the table: key, map_seq.
+    pub seen: Vec<(DedupKey, u64)>,
+    /// (drone, drone_session) marks dropped to keep the forgotten list bounded.
+    pub sessions_dropped: Vec<(String, String)>,
+}
+
+impl MapCounter {
+    /// Remembers an accepted keyframe.
+    pub fn remember(&mut self, key: DedupKey, map_seq: u64, digest: [u8; 32]) {
+        self.by_seq.insert(map_seq, key.clone());
+        self.seen.insert(key, (map_seq, digest));
+    }
+
+    /// What admitting one more keyframe forgets under a window of `window` entries.
+    pub fn evictions(&self, window: usize) -> Evictions {
+        let over = (self.seen.len() + 1).saturating_sub(window.max(1));
+        let seen: Vec<(DedupKey, u64)> = self
+            .by_seq
+            .iter()
+            .take(over)
+            .map(|(&seq, k)| (k.clone(), seq))
+            .collect();
+        let mut marks: HashMap<(String, String), (u64, u64)> = HashMap::new();
+        for (k, seq) in &seen {
+            let id = (k.drone_id.clone(), k.drone_session.clone());
+            if !self.forgotten.contains_key(&id) {
+                let e = marks.entry(id).or_insert((k.drone_seq, *seq));
+                e.0 = e.0.max(k.drone_seq);
+            }
+        }
+        let total = self.forgotten.len() + marks.len();
+        let mut sessions_dropped = Vec::new();
+        if total > MAX_FORGOTTEN_SESSIONS {
+            // The sessions forgotten longest ago (smallest map_seq) go first.
+            let mut all: Vec<(&(String, String), u64)> =
+                self.forgotten.iter().map(|(k, v)| (k, v.1)).collect();
+            all.sort_by_key(|x| x.1);
+            sessions_dropped = all
+                .into_iter()
+                .take(total - MAX_FORGOTTEN_SESSIONS)
+                .map(|(k, _)| k.clone())
+                .collect();
+        }
+        Evictions {
+            seen,
+            sessions_dropped,
+        }
+    }
+
+    /// Applies [`Self::evictions`].
+    pub fn evict(&mut self, e: &Evictions) {
+        for (k, seq) in &e.seen {
+            self.seen.remove(k);
+            self.by_seq.remove(seq);
+            let mark = self
+                .forgotten
+                .entry((k.drone_id.clone(), k.drone_session.clone()))
+                .or_insert((k.drone_seq, *seq));
+            if k.drone_seq >= mark.0 {
+                *mark = (k.drone_seq, *seq);
+            }
+        }
+        for id in &e.sessions_dropped {
+            self.forgotten.remove(id);
+        }
+    }
 }
 
 /// Scheduler limits.
@@ -55,6 +140,8 @@ pub struct Limits {
     /// A repair request for a result published less than this ago is ignored (it may still
     /// be on its way).
     pub repair_grace: Duration,
+    /// Keyframes per map the retry table remembers (see [`MapCounter`]).
+    pub retry_window: usize,
 }
 
 impl Default for Limits {
@@ -67,6 +154,8 @@ impl Default for Limits {
             max_in_flight_per_worker: 2,
             ack_timeout: Duration::from_secs(10),
             repair_grace: Duration::from_millis(500),
+            // Nine hours of one drone at 2 Hz; about 12 MiB of table per map when full.
+            retry_window: 65_536,
         }
     }
 }
@@ -195,6 +284,26 @@ impl Scheduler {
                 ),
             ));
         }
+        let mark = counter.and_then(|c| {
+            c.forgotten
+                .get(&(key.drone_id.clone(), key.drone_session.clone()))
+        });
+        if let Some((forgotten_seq, _)) = mark
+            && key.drone_seq <= *forgotten_seq
+        {
+            return Err(WireError::new(
+                ErrorCode::Duplicate,
+                format!(
+                    "drone `{}` drone_seq {} (session {:?}) is older than the {} keyframes of \
+                     map `{}` ingest remembers (it may be in the map already): not taken again",
+                    key.drone_id,
+                    key.drone_seq,
+                    key.drone_session,
+                    self.limits.retry_window,
+                    key.map_id
+                ),
+            ));
+        }
         if self.queue.len() >= self.limits.queue_capacity {
             return Err(WireError::new(
                 ErrorCode::Overloaded,
@@ -218,13 +327,30 @@ impl Scheduler {
         })
     }
 
-    /// Takes a keyframe that was journaled under `job.map_seq` (from [`Self::admission`]).
-    pub fn admit(&mut self, job: ReconstructJob, key: DedupKey, digest: [u8; 32]) {
+    /// What admitting one more keyframe into `map_id` makes the retry table forget (pass
+    /// it to the journal, then to [`Self::admit`]).
+    pub fn evictions(&self, map_id: &str) -> Evictions {
+        self.maps
+            .get(map_id)
+            .map(|c| c.evictions(self.limits.retry_window))
+            .unwrap_or_default()
+    }
+
+    /// Takes a keyframe that was journaled under `job.map_seq` (from [`Self::admission`]),
+    /// forgetting `evicted` (from [`Self::evictions`]).
+    pub fn admit(
+        &mut self,
+        job: ReconstructJob,
+        key: DedupKey,
+        digest: [u8; 32],
+        evicted: &Evictions,
+    ) {
         let map_seq = job.map_seq;
         let c = self.maps.entry(key.map_id.clone()).or_default();
         c.next_seq = c.next_seq.max(map_seq + 1);
         let k = (key.map_id.clone(), map_seq);
-        c.seen.insert(key, (map_seq, digest));
+        c.evict(evicted);
+        c.remember(key, map_seq, digest);
         self.queue.push_back(k.clone());
         self.retained.insert(k, Retained::queued(job));
     }
@@ -547,9 +673,80 @@ mod tests {
                 s.admission(&k, &[i as u8; 32]).expect("admit"),
                 Admission::New { map_seq: i }
             );
-            s.admit(j, k, [i as u8; 32]);
+            let e = s.evictions("m");
+            s.admit(j, k, [i as u8; 32], &e);
         }
         s
+    }
+
+    #[test]
+    fn the_retry_table_is_bounded_and_refuses_what_it_forgot() {
+        let mut s = Scheduler::new(Limits {
+            retry_window: 4,
+            ..Limits::default()
+        });
+        for i in 0..10u64 {
+            let (j, k) = job(i);
+            assert_eq!(
+                s.admission(&k, &[i as u8; 32]).expect("new"),
+                Admission::New { map_seq: i }
+            );
+            let e = s.evictions("m");
+            assert_eq!(e.seen.len(), usize::from(i >= 4), "at {i}");
+            s.admit(j, k, [i as u8; 32], &e);
+            let c = &s.maps["m"];
+            assert!(c.seen.len() <= 4 && c.seen.len() == c.by_seq.len());
+        }
+        // The latest four are still recognised as retries.
+        for i in 6..10u64 {
+            assert_eq!(
+                s.admission(&job(i).1, &[i as u8; 32]).expect("retry"),
+                Admission::Retry { map_seq: i }
+            );
+        }
+        // Older ones are refused as stale, whatever their content, not taken twice.
+        for i in [0u64, 3, 5] {
+            let e = s.admission(&job(i).1, &[i as u8; 32]).expect_err("stale");
+            assert_eq!(e.code, ErrorCode::Duplicate);
+            assert!(
+                e.reason.contains("older than the 4 keyframes"),
+                "{}",
+                e.reason
+            );
+        }
+        assert_eq!(s.maps["m"].forgotten[&("d".into(), String::new())], (5, 5));
+        // The same drone after a reboot (a new session) starts again at drone_seq 0.
+        let mut k = job(0).1;
+        k.drone_session = "boot-2".into();
+        assert_eq!(
+            s.admission(&k, &[0; 32]).expect("new session"),
+            Admission::New { map_seq: 10 }
+        );
+    }
+
+    #[test]
+    fn forgotten_sessions_are_bounded_too() {
+        let mut s = Scheduler::new(Limits {
+            retry_window: 1,
+            ..Limits::default()
+        });
+        let n = MAX_FORGOTTEN_SESSIONS as u64 + 500;
+        for i in 0..n {
+            let (mut j, mut k) = job(i);
+            k.drone_session = format!("boot-{i}");
+            j.keyframe.drone_session = k.drone_session.clone();
+            let e = s.evictions("m");
+            s.admit(j, k, [0; 32], &e);
+        }
+        let c = &s.maps["m"];
+        assert_eq!(c.seen.len(), 1);
+        assert_eq!(c.forgotten.len(), MAX_FORGOTTEN_SESSIONS);
+        // The sessions dropped are the oldest: the most recent forgotten one is kept.
+        assert!(
+            c.forgotten
+                .contains_key(&("d".into(), format!("boot-{}", n - 2)))
+        );
+        assert!(!c.forgotten.contains_key(&("d".into(), "boot-0".into())));
     }
 
     #[test]
@@ -721,7 +918,8 @@ mod tests {
         s.limits.retained_capacity = 3;
         for i in 0..2 {
             let (j, k) = job(i);
-            s.admit(j, k, [0; 32]);
+            let e = s.evictions("m");
+            s.admit(j, k, [0; 32], &e);
         }
         let (_, k) = job(2);
         assert_eq!(
@@ -733,7 +931,8 @@ mod tests {
             s.finished("w", "m", a.job.map_seq, Outcome::Published, Instant::now());
         }
         let (j, k) = job(2);
-        s.admit(j, k, [0; 32]);
+        let e = s.evictions("m");
+        s.admit(j, k, [0; 32], &e);
         let (_, k) = job(3);
         assert_eq!(
             s.admission(&k, &[0; 32]).expect_err("retained").code,
