@@ -4,30 +4,39 @@
 # Run it with deploy/up.sh (builds the image without any registry, starts this with 3
 # workers, replays a flight, downloads the map, stops everything with SIGTERM), or:
 #   TERRAINMESH_WORKERS=3 podman-compose -f deploy/compose.yaml up -d
-# Drones connect to tcp/HOST:7447; the map is at http://HOST:8080/ (ingest's metrics on
-# :9100). `stop` sends SIGTERM to every service (PID 1 in its container): workers finish
-# the jobs they hold, then every service exits 0. This router is open to anyone who can
-# reach port 7447: see issue 13 before exposing it beyond a trusted network.
+# Secured by default (the README's "Securing a deployment"): deploy/secrets must first be
+# written by `terrainmesh deploy acl --fleet deploy/fleet.toml --out deploy/secrets`
+# (deploy/up.sh does). The router speaks TLS only, with mutual TLS, user/password
+# authentication and the fleet's access control (each service, drone and viewer only the
+# zenoh messages of its role); the map server wants a bearer token from http-tokens.txt.
+# Drones connect to tls/HOST:7447 with their deploy/secrets/DRONE.json5; the map is at
+# http://HOST:8080/ (open that page as http://HOST:8080/#access_token=TOKEN); metrics of
+# ingest on :9100 and of the merger on :9101 (bind those to an internal interface).
+# `stop` sends SIGTERM to every service (PID 1 in its container): workers finish the jobs
+# they hold, then every service exits 0.
+x-secrets: &secrets ["./secrets:/etc/terrainmesh/secrets:ro"]
 services:
   router:
     image: localhost/terrainmesh:latest
-    command: ["router", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["router", "--zenoh-config", "/etc/terrainmesh/secrets/router.json5"]
     ports: ["7447:7447"]
+    volumes: *secrets
   ingest:
     image: localhost/terrainmesh:latest
-    command: ["service", "ingest", "--connect", "tcp/router:7447", "--state", "/var/lib/terrainmesh/ingest", "--metrics-addr", "0.0.0.0:9100"]
+    command: ["service", "ingest", "--zenoh-config", "/etc/terrainmesh/secrets/ingest.json5", "--state", "/var/lib/terrainmesh/ingest", "--metrics-addr", "0.0.0.0:9100"]
     ports: ["9100:9100"]
-    volumes: ["ingest:/var/lib/terrainmesh/ingest"]
+    volumes: ["ingest:/var/lib/terrainmesh/ingest", "./secrets:/etc/terrainmesh/secrets:ro"]
     depends_on: [router]
   merger:
     image: localhost/terrainmesh:latest
-    command: ["service", "merger", "--connect", "tcp/router:7447", "--http", "0.0.0.0:8080", "--state", "/var/lib/terrainmesh/merger"]
-    ports: ["8080:8080"]
-    volumes: ["merger:/var/lib/terrainmesh/merger"]
+    command: ["service", "merger", "--zenoh-config", "/etc/terrainmesh/secrets/merger.json5", "--http", "0.0.0.0:8080", "--http-tokens", "/etc/terrainmesh/secrets/http-tokens.txt", "--metrics-addr", "0.0.0.0:9101", "--state", "/var/lib/terrainmesh/merger"]
+    ports: ["8080:8080", "9101:9101"]
+    volumes: ["merger:/var/lib/terrainmesh/merger", "./secrets:/etc/terrainmesh/secrets:ro"]
     depends_on: [router]
   worker:
     image: localhost/terrainmesh:latest
-    command: ["service", "reconstruct", "--connect", "tcp/router:7447", "--metrics-addr", "0.0.0.0:9100"]
+    command: ["service", "reconstruct", "--zenoh-config", "/etc/terrainmesh/secrets/worker.json5", "--metrics-addr", "0.0.0.0:9100"]
+    volumes: *secrets
     depends_on: [router]
     stop_grace_period: 60s
     # podman-compose 1.0.3 reads replicas and ignores --scale; docker compose takes either.

@@ -120,6 +120,63 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
             case["pycpd_ms"].as_f64().unwrap_or(f64::NAN),
         ));
     }
+    // Ingest's full decode of each new keyframe's image (`verify_image`, the check that a
+    // truncated or lying PNG/JPEG never reaches a worker): the 512x512 frame, and the
+    // same content tiled to a 12-megapixel (4000x3000) camera image.
+    let limits = terrainmesh_proto::codec::KeyframeLimits::default();
+    let (tw, th) = (4000u32, 3000u32);
+    let src = &frame.rgb;
+    let tiled: Vec<u8> = (0..th)
+        .flat_map(|y| (0..tw).map(move |x| (x, y)))
+        .flat_map(|(x, y)| {
+            let i = (((y % src.height) * src.width + x % src.width) * 3) as usize;
+            [src.data[i], src.data[i + 1], src.data[i + 2]]
+        })
+        .collect();
+    let encode = |w: u32, h: u32, data: &[u8], format: image::ImageFormat| -> Result<Vec<u8>> {
+        let mut out = Vec::new();
+        image::write_buffer_with_format(
+            &mut std::io::Cursor::new(&mut out),
+            data,
+            w,
+            h,
+            image::ExtendedColorType::Rgb8,
+            format,
+        )?;
+        Ok(out)
+    };
+    let mut verify = Vec::new();
+    for (name, w, h, data) in [
+        ("512x512", src.width, src.height, &src.data[..]),
+        ("4000x3000", tw, th, &tiled[..]),
+    ] {
+        for (format, wrap) in [
+            (
+                image::ImageFormat::Png,
+                terrainmesh_geometry::keyframe::ImageData::Png
+                    as fn(Vec<u8>) -> terrainmesh_geometry::keyframe::ImageData,
+            ),
+            (
+                image::ImageFormat::Jpeg,
+                terrainmesh_geometry::keyframe::ImageData::Jpeg,
+            ),
+        ] {
+            let bytes = encode(w, h, data, format)?;
+            let size = bytes.len();
+            let img = wrap(bytes);
+            terrainmesh_proto::codec::verify_image(&img, &limits)
+                .map_err(|e| anyhow::anyhow!("verify_image: {e}"))?;
+            let ms = median_ms(repeats.clamp(1, 10), || {
+                std::hint::black_box(terrainmesh_proto::codec::verify_image(&img, &limits).ok());
+            });
+            verify.push(json!({
+                "image": name,
+                "format": format!("{format:?}").to_lowercase(),
+                "bytes": size,
+                "ms": ms,
+            }));
+        }
+    }
     let frame_key = match terrainmesh_refine::backend_name() {
         "tract" => "frame_ms",
         _ => "frame_ms_onnxruntime",
@@ -135,6 +192,7 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
         "chamfer_ms": chamfer_ms,
         "cpd_ms": cpd_ms.last().map(|c| c.2),
         "cpd": cpd_ms.iter().map(|c| json!({"source": c.0, "target": c.1, "rust_ms": c.2, "pycpd_ms_when_fixture_made": c.3})).collect::<Vec<_>>(),
+        "verify_image": verify,
         "points": points.len(),
         "grid_vertices": solver.grid().vertex_count(),
         "repeats": repeats,
@@ -154,6 +212,15 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
         for (m, n, ms, py) in &cpd_ms {
             println!(
                 "cpd_ms     {ms:8.3}  (non-rigid, {m} source x {n} target points; pycpd {py:.1} ms on the same sets)"
+            );
+        }
+        for v in &verify {
+            println!(
+                "verify_ms  {:8.3}  (ingest's full decode of a {} {}, {} bytes)",
+                v["ms"].as_f64().unwrap_or(f64::NAN),
+                v["image"].as_str().unwrap_or(""),
+                v["format"].as_str().unwrap_or(""),
+                v["bytes"]
             );
         }
         println!(

@@ -530,6 +530,12 @@ fn b64(s: &str) -> String {
 pub fn generate(fleet: &Fleet, dir: &Path) -> Result<Generated> {
     fleet.check()?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))
+            .with_context(|| format!("making {} private", dir.display()))?;
+    }
     let dir = dir
         .canonicalize()
         .with_context(|| format!("{}", dir.display()))?;

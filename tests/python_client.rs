@@ -132,4 +132,41 @@ with zenoh.open(conf) as s:
         "{out}"
     );
     within("stop", sys.stop()).await;
+
+    // The same client against a secured system: TLS, mutual TLS and the generated policy,
+    // with nothing but the drone's generated zenoh file.
+    let port = terrainmesh_runtime::free_loopback_port().expect("port");
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let mut fleet = terrainmesh::deploy::Fleet::from_toml(
+        "router_names = [\"127.0.0.1\"]\nmutual_tls = true\n[[drones]]\nid = \"py-1\"\n",
+    )
+    .expect("fleet");
+    fleet.listen = vec![endpoint.clone()];
+    fleet.connect = vec![endpoint.clone()];
+    let secrets = terrainmesh::deploy::generate(&fleet, &common::temp_dir("python-secure"))
+        .expect("generate");
+    let sys = within(
+        "start",
+        System::start(SystemConfig {
+            workers: 1,
+            router_endpoint: Some(endpoint),
+            security: Some(secrets.dir.clone()),
+            ..Default::default()
+        }),
+    )
+    .await
+    .expect("secured system");
+    wait_for_workers(&sys, 1).await;
+    let mut cmd = Command::new(&python);
+    cmd.arg(&drone_py)
+        .arg(&seq)
+        .args(["--map", "py", "--drone", "py-1", "--zenoh-config"])
+        .arg(&secrets.clients["py-1"]);
+    let (ok, out) = tokio::task::spawn_blocking(move || run(cmd, Duration::from_secs(120)))
+        .await
+        .expect("python");
+    assert!(ok, "drone.py over TLS failed:\n{out}");
+    assert!(out.contains("py-1: 6 accepted, 0 rejected"), "{out}");
+    wait_for_map(sys.http_addr, "py", 6).await;
+    within("stop", sys.stop()).await;
 }

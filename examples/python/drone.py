@@ -109,7 +109,8 @@ def main():
     ap.add_argument("sequence")
     ap.add_argument("--map", required=True)
     ap.add_argument("--drone", required=True)
-    ap.add_argument("--connect", default="tcp/127.0.0.1:7447")
+    ap.add_argument("--connect", help="router endpoint [default: tcp/127.0.0.1:7447, or the file's]")
+    ap.add_argument("--zenoh-config", help="zenoh JSON5 file (TLS, credentials: terrainmesh deploy acl)")
     ap.add_argument("--points", type=int, default=1000)
     ap.add_argument("--session", default="", help="boot id: new when the drone restarted its counter")
     ap.add_argument("--origin", help="LAT,LON,HEIGHT of the poses' ENU frame (WGS84, ellipsoidal m)")
@@ -117,9 +118,10 @@ def main():
     a = ap.parse_args()
     origin = [float(x) for x in a.origin.split(",")] if a.origin else None
 
-    conf = zenoh.Config()
+    conf = zenoh.Config.from_file(a.zenoh_config) if a.zenoh_config else zenoh.Config()
     conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([a.connect]))
+    if a.connect or not a.zenoh_config:
+        conf.insert_json5("connect/endpoints", json.dumps([a.connect or "tcp/127.0.0.1:7447"]))
     conf.insert_json5("scouting/multicast/enabled", "false")
     key = f"terrainmesh/v1/keyframes/{a.map}/{a.drone}"
     accepted = rejected = 0
