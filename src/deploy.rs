@@ -737,6 +737,20 @@ mod tests {
     }
 
     #[test]
+    fn the_shipped_fleets_parse() {
+        for (text, clients) in [
+            (include_str!("../deploy/fleet.toml"), 3 + 2 + 2),
+            (include_str!("../deploy/k8s/fleet.toml"), 3 + 1 + 1),
+        ] {
+            let f = Fleet::from_toml(text).expect("fleet");
+            assert!(f.mutual_tls);
+            assert_eq!(f.clients().expect("clients").len(), clients);
+            let acl = f.access_control().expect("acl");
+            assert_eq!(acl["default_permission"], "deny");
+        }
+    }
+
+    #[test]
     fn a_drone_may_only_query_its_own_keyframe_keys() {
         let g = grants("drone", "d7", &["north".into(), "south".into()]).expect("grants");
         let keys: BTreeSet<_> = g.iter().flat_map(|g| g.key_exprs.clone()).collect();

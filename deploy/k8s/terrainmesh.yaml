@@ -5,8 +5,10 @@
 #
 # Validated offline against the Kubernetes 1.37 OpenAPI schemas (strict: no unknown
 # fields) by deploy/k8s/validate.sh, which .ci/run calls; not run on a cluster here.
-# The router is reachable by anyone who can reach the Service: see issue 13 (TLS,
-# authentication, access control) before exposing it beyond a trusted network.
+# Secured like deploy/compose.yaml: the Secret `terrainmesh-secrets` holds what
+# `terrainmesh deploy acl --fleet deploy/k8s/fleet.toml` writes (see that file); the router
+# speaks TLS only with mutual TLS, passwords and the fleet's access control, and the map
+# server wants a bearer token from http-tokens.txt (the merger's metrics are on :9101).
 apiVersion: v1
 kind: Service
 metadata:
@@ -27,6 +29,7 @@ spec:
   ports:
     - {name: http, port: 8080, targetPort: http, protocol: TCP}
     - {name: ingest-metrics, port: 9100, targetPort: ingest-metrics, protocol: TCP}
+    - {name: merger-metrics, port: 9101, targetPort: merger-metrics, protocol: TCP}
 ---
 # The core: one pod, so that ingest and the merger reach the router over loopback and share
 # one volume (each keeps its own directory on it). One replica only: ingest's journal and
@@ -52,29 +55,40 @@ spec:
       containers:
         - name: router
           image: localhost/terrainmesh:latest
-          args: ["router", "--listen", "tcp/0.0.0.0:7447"]
+          args: ["router", "--zenoh-config", "/etc/terrainmesh/secrets/router.json5"]
           ports: [{name: zenoh, containerPort: 7447}]
+          volumeMounts: [{name: secrets, mountPath: /etc/terrainmesh/secrets, readOnly: true}]
           readinessProbe: {tcpSocket: {port: zenoh}, periodSeconds: 5}
           resources: {requests: {cpu: 250m, memory: 128Mi}, limits: {memory: 512Mi}}
         - name: ingest
           image: localhost/terrainmesh:latest
-          args: ["service", "ingest", "--connect", "tcp/127.0.0.1:7447",
+          args: ["service", "ingest", "--connect", "tls/127.0.0.1:7447",
+                 "--zenoh-config", "/etc/terrainmesh/secrets/ingest.json5",
                  "--state", "/var/lib/terrainmesh/ingest", "--metrics-addr", "0.0.0.0:9100"]
           ports: [{name: ingest-metrics, containerPort: 9100}]
-          volumeMounts: [{name: state, mountPath: /var/lib/terrainmesh}]
+          volumeMounts:
+            - {name: state, mountPath: /var/lib/terrainmesh}
+            - {name: secrets, mountPath: /etc/terrainmesh/secrets, readOnly: true}
           livenessProbe: {httpGet: {path: /healthz, port: ingest-metrics}, periodSeconds: 10}
           readinessProbe: {httpGet: {path: /readyz, port: ingest-metrics}, periodSeconds: 5}
           resources: {requests: {cpu: 500m, memory: 512Mi}, limits: {memory: 2Gi}}
         - name: merger
           image: localhost/terrainmesh:latest
-          args: ["service", "merger", "--connect", "tcp/127.0.0.1:7447",
-                 "--http", "0.0.0.0:8080", "--state", "/var/lib/terrainmesh/merger"]
-          ports: [{name: http, containerPort: 8080}]
-          volumeMounts: [{name: state, mountPath: /var/lib/terrainmesh}]
-          livenessProbe: {httpGet: {path: /healthz, port: http}, periodSeconds: 10}
-          readinessProbe: {httpGet: {path: /readyz, port: http}, periodSeconds: 5}
+          args: ["service", "merger", "--connect", "tls/127.0.0.1:7447",
+                 "--zenoh-config", "/etc/terrainmesh/secrets/merger.json5",
+                 "--http", "0.0.0.0:8080", "--http-tokens", "/etc/terrainmesh/secrets/http-tokens.txt",
+                 "--metrics-addr", "0.0.0.0:9101", "--state", "/var/lib/terrainmesh/merger"]
+          ports: [{name: http, containerPort: 8080}, {name: merger-metrics, containerPort: 9101}]
+          volumeMounts:
+            - {name: state, mountPath: /var/lib/terrainmesh}
+            - {name: secrets, mountPath: /etc/terrainmesh/secrets, readOnly: true}
+          livenessProbe: {httpGet: {path: /healthz, port: merger-metrics}, periodSeconds: 10}
+          readinessProbe: {httpGet: {path: /readyz, port: merger-metrics}, periodSeconds: 5}
           # The merged maps live in memory (about 780 MB at 5,040 stacked keyframes).
           resources: {requests: {cpu: "1", memory: 1Gi}, limits: {memory: 8Gi}}
+      # Readable by the services' group only (fsGroup), never by other users.
+      volumes:
+        - {name: secrets, secret: {secretName: terrainmesh-secrets, defaultMode: 0440}}
   volumeClaimTemplates:
     - metadata: {name: state}
       spec:
@@ -97,13 +111,16 @@ spec:
       labels: {app.kubernetes.io/name: terrainmesh, app.kubernetes.io/component: worker}
     spec:
       terminationGracePeriodSeconds: 60
-      securityContext: {runAsNonRoot: true, runAsUser: 10001}
+      securityContext: {runAsNonRoot: true, runAsUser: 10001, fsGroup: 10001}
+      volumes:
+        - {name: secrets, secret: {secretName: terrainmesh-secrets, defaultMode: 0440}}
       containers:
         - name: reconstruct
           image: localhost/terrainmesh:latest
-          args: ["service", "reconstruct", "--connect", "tcp/terrainmesh-router:7447",
+          args: ["service", "reconstruct", "--zenoh-config", "/etc/terrainmesh/secrets/worker.json5",
                  "--metrics-addr", "0.0.0.0:9100"]
           ports: [{name: metrics, containerPort: 9100}]
+          volumeMounts: [{name: secrets, mountPath: /etc/terrainmesh/secrets, readOnly: true}]
           livenessProbe: {httpGet: {path: /healthz, port: metrics}, periodSeconds: 10}
           readinessProbe: {httpGet: {path: /readyz, port: metrics}, periodSeconds: 5}
           resources: {requests: {cpu: "1", memory: 512Mi}, limits: {memory: 2Gi}}
