@@ -49,6 +49,7 @@ async fn tokens_limits_and_timeouts_of_the_map_server() {
                 ..Default::default()
             },
             merge: terrainmesh_geometry::merge::MergeKind::Stacking,
+            cors_allow_origin: Some("https://viewer.example".into()),
             ..Default::default()
         }),
     )
@@ -124,6 +125,29 @@ async fn tokens_limits_and_timeouts_of_the_map_server() {
     assert!(
         metrics.contains("terrainmesh_http_refused_total{reason=\"forbidden_map\"} 1"),
         "{metrics}"
+    );
+
+    // A browser viewer elsewhere (CesiumJS) asks before sending the header: answered
+    // without a token; the answer itself carries the origin.
+    let (s, text) = raw(
+        addr,
+        b"OPTIONS /maps/north/tileset.json HTTP/1.1\r\nHost: x\r\nOrigin: https://viewer.example\r\n\
+          Access-Control-Request-Method: GET\r\nAccess-Control-Request-Headers: authorization\r\n\
+          Connection: close\r\n\r\n",
+    )
+    .await;
+    assert_eq!(s, Some(204), "{text}");
+    let lower = text.to_ascii_lowercase();
+    assert!(
+        lower.contains("access-control-allow-headers: authorization")
+            && lower.contains("access-control-allow-origin: https://viewer.example"),
+        "{text}"
+    );
+    let (_, head, _) = http_get(addr, "/maps", &auth(OPS)).await;
+    assert!(
+        head.to_ascii_lowercase()
+            .contains("access-control-allow-origin: https://viewer.example"),
+        "{head}"
     );
 
     // A request head too large (431), a URI too long (414), a body (413): JSON reasons.

@@ -691,18 +691,49 @@ pub fn router(state: AppState) -> Router {
         crate::auth::guard_request,
     ));
     match cors {
-        Some(origin) => routes.layer(axum::middleware::map_response(move |mut r: Response| {
-            let origin = origin.clone();
-            async move {
-                let h = r.headers_mut();
-                h.insert(header::ACCESS_CONTROL_ALLOW_ORIGIN, origin);
-                h.insert(
-                    header::ACCESS_CONTROL_EXPOSE_HEADERS,
-                    HeaderValue::from_static("ETag"),
-                );
-                r
-            }
-        })),
+        Some(origin) => {
+            let preflight_origin = origin.clone();
+            routes
+                .layer(axum::middleware::map_response(move |mut r: Response| {
+                    let origin = origin.clone();
+                    async move {
+                        let h = r.headers_mut();
+                        h.insert(header::ACCESS_CONTROL_ALLOW_ORIGIN, origin);
+                        h.insert(
+                            header::ACCESS_CONTROL_EXPOSE_HEADERS,
+                            HeaderValue::from_static("ETag"),
+                        );
+                        r
+                    }
+                }))
+                // A browser asks before sending `Authorization` cross-origin (a CORS
+                // preflight, OPTIONS without credentials): answered before any token check.
+                .layer(axum::middleware::from_fn(
+                    move |req: axum::extract::Request, next: axum::middleware::Next| {
+                        let origin = preflight_origin.clone();
+                        async move {
+                            if req.method() != axum::http::Method::OPTIONS {
+                                return next.run(req).await;
+                            }
+                            let mut h = HeaderMap::new();
+                            h.insert(header::ACCESS_CONTROL_ALLOW_ORIGIN, origin);
+                            h.insert(
+                                header::ACCESS_CONTROL_ALLOW_METHODS,
+                                HeaderValue::from_static("GET, HEAD"),
+                            );
+                            h.insert(
+                                header::ACCESS_CONTROL_ALLOW_HEADERS,
+                                HeaderValue::from_static("Authorization, If-None-Match"),
+                            );
+                            h.insert(
+                                header::ACCESS_CONTROL_MAX_AGE,
+                                HeaderValue::from_static("600"),
+                            );
+                            (StatusCode::NO_CONTENT, h).into_response()
+                        }
+                    },
+                ))
+        }
         None => routes,
     }
 }
