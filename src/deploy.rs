@@ -653,6 +653,22 @@ pub fn generate(fleet: &Fleet, dir: &Path) -> Result<Generated> {
         client_paths.insert(c.name.clone(), path);
     }
 
+    // Client files of names no longer in the fleet (their passwords are gone already).
+    for entry in std::fs::read_dir(&dir).with_context(|| format!("{}", dir.display()))? {
+        let path = entry?.path();
+        let Some(stem) = path.file_stem().and_then(|s| s.to_str()) else {
+            continue;
+        };
+        let ours = std::fs::read_to_string(&path)
+            .is_ok_and(|t| t.starts_with("// zenoh client configuration of"));
+        if path.extension().is_some_and(|e| e == "json5")
+            && ours
+            && !client_paths.contains_key(stem)
+        {
+            std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
+        }
+    }
+
     // HTTP bearer tokens of the viewers: `ID TOKEN MAPS` (MAPS `*` or a comma list).
     let tokens_path = dir.join("http-tokens.txt");
     let old_tokens = read_tokens(&tokens_path)?;

@@ -458,8 +458,13 @@ async fn regenerating_keeps_the_authority_and_every_secret() {
     let dir = temp_dir("secure-regenerate").join("secrets");
     let port = terrainmesh_runtime::free_loopback_port().expect("port");
     let endpoint = format!("tls/127.0.0.1:{port}");
-    let mut f = fleet(&endpoint, false);
+    let mut f = fleet(&endpoint, true);
     let first = generate(&f, &dir).expect("generate");
+    let handed_out = dir
+        .parent()
+        .expect("parent")
+        .join("drone-a-as-handed-out.json5");
+    std::fs::copy(&first.clients["drone-a"], &handed_out).expect("copy");
     assert_eq!(
         first.new_credentials.len(),
         3 + 2 + 2,
@@ -487,6 +492,7 @@ async fn regenerating_keeps_the_authority_and_every_secret() {
         id: "drone-c".into(),
         maps: vec![],
     });
+    f.drones.retain(|d| d.id != "drone-b");
     let second = generate(&f, &dir).expect("regenerate");
     assert_eq!(second.new_credentials, vec!["drone-c".to_owned()]);
     assert_eq!(read("ca.pem"), ca, "the authority changed");
@@ -494,7 +500,9 @@ async fn regenerating_keeps_the_authority_and_every_secret() {
     let kept: Vec<&str> = users.lines().collect();
     let now = read("users.txt");
     assert!(
-        kept.iter().all(|l| now.lines().any(|n| n == *l)),
+        kept.iter()
+            .filter(|l| !l.starts_with("drone-b:"))
+            .all(|l| now.lines().any(|n| n == *l)),
         "a password changed"
     );
     assert!(now.lines().any(|l| l.starts_with("drone-c:")));
@@ -509,5 +517,19 @@ async fn regenerating_keeps_the_authority_and_every_secret() {
         .await
         .expect("the new drone connects through the re-issued router certificate");
     within("close", drone.close()).await.expect("close");
+    // The file drone-a got before the fleet changed still works; drone-b is gone.
+    let old = within(
+        "old file",
+        ZenohConfig::client_from(None, Some(handed_out)).open(),
+    )
+    .await
+    .expect("a file handed out before regenerating still connects");
+    within("close", old.close()).await.expect("close");
+    assert!(!second.clients.contains_key("drone-b"));
+    assert!(
+        !dir.join("drone-b.json5").exists(),
+        "drone-b's file is left"
+    );
+    assert!(!read("users.txt").contains("drone-b:"));
     within("close", router.close()).await.expect("close");
 }
