@@ -305,7 +305,13 @@ async fn ctrl_c() {
 
 /// `terrainmesh run`: every service in this process until Ctrl-C.
 pub async fn run(a: &RunArgs) -> Result<()> {
-    let sys = System::start(a.config()?).await?;
+    let config = a.config()?;
+    if config.security.is_none()
+        && let Some(endpoint) = &config.router_endpoint
+    {
+        warn_if_open(endpoint);
+    }
+    let sys = System::start(config).await?;
     println!(
         "terrainmesh running: zenoh {} | http://{}/maps",
         sys.router_endpoint, sys.http_addr
@@ -884,6 +890,27 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
     Ok(())
 }
 
+/// A router without TLS, passwords or access control on an address other than loopback
+/// lets anyone who reaches it in: say so, loudly, once.
+fn warn_if_open(endpoint: &str) {
+    let host = endpoint
+        .split_once('/')
+        .map_or(endpoint, |(_, rest)| rest)
+        .rsplit_once(':')
+        .map_or(endpoint, |(h, _)| h)
+        .trim_matches(['[', ']']);
+    let loopback = host
+        .parse::<std::net::IpAddr>()
+        .map_or(host == "localhost", |ip| ip.is_loopback());
+    if !loopback {
+        tracing::warn!(
+            "the zenoh router on {endpoint} has no TLS, passwords or access control: anyone who \
+             reaches it can send keyframes, publish meshes and pose as a worker (see the README's \
+             \"Securing a deployment\": `terrainmesh deploy acl`, then `--secure` or `--zenoh-config`)"
+        );
+    }
+}
+
 #[derive(clap::Args, Debug, Clone)]
 pub struct RouterArgs {
     /// Endpoint to listen on [default: tcp/127.0.0.1:7447, or the endpoints of
@@ -900,6 +927,11 @@ pub struct RouterArgs {
 /// SIGTERM.
 pub async fn router(a: &RouterArgs) -> Result<()> {
     let config = ZenohConfig::router_from(a.listen.as_deref(), a.zenoh_config.clone());
+    if a.zenoh_config.is_none() {
+        for endpoint in &config.listen {
+            warn_if_open(endpoint);
+        }
+    }
     let session = config.open().await?;
     match (&a.listen, &a.zenoh_config) {
         (None, Some(file)) => println!("zenoh router on the endpoints of {}", file.display()),

@@ -102,6 +102,39 @@ fn z(e: impl std::fmt::Display) -> IngestError {
     IngestError::Zenoh(e.to_string())
 }
 
+/// Checks, journals and answers one keyframe query (exactly one reply).
+async fn answer_keyframe(shared: &Arc<Shared>, query: zenoh::query::Query) {
+    let key = query.key_expr().as_str().to_string();
+    let too_large = query
+        .payload()
+        .map(|p| shared.config.keyframe_limits.check_payload(p.len()));
+    let (id, result) = match too_large {
+        // Not copied, not decoded.
+        Some(Err(e)) => (unknown_id(), Err(e)),
+        _ => {
+            let payload = query.payload().map(|p| p.to_bytes().to_vec());
+            shared.accept(&key, payload.as_deref()).await
+        }
+    };
+    let span = tracing::info_span!("keyframe", map = %id.map_id, drone = %id.drone_id, drone_seq = id.drone_seq);
+    span.in_scope(|| match &result {
+        Ok(seq) => {
+            shared.config.metrics.keyframes_accepted.inc();
+            debug!(map_seq = seq, "accepted");
+        }
+        Err(e) => {
+            shared.config.metrics.reject(e.label());
+            info!(code = e.label(), "rejected: {}", e.reason);
+        }
+    });
+    let reply = codec::encode_keyframe_reply(&id, &result);
+    if let Err(e) = query.reply(query.key_expr().clone(), reply).await {
+        // The keyframe is journaled; the drone retries and gets the same seq.
+        span.in_scope(|| warn!("reply to drone failed: {e}"));
+    }
+    shared.wake.notify_one();
+}
+
 /// The ids of a reply to a keyframe that could not be read.
 fn unknown_id() -> KeyframeId {
     KeyframeId {
@@ -122,6 +155,10 @@ struct Shared {
     session: zenoh::Session,
     /// Short critical sections only.
     rate: Option<Mutex<limits::RateLimiter>>,
+    /// Held from the admission decision through the journal write and `admit`, so two
+    /// keyframes never get the same sequence number; decoding and the image check run
+    /// before it, concurrently.
+    admitting: tokio::sync::Mutex<()>,
 }
 
 impl Shared {
@@ -188,16 +225,13 @@ impl Shared {
             drone_session: kf.drone_session.clone(),
             drone_seq: id.drone_seq,
         };
-        // Only this task admits keyframes, so the sequence number read here is still free
-        // after the journal write below.
-        let (map_seq, evicted) = {
-            let s = self.lock();
-            match s.admission(&dedup, &digest) {
-                Ok(Admission::Retry { map_seq }) => return (id, Ok(map_seq)),
-                Ok(Admission::New { map_seq }) => (map_seq, s.evictions(&id.map_id)),
-                Err(e) => return (id, Err(e)),
-            }
-        };
+        // A retry, a conflict or a full queue is answered before the image is checked.
+        let first = self.lock().admission(&dedup, &digest);
+        match first {
+            Ok(Admission::Retry { map_seq }) => return (id, Ok(map_seq)),
+            Ok(Admission::New { .. }) => {}
+            Err(e) => return (id, Err(e)),
+        }
         // New content only (a retry was verified when first accepted): decode the pixels
         // off the async runtime.
         let kf = if self.config.verify_images {
@@ -221,6 +255,18 @@ impl Shared {
             }
         } else {
             kf
+        };
+        // From here to `admit`, one keyframe at a time: the decision is taken again (a
+        // copy of this keyframe may have been admitted meanwhile) and the sequence number
+        // read here is still free after the journal write below.
+        let _admitting = self.admitting.lock().await;
+        let (map_seq, evicted) = {
+            let s = self.lock();
+            match s.admission(&dedup, &digest) {
+                Ok(Admission::Retry { map_seq }) => return (id, Ok(map_seq)),
+                Ok(Admission::New { map_seq }) => (map_seq, s.evictions(&id.map_id)),
+                Err(e) => return (id, Err(e)),
+            }
         };
         let job = ReconstructJob {
             keyframe: kf,
@@ -508,7 +554,13 @@ pub async fn run_with(
         wake: Notify::new(),
         rate,
         session: session.clone(),
+        admitting: tokio::sync::Mutex::new(()),
     });
+    // Keyframes checked at once (decode and image check in parallel; admission one by one).
+    let checking = Arc::new(tokio::sync::Semaphore::new(
+        std::thread::available_parallelism().map_or(2, |n| n.get().max(2)),
+    ));
+    let mut answering = tokio::task::JoinSet::new();
     if shared.lock().retained_len() > 0 {
         for p in merger_watermarks(&session, shared.config.merger_state_wait).await {
             shared.acknowledged(&p.map_id, p.durable_seq);
@@ -631,39 +683,27 @@ pub async fn run_with(
                     Err(e) => warn!("ignoring an undecodable repair request on {}: {e}", sample.key_expr()),
                 }
             }
+            Some(done) = answering.join_next(), if !answering.is_empty() => {
+                if let Err(e) = done {
+                    error!("answering a keyframe: {e}");
+                }
+            }
             query = queryable.recv_async() => {
                 let Ok(query) = query else { break };
-                let key = query.key_expr().as_str().to_string();
-                let too_large = query
-                    .payload()
-                    .map(|p| shared.config.keyframe_limits.check_payload(p.len()));
-                let (id, result) = match too_large {
-                    // Not copied, not decoded.
-                    Some(Err(e)) => (unknown_id(), Err(e)),
-                    _ => {
-                        let payload = query.payload().map(|p| p.to_bytes().to_vec());
-                        shared.accept(&key, payload.as_deref()).await
-                    }
-                };
-                let span = tracing::info_span!("keyframe", map = %id.map_id, drone = %id.drone_id, drone_seq = id.drone_seq);
-                let _e = span.enter();
-                match &result {
-                    Ok(seq) => {
-                        shared.config.metrics.keyframes_accepted.inc();
-                        debug!(map_seq = seq, "accepted");
-                    }
-                    Err(e) => {
-                        shared.config.metrics.reject(e.label());
-                        info!(code = e.label(), "rejected: {}", e.reason);
-                    }
-                }
-                let reply = codec::encode_keyframe_reply(&id, &result);
-                if let Err(e) = query.reply(query.key_expr().clone(), reply).await {
-                    // The keyframe is journaled; the drone retries and gets the same seq.
-                    warn!("reply to drone failed: {e}");
-                }
-                shared.wake.notify_one();
+                // Waits only while every slot is checking a keyframe (back-pressure).
+                let Ok(slot) = checking.clone().acquire_owned().await else { break };
+                let shared = shared.clone();
+                answering.spawn(async move {
+                    let _slot = slot;
+                    answer_keyframe(&shared, query).await;
+                });
             }
+        }
+    }
+    // Keyframes being checked or journaled get their answer before ingest stops.
+    while let Some(done) = answering.join_next().await {
+        if let Err(e) = done {
+            error!("answering a keyframe: {e}");
         }
     }
     dispatcher.abort();
