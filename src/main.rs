@@ -1,6 +1,7 @@
 //! The `terrainmesh` command line.
 
 mod bench;
+mod bench_ingest;
 mod bench_merge;
 mod demo;
 mod eval_merge;
@@ -85,6 +86,9 @@ enum Command {
         #[arg(long, default_value = "refine")]
         method: String,
     },
+    /// Keyframes a second ingest checks, journals and acknowledges for camera-sized
+    /// images from several drones at once (no workers).
+    BenchIngest(bench_ingest::BenchIngestArgs),
     /// Drones streaming for minutes with GLB downloads: sustained keyframes/s,
     /// send-to-applied latency, merger memory and state per keyframe, restart time.
     BenchSoak(soak::SoakArgs),
@@ -214,6 +218,7 @@ fn main() -> Result<()> {
         Command::Demo(args) => runtime()?.block_on(live::demo(&args))?,
         Command::Run(args) => runtime()?.block_on(live::run(&args))?,
         Command::Replay(args) => runtime()?.block_on(live::replay(&args))?,
+        Command::BenchIngest(args) => runtime()?.block_on(bench_ingest::run(&args))?,
         Command::BenchSoak(args) => runtime()?.block_on(soak::run(&args))?,
         Command::Router(args) => runtime()?.block_on(live::router(&args))?,
         Command::Service { command } => runtime()?.block_on(live::service(&command))?,
