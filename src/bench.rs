@@ -126,25 +126,7 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
     let limits = terrainmesh_proto::codec::KeyframeLimits::default();
     let (tw, th) = (4000u32, 3000u32);
     let src = &frame.rgb;
-    let tiled: Vec<u8> = (0..th)
-        .flat_map(|y| (0..tw).map(move |x| (x, y)))
-        .flat_map(|(x, y)| {
-            let i = (((y % src.height) * src.width + x % src.width) * 3) as usize;
-            [src.data[i], src.data[i + 1], src.data[i + 2]]
-        })
-        .collect();
-    let encode = |w: u32, h: u32, data: &[u8], format: image::ImageFormat| -> Result<Vec<u8>> {
-        let mut out = Vec::new();
-        image::write_buffer_with_format(
-            &mut std::io::Cursor::new(&mut out),
-            data,
-            w,
-            h,
-            image::ExtendedColorType::Rgb8,
-            format,
-        )?;
-        Ok(out)
-    };
+    let tiled = tiled_rgb(src, tw, th);
     let mut verify = Vec::new();
     for (name, w, h, data) in [
         ("512x512", src.width, src.height, &src.data[..]),
@@ -161,7 +143,7 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
                 terrainmesh_geometry::keyframe::ImageData::Jpeg,
             ),
         ] {
-            let bytes = encode(w, h, data, format)?;
+            let bytes = encode_rgb(w, h, data, format)?;
             let size = bytes.len();
             let img = wrap(bytes);
             terrainmesh_proto::codec::verify_image(&img, &limits)
@@ -230,6 +212,36 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// `src` repeated to fill `width` x `height` (RGB8): camera-sized content for benchmarks.
+pub(crate) fn tiled_rgb(src: &terrainmesh_geometry::Image<u8>, width: u32, height: u32) -> Vec<u8> {
+    (0..height)
+        .flat_map(|y| (0..width).map(move |x| (x, y)))
+        .flat_map(|(x, y)| {
+            let i = (((y % src.height) * src.width + x % src.width) * 3) as usize;
+            [src.data[i], src.data[i + 1], src.data[i + 2]]
+        })
+        .collect()
+}
+
+/// RGB8 pixels encoded as PNG or JPEG.
+pub(crate) fn encode_rgb(
+    width: u32,
+    height: u32,
+    data: &[u8],
+    format: image::ImageFormat,
+) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    image::write_buffer_with_format(
+        &mut std::io::Cursor::new(&mut out),
+        data,
+        width,
+        height,
+        image::ExtendedColorType::Rgb8,
+        format,
+    )?;
+    Ok(out)
 }
 
 fn rand_chacha_rng(seed: u64) -> rand_chacha::ChaCha8Rng {

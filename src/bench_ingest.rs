@@ -53,28 +53,13 @@ fn camera_keyframe(a: &BenchIngestArgs) -> Result<Keyframe> {
     let frame = render_frame(&hf, &settings, &flight_poses(&hf, &settings)[1], 1);
     let mut kf = terrainmesh::drone::keyframe_from_frame(&frame, k, 0, "bench", "drone-0")?;
     let (w, h) = (a.width, a.height);
-    let src = &frame.rgb;
-    let tiled: Vec<u8> = (0..h)
-        .flat_map(|y| (0..w).map(move |x| (x, y)))
-        .flat_map(|(x, y)| {
-            let i = (((y % src.height) * src.width + x % src.width) * 3) as usize;
-            [src.data[i], src.data[i + 1], src.data[i + 2]]
-        })
-        .collect();
+    let tiled = crate::bench::tiled_rgb(&frame.rgb, w, h);
     let format = match a.format.as_str() {
         "jpeg" => image::ImageFormat::Jpeg,
         "png" => image::ImageFormat::Png,
         other => anyhow::bail!("--format {other}: jpeg or png"),
     };
-    let mut bytes = Vec::new();
-    image::write_buffer_with_format(
-        &mut std::io::Cursor::new(&mut bytes),
-        &tiled,
-        w,
-        h,
-        image::ExtendedColorType::Rgb8,
-        format,
-    )?;
+    let bytes = crate::bench::encode_rgb(w, h, &tiled, format)?;
     let (sx, sy) = (w as f64 / k.width as f64, h as f64 / k.height as f64);
     kf.image = match format {
         image::ImageFormat::Png => ImageData::Png(bytes),

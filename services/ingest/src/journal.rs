@@ -194,44 +194,7 @@ impl Journal {
 mod tests {
     use super::*;
     use crate::scheduler::Scheduler;
-    use terrainmesh_geometry::keyframe::{ImageData, Keyframe, KeyframeId};
-    use terrainmesh_geometry::{Image, Intrinsics, Pose, SparsePoint};
-
-    fn job(seq: u64) -> (ReconstructJob, DedupKey) {
-        let kf = Keyframe {
-            id: KeyframeId {
-                map_id: "m".into(),
-                drone_id: "d".into(),
-                drone_seq: seq,
-            },
-            capture_time_ns: 0,
-            intrinsics: Intrinsics::square(4, 4.0),
-            world_from_camera: Pose::identity(),
-            image: ImageData::Rgb8(Image::filled(4, 4, 3, 9)),
-            keypoints: vec![SparsePoint {
-                u: 1.0,
-                v: 1.0,
-                depth_m: 5.0,
-            }],
-            sigma_m: None,
-            drone_session: String::new(),
-            geodetic_origin: None,
-        };
-        let key = DedupKey {
-            map_id: "m".into(),
-            drone_id: "d".into(),
-            drone_session: String::new(),
-            drone_seq: seq,
-        };
-        (
-            ReconstructJob {
-                keyframe: kf,
-                map_seq: seq,
-                attempt: 0,
-            },
-            key,
-        )
-    }
+    use crate::scheduler::tests::job;
 
     #[test]
     fn the_bounded_retry_table_survives_a_restart() {

@@ -624,12 +624,13 @@ impl Scheduler {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use terrainmesh_geometry::keyframe::{ImageData, Keyframe, KeyframeId};
     use terrainmesh_geometry::{Image, Intrinsics, Pose, SparsePoint};
 
-    fn job(seq: u64) -> (ReconstructJob, DedupKey) {
+    /// A tiny keyframe job of map `m`, drone `d`, at `seq` (also the journal's tests).
+    pub(crate) fn job(seq: u64) -> (ReconstructJob, DedupKey) {
         let kf = Keyframe {
             id: KeyframeId {
                 map_id: "m".into(),
