@@ -719,6 +719,24 @@ pub fn generate(fleet: &Fleet, dir: &Path) -> Result<Generated> {
     })
 }
 
+/// The first endpoint the router of a generated folder listens on.
+pub fn router_listen(dir: &Path) -> Result<String> {
+    let path = dir.join("router.json5");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?;
+    // The file is JSON after its one comment line (JSON5 is a superset).
+    let json: String = text
+        .lines()
+        .filter(|l| !l.trim_start().starts_with("//"))
+        .collect::<Vec<_>>()
+        .join("\n");
+    let v: serde_json::Value =
+        serde_json::from_str(&json).with_context(|| format!("{}", path.display()))?;
+    v["listen"]["endpoints"][0]
+        .as_str()
+        .map(str::to_owned)
+        .with_context(|| format!("{}: no listen endpoint", path.display()))
+}
+
 /// `ID TOKEN MAPS` lines: token by id.
 fn read_tokens(path: &Path) -> Result<BTreeMap<String, String>> {
     let mut out = BTreeMap::new();
@@ -750,6 +768,10 @@ mod tests {
         assert!(Fleet::from_toml("[[drones]]\nid = \"d\"\ncolour = 1\n").is_err());
         let f = Fleet::from_toml("[[drones]]\nid = \"d-1\"\nmaps = [\"m\"]\n").expect("fleet");
         assert_eq!(f.clients().expect("clients").len(), 4);
+        let dir = std::env::temp_dir().join(format!("tm-deploy-unit-{}", std::process::id()));
+        let g = generate(&f, &dir).expect("generate");
+        assert_eq!(router_listen(&g.dir).expect("listen"), "tls/0.0.0.0:7447");
+        let _cleanup = std::fs::remove_dir_all(&dir); // best effort
     }
 
     #[test]

@@ -129,7 +129,7 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
     /// zenoh router endpoint to listen on (drones connect here) [default:
-    /// tcp/127.0.0.1:7447, with `--secure` tls/127.0.0.1:7447].
+    /// tcp/127.0.0.1:7447, with `--secure` the first endpoint of its `router.json5`].
     #[arg(long)]
     pub listen: Option<String>,
     /// Secured: a folder written by `terrainmesh deploy acl` (TLS, passwords and the
@@ -261,10 +261,11 @@ impl RunArgs {
             guard,
             backend,
         } = self.worker.settings()?;
-        let listen = self.listen.clone().unwrap_or_else(|| match self.secure {
-            Some(_) => "tls/127.0.0.1:7447".into(),
-            None => terrainmesh_runtime::DEFAULT_ROUTER_ENDPOINT.into(),
-        });
+        let listen = match (&self.listen, &self.secure) {
+            (Some(l), _) => l.clone(),
+            (None, Some(dir)) => terrainmesh::deploy::router_listen(dir)?,
+            (None, None) => terrainmesh_runtime::DEFAULT_ROUTER_ENDPOINT.into(),
+        };
         let http_tokens = match (self.http_security.tokens()?, &self.secure) {
             (Some(t), _) => Some(t),
             (None, Some(dir)) => Some(terrainmesh_merger::auth::HttpTokens::from_file(
