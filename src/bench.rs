@@ -28,7 +28,9 @@ fn median_ms(repeats: usize, mut f: impl FnMut()) -> f64 {
     t[t.len() / 2]
 }
 
-pub fn run(json_out: bool, repeats: usize) -> Result<()> {
+/// The benchmarks' keyframe: the second frame of a procedural flight, 512x512, 1000 SLAM
+/// keypoints.
+pub(crate) fn bench_frame() -> (terrainmesh_dataset::layout::FrameData, Intrinsics) {
     let k = Intrinsics::sensat_urban();
     let hf = procedural_scene(&SceneParams {
         size_m: 240.0,
@@ -47,7 +49,11 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
         seed: 1,
     };
     let pose = flight_poses(&hf, &settings)[1];
-    let frame = render_frame(&hf, &settings, &pose, 1);
+    (render_frame(&hf, &settings, &pose, 1), k)
+}
+
+pub fn run(json_out: bool, repeats: usize) -> Result<()> {
+    let (frame, k) = bench_frame();
     let sparse = &frame.sparse[0].1;
     let points = sparse_points(sparse);
     let solver = InitSolver::new(GridMesh::new(32, k.width, k.height)?, k)?;

@@ -30,27 +30,7 @@ pub struct BenchIngestArgs {
 /// A keyframe whose image is the procedural frame tiled to `width` x `height`, its
 /// intrinsics and keypoints scaled to match (ingest checks ranges, not geometry).
 fn camera_keyframe(a: &BenchIngestArgs) -> Result<Keyframe> {
-    use terrainmesh_dataset::generate::{RenderSettings, flight_poses, render_frame};
-    let k = terrainmesh_geometry::Intrinsics::sensat_urban();
-    let hf = terrainmesh_dataset::procedural::procedural_scene(
-        &terrainmesh_dataset::procedural::SceneParams {
-            size_m: 240.0,
-            cell_m: 0.25,
-            seed: 1,
-        },
-    );
-    let settings = RenderSettings {
-        intrinsics: k,
-        plan: terrainmesh_dataset::flight::FlightPlan {
-            frames: 3,
-            ..Default::default()
-        },
-        counts: vec![1000],
-        noise: terrainmesh_dataset::sparse::NoiseModel::Slam,
-        noise_scale: 1.0,
-        seed: 1,
-    };
-    let frame = render_frame(&hf, &settings, &flight_poses(&hf, &settings)[1], 1);
+    let (frame, k) = crate::bench::bench_frame();
     let mut kf = terrainmesh::drone::keyframe_from_frame(&frame, k, 0, "bench", "drone-0")?;
     let (w, h) = (a.width, a.height);
     let tiled = crate::bench::tiled_rgb(&frame.rgb, w, h);

@@ -719,39 +719,33 @@ pub fn generate(fleet: &Fleet, dir: &Path) -> Result<Generated> {
     })
 }
 
-/// The first endpoint the router of a generated folder listens on.
+/// The first endpoint the router of a generated folder listens on (read by zenoh's own
+/// configuration parser).
 pub fn router_listen(dir: &Path) -> Result<String> {
     let path = dir.join("router.json5");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?;
-    // The file is JSON after its one comment line (JSON5 is a superset).
-    let json: String = text
-        .lines()
-        .filter(|l| !l.trim_start().starts_with("//"))
-        .collect::<Vec<_>>()
-        .join("\n");
-    let v: serde_json::Value =
-        serde_json::from_str(&json).with_context(|| format!("{}", path.display()))?;
-    v["listen"]["endpoints"][0]
-        .as_str()
-        .map(str::to_owned)
+    let config =
+        zenoh::Config::from_file(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let endpoints: Vec<String> = serde_json::from_str(
+        &config
+            .get_json("listen/endpoints")
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?,
+    )?;
+    endpoints
+        .into_iter()
+        .next()
         .with_context(|| format!("{}: no listen endpoint", path.display()))
 }
 
-/// `ID TOKEN MAPS` lines: token by id.
+/// The tokens of an earlier run, by holder (none before the first run).
 fn read_tokens(path: &Path) -> Result<BTreeMap<String, String>> {
-    let mut out = BTreeMap::new();
     if !path.exists() {
-        return Ok(out);
+        return Ok(BTreeMap::new());
     }
-    for line in std::fs::read_to_string(path)?.lines() {
-        let mut w = line.split_whitespace();
-        if let (Some(id), Some(token)) = (w.next(), w.next())
-            && !id.starts_with('#')
-        {
-            out.insert(id.to_owned(), token.to_owned());
-        }
-    }
-    Ok(out)
+    let tokens = terrainmesh_merger::auth::HttpTokens::from_file(path)?;
+    Ok(tokens
+        .holders()
+        .map(|(id, token)| (id.to_owned(), token.to_owned()))
+        .collect())
 }
 
 #[cfg(test)]

@@ -111,10 +111,20 @@ pub async fn wait_for_map(
     map: &str,
     n: u64,
 ) -> serde_json::Value {
+    wait_for_map_as(addr, map, n, "").await
+}
+
+/// [`wait_for_map`] with `extra` header lines on every request (e.g. a bearer token).
+pub async fn wait_for_map_as(
+    addr: impl tokio::net::ToSocketAddrs + Copy,
+    map: &str,
+    n: u64,
+    extra: &str,
+) -> serde_json::Value {
     let mut last = String::from("(no such map yet)");
     let done = tokio::time::timeout(TIMEOUT, async {
         loop {
-            let (status, _, body) = http_get(addr, "/maps", "").await;
+            let (status, _, body) = http_get(addr, "/maps", extra).await;
             if status == 200 {
                 let maps: serde_json::Value = serde_json::from_slice(&body).expect("json");
                 if let Some(m) = maps

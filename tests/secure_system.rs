@@ -126,41 +126,17 @@ fn bearer(token: &str) -> String {
 }
 
 fn token_of(g: &Generated, id: &str) -> String {
-    let text = std::fs::read_to_string(&g.http_tokens).expect("tokens");
-    text.lines()
-        .filter_map(|l| {
-            let mut w = l.split_whitespace();
-            (w.next()? == id).then(|| w.next().map(str::to_owned))?
-        })
-        .next()
+    terrainmesh_merger::auth::HttpTokens::from_file(&g.http_tokens)
+        .expect("tokens")
+        .holders()
+        .find(|(holder, _)| *holder == id)
+        .map(|(_, token)| token.to_owned())
         .expect("token")
 }
 
 /// Waits until `map` has applied `n` keyframes, read with `token`.
 async fn wait_for_map(sys: &System, map: &str, n: u64, token: &str) {
-    let auth = bearer(token);
-    let mut last = String::new();
-    let done = tokio::time::timeout(common::TIMEOUT, async {
-        loop {
-            let (status, _, body) = http_get(sys.http_addr, "/maps", &auth).await;
-            last = String::from_utf8_lossy(&body).into_owned();
-            if status == 200 {
-                let maps: serde_json::Value = serde_json::from_slice(&body).expect("json");
-                if maps.as_array().is_some_and(|a| {
-                    a.iter().any(|m| {
-                        m["id"] == map
-                            && m["next_seq"].as_u64() == Some(n)
-                            && m["pending"].as_u64() == Some(0)
-                    })
-                }) {
-                    return;
-                }
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-    })
-    .await;
-    done.unwrap_or_else(|_| panic!("map `{map}` did not reach {n} keyframes: {last}"));
+    common::wait_for_map_as(sys.http_addr, map, n, &bearer(token)).await;
 }
 
 async fn maps_listed(sys: &System, token: &str) -> Vec<String> {

@@ -118,6 +118,16 @@ impl HttpTokens {
         })
     }
 
+    /// (holder id, token) of every entry, in file order.
+    pub fn holders(&self) -> impl Iterator<Item = (&str, &str)> {
+        self.entries.iter().map(|e| {
+            (
+                e.id.as_str(),
+                std::str::from_utf8(&e.token).unwrap_or_default(),
+            )
+        })
+    }
+
     pub fn len(&self) -> usize {
         self.entries.len()
     }

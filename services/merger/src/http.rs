@@ -651,11 +651,11 @@ async fn preview(State(s): State<AppState>, JsonPath(map): JsonPath<String>) -> 
 }
 
 pub fn router(state: AppState) -> Router {
-    let mut service =
-        terrainmesh_runtime::http::service_routes(state.metrics.clone(), state.readiness.clone());
-    if !state.metrics_here {
-        service = terrainmesh_runtime::http::health_routes(state.readiness.clone());
-    }
+    let service = if state.metrics_here {
+        terrainmesh_runtime::http::service_routes(state.metrics.clone(), state.readiness.clone())
+    } else {
+        terrainmesh_runtime::http::health_routes(state.readiness.clone())
+    };
     let cors = state.cors_allow_origin.clone();
     let auth = state.tokens.clone().map(|tokens| crate::auth::AuthState {
         tokens,

@@ -72,25 +72,19 @@ impl Readiness {
     }
 }
 
-#[derive(Debug, Clone)]
-struct ServiceState {
-    metrics: Metrics,
-    readiness: Readiness,
-}
-
-async fn render_metrics(State(s): State<ServiceState>) -> Response {
+async fn render_metrics(State(metrics): State<Metrics>) -> Response {
     (
         [(
             header::CONTENT_TYPE,
             "application/openmetrics-text; version=1.0.0; charset=utf-8",
         )],
-        s.metrics.render(),
+        metrics.render(),
     )
         .into_response()
 }
 
-async fn readyz(State(s): State<ServiceState>) -> Response {
-    let problems = s.readiness.problems().await;
+async fn readyz(State(readiness): State<Readiness>) -> Response {
+    let problems = readiness.problems().await;
     if problems.is_empty() {
         (StatusCode::OK, "ready").into_response()
     } else {
@@ -102,6 +96,14 @@ async fn readyz(State(s): State<ServiceState>) -> Response {
     }
 }
 
+/// `/healthz` and `/readyz` (a service whose `/metrics` is on another address).
+pub fn health_routes<S: Clone + Send + Sync + 'static>(readiness: Readiness) -> Router<S> {
+    Router::new()
+        .route("/healthz", get(|| async { "ok" }))
+        .route("/readyz", get(readyz))
+        .with_state(readiness)
+}
+
 /// `/metrics`, `/healthz` and `/readyz`, to merge into a service's own router.
 pub fn service_routes<S: Clone + Send + Sync + 'static>(
     metrics: Metrics,
@@ -109,20 +111,8 @@ pub fn service_routes<S: Clone + Send + Sync + 'static>(
 ) -> Router<S> {
     Router::new()
         .route("/metrics", get(render_metrics))
-        .route("/healthz", get(|| async { "ok" }))
-        .route("/readyz", get(readyz))
-        .with_state(ServiceState { metrics, readiness })
-}
-
-/// `/healthz` and `/readyz` only (a service whose `/metrics` is on another address).
-pub fn health_routes<S: Clone + Send + Sync + 'static>(readiness: Readiness) -> Router<S> {
-    Router::new()
-        .route("/healthz", get(|| async { "ok" }))
-        .route("/readyz", get(readyz))
-        .with_state(ServiceState {
-            metrics: Metrics::new(),
-            readiness,
-        })
+        .with_state(metrics)
+        .merge(health_routes(readiness))
 }
 
 /// Limits of every terrainmesh HTTP server: a slow or hostile client holds at most one
