@@ -196,6 +196,17 @@ pub struct EvalArgs {
     /// `Sigmas_N/`, as a drone that reports them).
     #[arg(long, default_value = "none")]
     pub sigma: SigmaUse,
+    /// Calibration only (`training/calibrate_guard.py`): run `refine` with this frame
+    /// rule ratio instead of the shipped guard's (`inf` turns the rule off).
+    #[arg(long)]
+    pub guard_max_ratio: Option<f64>,
+    /// Calibration only: run `refine` with this anchoring threshold (relative depth; 0
+    /// turns anchoring off) instead of the shipped guard's.
+    #[arg(long)]
+    pub guard_anchor_rel: Option<f64>,
+    /// Calibration only: the anchoring neighbourhood in grid spacings.
+    #[arg(long)]
+    pub guard_anchor_radius: Option<f64>,
     /// Evaluate global maps instead: build one per merge strategy (stacking, the paper
     /// merge with and without fusion) from every `--every`-th keyframe with the first of
     /// `--methods`, and render each into every keyframe of the flight.
@@ -279,6 +290,15 @@ impl MethodSpec {
         &self,
         refiner: Option<&std::sync::Arc<terrainmesh_refine::Refiner>>,
     ) -> Result<Pipeline> {
+        self.pipeline_with_guard(refiner, self.guard())
+    }
+
+    /// The same with another guard for the refine stage (calibration).
+    pub fn pipeline_with_guard(
+        &self,
+        refiner: Option<&std::sync::Arc<terrainmesh_refine::Refiner>>,
+        guard: Option<RefineGuard>,
+    ) -> Result<Pipeline> {
         Ok(match self {
             MethodSpec::Plain(m) => Pipeline::standard(*m),
             MethodSpec::Refine | MethodSpec::RefineRaw => {
@@ -290,7 +310,7 @@ impl MethodSpec {
                         grid_n: r.contract().grid_n,
                     },
                     r.clone(),
-                    self.guard(),
+                    guard,
                 )?
             }
         })
@@ -358,7 +378,15 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     };
     let pipelines: Vec<Pipeline> = methods
         .iter()
-        .map(|m| m.pipeline(refiner.as_ref()))
+        .map(|m| {
+            let guard = m.guard().map(|mut g| {
+                g.max_ratio = a.guard_max_ratio.unwrap_or(g.max_ratio);
+                g.anchor_rel = a.guard_anchor_rel.unwrap_or(g.anchor_rel);
+                g.anchor_radius = a.guard_anchor_radius.unwrap_or(g.anchor_radius);
+                g
+            });
+            m.pipeline_with_guard(refiner.as_ref(), guard)
+        })
         .collect::<Result<_>>()?;
     let model_grid = refiner
         .as_ref()
@@ -430,6 +458,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
                     "refined_median_rel": g.refined.median_rel,
                     "sigma_median_rel": g.sigma_median_rel,
                     "accepted": g.accepted,
+                    "anchored_vertices": g.anchored_vertices,
                 });
             }
             frame_json.insert(names[m].clone(), v);

@@ -208,6 +208,8 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
         max_ratio: 0.0,
         slack_rel: -1.0,
         sigma_factor: 0.0,
+        anchor_rel: 0.0,
+        anchor_radius: 1.0,
     };
     let out = Pipeline::refining(m, refiner.clone(), Some(reject))
         .expect("pipeline")
@@ -221,6 +223,8 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
         max_ratio: f64::INFINITY,
         slack_rel: 0.0,
         sigma_factor: 0.0,
+        anchor_rel: 0.0,
+        anchor_radius: 1.0,
     };
     let out = Pipeline::refining(m, refiner, Some(accept))
         .expect("pipeline")

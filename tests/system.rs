@@ -219,6 +219,13 @@ async fn two_drones_two_workers_one_map_and_one_worker_gives_the_same_bytes() {
     };
     assert_eq!(outcome("fallback"), fallbacks, "{metrics}");
     assert_eq!(outcome("accepted") + outcome("fallback"), 40, "{metrics}");
+    // Anchoring is counted (how many vertices depends on the flight, at most all of them).
+    let anchored: u64 = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("terrainmesh_refine_anchored_vertices_total "))
+        .map(|v| v.trim().parse().expect("counter"))
+        .expect("anchored vertices counter in /metrics");
+    assert!(anchored <= 40 * 1024, "{anchored}");
     // Parse the GLB independently and check it against the flight: one layer, far fewer
     // vertices than stacking's 1024 per keyframe, a valid oriented manifold, no double
     // layer in any keyframe's view.

@@ -1,23 +1,37 @@
 """Calibrates the refinement guard (services/geometry/src/guard.rs) on the validation
-flights, never on the test flights.
+flights and the noiseless training flights, never on the test flights.
 
     python3 training/calibrate_guard.py [--data training/data] [--out training/runs/guard]
 
-Evaluates every validation flight (`training/data/flights/{plazanueva,procedural-21}-*`,
-random poses over 25-200 m and 0-25 degrees, all noise models, with and without sigmas)
-through the workers' pipeline (`terrainmesh eval --methods init,refine,refine_raw`), then
-replays the guard's rule `refined_median_rel <= ratio * init_median_rel + slack` offline
-on the per-frame keypoint fits for a grid of (ratio, slack), and prints the mean l2 gain
-over the noisy flights and the worst noiseless flight for each. The chosen pair is the
-one with the best noisy gain whose every noiseless flight stays within 2 % of init
-(margin for the 5 % of the test target). Needs only the standard library.
+Runs `terrainmesh eval --methods init,refine` through the workers' pipeline for a grid of
+anchoring thresholds (`--guard-anchor-rel`, the relative keypoint misfit of the
+initialized mesh under which a vertex keeps its initialized position), anchoring radii
+(`--guard-anchor-radius`, grid spacings) and frame-rule ratios (`--guard-max-ratio`, keep
+init when the refined keypoint residual exceeds the ratio times init's) on:
+- the validation flights (`{plazanueva,procedural-21}-*`: random poses over 25-200 m and
+  0-25 degrees, all noise models, both point counts, with and without sigmas), which
+  measure the gain, and
+- the noiseless training flights of the real areas (`{autzen,france,delft,sevilla}-none`),
+  which only check "do no harm": validation has no large flat fields with exact
+  keypoints, where the network's centimetre offsets cost most (France's 2 cm init).
+The chosen setting has the best mean l2 gain over the noisy validation flights among
+those whose every noiseless flight (validation and training) stays within
+`--max-noiseless-loss` (default 5 %, the issue's bound) of init. (A 2 % margin admits
+only the frame rule at ratio 2, which keeps a third of the gain.) Two evaluations at a time; standard library
+only. `TM` picks the binary (default target/release/terrainmesh).
 """
 
 import argparse
-import itertools
 import json
+import os
 import pathlib
 import subprocess
+from concurrent.futures import ThreadPoolExecutor
+
+TM = os.environ.get("TM", "target/release/terrainmesh")
+# (anchor_rel, anchoring radius in grid spacings, frame-rule ratio)
+GRID = [(a, 1.0, r) for a in (0.0, 2.5e-4, 5e-4, 1e-3, 2e-3, 4e-3) for r in (2.0, float("inf"))]
+GRID += [(a, 2.0, float("inf")) for a in (5e-4, 1e-3, 2e-3)]
 
 
 def main():
@@ -25,65 +39,66 @@ def main():
     p.add_argument("--data", default="training/data")
     p.add_argument("--out", default="training/runs/guard")
     p.add_argument("--model", default=None)
-    p.add_argument("--max-frames", type=int, default=30, help="frames per validation flight")
+    p.add_argument("--max-frames", type=int, default=10, help="frames per flight")
+    p.add_argument("--max-noiseless-loss", type=float, default=5.0,
+                   help="largest l2 loss (%%) any noiseless flight may take (the issue's bound)")
     a = p.parse_args()
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    flights = sorted(
-        f for f in pathlib.Path(a.data, "flights").iterdir()
-        if f.name.startswith(("plazanueva-", "procedural-21-"))
-    )
-    runs = []
-    for f in flights:
+    flights = pathlib.Path(a.data, "flights")
+    val = sorted(f for f in flights.iterdir() if f.name.startswith(("plazanueva-", "procedural-21-")))
+    harm = sorted(f for f in flights.iterdir()
+                  if f.name in ("autzen-none", "france-none", "delft-none", "sevilla-none"))
+    jobs = []
+    for f in val + harm:
         counts = sorted(int(d.name.split("_")[1]) for d in f.glob("Pcds_*"))
-        for sigma in ("none", "given"):
+        for sigma in ("none", "given") if f in val else ("none",):
             for n in counts:
-                js = out / f"{f.name}-{n}-{sigma}.json"
-                if not js.exists():
-                    cmd = ["target/release/terrainmesh", "eval", "--dataset", str(f), "--methods",
-                           "init,refine,refine_raw", "--points", str(n), "--sigma", sigma,
-                           "--max-frames", str(a.max_frames), "--json", str(js)]
-                    if a.model:
-                        cmd += ["--model", a.model]
-                    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-                r = json.loads(js.read_text())
-                noise = f.name.rsplit("-", 1)[1]
-                runs.append((f"{f.name} {n} pts sigma {sigma}", noise, r["per_frame"]))
-    ratios = [0.8, 0.9, 1.0, 1.1, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 1e9]
-    slacks = [0.0, 0.001, 0.002, 0.004]
-    sigma_factors = [0.0, 0.5, 1.0, 2.0]
+                for anchor, radius, ratio in GRID:
+                    tag = f"a{anchor:g}-r{ratio:g}" + ("" if radius == 1.0 else f"-d{radius:g}")
+                    js = out / f"{f.name}-{n}-{sigma}-{tag}.json"
+                    jobs.append((f, n, sigma, (anchor, radius, ratio), js, f in val))
 
-    def replay(ratio, slack, sf):
-        noisy, clean = [], []
-        for name, noise, frames in runs:
-            init = sum(fr["init_1024"]["l1_m"] for fr in frames)
-            chosen = 0.0
-            for fr in frames:
-                g = fr["refine_1024"]["guard"]
-                ok = g["refined_median_rel"] <= ratio * g["init_median_rel"] + slack
-                s = g.get("sigma_median_rel")
-                ok = ok or (s is not None and sf > 0 and g["refined_median_rel"] <= sf * s)
-                chosen += fr["refine_raw_1024"]["l1_m"] if ok else fr["init_1024"]["l1_m"]
-            gain = 100 * (1 - chosen / init)
-            (clean if noise == "none" else noisy).append((gain, name))
-        return noisy, clean
+    def run(job):
+        f, n, sigma, (anchor, radius, ratio), js, _ = job
+        if not js.exists():
+            cmd = [TM, "eval", "--dataset", str(f), "--methods", "init,refine", "--points", str(n),
+                   "--sigma", sigma, "--max-frames", str(a.max_frames), "--guard-anchor-rel",
+                   str(anchor), "--guard-anchor-radius", str(radius), "--guard-max-ratio", str(ratio),
+                   "--json", str(js)]
+            if a.model:
+                cmd += ["--model", a.model]
+            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        return job
 
-    print("| ratio | slack | sigma factor | noisy mean gain l2 | noisy worst | noiseless mean | noiseless worst |")
+    with ThreadPoolExecutor(2) as pool:
+        list(pool.map(run, jobs))
+    results = {}
+    for f, n, sigma, key, js, is_val in jobs:
+        r = json.loads(js.read_text())
+        gain = 100 * (1 - r["refine_1024"]["l1_m"] / r["init_1024"]["l1_m"])
+        noise = f.name.rsplit("-", 1)[1]
+        results.setdefault(key, {"noisy": [], "clean": []})
+        name = f"{f.name} {n} pts sigma {sigma}" + ("" if is_val else " (training)")
+        results[key]["noisy" if noise != "none" else "clean"].append((gain, name))
+        if not is_val:
+            assert noise == "none"
+    print("| anchor rel | radius (spacings) | frame ratio | noisy validation mean l2 gain | noisy worst | noiseless mean | noiseless worst |")
     print("|---|---|---|---|---|---|---|")
     best = None
-    for ratio, slack, sf in itertools.product(ratios, slacks, sigma_factors):
-        noisy, clean = replay(ratio, slack, sf)
-        mn = sum(g for g, _ in noisy) / len(noisy)
-        mc = sum(g for g, _ in clean) / len(clean)
-        wn, wc = min(noisy), min(clean)
-        label = "off" if ratio > 1e8 else f"{ratio:g}"
-        print(f"| {label} | {slack:g} | {sf:g} | {mn:+.1f} % | {wn[0]:+.1f} % ({wn[1]}) | {mc:+.1f} % | {wc[0]:+.1f} % ({wc[1]}) |")
-        if wc[0] >= -2.0 and (best is None or mn > best[0]):
-            best = (mn, ratio, slack, sf)
-    if best:
-        print(f"chosen: ratio {best[1]:g}, slack {best[2]:g}, sigma factor {best[3]:g} (noisy mean gain {best[0]:+.1f} %)")
+    mean = lambda v: sum(g for g, _ in v) / max(len(v), 1)
+    for (anchor, radius, ratio), r in sorted(results.items()):
+        mn, mc = mean(r["noisy"]), mean(r["clean"])
+        wn, wc = min(r["noisy"]), min(r["clean"])
+        print(f"| {anchor:g} | {radius:g} | {ratio:g} | {mn:+.1f} % | {wn[0]:+.1f} % ({wn[1]}) | {mc:+.1f} % | {wc[0]:+.1f} % ({wc[1]}) |")
+        if wc[0] >= -a.max_noiseless_loss and (best is None or mn > best[0]):
+            best = (mn, anchor, radius, ratio)
+    if best is None:
+        print(f"no setting keeps every noiseless flight within {a.max_noiseless_loss:g} % of init")
     else:
-        print("no setting keeps every noiseless validation flight within 2 % of init")
+        print(f"chosen: anchor_rel {best[1]:g}, anchor_radius {best[2]:g}, max_ratio {best[3]:g} "
+              f"(noisy validation mean gain {best[0]:+.1f} %)")
+        print("set them in RefineGuard::default (services/geometry/src/guard.rs)")
 
 
 if __name__ == "__main__":

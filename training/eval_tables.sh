@@ -42,29 +42,39 @@ for p in sorted(out.glob("test-*.json")):
 rows.sort(key=lambda x: (x[0], x[3], x[1], x[2]))
 g = lambda a, b: 100 * (1 - b / a) if a > 0 else 0.0
 print(f"sigma: {out.name}")
-print("| area | alt m | tilt | noise | frames | init l2 | refine l2 | gain l2 | init l3 | refine l3 | gain l3 | guard fallbacks | raw gain l2 | raw gain l3 |")
-print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-noisy2, noisy3, clean2, lose = [], [], [], []
+print("| area | alt m | tilt | noise | frames | init l2 | refine l2 | gain l2 | init l3 | refine l3 | gain l3 | guard fallbacks | anchored vertices | raw gain l2 | raw gain l3 |")
+print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+# Per method (refine = the shipped pipeline, refine_raw = the network alone): noisy l2 and
+# l3 gains, noiseless l2 gains, rows worse than init.
+stats = {key: ([], [], [], []) for key in ("refine_1024", "refine_raw_1024")}
 for area, alt, tilt, noise, r in rows:
     i, f, w = r["init_1024"], r["refine_1024"], r["refine_raw_1024"]
-    g2, g3 = g(i["l1_m"], f["l1_m"]), g(i["chamfer_m2"], f["chamfer_m2"])
-    print(f"| {area} | {alt} | {tilt} | {noise} | {r['frames']} | {i['l1_m']:.3f} | {f['l1_m']:.3f} | {g2:+.1f} % | {i['chamfer_m2']:.3f} | {f['chamfer_m2']:.3f} | {g3:+.1f} % | {f.get('guard_fallbacks', 0)}/{r['frames']} | {g(i['l1_m'], w['l1_m']):+.1f} % | {g(i['chamfer_m2'], w['chamfer_m2']):+.1f} % |")
-    if noise == "none":
-        clean2.append((g2, f"{area} {alt} m {tilt} deg"))
-    else:
-        noisy2.append((g2, f"{area} {alt} m {tilt} deg {noise}"))
-        noisy3.append((g3, f"{area} {alt} m {tilt} deg {noise}"))
-    if f["l1_m"] > i["l1_m"]:
-        lose.append(f"{area} {alt} m {tilt} deg {noise} ({g2:+.1f} % l2)")
+    anchored = [fr["refine_1024"].get("guard", {}).get("anchored_vertices", 0) for fr in r["per_frame"]]
+    print(f"| {area} | {alt} | {tilt} | {noise} | {r['frames']} | {i['l1_m']:.3f} | {f['l1_m']:.3f} | {g(i['l1_m'], f['l1_m']):+.1f} % | "
+          f"{i['chamfer_m2']:.3f} | {f['chamfer_m2']:.3f} | {g(i['chamfer_m2'], f['chamfer_m2']):+.1f} % | {f.get('guard_fallbacks', 0)}/{r['frames']} | "
+          f"{sum(anchored) / max(len(anchored), 1):.0f} | {g(i['l1_m'], w['l1_m']):+.1f} % | {g(i['chamfer_m2'], w['chamfer_m2']):+.1f} % |")
+    label = f"{area} {alt} m {tilt} deg {noise}"
+    for key, (noisy2, noisy3, clean2, lose) in stats.items():
+        m = r[key]
+        g2, g3 = g(i["l1_m"], m["l1_m"]), g(i["chamfer_m2"], m["chamfer_m2"])
+        if noise == "none":
+            clean2.append((g2, label))
+        else:
+            noisy2.append((g2, label))
+            noisy3.append((g3, label))
+        if m["l1_m"] > i["l1_m"]:
+            lose.append(f"{label} ({g2:+.1f} % l2)")
 mean = lambda v: sum(x for x, _ in v) / max(len(v), 1)
 print()
-if noisy2:
-    print(f"noisy rows ({len(noisy2)}): mean gain l2 {mean(noisy2):+.1f} % (worst {min(noisy2)[0]:+.1f} %, {min(noisy2)[1]}), "
-          f"mean gain l3 {mean(noisy3):+.1f} % (worst {min(noisy3)[0]:+.1f} %, {min(noisy3)[1]})")
-if clean2:
-    print(f"noiseless rows ({len(clean2)}): mean gain l2 {mean(clean2):+.1f} % (worst {min(clean2)[0]:+.1f} %, {min(clean2)[1]}); "
-          f"within 5 % of init: {sum(1 for x, _ in clean2 if x >= -5)}/{len(clean2)}")
-print(f"rows where refine (guarded) is worse than init in l2: {len(lose)}/{len(rows)}" + ("" if not lose else ": " + "; ".join(lose)))
+for key, name in (("refine_1024", "refine (guarded, shipped)"), ("refine_raw_1024", "raw network (refine_raw)")):
+    noisy2, noisy3, clean2, lose = stats[key]
+    if noisy2:
+        print(f"{name}, noisy rows ({len(noisy2)}): mean gain l2 {mean(noisy2):+.1f} % (worst {min(noisy2)[0]:+.1f} %, {min(noisy2)[1]}), "
+              f"mean gain l3 {mean(noisy3):+.1f} % (worst {min(noisy3)[0]:+.1f} %, {min(noisy3)[1]})")
+    if clean2:
+        print(f"{name}, noiseless rows ({len(clean2)}): mean gain l2 {mean(clean2):+.1f} % (worst {min(clean2)[0]:+.1f} %, {min(clean2)[1]}); "
+              f"within 5 % of init: {sum(1 for x, _ in clean2 if x >= -5)}/{len(clean2)}")
+    print(f"{name}: rows worse than init in l2: {len(lose)}/{len(rows)}" + ("" if not lose else ": " + "; ".join(lose)))
 PY
 if [ -x training/.venv/bin/python ]; then
   training/.venv/bin/python training/plot_eval.py "$OUT" "training/docs/eval_gain_sigma_$SIGMA.png"

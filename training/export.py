@@ -1,4 +1,4 @@
-"""Exports a trained checkpoint to ONNX (contract `terrainmesh-refine/2`), checks it with
+"""Exports a trained checkpoint to ONNX (contract `terrainmesh-refine/3`), checks it with
 onnxruntime against PyTorch, writes the numerics fixture the Rust test compares with,
 and writes the manifest beside the committed model.
 
@@ -20,12 +20,14 @@ import torch
 from terrainmesh_train.data import ExportSet
 from terrainmesh_train.model import RefineNet
 
-CONTRACT = "terrainmesh-refine/2"
+CONTRACT = "terrainmesh-refine/3"
 NORMALIZATION = (
     "scale_m = median sparse depth; image[0:3] = RGB/255; image[3] = rendered init depth / scale_m "
     "(0 = not drawn); image[4] = EDT to the nearest sparse pixel in full-resolution pixels /20 "
     "clamped to [0, 2]; image[5] = sigma/depth of the nearest sparse point x50 clamped to [0, 2], "
-    "-1 when the keyframe has no sigmas; channels 0-4 made at the keyframe resolution and resampled "
+    "-1 when the keyframe has no sigmas; image[6] = (depth of the nearest sparse point - init mesh "
+    "depth at its pixel) / scale_m x10 clamped to [-3, 3] (0 where the mesh does not cover it); "
+    "channels 0-4 made at the keyframe resolution and resampled "
     "bilinearly at output pixel centres; vertices and offsets in units of scale_m; "
     "camera = [fx/W, fy/H, cx/W, cy/H]"
 )
@@ -77,7 +79,7 @@ def main():
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d")
     epoch = ck["state"]["epoch"]
     best = min(ck["state"]["history"], key=lambda h: h["val_depth"])
-    model_id = f"terrainmesh-refine-v2-w{args['width']}-e{best['epoch']}-{stamp}"
+    model_id = f"terrainmesh-refine-v3-w{args['width']}-e{best['epoch']}-{stamp}"
     m = onnx.load(str(out))
     props = {
         "terrainmesh.contract": CONTRACT,
@@ -85,7 +87,8 @@ def main():
         "terrainmesh.grid_n": str(n),
         "terrainmesh.input_size": str(s),
         "terrainmesh.stages": str(args["stages"]),
-        "terrainmesh.backbone": f"ResNet-18 layout, width {args['width']}, trained from scratch",
+        "terrainmesh.backbone": f"ResNet-18 layout, width {args['width']}, "
+        + (f"warm-started from {ck['warm_start']}" if ck.get("warm_start") else "trained from scratch"),
         "terrainmesh.normalization": NORMALIZATION,
         "terrainmesh.trained_on": ", ".join(name for name, _ in ck["train_sources"]),
     }
@@ -139,6 +142,7 @@ def main():
         "command": a.command,
         "train_args": args,
         "seed": args["seed"],
+        "warm_start": ck.get("warm_start"),
         "epochs_trained": epoch,
         "selected_epoch": best["epoch"],
         "training_minutes": round(ck["state"]["elapsed_s"] / 60, 1),

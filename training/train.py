@@ -28,6 +28,7 @@ from terrainmesh_train.losses import (
     sample_mesh,
 )
 from terrainmesh_train.model import RefineNet, neighbour_table
+from terrainmesh_train.warm_start import freeze_batchnorm, load_onnx_weights
 
 
 def parse_args():
@@ -48,6 +49,9 @@ def parse_args():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="cpu or cuda (never required)")
     p.add_argument("--val-stride", type=int, default=3, help="validate on every n-th sample")
+    p.add_argument("--init-onnx", default=None,
+                   help="warm start a new run from this ONNX model's weights (same layout; new "
+                        "input channels start at zero); its BatchNorms stay frozen")
     p.add_argument("--squared-scale", type=float, default=10.0,
                    help="multiplier of the squared loss terms (Chamfer, edge) in relative units")
     return p.parse_args()
@@ -78,7 +82,7 @@ def edges_of(faces):
     return torch.unique(e, dim=0)
 
 
-# Geometry is in units of each sample's depth scale (contract terrainmesh-refine/2), so
+# Geometry is in units of each sample's depth scale (contract terrainmesh-refine/3), so
 # the squared terms (Chamfer, edge length) are much smaller than the linear ones. The
 # paper's weights, set in metres, would correspond to multiplying them by the typical
 # depth (~100 m); on this wide distribution (tilted, low and wide-angle views) that made
@@ -107,7 +111,7 @@ def losses(stages_out, init_verts, faces, nbrs, edges, camera, gt_depth, samples
 
 
 @torch.no_grad()
-def evaluate(model, ds, faces, samples, batch, seed, refine=True, dev="cpu", stride=1):
+def evaluate(model, ds, faces, samples, batch, seed, refine=True, dev="cpu", stride=1, frozen_bn=False):
     """Mean depth L1 and Chamfer of the final stage (or of the init mesh), in units of
     each sample's depth scale (relative: 0.01 = 1 % of the median sparse depth), over
     every `stride`-th sample."""
@@ -124,6 +128,8 @@ def evaluate(model, ds, faces, samples, batch, seed, refine=True, dev="cpu", str
         d_all.append(d.cpu())
         c_all.append(c.cpu())
     model.train()
+    if frozen_bn:
+        freeze_batchnorm(model)
     return torch.cat(d_all).mean().item(), torch.cat(c_all).mean().item()
 
 
@@ -173,7 +179,12 @@ def main():
     edges = edges_of(faces)
     print(f"train: {len(train)} samples from {train.sources}")
     print(f"val: {len(val)} samples from {val.sources}")
-    model = RefineNet(nbrs, width=a.width, hidden=a.hidden, stages=a.stages).to(dev)
+    model = RefineNet(nbrs, width=a.width, hidden=a.hidden, stages=a.stages)
+    warm = None
+    if a.init_onnx and not (run / "last.pt").exists():
+        warm = load_onnx_weights(model, a.init_onnx)
+        print(f"warm start from {a.init_onnx} ({warm}); BatchNorm frozen")
+    model = model.to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=a.lr, amsgrad=True)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=2)
     state = {"epoch": 0, "history": [], "elapsed_s": 0.0, "best_val_depth": math.inf}
@@ -182,13 +193,18 @@ def main():
         ck = torch.load(last, weights_only=False, map_location=dev)
         if ck["args"]["width"] != a.width or ck["args"]["stages"] != a.stages:
             raise SystemExit(f"{last} was trained with other model settings: use another --run")
+        a.init_onnx = ck["args"].get("init_onnx")
+        warm = ck.get("warm_start")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         sched.load_state_dict(ck["sched"])
         state = ck["state"]
         torch.set_rng_state(ck["rng"])
         print(f"resumed from {last} at epoch {state['epoch']} ({state['elapsed_s'] / 60:.1f} min)")
-    base_d, base_c = evaluate(model, val, faces, a.samples, a.batch, a.seed, refine=False, dev=dev, stride=a.val_stride)
+    frozen_bn = warm is not None
+    if frozen_bn:
+        freeze_batchnorm(model)
+    base_d, base_c = evaluate(model, val, faces, a.samples, a.batch, a.seed, refine=False, dev=dev, stride=a.val_stride, frozen_bn=frozen_bn)
     baseline = {"depth": base_d, "chamfer": base_c}
     print(f"validation Init: depth L1 {base_d:.4f}, Chamfer {base_c:.5f} (relative)")
     gen = torch.Generator().manual_seed(a.seed + state["epoch"])
@@ -220,7 +236,7 @@ def main():
             sums["chamfer"] += parts[f"s{a.stages}_chamfer"]
             if nb % 20 == 0:
                 print(f"  epoch {state['epoch'] + 1} batch {nb}: loss {loss.item():.3f} {parts}", flush=True)
-        vd, vc = evaluate(model, val, faces, a.samples, a.batch, a.seed, dev=dev, stride=a.val_stride)
+        vd, vc = evaluate(model, val, faces, a.samples, a.batch, a.seed, dev=dev, stride=a.val_stride, frozen_bn=frozen_bn)
         sched.step(vd)
         state["epoch"] += 1
         state["elapsed_s"] += time.time() - t0
@@ -249,6 +265,7 @@ def main():
             "val_sources": val.sources,
             "baseline": baseline,
             "export_meta": train.meta,
+            "warm_start": warm,
         }
         if vd < state["best_val_depth"]:
             state["best_val_depth"] = vd

@@ -1,5 +1,5 @@
 """Loads the arrays written by `terrainmesh dataset export-training` (contract
-`terrainmesh-refine/2`: vertices and, here, ground-truth depth in units of each sample's
+`terrainmesh-refine/3`: vertices and, here, ground-truth depth in units of each sample's
 depth scale `scale_m`)."""
 
 import json

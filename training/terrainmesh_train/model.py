@@ -36,7 +36,7 @@ class Backbone(nn.Module):
     """ResNet-18 layout ([2, 2, 2, 2] basic blocks) with widths w, 2w, 4w, 8w; returns the
     features of layer1..layer4 (strides 4, 8, 16, 32)."""
 
-    def __init__(self, width=16, in_channels=6):
+    def __init__(self, width=16, in_channels=7):
         super().__init__()
         w = width
         self.stem = nn.Sequential(
@@ -143,7 +143,7 @@ class RefineNet(nn.Module):
     the keyframe's depth scale, the median sparse depth), camera [B, 4]. Returns the
     vertices after each stage in the same units. Nothing in the network knows metres, so
     a keyframe seen from twice as high gets twice the offsets (contract
-    `terrainmesh-refine/2`)."""
+    `terrainmesh-refine/3`)."""
 
     def __init__(self, neighbours, width=16, hidden=32, stages=2):
         super().__init__()

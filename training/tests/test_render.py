@@ -18,7 +18,7 @@ def main():
     ds = ExportSet(Path("training/data/val"), 128)
     img, verts, cam, _ = ds.batch(range(4))
     # The export's channel 3 is the Rust rasterizer's 512 x 512 depth, 2 x 2 averaged, in
-    # units of the sample's depth scale, like the vertices (contract terrainmesh-refine/2).
+    # units of the sample's depth scale, like the vertices (contract terrainmesh-refine/3).
     full, drawn = render_depth(verts, ds.faces, cam, 512, 512, window=24)
     mine = full.view(4, 256, 2, 256, 2).mean((2, 4))
     rust = img[:, 3]

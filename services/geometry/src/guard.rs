@@ -23,9 +23,22 @@ pub struct KeypointFit {
 
 /// Relative depth residuals of `mesh` (camera frame) at the keypoints.
 pub fn keypoint_fit(k: &Intrinsics, mesh: &TriMesh, points: &[SparsePoint]) -> KeypointFit {
+    let mut rel = keypoint_residuals(k, mesh, points);
+    if rel.is_empty() {
+        return KeypointFit { median_rel: 1.0 };
+    }
+    rel.sort_by(f64::total_cmp);
+    KeypointFit {
+        median_rel: rel[rel.len() / 2],
+    }
+}
+
+/// Per keypoint, `|mesh depth - keypoint depth| / keypoint depth` at its pixel (1.0
+/// where the mesh draws nothing there), in the keypoints' order.
+pub fn keypoint_residuals(k: &Intrinsics, mesh: &TriMesh, points: &[SparsePoint]) -> Vec<f64> {
     let raster = rasterize(k, mesh);
     let (w, h) = (k.width as usize, k.height as usize);
-    let mut rel: Vec<f64> = points
+    points
         .iter()
         .map(|p| {
             let (c, r) = (p.u.floor(), p.v.floor());
@@ -41,14 +54,80 @@ pub fn keypoint_fit(k: &Intrinsics, mesh: &TriMesh, points: &[SparsePoint]) -> K
                 1.0
             }
         })
-        .collect();
-    if rel.is_empty() {
-        return KeypointFit { median_rel: 1.0 };
+        .collect()
+}
+
+/// Anchoring: every vertex of `refined` whose neighbourhood's keypoints the initialized
+/// mesh already fits within `anchor_rel` (relative depth) goes back to its initialized
+/// position; the others keep the refinement. The neighbourhood is the keypoints within
+/// `radius_spacings` grid spacings (image side / (grid side - 1)) of the vertex's image
+/// position (at 1 a keypoint reaches the corners of its grid cell); a vertex with no
+/// keypoint there is left refined. Exact
+/// keypoints on a surface the smooth init can represent (flat fields, gentle slopes)
+/// thereby stay exactly where init put them, where the network's centimetre-level
+/// offsets could only add error, while roof edges the init rounded off (large
+/// residuals) and noisy keypoints (residuals of the noise) keep the network's offsets.
+/// Returns the mesh and the number of anchored vertices.
+pub fn anchor_vertices(
+    k: &Intrinsics,
+    init_mesh: &TriMesh,
+    refined_mesh: &TriMesh,
+    points: &[SparsePoint],
+    anchor_rel: f64,
+    radius_spacings: f64,
+) -> (TriMesh, usize) {
+    let mut out = refined_mesh.clone();
+    if !(anchor_rel > 0.0) || init_mesh.vertices.len() != refined_mesh.vertices.len() {
+        return (out, 0);
     }
-    rel.sort_by(f64::total_cmp);
-    KeypointFit {
-        median_rel: rel[rel.len() / 2],
+    let residual = keypoint_residuals(k, init_mesh, points);
+    // One grid spacing: the image's larger side over the grid's cells (the init grid
+    // reaches slightly past the edges, so its true spacing is a few percent more).
+    let side = (init_mesh.vertices.len() as f64).sqrt().round().max(2.0);
+    let spacing_px = (k.width.max(k.height) as f64) / (side - 1.0);
+    let radius_px = spacing_px * radius_spacings.max(0.0);
+    let r2 = radius_px * radius_px;
+    let cell_px = radius_px.max(1.0);
+    // Keypoints bucketed by cells of one radius, so each vertex looks at 3 x 3 cells.
+    let cols = (k.width as f64 / cell_px).ceil() as usize + 1;
+    let rows = (k.height as f64 / cell_px).ceil() as usize + 1;
+    let mut buckets: Vec<Vec<usize>> = vec![Vec::new(); cols * rows];
+    for (i, p) in points.iter().enumerate() {
+        if p.u >= 0.0 && p.v >= 0.0 {
+            let (c, r) = ((p.u / cell_px) as usize, (p.v / cell_px) as usize);
+            if c < cols && r < rows {
+                buckets[r * cols + c].push(i);
+            }
+        }
     }
+    let mut anchored = 0;
+    for (dst, v) in out.vertices.iter_mut().zip(&init_mesh.vertices) {
+        if v.z <= 0.0 {
+            continue;
+        }
+        let (u, w) = (k.fx * v.x / v.z + k.cx, k.fy * v.y / v.z + k.cy);
+        let (c0, r0) = ((u / cell_px).floor() as i64, (w / cell_px).floor() as i64);
+        let (mut near, mut worst) = (0usize, 0f64);
+        for r in r0 - 1..=r0 + 1 {
+            for c in c0 - 1..=c0 + 1 {
+                if r < 0 || c < 0 || r as usize >= rows || c as usize >= cols {
+                    continue;
+                }
+                for &i in &buckets[r as usize * cols + c as usize] {
+                    let (du, dv) = (points[i].u - u, points[i].v - w);
+                    if du * du + dv * dv <= r2 {
+                        near += 1;
+                        worst = worst.max(residual[i]);
+                    }
+                }
+            }
+        }
+        if near > 0 && worst <= anchor_rel {
+            *dst = *v;
+            anchored += 1;
+        }
+    }
+    (out, anchored)
 }
 
 /// The acceptance rule: keep the refined mesh iff
@@ -61,20 +140,27 @@ pub struct RefineGuard {
     pub slack_rel: f64,
     /// 0 turns the sigma rule off.
     pub sigma_factor: f64,
+    /// After acceptance, vertices whose nearby keypoints the initialized mesh fits within
+    /// this relative depth keep their initialized position ([`anchor_vertices`]); 0 off.
+    pub anchor_rel: f64,
+    /// The neighbourhood of a vertex for anchoring, in grid spacings.
+    pub anchor_radius: f64,
 }
 
 impl Default for RefineGuard {
-    /// `max_ratio` and `slack_rel` calibrated for the committed model on the validation
-    /// flights by `training/calibrate_guard.py` (the best noisy-flight gain that keeps
-    /// every noiseless validation flight within 2 % of init). The calibration also chose
-    /// `sigma_factor` 0.5, but on the held-out flights that let the network add
-    /// centimetres to exact keypoints (France's 2 cm fields: up to -193 % l2), so the
-    /// sigma rule is off (training/README.md, "Refinement guard").
+    /// Calibrated for the committed model by `training/calibrate_guard.py` on the
+    /// validation flights and the noiseless training flights (never the test flights):
+    /// the frame rule is off (every finite ratio cost validation gain: the network
+    /// leaves noisy keypoints it should not follow, so its keypoint residual grows while
+    /// its error shrinks), and anchoring keeps exact, smooth-fitting keypoints' vertices
+    /// at init (training/README.md, "Refinement guard").
     fn default() -> Self {
         Self {
-            max_ratio: 1.1,
+            max_ratio: f64::INFINITY,
             slack_rel: 0.0,
             sigma_factor: 0.0,
+            anchor_rel: 0.001,
+            anchor_radius: 1.0,
         }
     }
 }
@@ -87,6 +173,8 @@ pub struct GuardDecision {
     /// Median of the keypoints' reported `sigma / depth`, when the keyframe has sigmas.
     pub sigma_median_rel: Option<f64>,
     pub accepted: bool,
+    /// Vertices put back at init by anchoring (set by the stage that applies it).
+    pub anchored_vertices: usize,
 }
 
 impl RefineGuard {
@@ -116,6 +204,7 @@ impl RefineGuard {
             refined,
             sigma_median_rel,
             accepted: by_init || by_sigma,
+            anchored_vertices: 0,
         }
     }
 }
@@ -148,6 +237,90 @@ mod tests {
         assert!((f - 0.05).abs() < 1e-6, "{f}");
     }
 
+    /// Anchoring against a hand count: on a plane with exact points every vertex that
+    /// has a keypoint within a grid spacing goes back to init; near a point the init
+    /// cannot fit (a 10 % bump) the refinement is kept; noisy points keep it everywhere.
+    #[test]
+    fn anchoring_keeps_init_where_it_fits_its_keypoints() {
+        let k = Intrinsics::square(64, 64.0);
+        let pts: Vec<SparsePoint> = (0..8)
+            .flat_map(|r| (0..8).map(move |c| SparsePoint::at_pixel(4 + 8 * r, 4 + 8 * c, 50.0)))
+            .collect();
+        let rec = Reconstructor::new();
+        let init = rec.run(Method::Init { grid_n: 9 }, &k, &pts).expect("init");
+        let mut moved = init.clone();
+        for v in &mut moved.vertices {
+            *v *= 1.01;
+        }
+        // A spacing is 64 / 8 = 8 px; the grid reaches 2 px past each image edge and the
+        // keypoints sit at pixel centres 4.5 + 8 i, so every vertex but the corner one at
+        // (-2, -2) (9.2 px from the nearest) has one within a spacing.
+        let (out, n) = anchor_vertices(&k, &init, &moved, &pts, 1e-3, 1.0);
+        assert_eq!(n, 80);
+        let first = &init.vertices[0];
+        assert_eq!(out.vertices[0], moved.vertices[0]);
+        assert!((k.fx * first.x / first.z + k.cx + 2.0).abs() < 1e-9);
+        assert_eq!(out.vertices[1..], init.vertices[1..]);
+        assert_eq!(
+            anchor_vertices(&k, &init, &moved, &pts, 0.0, 1.0),
+            (moved.clone(), 0)
+        );
+        // One keypoint 10 % too far: init bends towards it and misfits it and its
+        // neighbours, so the vertices around it keep the refinement.
+        let mut bump = pts.clone();
+        bump[27].depth_m = 55.0;
+        let init_b = rec
+            .run(Method::Init { grid_n: 9 }, &k, &bump)
+            .expect("init");
+        let mut moved_b = init_b.clone();
+        for v in &mut moved_b.vertices {
+            *v *= 1.01;
+        }
+        let (out_b, n_b) = anchor_vertices(&k, &init_b, &moved_b, &bump, 1e-3, 1.0);
+        let res = keypoint_residuals(&k, &init_b, &bump);
+        let free = out_b
+            .vertices
+            .iter()
+            .zip(&moved_b.vertices)
+            .filter(|(a, b)| a == b)
+            .count();
+        assert_eq!(free + n_b, 81);
+        assert!(
+            free >= 4,
+            "the bump's cell corners keep the refinement: {free}"
+        );
+        assert!(res[27] > 1e-3);
+        // Every anchored vertex has only well-fitted keypoints within one spacing (8 px),
+        // found here by brute force.
+        let spacing = 8.0f64;
+        for (o, (iv, mv)) in out_b
+            .vertices
+            .iter()
+            .zip(init_b.vertices.iter().zip(&moved_b.vertices))
+        {
+            let (u, w) = (k.fx * iv.x / iv.z + k.cx, k.fy * iv.y / iv.z + k.cy);
+            let near: Vec<usize> = (0..bump.len())
+                .filter(|&i| (bump[i].u - u).powi(2) + (bump[i].v - w).powi(2) <= spacing * spacing)
+                .collect();
+            let want_anchor = !near.is_empty() && near.iter().all(|&i| res[i] <= 1e-3);
+            assert_eq!(o == iv, want_anchor, "vertex at ({u:.1}, {w:.1})");
+            assert!(o == iv || o == mv);
+        }
+        // Noisy keypoints (+-3 %): the init misfits them all, nothing is anchored.
+        let noisy: Vec<SparsePoint> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| SparsePoint {
+                depth_m: p.depth_m * if (i + i / 8) % 2 == 0 { 1.03 } else { 0.97 },
+                ..*p
+            })
+            .collect();
+        let init_n = rec
+            .run(Method::Init { grid_n: 9 }, &k, &noisy)
+            .expect("init");
+        assert_eq!(anchor_vertices(&k, &init_n, &init, &noisy, 1e-3, 1.0).1, 0);
+    }
+
     #[test]
     fn rejects_a_refinement_that_leaves_accurate_points_and_accepts_one_within_the_noise() {
         let (k, pts) = plane(50.0);
@@ -158,6 +331,7 @@ mod tests {
             *v *= 1.02;
         }
         let g = RefineGuard {
+            max_ratio: 1.1,
             sigma_factor: 1.0,
             ..Default::default()
         };
@@ -188,9 +362,13 @@ mod tests {
         };
         let d = lenient.decide(&k, &noisy_init, &init, &noisy, None);
         assert!(d.accepted, "{d:?}");
-        // Init fits part of this noise (2.1 % against the true plane's 3.1 %), so the
-        // calibrated default (ratio 1.1) is conservative and keeps init even here.
-        let strict = RefineGuard::default().decide(&k, &noisy_init, &init, &noisy, None);
+        // Init fits part of this noise (2.1 % against the true plane's 3.1 %), so a
+        // ratio of 1.1 is conservative and keeps init even here.
+        let strict = RefineGuard {
+            max_ratio: 1.1,
+            ..g
+        }
+        .decide(&k, &noisy_init, &init, &noisy, None);
         assert!(!strict.accepted, "{strict:?}");
     }
 }

@@ -1,4 +1,4 @@
-//! The input tensors of the learned refinement network (contract `terrainmesh-refine/2`).
+//! The input tensors of the learned refinement network (contract `terrainmesh-refine/3`).
 //!
 //! One function, [`build_refine_input`], makes them, and both sides use it: the workers
 //! before every inference and `terrainmesh dataset export-training` for the PyTorch
@@ -12,7 +12,7 @@
 //! offsets `s` times as large: the refinement is scale-equivariant by construction, and
 //! a model trained at 100 m means the same thing at 35 m.
 //!
-//! Channels of `image` (`[6, S, S]`, row-major, float32):
+//! Channels of `image` (`[7, S, S]`, row-major, float32):
 //! 0-2. RGB / 255;
 //! 3. the initialized mesh's rendered depth divided by `scale_m`, 0 where it draws
 //!    nothing;
@@ -20,11 +20,18 @@
 //!    divided by 20 and clamped to [0, 2] (REFERENCE.md);
 //! 5. confidence: the relative depth standard deviation `sigma_m / depth_m` of the
 //!    nearest sparse point, times [`SIGMA_CHANNEL_GAIN`], clamped to [0, 2]; the
-//!    constant [`SIGMA_UNKNOWN`] (-1) everywhere when the keyframe carries no sigmas.
+//!    constant [`SIGMA_UNKNOWN`] (-1) everywhere when the keyframe carries no sigmas;
+//! 6. disagreement: the nearest sparse point's depth minus the initialized mesh's
+//!    rendered depth at that point's pixel, divided by `scale_m`, times
+//!    [`RESIDUAL_CHANNEL_GAIN`], clamped to +-[`RESIDUAL_CLAMP`] (0 for a point the mesh
+//!    does not cover). It tells the network where the smooth initialization left its
+//!    own points (a roof edge it rounded off, an outlier it bent towards), which the
+//!    rendered depth and the EDT alone do not: the network never sees the points'
+//!    depths otherwise.
 //!
 //! Channels 0-4 are computed at the keyframe's resolution and then resampled to `S x S`
-//! bilinearly at the output pixel centres (for 512 -> 256 that is the 2x2 mean); channel
-//! 5 is made at `S x S` directly (nearest point by two-pass propagation).
+//! bilinearly at the output pixel centres (for 512 -> 256 that is the 2x2 mean); channels
+//! 5 and 6 are made at `S x S` directly (nearest point by two-pass propagation).
 //! `camera` holds the intrinsics normalized by the image size, `[fx/W, fy/H, cx/W, cy/H]`:
 //! the network projects a camera-frame vertex to `u = fx/W * X/Z + cx/W` in [0, 1] of the
 //! image width (pixel centres at `(c + 0.5) / W`), and likewise `v`; projection does not
@@ -36,9 +43,9 @@ use crate::raster::rasterize;
 use crate::{GeometryError, Image, Intrinsics, SparsePoint, TriMesh};
 
 /// The contract name written into (and checked against) the model's metadata.
-pub const CONTRACT: &str = "terrainmesh-refine/2";
+pub const CONTRACT: &str = "terrainmesh-refine/3";
 /// Input channels.
-pub const CHANNELS: usize = 6;
+pub const CHANNELS: usize = 7;
 /// EDT scaling: pixels are divided by this, then clamped to [`EDT_CLAMP`].
 pub const EDT_DIVISOR_PX: f32 = 20.0;
 pub const EDT_CLAMP: f32 = 2.0;
@@ -47,13 +54,17 @@ pub const SIGMA_CHANNEL_GAIN: f32 = 50.0;
 pub const SIGMA_CLAMP: f32 = 2.0;
 /// Channel 5 when the keyframe carries no per-point sigma.
 pub const SIGMA_UNKNOWN: f32 = -1.0;
+/// Relative depth residual (point minus init mesh, over `scale_m`) is multiplied by this
+/// in channel 6 (a point 10 % of the depth scale behind the mesh -> 1.0).
+pub const RESIDUAL_CHANNEL_GAIN: f32 = 10.0;
+pub const RESIDUAL_CLAMP: f32 = 3.0;
 
 /// The network input of one keyframe.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RefineInput {
     /// Side `S` of the square network input.
     pub size: u32,
-    /// `[6, S, S]` row-major.
+    /// `[7, S, S]` row-major.
     pub image: Vec<f32>,
     /// `[V, 3]`: the initialized mesh's vertices, camera frame, in units of `scale_m`.
     pub vertices_scaled: Vec<f32>,
@@ -228,7 +239,8 @@ pub fn build_refine_input(
         *dst = (d2.sqrt() as f32 / EDT_DIVISOR_PX).clamp(0.0, EDT_CLAMP);
     }
     resample_into(&channel, w, h, s, &mut image[4 * plane..5 * plane]);
-    let sigma_plane = &mut image[5 * plane..6 * plane];
+    let nearest = nearest_point_index(points, w, h, s);
+    let (sigma_plane, residual_plane) = image[5 * plane..].split_at_mut(plane);
     match sigma_m {
         None => sigma_plane.fill(SIGMA_UNKNOWN),
         Some(sig) => {
@@ -237,13 +249,30 @@ pub fn build_refine_input(
                 .zip(sig)
                 .map(|(p, s)| ((s / p.depth_m) as f32 * SIGMA_CHANNEL_GAIN).clamp(0.0, SIGMA_CLAMP))
                 .collect();
-            for (dst, i) in sigma_plane
-                .iter_mut()
-                .zip(nearest_point_index(points, w, h, s))
-            {
-                *dst = rel.get(i as usize).copied().unwrap_or(SIGMA_UNKNOWN);
+            for (dst, i) in sigma_plane.iter_mut().zip(&nearest) {
+                *dst = rel.get(*i as usize).copied().unwrap_or(SIGMA_UNKNOWN);
             }
         }
+    }
+    let residual: Vec<f32> = points
+        .iter()
+        .map(|p| {
+            let (c, r) = (p.u.floor(), p.v.floor());
+            let mesh_m = if c >= 0.0 && r >= 0.0 && (c as usize) < w && (r as usize) < h {
+                raster.depth_m[r as usize * w + c as usize] as f64
+            } else {
+                0.0
+            };
+            if mesh_m > 0.0 {
+                (((p.depth_m - mesh_m) / scale_m) as f32 * RESIDUAL_CHANNEL_GAIN)
+                    .clamp(-RESIDUAL_CLAMP, RESIDUAL_CLAMP)
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    for (dst, i) in residual_plane.iter_mut().zip(&nearest) {
+        *dst = residual.get(*i as usize).copied().unwrap_or(0.0);
     }
     let vertices_scaled = init_mesh
         .vertices
@@ -318,7 +347,15 @@ mod tests {
         let edt = &input.image[4 * plane..5 * plane];
         assert!(edt.iter().all(|v| (0.0..=EDT_CLAMP).contains(v)));
         assert!(edt.iter().any(|v| *v > 0.05));
-        assert!(input.image[5 * plane..].iter().all(|v| *v == SIGMA_UNKNOWN));
+        assert!(
+            input.image[5 * plane..6 * plane]
+                .iter()
+                .all(|v| *v == SIGMA_UNKNOWN)
+        );
+        assert!(
+            input.image[6 * plane..].iter().all(|v| v.abs() < 1e-4),
+            "every point lies on the flat init mesh"
+        );
         assert_eq!(input.vertices_scaled.len(), 64 * 3);
         assert!(
             input
@@ -348,7 +385,7 @@ mod tests {
             .run(Method::Init { grid_n: 4 }, &k, &points)
             .expect("init");
         let input = build_refine_input(&k, &rgb, &mesh, &points, Some(&sigma), 16).expect("input");
-        let ch = &input.image[5 * 256..];
+        let ch = &input.image[5 * 256..6 * 256];
         for r in 0..16 {
             for c in 0..16 {
                 let want = if c < 8 {
@@ -394,6 +431,49 @@ mod tests {
         assert!(
             worse < 1024 / 50,
             "{worse} of 1024 pixels not at the nearest point"
+        );
+    }
+
+    /// Channel 6 holds the nearest point's depth minus the init mesh's, relative to the
+    /// depth scale: checked against the rasterized mesh by hand, and an outlier shows up
+    /// with its sign in its own cell only.
+    #[test]
+    fn residual_channel_is_the_nearest_points_disagreement_with_init() {
+        let k = Intrinsics::square(64, 64.0);
+        let rgb = Image::filled(64, 64, 3, 0u8);
+        // A plane at 80 m, sampled on a regular lattice, and one point 12 m too far.
+        let mut points: Vec<SparsePoint> = (0..8)
+            .flat_map(|r| (0..8).map(move |c| SparsePoint::at_pixel(4 + 8 * r, 4 + 8 * c, 80.0)))
+            .collect();
+        let outlier = 27;
+        points[outlier].depth_m = 92.0;
+        let mesh = Reconstructor::new()
+            .run(Method::Init { grid_n: 8 }, &k, &points)
+            .expect("init");
+        let input = build_refine_input(&k, &rgb, &mesh, &points, None, 64).expect("input");
+        let ch = &input.image[6 * 4096..];
+        let raster = rasterize(&k, &mesh);
+        let scale = input.scale_m;
+        assert_eq!(scale, 80.0);
+        for (i, p) in points.iter().enumerate() {
+            let px = p.v.floor() as usize * 64 + p.u.floor() as usize;
+            let want =
+                ((p.depth_m - raster.depth_m[px] as f64) / scale) as f32 * RESIDUAL_CHANNEL_GAIN;
+            assert!(
+                (ch[px] - want.clamp(-RESIDUAL_CLAMP, RESIDUAL_CLAMP)).abs() < 1e-5,
+                "point {i}: {} vs {want}",
+                ch[px]
+            );
+        }
+        let at = |i: usize| ch[points[i].v.floor() as usize * 64 + points[i].u.floor() as usize];
+        // The smooth init is pulled towards the outlier but stays in front of it; its
+        // neighbours end up behind the mesh (negative).
+        assert!(at(outlier) > 0.3, "outlier residual {}", at(outlier));
+        assert!(at(outlier - 1) < 0.0 && at(outlier + 1) < 0.0);
+        assert!(
+            at(0).abs() < 0.05,
+            "a far point is barely affected: {}",
+            at(0)
         );
     }
 

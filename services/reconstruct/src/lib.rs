@@ -228,6 +228,9 @@ async fn handle(
                             reason: reason.into(),
                         })
                         .inc();
+                    metrics
+                        .refine_anchored_vertices
+                        .inc_by(d.anchored_vertices as u64);
                 }
                 metrics
                     .reconstruction_seconds

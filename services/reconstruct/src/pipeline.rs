@@ -114,7 +114,8 @@ impl Stage for Initialize {
 }
 
 /// Moves the initialized grid's vertices by the learned model's offsets; with a guard,
-/// keeps the initialized mesh when the refined one contradicts the keypoints.
+/// keeps the initialized mesh when the refined one contradicts the keypoints, and puts
+/// back at init the vertices whose keypoints init already fits (anchoring).
 #[derive(Debug)]
 pub struct Refine {
     pub refiner: Arc<Refiner>,
@@ -175,6 +176,21 @@ impl Stage for Refine {
                 ctx.method = format!("init_{}_fallback", n * n);
             }
             _ => {
+                let refined = match (self.guard, ctx.guard.as_mut()) {
+                    (Some(g), Some(d)) if g.anchor_rel > 0.0 => {
+                        let (anchored, count) = terrainmesh_geometry::guard::anchor_vertices(
+                            &kf.intrinsics,
+                            mesh,
+                            &refined,
+                            &kf.keypoints,
+                            g.anchor_rel,
+                            g.anchor_radius,
+                        );
+                        d.anchored_vertices = count;
+                        anchored
+                    }
+                    _ => refined,
+                };
                 ctx.mesh = Some(refined);
                 ctx.method = format!("refine_{}", n * n);
             }

@@ -1,4 +1,4 @@
-//! The ONNX model contract `terrainmesh-refine/2`, checked when a model is loaded.
+//! The ONNX model contract `terrainmesh-refine/3`, checked when a model is loaded.
 //!
 //! The model file is read with a minimal protobuf view of ONNX's `ModelProto` (metadata
 //! and graph input/output declarations only), so the check is the same whatever backend
@@ -6,7 +6,7 @@
 //!
 //! | name | kind | dtype | shape | meaning |
 //! |---|---|---|---|---|
-//! | `image` | input | float32 | `[1, 6, S, S]` | RGB/255, rendered init depth / `scale_m`, EDT/20 clamped to [0, 2], relative sigma of the nearest point x 50 clamped to [0, 2] or -1 when unknown ([`terrainmesh_geometry::refine_input`]) |
+//! | `image` | input | float32 | `[1, 7, S, S]` | RGB/255, rendered init depth / `scale_m`, EDT/20 clamped to [0, 2], relative sigma of the nearest point x 50 clamped to [0, 2] or -1 when unknown, the nearest point's depth minus the init mesh's / `scale_m` x 10 clamped to [-3, 3] ([`terrainmesh_geometry::refine_input`]) |
 //! | `vertices` | input | float32 | `[1, V, 3]` | initialized mesh, camera frame, in units of `scale_m` (`V = n * n`, grid of REFERENCE.md) |
 //! | `camera` | input | float32 | `[1, 4]` | `[fx/W, fy/H, cx/W, cy/H]` |
 //! | `offsets` | output | float32 | `[1, V, 3]` | refined minus initialized vertex, camera frame, in units of `scale_m` |

@@ -48,6 +48,9 @@ pub struct Metrics {
     /// Refinement outcomes in workers: `accepted`, or `fallback` when the guard kept
     /// the initialized mesh because the refined one contradicted the keypoints.
     pub refine_outcomes: Family<ReasonLabel, Counter>,
+    /// Vertices the guard's anchoring put back at their initialized position (init
+    /// already fitted their keypoints), summed over keyframes.
+    pub refine_anchored_vertices: Counter,
     /// Mesh results received by the merger but not yet applied (waiting for a gap).
     pub merge_pending: Gauge,
     /// Map versions.
@@ -93,6 +96,7 @@ impl Metrics {
                 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
             ]),
             refine_outcomes: Family::default(),
+            refine_anchored_vertices: Counter::default(),
             merge_pending: Gauge::default(),
             map_version: Family::default(),
             merge_ignored: Family::default(),
@@ -152,6 +156,11 @@ impl Metrics {
             "refine_outcomes",
             "Refinements accepted, or replaced by the initialized mesh by the keypoint guard (reason label)",
             m.refine_outcomes.clone(),
+        );
+        r.register(
+            "refine_anchored_vertices",
+            "Refined vertices put back at init because init already fitted their keypoints",
+            m.refine_anchored_vertices.clone(),
         );
         r.register(
             "merge_pending",
