@@ -62,12 +62,11 @@ pub fn keypoint_residuals(k: &Intrinsics, mesh: &TriMesh, points: &[SparsePoint]
 /// position; the others keep the refinement. The neighbourhood is the keypoints within
 /// `radius_spacings` grid spacings (image side / (grid side - 1)) of the vertex's image
 /// position (at 1 a keypoint reaches the corners of its grid cell); a vertex with no
-/// keypoint there is left refined. Exact
-/// keypoints on a surface the smooth init can represent (flat fields, gentle slopes)
-/// thereby stay exactly where init put them, where the network's centimetre-level
-/// offsets could only add error, while roof edges the init rounded off (large
-/// residuals) and noisy keypoints (residuals of the noise) keep the network's offsets.
-/// Returns the mesh and the number of anchored vertices.
+/// keypoint there is left refined. Exact keypoints on a surface the smooth init can
+/// represent (flat fields, gentle slopes) thereby stay exactly where init put them,
+/// where the network's centimetre-level offsets could only add error, while roof edges
+/// the init rounded off (large residuals) and noisy keypoints (residuals of the noise)
+/// keep the network's offsets. Returns the mesh and the number of anchored vertices.
 pub fn anchor_vertices(
     k: &Intrinsics,
     init_mesh: &TriMesh,
