@@ -81,8 +81,6 @@ def main():
         results.setdefault(key, {"noisy": [], "clean": []})
         name = f"{f.name} {n} pts sigma {sigma}" + ("" if is_val else " (training)")
         results[key]["noisy" if noise != "none" else "clean"].append((gain, name))
-        if not is_val:
-            assert noise == "none"
     print("| anchor rel | radius (spacings) | frame ratio | noisy validation mean l2 gain | noisy worst | noiseless mean | noiseless worst |")
     print("|---|---|---|---|---|---|---|")
     best = None

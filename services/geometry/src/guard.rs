@@ -23,7 +23,10 @@ pub struct KeypointFit {
 
 /// Relative depth residuals of `mesh` (camera frame) at the keypoints.
 pub fn keypoint_fit(k: &Intrinsics, mesh: &TriMesh, points: &[SparsePoint]) -> KeypointFit {
-    let mut rel = keypoint_residuals(k, mesh, points);
+    fit_of(keypoint_residuals(k, mesh, points))
+}
+
+fn fit_of(mut rel: Vec<f64>) -> KeypointFit {
     if rel.is_empty() {
         return KeypointFit { median_rel: 1.0 };
     }
@@ -37,22 +40,11 @@ pub fn keypoint_fit(k: &Intrinsics, mesh: &TriMesh, points: &[SparsePoint]) -> K
 /// where the mesh draws nothing there), in the keypoints' order.
 pub fn keypoint_residuals(k: &Intrinsics, mesh: &TriMesh, points: &[SparsePoint]) -> Vec<f64> {
     let raster = rasterize(k, mesh);
-    let (w, h) = (k.width as usize, k.height as usize);
     points
         .iter()
-        .map(|p| {
-            let (c, r) = (p.u.floor(), p.v.floor());
-            let inside = c >= 0.0 && r >= 0.0 && (c as usize) < w && (r as usize) < h;
-            let d = if inside {
-                raster.depth_m[r as usize * w + c as usize] as f64
-            } else {
-                0.0
-            };
-            if d > 0.0 && p.depth_m > 0.0 {
-                ((d - p.depth_m) / p.depth_m).abs()
-            } else {
-                1.0
-            }
+        .map(|p| match raster.depth_at(p.u, p.v) {
+            Some(d) if p.depth_m > 0.0 => ((d - p.depth_m) / p.depth_m).abs(),
+            _ => 1.0,
         })
         .collect()
 }
@@ -66,20 +58,25 @@ pub fn keypoint_residuals(k: &Intrinsics, mesh: &TriMesh, points: &[SparsePoint]
 /// represent (flat fields, gentle slopes) thereby stay exactly where init put them,
 /// where the network's centimetre-level offsets could only add error, while roof edges
 /// the init rounded off (large residuals) and noisy keypoints (residuals of the noise)
-/// keep the network's offsets. Returns the mesh and the number of anchored vertices.
+/// keep the network's offsets. `init_residuals` are [`keypoint_residuals`] of
+/// `init_mesh`. Returns the mesh and the number of anchored vertices.
 pub fn anchor_vertices(
     k: &Intrinsics,
     init_mesh: &TriMesh,
     refined_mesh: &TriMesh,
     points: &[SparsePoint],
+    init_residuals: &[f64],
     anchor_rel: f64,
     radius_spacings: f64,
 ) -> (TriMesh, usize) {
     let mut out = refined_mesh.clone();
-    if !(anchor_rel > 0.0) || init_mesh.vertices.len() != refined_mesh.vertices.len() {
+    if !(anchor_rel > 0.0)
+        || init_mesh.vertices.len() != refined_mesh.vertices.len()
+        || init_residuals.len() != points.len()
+    {
         return (out, 0);
     }
-    let residual = keypoint_residuals(k, init_mesh, points);
+    let residual = init_residuals;
     // One grid spacing: the image's larger side over the grid's cells (the init grid
     // reaches slightly past the edges, so its true spacing is a few percent more).
     let side = (init_mesh.vertices.len() as f64).sqrt().round().max(2.0);
@@ -186,6 +183,47 @@ impl RefineGuard {
         sigma_m: Option<&[f64]>,
     ) -> GuardDecision {
         let init = keypoint_fit(k, init_mesh, points);
+        self.decide_with(init, k, refined_mesh, points, sigma_m)
+    }
+
+    /// The whole guard as a worker runs it: the decision, and the mesh to ship (the
+    /// initialized one when rejected, else the refined one with anchoring applied). The
+    /// initialized mesh is rasterized once for both its fit and the anchoring.
+    pub fn apply(
+        &self,
+        k: &Intrinsics,
+        init_mesh: &TriMesh,
+        refined_mesh: &TriMesh,
+        points: &[SparsePoint],
+        sigma_m: Option<&[f64]>,
+    ) -> (GuardDecision, TriMesh) {
+        let init_residuals = keypoint_residuals(k, init_mesh, points);
+        let init = fit_of(init_residuals.clone());
+        let mut d = self.decide_with(init, k, refined_mesh, points, sigma_m);
+        if !d.accepted {
+            return (d, init_mesh.clone());
+        }
+        let (mesh, anchored) = anchor_vertices(
+            k,
+            init_mesh,
+            refined_mesh,
+            points,
+            &init_residuals,
+            self.anchor_rel,
+            self.anchor_radius,
+        );
+        d.anchored_vertices = anchored;
+        (d, mesh)
+    }
+
+    fn decide_with(
+        &self,
+        init: KeypointFit,
+        k: &Intrinsics,
+        refined_mesh: &TriMesh,
+        points: &[SparsePoint],
+        sigma_m: Option<&[f64]>,
+    ) -> GuardDecision {
         let refined = keypoint_fit(k, refined_mesh, points);
         let sigma_median_rel = sigma_m
             .filter(|s| s.len() == points.len() && !s.is_empty())
@@ -254,14 +292,30 @@ mod tests {
         // A spacing is 64 / 8 = 8 px; the grid reaches 2 px past each image edge and the
         // keypoints sit at pixel centres 4.5 + 8 i, so every vertex but the corner one at
         // (-2, -2) (9.2 px from the nearest) has one within a spacing.
-        let (out, n) = anchor_vertices(&k, &init, &moved, &pts, 1e-3, 1.0);
+        let (out, n) = anchor_vertices(
+            &k,
+            &init,
+            &moved,
+            &pts,
+            &keypoint_residuals(&k, &init, &pts),
+            1e-3,
+            1.0,
+        );
         assert_eq!(n, 80);
         let first = &init.vertices[0];
         assert_eq!(out.vertices[0], moved.vertices[0]);
         assert!((k.fx * first.x / first.z + k.cx + 2.0).abs() < 1e-9);
         assert_eq!(out.vertices[1..], init.vertices[1..]);
         assert_eq!(
-            anchor_vertices(&k, &init, &moved, &pts, 0.0, 1.0),
+            anchor_vertices(
+                &k,
+                &init,
+                &moved,
+                &pts,
+                &keypoint_residuals(&k, &init, &pts),
+                0.0,
+                1.0
+            ),
             (moved.clone(), 0)
         );
         // One keypoint 10 % too far: init bends towards it and misfits it and its
@@ -275,7 +329,15 @@ mod tests {
         for v in &mut moved_b.vertices {
             *v *= 1.01;
         }
-        let (out_b, n_b) = anchor_vertices(&k, &init_b, &moved_b, &bump, 1e-3, 1.0);
+        let (out_b, n_b) = anchor_vertices(
+            &k,
+            &init_b,
+            &moved_b,
+            &bump,
+            &keypoint_residuals(&k, &init_b, &bump),
+            1e-3,
+            1.0,
+        );
         let res = keypoint_residuals(&k, &init_b, &bump);
         let free = out_b
             .vertices
@@ -317,7 +379,19 @@ mod tests {
         let init_n = rec
             .run(Method::Init { grid_n: 9 }, &k, &noisy)
             .expect("init");
-        assert_eq!(anchor_vertices(&k, &init_n, &init, &noisy, 1e-3, 1.0).1, 0);
+        assert_eq!(
+            anchor_vertices(
+                &k,
+                &init_n,
+                &init,
+                &noisy,
+                &keypoint_residuals(&k, &init_n, &noisy),
+                1e-3,
+                1.0
+            )
+            .1,
+            0
+        );
     }
 
     #[test]

@@ -58,6 +58,17 @@ impl Raster {
         }
     }
 
+    /// Depth (metres) drawn at the pixel containing image point `(u, v)`; `None` outside
+    /// the image or where nothing was drawn.
+    pub fn depth_at(&self, u: f64, v: f64) -> Option<f64> {
+        let (c, r) = (u.floor(), v.floor());
+        if c < 0.0 || r < 0.0 || c >= self.width as f64 || r >= self.height as f64 {
+            return None;
+        }
+        let d = self.depth_m[r as usize * self.width as usize + c as usize];
+        (d > 0.0).then_some(d as f64)
+    }
+
     /// Fraction of pixels covered by some face.
     pub fn coverage(&self) -> f64 {
         self.face.iter().filter(|f| **f != NO_FACE).count() as f64 / self.face.len().max(1) as f64

@@ -256,19 +256,10 @@ pub fn build_refine_input(
     }
     let residual: Vec<f32> = points
         .iter()
-        .map(|p| {
-            let (c, r) = (p.u.floor(), p.v.floor());
-            let mesh_m = if c >= 0.0 && r >= 0.0 && (c as usize) < w && (r as usize) < h {
-                raster.depth_m[r as usize * w + c as usize] as f64
-            } else {
-                0.0
-            };
-            if mesh_m > 0.0 {
-                (((p.depth_m - mesh_m) / scale_m) as f32 * RESIDUAL_CHANNEL_GAIN)
-                    .clamp(-RESIDUAL_CLAMP, RESIDUAL_CLAMP)
-            } else {
-                0.0
-            }
+        .map(|p| match raster.depth_at(p.u, p.v) {
+            Some(mesh_m) => (((p.depth_m - mesh_m) / scale_m) as f32 * RESIDUAL_CHANNEL_GAIN)
+                .clamp(-RESIDUAL_CLAMP, RESIDUAL_CLAMP),
+            None => 0.0,
         })
         .collect();
     for (dst, i) in residual_plane.iter_mut().zip(&nearest) {

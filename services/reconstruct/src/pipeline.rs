@@ -156,45 +156,30 @@ impl Stage for Refine {
             )
             .map_err(|e| err(e.to_string()))?;
         ctx.model_id = self.refiner.model_id().to_string();
-        let decision = self.guard.map(|g| {
-            g.decide(
-                &kf.intrinsics,
-                mesh,
-                &refined,
-                &kf.keypoints,
-                kf.sigma_m.as_deref(),
-            )
-        });
-        ctx.guard = decision;
-        match decision {
-            Some(d) if !d.accepted => {
-                tracing::debug!(
-                    init_median_rel = d.init.median_rel,
-                    refined_median_rel = d.refined.median_rel,
-                    "refinement contradicts the keypoints: keeping the initialized mesh"
-                );
-                ctx.method = format!("init_{}_fallback", n * n);
-            }
-            _ => {
-                let refined = match (self.guard, ctx.guard.as_mut()) {
-                    (Some(g), Some(d)) if g.anchor_rel > 0.0 => {
-                        let (anchored, count) = terrainmesh_geometry::guard::anchor_vertices(
-                            &kf.intrinsics,
-                            mesh,
-                            &refined,
-                            &kf.keypoints,
-                            g.anchor_rel,
-                            g.anchor_radius,
-                        );
-                        d.anchored_vertices = count;
-                        anchored
-                    }
-                    _ => refined,
-                };
-                ctx.mesh = Some(refined);
-                ctx.method = format!("refine_{}", n * n);
-            }
+        let Some(guard) = self.guard else {
+            ctx.mesh = Some(refined);
+            ctx.method = format!("refine_{}", n * n);
+            return Ok(());
+        };
+        let (decision, shipped) = guard.apply(
+            &kf.intrinsics,
+            mesh,
+            &refined,
+            &kf.keypoints,
+            kf.sigma_m.as_deref(),
+        );
+        if decision.accepted {
+            ctx.method = format!("refine_{}", n * n);
+        } else {
+            tracing::debug!(
+                init_median_rel = decision.init.median_rel,
+                refined_median_rel = decision.refined.median_rel,
+                "refinement contradicts the keypoints: keeping the initialized mesh"
+            );
+            ctx.method = format!("init_{}_fallback", n * n);
         }
+        ctx.guard = Some(decision);
+        ctx.mesh = Some(shipped);
         Ok(())
     }
 }
