@@ -96,6 +96,23 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
     let frame_ms = median_ms(frame_repeats, || {
         std::hint::black_box(pipeline.run(&kf).ok());
     });
+    // Its two refinement parts alone: the network's input tensor (resampled image, init
+    // depth, EDT, sigma and disagreement channels) and one network run on it.
+    let input_size = refiner.contract().input_size;
+    let input = terrainmesh_geometry::refine_input::build_refine_input(
+        &k, &frame.rgb, &mesh, &points, None, input_size,
+    )?;
+    let refine_input_ms = median_ms(repeats, || {
+        std::hint::black_box(
+            terrainmesh_geometry::refine_input::build_refine_input(
+                &k, &frame.rgb, &mesh, &points, None, input_size,
+            )
+            .ok(),
+        );
+    });
+    let network_ms = median_ms(frame_repeats, || {
+        std::hint::black_box(refiner.run(&input).ok());
+    });
     // Non-rigid CPD on the fixture's point sets (tests/fixtures/cpd: the same sets pycpd
     // registered; its script prints pycpd's time on them).
     let fixture: serde_json::Value =
@@ -165,12 +182,14 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
             }));
         }
     }
-    let frame_key = match terrainmesh_refine::backend_name() {
-        "tract" => "frame_ms",
-        _ => "frame_ms_onnxruntime",
+    let (frame_key, network_key) = match terrainmesh_refine::backend_name() {
+        "tract" => ("frame_ms", "network_ms"),
+        _ => ("frame_ms_onnxruntime", "network_ms_onnxruntime"),
     };
     let result = json!({
         frame_key: frame_ms,
+        network_key: network_ms,
+        "refine_input_ms": refine_input_ms,
         "model": refiner.model_id(),
         "backend": terrainmesh_refine::backend_name(),
         "init_ms": init_ms,
@@ -211,6 +230,13 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
                 v["bytes"]
             );
         }
+        println!(
+            "refine_input_ms {refine_input_ms:8.3}  (the network's {input_size}x{input_size} input tensor)"
+        );
+        println!(
+            "{network_key:<10} {network_ms:8.3}  (one network run, {} backend)",
+            terrainmesh_refine::backend_name()
+        );
         println!(
             "{frame_key:<10} {frame_ms:8.3}  (whole worker pipeline, 512x512 PNG keyframe, model {}, {} backend, median of {frame_repeats})",
             refiner.model_id(),

@@ -64,6 +64,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         guard_max_ratio: None,
         guard_anchor_rel: None,
         guard_anchor_radius: None,
+        guard_anchor_worse_rel: None,
+        guard_anchor_fill_rel: None,
         merge: false,
         every: 10,
         duplicate_coverage: 0.85,

@@ -207,6 +207,14 @@ pub struct EvalArgs {
     /// Calibration only: the anchoring neighbourhood in grid spacings.
     #[arg(long)]
     pub guard_anchor_radius: Option<f64>,
+    /// Calibration only: also anchor vertices whose keypoints init fits within this and
+    /// the refinement fits worse (0 off).
+    #[arg(long)]
+    pub guard_anchor_worse_rel: Option<f64>,
+    /// Calibration only: anchor a keypoint-less vertex when its grid neighbours with
+    /// keypoints were all anchored with init fitting within this (0 off).
+    #[arg(long)]
+    pub guard_anchor_fill_rel: Option<f64>,
     /// Evaluate global maps instead: build one per merge strategy (stacking, the paper
     /// merge with and without fusion) from every `--every`-th keyframe with the first of
     /// `--methods`, and render each into every keyframe of the flight.
@@ -381,8 +389,11 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         .map(|m| {
             let guard = m.guard().map(|mut g| {
                 g.max_ratio = a.guard_max_ratio.unwrap_or(g.max_ratio);
-                g.anchor_rel = a.guard_anchor_rel.unwrap_or(g.anchor_rel);
-                g.anchor_radius = a.guard_anchor_radius.unwrap_or(g.anchor_radius);
+                let r = &mut g.anchoring;
+                r.rel = a.guard_anchor_rel.unwrap_or(r.rel);
+                r.radius_spacings = a.guard_anchor_radius.unwrap_or(r.radius_spacings);
+                r.worse_rel = a.guard_anchor_worse_rel.unwrap_or(r.worse_rel);
+                r.fill_rel = a.guard_anchor_fill_rel.unwrap_or(r.fill_rel);
                 g
             });
             m.pipeline_with_guard(refiner.as_ref(), guard)

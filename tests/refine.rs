@@ -189,7 +189,7 @@ fn refinement_is_scale_equivariant_end_to_end() {
 #[test]
 fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
     use std::sync::Arc;
-    use terrainmesh_geometry::guard::RefineGuard;
+    use terrainmesh_geometry::guard::{Anchoring, RefineGuard};
     use terrainmesh_reconstruct::pipeline::Pipeline;
     let dir = temp_dir("refine-guard");
     let seq_dir = dir.join("seq");
@@ -208,8 +208,10 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
         max_ratio: 0.0,
         slack_rel: -1.0,
         sigma_factor: 0.0,
-        anchor_rel: 0.0,
-        anchor_radius: 1.0,
+        anchoring: Anchoring {
+            rel: 0.0,
+            ..RefineGuard::default().anchoring
+        },
     };
     let out = Pipeline::refining(m, refiner.clone(), Some(reject))
         .expect("pipeline")
@@ -223,8 +225,10 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
         max_ratio: f64::INFINITY,
         slack_rel: 0.0,
         sigma_factor: 0.0,
-        anchor_rel: 0.0,
-        anchor_radius: 1.0,
+        anchoring: Anchoring {
+            rel: 0.0,
+            ..RefineGuard::default().anchoring
+        },
     };
     let out = Pipeline::refining(m, refiner, Some(accept))
         .expect("pipeline")

@@ -10,7 +10,7 @@
 //! Everything is relative (residual / depth), so the decision does not depend on the
 //! altitude.
 
-use crate::raster::rasterize;
+use crate::raster::{Raster, rasterize};
 use crate::{Intrinsics, SparsePoint, TriMesh};
 
 /// How well a mesh fits the keypoints.
@@ -39,7 +39,11 @@ fn fit_of(mut rel: Vec<f64>) -> KeypointFit {
 /// Per keypoint, `|mesh depth - keypoint depth| / keypoint depth` at its pixel (1.0
 /// where the mesh draws nothing there), in the keypoints' order.
 pub fn keypoint_residuals(k: &Intrinsics, mesh: &TriMesh, points: &[SparsePoint]) -> Vec<f64> {
-    let raster = rasterize(k, mesh);
+    residuals_in(&rasterize(k, mesh), points)
+}
+
+/// [`keypoint_residuals`] of a mesh already rasterized.
+pub fn residuals_in(raster: &Raster, points: &[SparsePoint]) -> Vec<f64> {
     points
         .iter()
         .map(|p| match raster.depth_at(p.u, p.v) {
@@ -49,39 +53,57 @@ pub fn keypoint_residuals(k: &Intrinsics, mesh: &TriMesh, points: &[SparsePoint]
         .collect()
 }
 
-/// Anchoring: every vertex of `refined` whose neighbourhood's keypoints the initialized
-/// mesh already fits within `anchor_rel` (relative depth) goes back to its initialized
-/// position; the others keep the refinement. The neighbourhood is the keypoints within
-/// `radius_spacings` grid spacings (image side / (grid side - 1)) of the vertex's image
-/// position (at 1 a keypoint reaches the corners of its grid cell); a vertex with no
-/// keypoint there is left refined. Exact keypoints on a surface the smooth init can
-/// represent (flat fields, gentle slopes) thereby stay exactly where init put them,
-/// where the network's centimetre-level offsets could only add error, while roof edges
-/// the init rounded off (large residuals) and noisy keypoints (residuals of the noise)
-/// keep the network's offsets. `init_residuals` are [`keypoint_residuals`] of
-/// `init_mesh`. Returns the mesh and the number of anchored vertices.
+/// How anchoring picks the vertices that go back to their initialized position (see
+/// [`anchor_vertices`]). A vertex's neighbourhood is the keypoints within
+/// `radius_spacings` grid spacings (image side / (grid side - 1)) of its image position
+/// (at 1 a keypoint reaches the corners of its grid cell).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Anchoring {
+    /// A vertex whose neighbourhood's keypoints init fits within this relative depth is
+    /// anchored; 0 turns anchoring off.
+    pub rel: f64,
+    pub radius_spacings: f64,
+    /// A vertex whose neighbourhood's keypoints init fits within this relative depth and
+    /// the refinement fits worse (its worst residual there larger than init's) is
+    /// anchored too; 0 off.
+    pub worse_rel: f64,
+    /// A vertex with no keypoint in its neighbourhood is anchored when at least one of
+    /// its 8 grid neighbours has keypoints and every such neighbour was anchored with
+    /// init fitting its keypoints within this relative depth; 0 off.
+    pub fill_rel: f64,
+}
+
+/// Anchoring: every vertex of `refined_mesh` whose neighbourhood's keypoints the
+/// initialized mesh already fits (by the rules of [`Anchoring`]) goes back to its
+/// initialized position; the others keep the refinement. Exact keypoints on a surface
+/// the smooth init can represent (flat fields, gentle slopes) thereby stay exactly where
+/// init put them, where the network's centimetre-level offsets could only add error,
+/// while roof edges the init rounded off (large residuals) and noisy keypoints
+/// (residuals of the noise) keep the network's offsets. `init_residuals` and
+/// `refined_residuals` are [`keypoint_residuals`] of the two meshes (the latter is only
+/// read when `worse_rel` is on). Returns the mesh and the number of anchored vertices.
 pub fn anchor_vertices(
     k: &Intrinsics,
     init_mesh: &TriMesh,
     refined_mesh: &TriMesh,
     points: &[SparsePoint],
     init_residuals: &[f64],
-    anchor_rel: f64,
-    radius_spacings: f64,
+    refined_residuals: &[f64],
+    rule: &Anchoring,
 ) -> (TriMesh, usize) {
     let mut out = refined_mesh.clone();
-    if !(anchor_rel > 0.0)
+    let worse_on = rule.worse_rel > 0.0 && refined_residuals.len() == points.len();
+    if !(rule.rel > 0.0 || worse_on)
         || init_mesh.vertices.len() != refined_mesh.vertices.len()
         || init_residuals.len() != points.len()
     {
         return (out, 0);
     }
-    let residual = init_residuals;
     // One grid spacing: the image's larger side over the grid's cells (the init grid
     // reaches slightly past the edges, so its true spacing is a few percent more).
     let side = (init_mesh.vertices.len() as f64).sqrt().round().max(2.0);
     let spacing_px = (k.width.max(k.height) as f64) / (side - 1.0);
-    let radius_px = spacing_px * radius_spacings.max(0.0);
+    let radius_px = spacing_px * rule.radius_spacings.max(0.0);
     let r2 = radius_px * radius_px;
     let cell_px = radius_px.max(1.0);
     // Keypoints bucketed by cells of one radius, so each vertex looks at 3 x 3 cells.
@@ -96,14 +118,18 @@ pub fn anchor_vertices(
             }
         }
     }
-    let mut anchored = 0;
-    for (dst, v) in out.vertices.iter_mut().zip(&init_mesh.vertices) {
+    // Per vertex: does it have keypoints nearby, init's worst residual there, and is it
+    // anchored by its own keypoints.
+    let mut has_points = vec![false; init_mesh.vertices.len()];
+    let mut worst_of = vec![f64::INFINITY; init_mesh.vertices.len()];
+    let mut anchor = vec![false; init_mesh.vertices.len()];
+    for (j, v) in init_mesh.vertices.iter().enumerate() {
         if v.z <= 0.0 {
             continue;
         }
         let (u, w) = (k.fx * v.x / v.z + k.cx, k.fy * v.y / v.z + k.cy);
         let (c0, r0) = ((u / cell_px).floor() as i64, (w / cell_px).floor() as i64);
-        let (mut near, mut worst) = (0usize, 0f64);
+        let (mut near, mut worst_init, mut worst_refined) = (0usize, 0f64, 0f64);
         for r in r0 - 1..=r0 + 1 {
             for c in c0 - 1..=c0 + 1 {
                 if r < 0 || c < 0 || r as usize >= rows || c as usize >= cols {
@@ -113,12 +139,53 @@ pub fn anchor_vertices(
                     let (du, dv) = (points[i].u - u, points[i].v - w);
                     if du * du + dv * dv <= r2 {
                         near += 1;
-                        worst = worst.max(residual[i]);
+                        worst_init = worst_init.max(init_residuals[i]);
+                        if worse_on {
+                            worst_refined = worst_refined.max(refined_residuals[i]);
+                        }
                     }
                 }
             }
         }
-        if near > 0 && worst <= anchor_rel {
+        has_points[j] = near > 0;
+        worst_of[j] = worst_init;
+        anchor[j] = near > 0
+            && ((rule.rel > 0.0 && worst_init <= rule.rel)
+                || (worse_on && worst_init <= rule.worse_rel && worst_refined > worst_init));
+    }
+    let n = side as usize;
+    if rule.fill_rel > 0.0 && n * n == anchor.len() {
+        let own = anchor.clone();
+        for j in 0..anchor.len() {
+            if has_points[j] || init_mesh.vertices[j].z <= 0.0 {
+                continue;
+            }
+            let (r, c) = ((j / n) as i64, (j % n) as i64);
+            let (mut with_points, mut all_anchored) = (0usize, true);
+            for dr in -1..=1 {
+                for dc in -1..=1 {
+                    let (rr, cc) = (r + dr, c + dc);
+                    if (dr, dc) == (0, 0) || rr < 0 || cc < 0 || rr >= n as i64 || cc >= n as i64 {
+                        continue;
+                    }
+                    let q = rr as usize * n + cc as usize;
+                    if has_points[q] {
+                        with_points += 1;
+                        all_anchored &= own[q] && worst_of[q] <= rule.fill_rel;
+                    }
+                }
+            }
+            anchor[j] = with_points > 0 && all_anchored;
+        }
+    }
+    let mut anchored = 0;
+    for ((dst, v), a) in out
+        .vertices
+        .iter_mut()
+        .zip(&init_mesh.vertices)
+        .zip(&anchor)
+    {
+        if *a {
             *dst = *v;
             anchored += 1;
         }
@@ -136,11 +203,9 @@ pub struct RefineGuard {
     pub slack_rel: f64,
     /// 0 turns the sigma rule off.
     pub sigma_factor: f64,
-    /// After acceptance, vertices whose nearby keypoints the initialized mesh fits within
-    /// this relative depth keep their initialized position ([`anchor_vertices`]); 0 off.
-    pub anchor_rel: f64,
-    /// The neighbourhood of a vertex for anchoring, in grid spacings.
-    pub anchor_radius: f64,
+    /// After acceptance, the vertices whose nearby keypoints the initialized mesh already
+    /// fits keep their initialized position ([`anchor_vertices`]).
+    pub anchoring: Anchoring,
 }
 
 impl Default for RefineGuard {
@@ -155,8 +220,12 @@ impl Default for RefineGuard {
             max_ratio: f64::INFINITY,
             slack_rel: 0.0,
             sigma_factor: 0.0,
-            anchor_rel: 0.001,
-            anchor_radius: 1.0,
+            anchoring: Anchoring {
+                rel: 0.002,
+                radius_spacings: 1.0,
+                worse_rel: 0.0,
+                fill_rel: 0.0005,
+            },
         }
     }
 }
@@ -183,23 +252,29 @@ impl RefineGuard {
         sigma_m: Option<&[f64]>,
     ) -> GuardDecision {
         let init = keypoint_fit(k, init_mesh, points);
-        self.decide_with(init, k, refined_mesh, points, sigma_m)
+        let refined = keypoint_fit(k, refined_mesh, points);
+        self.decide_fits(init, refined, points, sigma_m)
     }
 
     /// The whole guard as a worker runs it: the decision, and the mesh to ship (the
-    /// initialized one when rejected, else the refined one with anchoring applied). The
-    /// initialized mesh is rasterized once for both its fit and the anchoring.
+    /// initialized one when rejected, else the refined one with anchoring applied).
+    /// `init_raster` is [`rasterize`] of `init_mesh` (the worker draws it once for the
+    /// network's input and the guard); the refined mesh is rasterized once here for both
+    /// its fit and the anchoring.
     pub fn apply(
         &self,
         k: &Intrinsics,
         init_mesh: &TriMesh,
+        init_raster: &Raster,
         refined_mesh: &TriMesh,
         points: &[SparsePoint],
         sigma_m: Option<&[f64]>,
     ) -> (GuardDecision, TriMesh) {
-        let init_residuals = keypoint_residuals(k, init_mesh, points);
+        let init_residuals = residuals_in(init_raster, points);
+        let refined_residuals = keypoint_residuals(k, refined_mesh, points);
         let init = fit_of(init_residuals.clone());
-        let mut d = self.decide_with(init, k, refined_mesh, points, sigma_m);
+        let refined = fit_of(refined_residuals.clone());
+        let mut d = self.decide_fits(init, refined, points, sigma_m);
         if !d.accepted {
             return (d, init_mesh.clone());
         }
@@ -209,22 +284,20 @@ impl RefineGuard {
             refined_mesh,
             points,
             &init_residuals,
-            self.anchor_rel,
-            self.anchor_radius,
+            &refined_residuals,
+            &self.anchoring,
         );
         d.anchored_vertices = anchored;
         (d, mesh)
     }
 
-    fn decide_with(
+    fn decide_fits(
         &self,
         init: KeypointFit,
-        k: &Intrinsics,
-        refined_mesh: &TriMesh,
+        refined: KeypointFit,
         points: &[SparsePoint],
         sigma_m: Option<&[f64]>,
     ) -> GuardDecision {
-        let refined = keypoint_fit(k, refined_mesh, points);
         let sigma_median_rel = sigma_m
             .filter(|s| s.len() == points.len() && !s.is_empty())
             .map(|s| {
@@ -250,6 +323,15 @@ impl RefineGuard {
 mod tests {
     use super::*;
     use crate::reconstruct::{Method, Reconstructor};
+
+    fn by_init(rel: f64) -> Anchoring {
+        Anchoring {
+            rel,
+            radius_spacings: 1.0,
+            worse_rel: 0.0,
+            fill_rel: 0.0,
+        }
+    }
 
     fn plane(depth: f64) -> (Intrinsics, Vec<SparsePoint>) {
         let k = Intrinsics::square(64, 64.0);
@@ -298,8 +380,8 @@ mod tests {
             &moved,
             &pts,
             &keypoint_residuals(&k, &init, &pts),
-            1e-3,
-            1.0,
+            &[],
+            &by_init(1e-3),
         );
         assert_eq!(n, 80);
         let first = &init.vertices[0];
@@ -313,8 +395,8 @@ mod tests {
                 &moved,
                 &pts,
                 &keypoint_residuals(&k, &init, &pts),
-                0.0,
-                1.0
+                &[],
+                &by_init(0.0)
             ),
             (moved.clone(), 0)
         );
@@ -335,8 +417,8 @@ mod tests {
             &moved_b,
             &bump,
             &keypoint_residuals(&k, &init_b, &bump),
-            1e-3,
-            1.0,
+            &[],
+            &by_init(1e-3),
         );
         let res = keypoint_residuals(&k, &init_b, &bump);
         let free = out_b
@@ -386,12 +468,128 @@ mod tests {
                 &init,
                 &noisy,
                 &keypoint_residuals(&k, &init_n, &noisy),
-                1e-3,
-                1.0
+                &[],
+                &by_init(1e-3)
             )
             .1,
             0
         );
+    }
+
+    /// The two wider rules against their definitions, found by brute force over every
+    /// vertex and keypoint: `worse_rel` also anchors a vertex whose keypoints init fits
+    /// within it and the refinement fits worse; `fill_rel` anchors a keypoint-less vertex
+    /// whose grid neighbours with keypoints were all anchored and fit within it.
+    #[test]
+    fn anchoring_worse_and_fill_rules_match_their_definitions() {
+        let k = Intrinsics::square(64, 64.0);
+        let pts: Vec<SparsePoint> = (0..8)
+            .flat_map(|r| (0..8).map(move |c| SparsePoint::at_pixel(4 + 8 * r, 4 + 8 * c, 50.0)))
+            .collect();
+        let rec = Reconstructor::new();
+        let init = rec.run(Method::Init { grid_n: 9 }, &k, &pts).expect("init");
+        let mut moved = init.clone();
+        for v in &mut moved.vertices {
+            *v *= 1.01;
+        }
+        let res = keypoint_residuals(&k, &init, &pts);
+        // Fill: the one keypoint-less vertex (the corner, see above) has three grid
+        // neighbours, all anchored, so it follows them.
+        let fill = Anchoring {
+            fill_rel: 1e-3,
+            ..by_init(1e-3)
+        };
+        let (out, n) = anchor_vertices(&k, &init, &moved, &pts, &res, &[], &fill);
+        assert_eq!((n, &out.vertices), (81, &init.vertices));
+        // A bump (one keypoint 10 % too far) and a refinement that lifts every vertex by
+        // 1 %: near the bump init misfits by more than `rel`, and the lift improves the
+        // fit on one side and worsens it on the other.
+        let mut bump = pts.clone();
+        bump[27].depth_m = 55.0;
+        let init_b = rec
+            .run(Method::Init { grid_n: 9 }, &k, &bump)
+            .expect("init");
+        let mut moved_b = init_b.clone();
+        for v in &mut moved_b.vertices {
+            *v *= 1.01;
+        }
+        let res_i = keypoint_residuals(&k, &init_b, &bump);
+        let res_r = keypoint_residuals(&k, &moved_b, &bump);
+        let spacing = 8.0f64;
+        let pixel = |v: &nalgebra::Vector3<f64>| (k.fx * v.x / v.z + k.cx, k.fy * v.y / v.z + k.cy);
+        let near = |(u, w): (f64, f64)| -> Vec<usize> {
+            (0..bump.len())
+                .filter(|&i| (bump[i].u - u).powi(2) + (bump[i].v - w).powi(2) <= spacing * spacing)
+                .collect()
+        };
+        let worst = |res: &[f64], idx: &[usize]| idx.iter().map(|&i| res[i]).fold(0.0, f64::max);
+        for rule in [
+            Anchoring {
+                worse_rel: 0.2,
+                ..by_init(1e-3)
+            },
+            Anchoring {
+                worse_rel: 0.2,
+                fill_rel: 1e-3,
+                ..by_init(1e-3)
+            },
+            Anchoring {
+                worse_rel: 0.2,
+                ..by_init(0.0)
+            },
+        ] {
+            let (out, n) = anchor_vertices(&k, &init_b, &moved_b, &bump, &res_i, &res_r, &rule);
+            let own: Vec<bool> = init_b
+                .vertices
+                .iter()
+                .map(|v| {
+                    let idx = near(pixel(v));
+                    let (wi, wr) = (worst(&res_i, &idx), worst(&res_r, &idx));
+                    !idx.is_empty()
+                        && ((rule.rel > 0.0 && wi <= rule.rel) || (wi <= rule.worse_rel && wr > wi))
+                })
+                .collect();
+            let mut want = own.clone();
+            if rule.fill_rel > 0.0 {
+                for (j, v) in init_b.vertices.iter().enumerate() {
+                    if !near(pixel(v)).is_empty() {
+                        continue;
+                    }
+                    let neighbours: Vec<usize> = (0..81)
+                        .filter(|&q| {
+                            q != j
+                                && (q / 9).abs_diff(j / 9) <= 1
+                                && (q % 9).abs_diff(j % 9) <= 1
+                                && !near(pixel(&init_b.vertices[q])).is_empty()
+                        })
+                        .collect();
+                    want[j] = !neighbours.is_empty()
+                        && neighbours.iter().all(|&q| {
+                            own[q]
+                                && worst(&res_i, &near(pixel(&init_b.vertices[q]))) <= rule.fill_rel
+                        });
+                }
+            }
+            for (j, (o, (iv, mv))) in out
+                .vertices
+                .iter()
+                .zip(init_b.vertices.iter().zip(&moved_b.vertices))
+                .enumerate()
+            {
+                assert_eq!(o == iv, want[j], "{rule:?}: vertex {j}");
+                assert!(o == iv || o == mv);
+            }
+            assert_eq!(n, want.iter().filter(|&&a| a).count());
+        }
+        // The worse rule widens rel-only anchoring near the bump, but not everywhere.
+        let by_rel =
+            anchor_vertices(&k, &init_b, &moved_b, &bump, &res_i, &res_r, &by_init(1e-3)).1;
+        let wider = Anchoring {
+            worse_rel: 0.2,
+            ..by_init(1e-3)
+        };
+        let n_wider = anchor_vertices(&k, &init_b, &moved_b, &bump, &res_i, &res_r, &wider).1;
+        assert!(by_rel < n_wider && n_wider < 81, "{by_rel} {n_wider}");
     }
 
     #[test]

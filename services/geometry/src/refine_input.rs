@@ -39,7 +39,7 @@
 
 use crate::edt::squared_edt;
 use crate::init::validate_sigmas;
-use crate::raster::rasterize;
+use crate::raster::{Raster, rasterize};
 use crate::{GeometryError, Image, Intrinsics, SparsePoint, TriMesh};
 
 /// The contract name written into (and checked against) the model's metadata.
@@ -97,21 +97,31 @@ pub fn depth_scale_m(points: &[SparsePoint]) -> Result<f64, GeometryError> {
 /// Resamples a one-channel `w x h` plane to `s x s` (bilinear at output pixel centres,
 /// edge-clamped) into `out`.
 fn resample_into(src: &[f32], w: usize, h: usize, s: usize, out: &mut [f32]) {
-    let sx = w as f64 / s as f64;
-    let sy = h as f64 / s as f64;
+    resample_with(|i| src[i], w, h, s, out);
+}
+
+/// [`resample_into`] over any source plane (`at(row * w + col)`), so an interleaved image
+/// is read in place. The taps depend on the column or the row only, so they are computed
+/// once per output column and row; the arithmetic per pixel is unchanged.
+fn resample_with(at: impl Fn(usize) -> f32, w: usize, h: usize, s: usize, out: &mut [f32]) {
     let tap = |x: f64, n: usize| -> (usize, usize, f32) {
         let x = x.clamp(0.0, (n - 1) as f64);
         let x0 = x.floor() as usize;
         let x1 = (x0 + 1).min(n - 1);
         (x0, x1, (x - x0 as f64) as f32)
     };
-    for r in 0..s {
+    let sx = w as f64 / s as f64;
+    let sy = h as f64 / s as f64;
+    let columns: Vec<(usize, usize, f32)> = (0..s)
+        .map(|c| tap((c as f64 + 0.5) * sx - 0.5, w))
+        .collect();
+    for (r, row) in out.chunks_exact_mut(s).take(s).enumerate() {
         let (y0, y1, fy) = tap((r as f64 + 0.5) * sy - 0.5, h);
-        for c in 0..s {
-            let (x0, x1, fx) = tap((c as f64 + 0.5) * sx - 0.5, w);
-            let top = src[y0 * w + x0] * (1.0 - fx) + src[y0 * w + x1] * fx;
-            let bottom = src[y1 * w + x0] * (1.0 - fx) + src[y1 * w + x1] * fx;
-            out[r * s + c] = top * (1.0 - fy) + bottom * fy;
+        let (top_row, bottom_row) = (y0 * w, y1 * w);
+        for (dst, &(x0, x1, fx)) in row.iter_mut().zip(&columns) {
+            let top = at(top_row + x0) * (1.0 - fx) + at(top_row + x1) * fx;
+            let bottom = at(bottom_row + x0) * (1.0 - fx) + at(bottom_row + x1) * fx;
+            *dst = top * (1.0 - fy) + bottom * fy;
         }
     }
 }
@@ -193,7 +203,39 @@ pub fn build_refine_input(
     sigma_m: Option<&[f64]>,
     size: u32,
 ) -> Result<RefineInput, GeometryError> {
+    build_refine_input_in(
+        k,
+        rgb,
+        init_mesh,
+        &rasterize(k, init_mesh),
+        points,
+        sigma_m,
+        size,
+    )
+}
+
+/// [`build_refine_input`] with the initialized mesh already rasterized (`init_raster`,
+/// [`rasterize`] of `init_mesh` with `k`), so a worker that also needs the raster for the
+/// guard draws the mesh once.
+pub fn build_refine_input_in(
+    k: &Intrinsics,
+    rgb: &Image<u8>,
+    init_mesh: &TriMesh,
+    init_raster: &Raster,
+    points: &[SparsePoint],
+    sigma_m: Option<&[f64]>,
+    size: u32,
+) -> Result<RefineInput, GeometryError> {
     let (w, h) = (k.width as usize, k.height as usize);
+    if init_raster.width != k.width || init_raster.height != k.height {
+        return Err(GeometryError::Mismatch(
+            "refinement input",
+            format!(
+                "init raster is {}x{}, camera expects {}x{}",
+                init_raster.width, init_raster.height, k.width, k.height
+            ),
+        ));
+    }
     if rgb.width != k.width || rgb.height != k.height || rgb.channels != 3 {
         return Err(GeometryError::Mismatch(
             "refinement input",
@@ -216,14 +258,12 @@ pub fn build_refine_input(
     let s = size as usize;
     let plane = s * s;
     let mut image = vec![0f32; CHANNELS * plane];
-    let mut channel = vec![0f32; w * h];
     for ch in 0..3 {
-        for (i, px) in channel.iter_mut().enumerate() {
-            *px = rgb.data[i * 3 + ch] as f32 / 255.0;
-        }
-        resample_into(&channel, w, h, s, &mut image[ch * plane..(ch + 1) * plane]);
+        let at = |i: usize| rgb.data[i * 3 + ch] as f32 / 255.0;
+        resample_with(at, w, h, s, &mut image[ch * plane..(ch + 1) * plane]);
     }
-    let raster = rasterize(k, init_mesh);
+    let mut channel = vec![0f32; w * h];
+    let raster = init_raster;
     for (dst, d) in channel.iter_mut().zip(&raster.depth_m) {
         *dst = (*d as f64 / scale_m) as f32;
     }

@@ -9,7 +9,7 @@ use std::sync::Arc;
 use std::time::Instant;
 use terrainmesh_geometry::guard::{GuardDecision, RefineGuard};
 use terrainmesh_geometry::keyframe::{Keyframe, StageTiming};
-use terrainmesh_geometry::raster::sample_bilinear;
+use terrainmesh_geometry::raster::{rasterize, sample_bilinear};
 use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
 use terrainmesh_geometry::{Image, TriMesh};
 use terrainmesh_refine::Refiner;
@@ -145,12 +145,15 @@ impl Stage for Refine {
                 ctx.method
             )));
         }
+        // Drawn once: the network's init-depth and disagreement channels and the guard.
+        let init_raster = rasterize(&kf.intrinsics, mesh);
         let refined = self
             .refiner
-            .refine_mesh(
+            .refine_mesh_in(
                 &kf.intrinsics,
                 rgb,
                 mesh,
+                &init_raster,
                 &kf.keypoints,
                 kf.sigma_m.as_deref(),
             )
@@ -164,6 +167,7 @@ impl Stage for Refine {
         let (decision, shipped) = guard.apply(
             &kf.intrinsics,
             mesh,
+            &init_raster,
             &refined,
             &kf.keypoints,
             kf.sigma_m.as_deref(),

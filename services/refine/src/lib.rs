@@ -12,10 +12,12 @@ pub mod contract;
 pub use contract::{ModelContract, read_contract};
 
 use ort::session::Session;
+use ort::session::builder::GraphOptimizationLevel;
 use ort::value::Tensor;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
-use terrainmesh_geometry::refine_input::{CHANNELS, RefineInput, build_refine_input};
+use terrainmesh_geometry::raster::{Raster, rasterize};
+use terrainmesh_geometry::refine_input::{CHANNELS, RefineInput, build_refine_input_in};
 use terrainmesh_geometry::{GeometryError, Image, Intrinsics, SparsePoint, TriMesh};
 
 #[cfg(all(feature = "tract", feature = "onnxruntime"))]
@@ -179,7 +181,15 @@ impl Refiner {
 
     fn new_session(&self) -> Result<Session, RefineError> {
         let env = environment(&self.config)?;
-        let mut builder = Session::builder(env).map_err(backend_err)?;
+        // Graph optimizations on, explicitly: ONNX Runtime enables them by default, but
+        // ort-tract's session options start with them off (`perform_optimizations`
+        // false), and then tract runs the decluttered typed graph instead of its
+        // optimized one (kernel selection, packed weights, fused ops): 2.6x slower
+        // (services/refine/PROFILE.md).
+        let mut builder = Session::builder(env)
+            .map_err(backend_err)?
+            .with_optimization_level(GraphOptimizationLevel::All)
+            .map_err(backend_err)?;
         if cfg!(feature = "onnxruntime") {
             builder = builder
                 .with_intra_threads(self.config.intra_threads.max(1))
@@ -299,8 +309,29 @@ impl Refiner {
         points: &[SparsePoint],
         sigma_m: Option<&[f64]>,
     ) -> Result<TriMesh, RefineError> {
-        let input =
-            build_refine_input(k, rgb, init_mesh, points, sigma_m, self.contract.input_size)?;
+        self.refine_mesh_in(k, rgb, init_mesh, &rasterize(k, init_mesh), points, sigma_m)
+    }
+
+    /// [`Refiner::refine_mesh`] with the initialized mesh already rasterized
+    /// (`init_raster`, [`rasterize`] of `init_mesh` with `k`).
+    pub fn refine_mesh_in(
+        &self,
+        k: &Intrinsics,
+        rgb: &Image<u8>,
+        init_mesh: &TriMesh,
+        init_raster: &Raster,
+        points: &[SparsePoint],
+        sigma_m: Option<&[f64]>,
+    ) -> Result<TriMesh, RefineError> {
+        let input = build_refine_input_in(
+            k,
+            rgb,
+            init_mesh,
+            init_raster,
+            points,
+            sigma_m,
+            self.contract.input_size,
+        )?;
         let out = self.run(&input)?;
         let scale = input.scale_m;
         let vertices = init_mesh
