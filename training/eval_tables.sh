@@ -76,6 +76,10 @@ for key, name in (("refine_1024", "refine (guarded, shipped)"), ("refine_raw_102
               f"within 5 % of init: {sum(1 for x, _ in clean2 if x >= -5)}/{len(clean2)}")
     print(f"{name}: rows worse than init in l2: {len(lose)}/{len(rows)}" + ("" if not lose else ": " + "; ".join(lose)))
 PY
+# The committed figure only for the committed model in the default place; another model's
+# or folder's figure goes beside its JSON.
+PNG="training/docs/eval_gain_sigma_$SIGMA.png"
+[ -n "${MODEL:-}${EVAL_OUT:-}" ] && PNG="$OUT/eval_gain_sigma_$SIGMA.png"
 if [ -x training/.venv/bin/python ]; then
-  training/.venv/bin/python training/plot_eval.py "$OUT" "training/docs/eval_gain_sigma_$SIGMA.png"
+  training/.venv/bin/python training/plot_eval.py "$OUT" "$PNG"
 fi

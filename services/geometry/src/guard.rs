@@ -356,21 +356,33 @@ mod tests {
         assert!((f - 0.05).abs() < 1e-6, "{f}");
     }
 
+    /// 8 x 8 keypoints at 50 m on a 64 x 64 image, one per 8 px cell centre.
+    fn exact_grid_points() -> Vec<SparsePoint> {
+        (0..8)
+            .flat_map(|r| (0..8).map(move |c| SparsePoint::at_pixel(4 + 8 * r, 4 + 8 * c, 50.0)))
+            .collect()
+    }
+
+    /// The 9 x 9 init of `pts` and a "refinement" that lifts every vertex by 1 %.
+    fn init_and_lifted(k: &Intrinsics, pts: &[SparsePoint]) -> (TriMesh, TriMesh) {
+        let init = Reconstructor::new()
+            .run(Method::Init { grid_n: 9 }, k, pts)
+            .expect("init");
+        let mut moved = init.clone();
+        for v in &mut moved.vertices {
+            *v *= 1.01;
+        }
+        (init, moved)
+    }
+
     /// Anchoring against a hand count: on a plane with exact points every vertex that
     /// has a keypoint within a grid spacing goes back to init; near a point the init
     /// cannot fit (a 10 % bump) the refinement is kept; noisy points keep it everywhere.
     #[test]
     fn anchoring_keeps_init_where_it_fits_its_keypoints() {
         let k = Intrinsics::square(64, 64.0);
-        let pts: Vec<SparsePoint> = (0..8)
-            .flat_map(|r| (0..8).map(move |c| SparsePoint::at_pixel(4 + 8 * r, 4 + 8 * c, 50.0)))
-            .collect();
-        let rec = Reconstructor::new();
-        let init = rec.run(Method::Init { grid_n: 9 }, &k, &pts).expect("init");
-        let mut moved = init.clone();
-        for v in &mut moved.vertices {
-            *v *= 1.01;
-        }
+        let pts = exact_grid_points();
+        let (init, moved) = init_and_lifted(&k, &pts);
         // A spacing is 64 / 8 = 8 px; the grid reaches 2 px past each image edge and the
         // keypoints sit at pixel centres 4.5 + 8 i, so every vertex but the corner one at
         // (-2, -2) (9.2 px from the nearest) has one within a spacing.
@@ -404,13 +416,7 @@ mod tests {
         // neighbours, so the vertices around it keep the refinement.
         let mut bump = pts.clone();
         bump[27].depth_m = 55.0;
-        let init_b = rec
-            .run(Method::Init { grid_n: 9 }, &k, &bump)
-            .expect("init");
-        let mut moved_b = init_b.clone();
-        for v in &mut moved_b.vertices {
-            *v *= 1.01;
-        }
+        let (init_b, moved_b) = init_and_lifted(&k, &bump);
         let (out_b, n_b) = anchor_vertices(
             &k,
             &init_b,
@@ -458,9 +464,7 @@ mod tests {
                 ..*p
             })
             .collect();
-        let init_n = rec
-            .run(Method::Init { grid_n: 9 }, &k, &noisy)
-            .expect("init");
+        let (init_n, _) = init_and_lifted(&k, &noisy);
         assert_eq!(
             anchor_vertices(
                 &k,
@@ -483,15 +487,8 @@ mod tests {
     #[test]
     fn anchoring_worse_and_fill_rules_match_their_definitions() {
         let k = Intrinsics::square(64, 64.0);
-        let pts: Vec<SparsePoint> = (0..8)
-            .flat_map(|r| (0..8).map(move |c| SparsePoint::at_pixel(4 + 8 * r, 4 + 8 * c, 50.0)))
-            .collect();
-        let rec = Reconstructor::new();
-        let init = rec.run(Method::Init { grid_n: 9 }, &k, &pts).expect("init");
-        let mut moved = init.clone();
-        for v in &mut moved.vertices {
-            *v *= 1.01;
-        }
+        let pts = exact_grid_points();
+        let (init, moved) = init_and_lifted(&k, &pts);
         let res = keypoint_residuals(&k, &init, &pts);
         // Fill: the one keypoint-less vertex (the corner, see above) has three grid
         // neighbours, all anchored, so it follows them.
@@ -506,13 +503,7 @@ mod tests {
         // fit on one side and worsens it on the other.
         let mut bump = pts.clone();
         bump[27].depth_m = 55.0;
-        let init_b = rec
-            .run(Method::Init { grid_n: 9 }, &k, &bump)
-            .expect("init");
-        let mut moved_b = init_b.clone();
-        for v in &mut moved_b.vertices {
-            *v *= 1.01;
-        }
+        let (init_b, moved_b) = init_and_lifted(&k, &bump);
         let res_i = keypoint_residuals(&k, &init_b, &bump);
         let res_r = keypoint_residuals(&k, &moved_b, &bump);
         let spacing = 8.0f64;

@@ -344,6 +344,41 @@ mod tests {
         assert_eq!(out, vec![2.5, 4.5, 10.5, 12.5]);
     }
 
+    /// The RGB planes read the interleaved image in place: each plane of a half-size input
+    /// is its own channel's 2x2 block means (hand formula), so no channel is mixed up.
+    #[test]
+    fn rgb_planes_are_each_channels_block_means() {
+        let k = Intrinsics::square(8, 8.0);
+        let mut rgb = Image::filled(8, 8, 3, 0u8);
+        let value = |x: usize, y: usize, ch: usize| [10 * x, 20 * y, 3 * (x + y) + 1][ch] as u8;
+        for y in 0..8 {
+            for x in 0..8 {
+                for ch in 0..3 {
+                    rgb.data[(y * 8 + x) * 3 + ch] = value(x, y, ch);
+                }
+            }
+        }
+        let points: Vec<SparsePoint> = (0..8)
+            .map(|i| SparsePoint::at_pixel(i, (i * 3) % 8, 10.0))
+            .collect();
+        let mesh = Reconstructor::new()
+            .run(Method::Init { grid_n: 3 }, &k, &points)
+            .expect("init");
+        let input = build_refine_input(&k, &rgb, &mesh, &points, None, 4).expect("input");
+        for ch in 0..3 {
+            for r in 0..4 {
+                for c in 0..4 {
+                    let sum: f32 = [(0, 0), (1, 0), (0, 1), (1, 1)]
+                        .iter()
+                        .map(|&(dx, dy)| value(2 * c + dx, 2 * r + dy, ch) as f32 / 255.0)
+                        .sum();
+                    let got = input.image[ch * 16 + r * 4 + c];
+                    assert!((got - sum / 4.0).abs() < 1e-6, "ch {ch} ({r}, {c}): {got}");
+                }
+            }
+        }
+    }
+
     fn flat_frame() -> (Intrinsics, Image<u8>, Vec<SparsePoint>) {
         let k = Intrinsics::square(64, 64.0);
         let rgb = Image::filled(64, 64, 3, 51u8);
@@ -397,6 +432,14 @@ mod tests {
         assert_eq!(input.camera, [1.0, 1.0, 0.5, 0.5]);
         let bad = Image::filled(32, 64, 3, 0u8);
         assert!(build_refine_input(&k, &bad, &mesh, &points, None, 32).is_err());
+        // With the init raster given, the same tensor; a raster of another size is refused.
+        let raster = rasterize(&k, &mesh);
+        assert_eq!(
+            build_refine_input_in(&k, &rgb, &mesh, &raster, &points, None, 32).expect("input"),
+            input
+        );
+        let small = Raster::new(32, 32);
+        assert!(build_refine_input_in(&k, &rgb, &mesh, &small, &points, None, 32).is_err());
         let short = vec![1.0; 3];
         assert!(build_refine_input(&k, &rgb, &mesh, &points, Some(&short), 32).is_err());
     }
