@@ -184,7 +184,7 @@ impl Refiner {
         // Graph optimizations on, explicitly: ONNX Runtime enables them by default, but
         // ort-tract's session options start with them off (`perform_optimizations`
         // false), and then tract runs the decluttered typed graph instead of its
-        // optimized one (kernel selection, packed weights, fused ops): 2.6x slower
+        // optimized one (kernel selection, packed weights, fused ops): about 2.4x slower
         // (services/refine/PROFILE.md).
         let mut builder = Session::builder(env)
             .map_err(backend_err)?
