@@ -158,6 +158,43 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
     Ok(result)
 }
 
+/// Calibration only (`training/calibrate_guard.py`): `refine` runs with these instead of
+/// the shipped guard's settings; none given is the shipped guard.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct GuardOverrides {
+    /// Calibration only (`training/calibrate_guard.py`): the frame rule ratio (`inf` turns
+    /// the rule off).
+    #[arg(long)]
+    pub guard_max_ratio: Option<f64>,
+    /// Calibration only: the anchoring threshold (relative depth; 0 turns anchoring off).
+    #[arg(long)]
+    pub guard_anchor_rel: Option<f64>,
+    /// Calibration only: the anchoring neighbourhood in grid spacings.
+    #[arg(long)]
+    pub guard_anchor_radius: Option<f64>,
+    /// Calibration only: also anchor vertices whose keypoints init fits within this and
+    /// the refinement fits worse (0 off).
+    #[arg(long)]
+    pub guard_anchor_worse_rel: Option<f64>,
+    /// Calibration only: anchor a keypoint-less vertex when its grid neighbours with
+    /// keypoints were all anchored with init fitting within this (0 off).
+    #[arg(long)]
+    pub guard_anchor_fill_rel: Option<f64>,
+}
+
+impl GuardOverrides {
+    /// `g` with every given setting replaced.
+    pub fn apply(&self, mut g: RefineGuard) -> RefineGuard {
+        g.max_ratio = self.guard_max_ratio.unwrap_or(g.max_ratio);
+        let r = &mut g.anchoring;
+        r.rel = self.guard_anchor_rel.unwrap_or(r.rel);
+        r.radius_spacings = self.guard_anchor_radius.unwrap_or(r.radius_spacings);
+        r.worse_rel = self.guard_anchor_worse_rel.unwrap_or(r.worse_rel);
+        r.fill_rel = self.guard_anchor_fill_rel.unwrap_or(r.fill_rel);
+        g
+    }
+}
+
 /// Arguments of `terrainmesh eval`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct EvalArgs {
@@ -196,25 +233,8 @@ pub struct EvalArgs {
     /// `Sigmas_N/`, as a drone that reports them).
     #[arg(long, default_value = "none")]
     pub sigma: SigmaUse,
-    /// Calibration only (`training/calibrate_guard.py`): run `refine` with this frame
-    /// rule ratio instead of the shipped guard's (`inf` turns the rule off).
-    #[arg(long)]
-    pub guard_max_ratio: Option<f64>,
-    /// Calibration only: run `refine` with this anchoring threshold (relative depth; 0
-    /// turns anchoring off) instead of the shipped guard's.
-    #[arg(long)]
-    pub guard_anchor_rel: Option<f64>,
-    /// Calibration only: the anchoring neighbourhood in grid spacings.
-    #[arg(long)]
-    pub guard_anchor_radius: Option<f64>,
-    /// Calibration only: also anchor vertices whose keypoints init fits within this and
-    /// the refinement fits worse (0 off).
-    #[arg(long)]
-    pub guard_anchor_worse_rel: Option<f64>,
-    /// Calibration only: anchor a keypoint-less vertex when its grid neighbours with
-    /// keypoints were all anchored with init fitting within this (0 off).
-    #[arg(long)]
-    pub guard_anchor_fill_rel: Option<f64>,
+    #[command(flatten)]
+    pub guard: GuardOverrides,
     /// Evaluate global maps instead: build one per merge strategy (stacking, the paper
     /// merge with and without fusion) from every `--every`-th keyframe with the first of
     /// `--methods`, and render each into every keyframe of the flight.
@@ -386,18 +406,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     };
     let pipelines: Vec<Pipeline> = methods
         .iter()
-        .map(|m| {
-            let guard = m.guard().map(|mut g| {
-                g.max_ratio = a.guard_max_ratio.unwrap_or(g.max_ratio);
-                let r = &mut g.anchoring;
-                r.rel = a.guard_anchor_rel.unwrap_or(r.rel);
-                r.radius_spacings = a.guard_anchor_radius.unwrap_or(r.radius_spacings);
-                r.worse_rel = a.guard_anchor_worse_rel.unwrap_or(r.worse_rel);
-                r.fill_rel = a.guard_anchor_fill_rel.unwrap_or(r.fill_rel);
-                g
-            });
-            m.pipeline_with_guard(refiner.as_ref(), guard)
-        })
+        .map(|m| m.pipeline_with_guard(refiner.as_ref(), m.guard().map(|g| a.guard.apply(g))))
         .collect::<Result<_>>()?;
     let model_grid = refiner
         .as_ref()

@@ -118,10 +118,9 @@ pub fn anchor_vertices(
             }
         }
     }
-    // Per vertex: does it have keypoints nearby, init's worst residual there, and is it
-    // anchored by its own keypoints.
-    let mut has_points = vec![false; init_mesh.vertices.len()];
-    let mut worst_of = vec![f64::INFINITY; init_mesh.vertices.len()];
+    // Per vertex: init's worst residual over its nearby keypoints (None: it has none),
+    // and whether it is anchored by its own keypoints.
+    let mut worst_of: Vec<Option<f64>> = vec![None; init_mesh.vertices.len()];
     let mut anchor = vec![false; init_mesh.vertices.len()];
     for (j, v) in init_mesh.vertices.iter().enumerate() {
         if v.z <= 0.0 {
@@ -147,17 +146,19 @@ pub fn anchor_vertices(
                 }
             }
         }
-        has_points[j] = near > 0;
-        worst_of[j] = worst_init;
-        anchor[j] = near > 0
-            && ((rule.rel > 0.0 && worst_init <= rule.rel)
-                || (worse_on && worst_init <= rule.worse_rel && worst_refined > worst_init));
+        if near == 0 {
+            continue;
+        }
+        worst_of[j] = Some(worst_init);
+        anchor[j] = (rule.rel > 0.0 && worst_init <= rule.rel)
+            || (worse_on && worst_init <= rule.worse_rel && worst_refined > worst_init);
     }
     let n = side as usize;
     if rule.fill_rel > 0.0 && n * n == anchor.len() {
-        let own = anchor.clone();
+        // Only keypoint-less vertices change here, and only vertices with keypoints are
+        // read, so the first pass's decisions are read unchanged.
         for j in 0..anchor.len() {
-            if has_points[j] || init_mesh.vertices[j].z <= 0.0 {
+            if worst_of[j].is_some() || init_mesh.vertices[j].z <= 0.0 {
                 continue;
             }
             let (r, c) = ((j / n) as i64, (j % n) as i64);
@@ -169,9 +170,9 @@ pub fn anchor_vertices(
                         continue;
                     }
                     let q = rr as usize * n + cc as usize;
-                    if has_points[q] {
+                    if let Some(worst) = worst_of[q] {
                         with_points += 1;
-                        all_anchored &= own[q] && worst_of[q] <= rule.fill_rel;
+                        all_anchored &= anchor[q] && worst <= rule.fill_rel;
                     }
                 }
             }
@@ -386,30 +387,15 @@ mod tests {
         // A spacing is 64 / 8 = 8 px; the grid reaches 2 px past each image edge and the
         // keypoints sit at pixel centres 4.5 + 8 i, so every vertex but the corner one at
         // (-2, -2) (9.2 px from the nearest) has one within a spacing.
-        let (out, n) = anchor_vertices(
-            &k,
-            &init,
-            &moved,
-            &pts,
-            &keypoint_residuals(&k, &init, &pts),
-            &[],
-            &by_init(1e-3),
-        );
+        let res_init = keypoint_residuals(&k, &init, &pts);
+        let (out, n) = anchor_vertices(&k, &init, &moved, &pts, &res_init, &[], &by_init(1e-3));
         assert_eq!(n, 80);
         let first = &init.vertices[0];
         assert_eq!(out.vertices[0], moved.vertices[0]);
         assert!((k.fx * first.x / first.z + k.cx + 2.0).abs() < 1e-9);
         assert_eq!(out.vertices[1..], init.vertices[1..]);
         assert_eq!(
-            anchor_vertices(
-                &k,
-                &init,
-                &moved,
-                &pts,
-                &keypoint_residuals(&k, &init, &pts),
-                &[],
-                &by_init(0.0)
-            ),
+            anchor_vertices(&k, &init, &moved, &pts, &res_init, &[], &by_init(0.0)),
             (moved.clone(), 0)
         );
         // One keypoint 10 % too far: init bends towards it and misfits it and its
@@ -417,16 +403,8 @@ mod tests {
         let mut bump = pts.clone();
         bump[27].depth_m = 55.0;
         let (init_b, moved_b) = init_and_lifted(&k, &bump);
-        let (out_b, n_b) = anchor_vertices(
-            &k,
-            &init_b,
-            &moved_b,
-            &bump,
-            &keypoint_residuals(&k, &init_b, &bump),
-            &[],
-            &by_init(1e-3),
-        );
         let res = keypoint_residuals(&k, &init_b, &bump);
+        let (out_b, n_b) = anchor_vertices(&k, &init_b, &moved_b, &bump, &res, &[], &by_init(1e-3));
         let free = out_b
             .vertices
             .iter()

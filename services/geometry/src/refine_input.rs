@@ -263,8 +263,7 @@ pub fn build_refine_input_in(
         resample_with(at, w, h, s, &mut image[ch * plane..(ch + 1) * plane]);
     }
     let mut channel = vec![0f32; w * h];
-    let raster = init_raster;
-    for (dst, d) in channel.iter_mut().zip(&raster.depth_m) {
+    for (dst, d) in channel.iter_mut().zip(&init_raster.depth_m) {
         *dst = (*d as f64 / scale_m) as f32;
     }
     resample_into(&channel, w, h, s, &mut image[3 * plane..4 * plane]);
@@ -296,7 +295,7 @@ pub fn build_refine_input_in(
     }
     let residual: Vec<f32> = points
         .iter()
-        .map(|p| match raster.depth_at(p.u, p.v) {
+        .map(|p| match init_raster.depth_at(p.u, p.v) {
             Some(mesh_m) => (((p.depth_m - mesh_m) / scale_m) as f32 * RESIDUAL_CHANNEL_GAIN)
                 .clamp(-RESIDUAL_CLAMP, RESIDUAL_CLAMP),
             None => 0.0,
