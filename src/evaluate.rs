@@ -166,6 +166,10 @@ pub struct GuardOverrides {
     /// the rule off).
     #[arg(long)]
     pub guard_max_ratio: Option<f64>,
+    /// Calibration only: with sigmas, keep init when the refined keypoint residual exceeds
+    /// init's by more than this many median relative sigmas (`inf` off).
+    #[arg(long)]
+    pub guard_sigma_excess_max: Option<f64>,
     /// Calibration only: the anchoring threshold (relative depth; 0 turns anchoring off).
     #[arg(long)]
     pub guard_anchor_rel: Option<f64>,
@@ -176,6 +180,10 @@ pub struct GuardOverrides {
     /// the refinement fits worse (0 off).
     #[arg(long)]
     pub guard_anchor_worse_rel: Option<f64>,
+    /// Calibration only: the worse rule applies only to keyframes whose init median
+    /// keypoint residual is at most this (`inf`: every keyframe).
+    #[arg(long)]
+    pub guard_anchor_worse_gate_rel: Option<f64>,
     /// Calibration only: anchor a keypoint-less vertex when its grid neighbours with
     /// keypoints were all anchored with init fitting within this (0 off).
     #[arg(long)]
@@ -186,10 +194,12 @@ impl GuardOverrides {
     /// `g` with every given setting replaced.
     pub fn apply(&self, mut g: RefineGuard) -> RefineGuard {
         g.max_ratio = self.guard_max_ratio.unwrap_or(g.max_ratio);
+        g.sigma_excess_max = self.guard_sigma_excess_max.unwrap_or(g.sigma_excess_max);
         let r = &mut g.anchoring;
         r.rel = self.guard_anchor_rel.unwrap_or(r.rel);
         r.radius_spacings = self.guard_anchor_radius.unwrap_or(r.radius_spacings);
         r.worse_rel = self.guard_anchor_worse_rel.unwrap_or(r.worse_rel);
+        r.worse_gate_rel = self.guard_anchor_worse_gate_rel.unwrap_or(r.worse_gate_rel);
         r.fill_rel = self.guard_anchor_fill_rel.unwrap_or(r.fill_rel);
         g
     }

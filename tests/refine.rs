@@ -208,6 +208,7 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
         max_ratio: 0.0,
         slack_rel: -1.0,
         sigma_factor: 0.0,
+        sigma_excess_max: f64::INFINITY,
         anchoring: Anchoring {
             rel: 0.0,
             ..RefineGuard::default().anchoring
@@ -225,6 +226,7 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
         max_ratio: f64::INFINITY,
         slack_rel: 0.0,
         sigma_factor: 0.0,
+        sigma_excess_max: f64::INFINITY,
         anchoring: Anchoring {
             rel: 0.0,
             ..RefineGuard::default().anchoring

@@ -8,19 +8,27 @@ anchoring rules (`--guard-anchor-rel`: the relative keypoint misfit of the initi
 mesh under which a vertex keeps its initialized position; `--guard-anchor-radius`, grid
 spacings; `--guard-anchor-worse-rel`: also where init fits within it and the refinement
 fits worse; `--guard-anchor-fill-rel`: keypoint-less vertices whose neighbours were
-anchored fitting within it) and frame-rule ratios (`--guard-max-ratio`, keep init when the
-refined keypoint residual exceeds the ratio times init's) on:
+anchored fitting within it; `--guard-anchor-worse-gate-rel`: the worse rule only on
+keyframes whose init median residual is at most it), frame-rule ratios
+(`--guard-max-ratio`, keep init when the refined keypoint residual exceeds the ratio times
+init's) and the sigma excess rule (`--guard-sigma-excess-max`: with sigmas, keep init when
+the refined residual exceeds init's by more than that many median relative sigmas) on:
 - the validation flights (`{plazanueva,procedural-21}-*`: random poses over 25-200 m and
   0-25 degrees, all noise models, both point counts, with and without sigmas), which
   measure the gain, and
 - the noiseless training flights of the real areas (`{autzen,france,delft,sevilla}-none`),
   which only check "do no harm": validation has no large flat fields with exact
   keypoints, where the network's centimetre offsets cost most (France's 2 cm init).
-The chosen setting has the best mean l2 gain over the noisy validation flights among
-those whose every noiseless flight (validation and training) stays within
-`--max-noiseless-loss` (default 2 %: a margin under the issue's 5 %, because a 5 %
-calibration gave -13 % on a test row) of init. Two evaluations at a time; standard
-library only. `TM` picks the binary (default target/release/terrainmesh).
+A setting is admissible when every noiseless flight (validation and training, with and
+without sigmas) stays within `--max-noiseless-loss` (default 2 %: a margin under the
+issue's 5 %, because a 5 % calibration gave -13 % on a test row) of init. Among the
+admissible settings whose mean l2 gain over the noisy validation flights is within
+`--gain-tolerance` points of the best (default 0: the best gain), the chosen one has the
+smallest noiseless loss (ties, to 0.1 point: the higher gain). At 0.5 it picks rel 0.001,
+worse_rel 0.003, fill_rel 0.0001 for the committed model (validation +18.4 % / -1.1 %),
+which measured no better on the test rows (stop 22's note), so the default stays 0. Two
+evaluations at a time; standard library only. `TM` picks the binary (default
+target/release/terrainmesh).
 """
 
 import argparse
@@ -31,12 +39,23 @@ import subprocess
 from concurrent.futures import ThreadPoolExecutor
 
 TM = os.environ.get("TM", "target/release/terrainmesh")
-# (anchor_rel, anchoring radius in grid spacings, frame-rule ratio, worse_rel, fill_rel)
+# (anchor_rel, anchoring radius in grid spacings, frame-rule ratio, worse_rel, fill_rel,
+#  worse_gate_rel, sigma_excess_max)
 INF = float("inf")
-GRID = [(a, 1.0, r, 0.0, 0.0) for a in (0.0, 2.5e-4, 5e-4, 1e-3, 2e-3, 4e-3) for r in (2.0, INF)]
-GRID += [(a, 2.0, INF, 0.0, 0.0) for a in (5e-4, 1e-3, 2e-3)]
-GRID += [(a, 1.0, INF, w, f) for a in (1e-3, 2e-3) for w in (0.0, 3e-3, 1e-2)
-         for f in (0.0, 1e-4, 2.5e-4, 5e-4) if (w, f) != (0.0, 0.0)]
+# The settings the previous calibrations left in contention (training/README.md has the
+# wider grids they came from: every anchor_rel from 0 to 0.004, radius 2, frame ratio 2).
+GRID = [(0.0, 1.0, INF, 0.0, 0.0, INF, INF), (1e-3, 1.0, INF, 0.0, 0.0, INF, INF),
+        (2e-3, 1.0, INF, 0.0, 0.0, INF, INF)]
+GRID += [(a, 1.0, INF, w, f, INF, INF) for a, w, f in
+         ((1e-3, 0.0, 5e-4), (1e-3, 3e-3, 1e-4), (1e-3, 1e-2, 1e-4), (2e-3, 0.0, 5e-4),
+          (2e-3, 3e-3, 5e-4), (2e-3, 1e-2, 5e-4))]
+# The worse rule only on keyframes whose keypoints look accurate (init's median residual
+# at most the gate).
+GRID += [(2e-3, 1.0, INF, w, 5e-4, gate, INF) for w in (3e-3, 1e-2, 3e-2, 1e-1)
+         for gate in (5e-4, 1e-3, 2e-3)]
+# With sigmas: keep init when the refinement leaves the keypoints by more than this many
+# of their reported sigmas (frames without sigmas are unaffected).
+GRID += [(2e-3, 1.0, INF, 0.0, 5e-4, INF, e) for e in (0.5, 1.0, 2.0, 3.0, 5.0)]
 
 
 def main():
@@ -47,6 +66,8 @@ def main():
     p.add_argument("--max-frames", type=int, default=10, help="frames per flight")
     p.add_argument("--max-noiseless-loss", type=float, default=2.0,
                    help="largest l2 loss (%%) any noiseless flight may take (a margin under the issue's 5 %%)")
+    p.add_argument("--gain-tolerance", type=float, default=0.0,
+                   help="noisy validation gain (points) traded for a smaller noiseless loss")
     a = p.parse_args()
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -57,21 +78,23 @@ def main():
     jobs = []
     for f in val + harm:
         counts = sorted(int(d.name.split("_")[1]) for d in f.glob("Pcds_*"))
-        for sigma in ("none", "given") if f in val else ("none",):
+        for sigma in ("none", "given"):
             for n in counts:
-                for anchor, radius, ratio, worse, fill in GRID:
+                for anchor, radius, ratio, worse, fill, gate, excess in GRID:
                     tag = (f"a{anchor:g}-r{ratio:g}" + ("" if radius == 1.0 else f"-d{radius:g}")
-                           + ("" if worse == 0.0 else f"-w{worse:g}") + ("" if fill == 0.0 else f"-f{fill:g}"))
+                           + ("" if worse == 0.0 else f"-w{worse:g}") + ("" if fill == 0.0 else f"-f{fill:g}")
+                           + ("" if gate == INF else f"-g{gate:g}") + ("" if excess == INF else f"-s{excess:g}"))
                     js = out / f"{f.name}-{n}-{sigma}-{tag}.json"
-                    jobs.append((f, n, sigma, (anchor, radius, ratio, worse, fill), js, f in val))
+                    jobs.append((f, n, sigma, (anchor, radius, ratio, worse, fill, gate, excess), js, f in val))
 
     def run(job):
-        f, n, sigma, (anchor, radius, ratio, worse, fill), js, _ = job
+        f, n, sigma, (anchor, radius, ratio, worse, fill, gate, excess), js, _ = job
         if not js.exists():
             cmd = [TM, "eval", "--dataset", str(f), "--methods", "init,refine", "--points", str(n),
                    "--sigma", sigma, "--max-frames", str(a.max_frames), "--guard-anchor-rel",
                    str(anchor), "--guard-anchor-radius", str(radius), "--guard-max-ratio", str(ratio),
                    "--guard-anchor-worse-rel", str(worse), "--guard-anchor-fill-rel", str(fill),
+                   "--guard-anchor-worse-gate-rel", str(gate), "--guard-sigma-excess-max", str(excess),
                    "--json", str(js)]
             if a.model:
                 cmd += ["--model", a.model]
@@ -88,24 +111,28 @@ def main():
         results.setdefault(key, {"noisy": [], "clean": []})
         name = f"{f.name} {n} pts sigma {sigma}" + ("" if is_val else " (training)")
         results[key]["noisy" if noise != "none" else "clean"].append((gain, name))
-    print("| anchor rel | radius (spacings) | frame ratio | worse rel | fill rel | noisy validation mean l2 gain | noisy worst | noiseless mean | noiseless worst |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    best = None
+    print("| anchor rel | radius (spacings) | frame ratio | worse rel | fill rel | worse gate | sigma excess | noisy validation mean l2 gain | noisy worst | noiseless mean | noiseless worst |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     mean = lambda v: sum(g for g, _ in v) / max(len(v), 1)
-    for (anchor, radius, ratio, worse, fill), r in sorted(results.items()):
+    admissible = []
+    for (anchor, radius, ratio, worse, fill, gate, excess), r in sorted(results.items()):
         mn, mc = mean(r["noisy"]), mean(r["clean"])
         wn, wc = min(r["noisy"]), min(r["clean"])
-        print(f"| {anchor:g} | {radius:g} | {ratio:g} | {worse:g} | {fill:g} | {mn:+.1f} % | {wn[0]:+.1f} % ({wn[1]}) | {mc:+.1f} % | {wc[0]:+.1f} % ({wc[1]}) |")
-        if wc[0] >= -a.max_noiseless_loss and (best is None or mn > best[0]):
-            best = (mn, anchor, radius, ratio, worse, fill)
-    if best is None:
+        print(f"| {anchor:g} | {radius:g} | {ratio:g} | {worse:g} | {fill:g} | {gate:g} | {excess:g} | {mn:+.1f} % | {wn[0]:+.1f} % ({wn[1]}) | {mc:+.1f} % | {wc[0]:+.1f} % ({wc[1]}) |")
+        if wc[0] >= -a.max_noiseless_loss:
+            admissible.append((mn, wc[0], (anchor, radius, ratio, worse, fill, gate, excess)))
+    if not admissible:
         print(f"no setting keeps every noiseless flight within {a.max_noiseless_loss:g} % of init")
-    else:
-        print(f"chosen: anchor rel {best[1]:g}, radius {best[2]:g}, max_ratio {best[3]:g}, "
-              f"worse_rel {best[4]:g}, fill_rel {best[5]:g} "
-              f"(noisy validation mean gain {best[0]:+.1f} %)")
-        print("set them in RefineGuard::default (services/geometry/src/guard.rs)")
-
+        return
+    # Do no harm first: among the admissible settings within --gain-tolerance points of the
+    # best noisy gain, the one with the smallest noiseless loss (then the higher gain).
+    top = max(mn for mn, _, _ in admissible)
+    mn, wc, best = max((x for x in admissible if x[0] >= top - a.gain_tolerance),
+                       key=lambda x: (round(x[1], 1), x[0]))
+    print(f"chosen: anchor rel {best[0]:g}, radius {best[1]:g}, max_ratio {best[2]:g}, "
+          f"worse_rel {best[3]:g}, fill_rel {best[4]:g}, worse_gate_rel {best[5]:g}, sigma_excess_max {best[6]:g} "
+          f"(noisy validation mean gain {mn:+.1f} %, best admissible {top:+.1f} %; noiseless worst {wc:+.1f} %)")
+    print("set them in RefineGuard::default (services/geometry/src/guard.rs)")
 
 if __name__ == "__main__":
     main()

@@ -7,7 +7,9 @@
 #
 #   bash training/eval_tables.sh                 # keyframes without sigmas
 #   SIGMA=given bash training/eval_tables.sh     # keyframes with their reported sigmas
-#   MODEL=path.onnx bash training/eval_tables.sh # another model
+#   MODEL=path.onnx EVAL_OUT=dir bash training/eval_tables.sh # another model
+#   GUARD_ARGS="--guard-anchor-rel 0.001" EVAL_OUT=dir bash training/eval_tables.sh
+#                                                # other guard settings (eval's --guard-* flags)
 #
 # Writes one JSON per flight under $OUT and prints a markdown table (l2 = depth L1 in m,
 # l3 = Chamfer in m^2, gain = 1 - refine / init) plus the summary the issue asks for.
@@ -17,16 +19,21 @@ DATA=${TRAINING_DATA:-training/data}
 SIGMA=${SIGMA:-none}
 OUT=${EVAL_OUT:-training/runs/eval-sigma-$SIGMA}
 TM=target/release/terrainmesh
+if [ -n "${GUARD_ARGS:-}${MODEL:-}" ] && [ -z "${EVAL_OUT:-}" ]; then
+  echo "MODEL or GUARD_ARGS need their own EVAL_OUT (the default folder caches the shipped setting's results)" >&2
+  exit 2
+fi
 mkdir -p "$OUT"
 ls -d "$DATA"/flights/test-* > "$OUT/flights.txt"
 run_one() {
-  local seq=$1 json="$OUT/$(basename "$1").json" model=()
+  local seq=$1 json="$OUT/$(basename "$1").json" model=() guard=()
   [ -n "${MODEL:-}" ] && model=(--model "$MODEL")
+  [ -n "${GUARD_ARGS:-}" ] && read -r -a guard <<< "$GUARD_ARGS"
   [ -f "$json" ] || "$TM" eval --dataset "$seq" --methods init,refine,refine_raw --points 1000 \
-    --sigma "$SIGMA" "${model[@]}" --json "$json" > /dev/null 2>&1 || echo "failed: $seq" >&2
+    --sigma "$SIGMA" "${model[@]}" "${guard[@]}" --json "$json" > /dev/null 2>&1 || echo "failed: $seq" >&2
 }
 export -f run_one
-export OUT SIGMA TM MODEL
+export OUT SIGMA TM MODEL GUARD_ARGS
 # Two flights at a time (one per core; each evaluation is single-threaded).
 xargs -P 2 -I{} bash -c 'run_one "$1"' _ {} < "$OUT/flights.txt"
 python3 - "$OUT" <<'PY'
@@ -79,7 +86,7 @@ PY
 # The committed figure only for the committed model in the default place; another model's
 # or folder's figure goes beside its JSON.
 PNG="training/docs/eval_gain_sigma_$SIGMA.png"
-[ -n "${MODEL:-}${EVAL_OUT:-}" ] && PNG="$OUT/eval_gain_sigma_$SIGMA.png"
+[ -n "${MODEL:-}${EVAL_OUT:-}${GUARD_ARGS:-}" ] && PNG="$OUT/eval_gain_sigma_$SIGMA.png"
 if [ -x training/.venv/bin/python ]; then
   training/.venv/bin/python training/plot_eval.py "$OUT" "$PNG"
 fi

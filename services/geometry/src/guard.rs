@@ -67,6 +67,11 @@ pub struct Anchoring {
     /// the refinement fits worse (its worst residual there larger than init's) is
     /// anchored too; 0 off.
     pub worse_rel: f64,
+    /// The worse rule applies only to keyframes whose keypoints look accurate: init's
+    /// median relative residual over all keypoints at most this (`INFINITY`: every
+    /// keyframe). With accurate keypoints a larger residual is a larger error; with
+    /// noisy ones the refinement rightly leaves keypoints it should not follow.
+    pub worse_gate_rel: f64,
     /// A vertex with no keypoint in its neighbourhood is anchored when at least one of
     /// its 8 grid neighbours has keypoints and every such neighbour was anchored with
     /// init fitting its keypoints within this relative depth; 0 off.
@@ -92,7 +97,9 @@ pub fn anchor_vertices(
     rule: &Anchoring,
 ) -> (TriMesh, usize) {
     let mut out = refined_mesh.clone();
-    let worse_on = rule.worse_rel > 0.0 && refined_residuals.len() == points.len();
+    let worse_on = rule.worse_rel > 0.0
+        && refined_residuals.len() == points.len()
+        && fit_of(init_residuals.to_vec()).median_rel <= rule.worse_gate_rel;
     if !(rule.rel > 0.0 || worse_on)
         || init_mesh.vertices.len() != refined_mesh.vertices.len()
         || init_residuals.len() != points.len()
@@ -197,13 +204,18 @@ pub fn anchor_vertices(
 /// The acceptance rule: keep the refined mesh iff
 /// `refined.median_rel <= max_ratio * init.median_rel + slack_rel`, or, when the keyframe
 /// reports sigmas, iff `refined.median_rel <= sigma_factor * median(sigma / depth)` (the
-/// refinement stays within what the drone says its keypoints are worth).
+/// refinement stays within what the drone says its keypoints are worth); and, when the
+/// keyframe reports sigmas, never when
+/// `refined.median_rel - init.median_rel > sigma_excess_max * median(sigma / depth)` (the
+/// refinement moved away from the keypoints by more than they are said to be off).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RefineGuard {
     pub max_ratio: f64,
     pub slack_rel: f64,
     /// 0 turns the sigma rule off.
     pub sigma_factor: f64,
+    /// `INFINITY` turns the sigma excess rule off.
+    pub sigma_excess_max: f64,
     /// After acceptance, the vertices whose nearby keypoints the initialized mesh already
     /// fits keep their initialized position ([`anchor_vertices`]).
     pub anchoring: Anchoring,
@@ -221,10 +233,12 @@ impl Default for RefineGuard {
             max_ratio: f64::INFINITY,
             slack_rel: 0.0,
             sigma_factor: 0.0,
+            sigma_excess_max: f64::INFINITY,
             anchoring: Anchoring {
                 rel: 0.002,
                 radius_spacings: 1.0,
                 worse_rel: 0.0,
+                worse_gate_rel: f64::INFINITY,
                 fill_rel: 0.0005,
             },
         }
@@ -306,15 +320,19 @@ impl RefineGuard {
                 rel.sort_by(f64::total_cmp);
                 rel[rel.len() / 2]
             });
-        let by_init = refined.median_rel <= self.max_ratio * init.median_rel + self.slack_rel;
+        // An infinite ratio is "off" even where init fits exactly (inf * 0 is NaN).
+        let by_init = self.max_ratio == f64::INFINITY
+            || refined.median_rel <= self.max_ratio * init.median_rel + self.slack_rel;
         let by_sigma = sigma_median_rel.is_some_and(|s| {
             self.sigma_factor > 0.0 && refined.median_rel <= self.sigma_factor * s
         });
+        let beyond_sigma = sigma_median_rel
+            .is_some_and(|s| refined.median_rel - init.median_rel > self.sigma_excess_max * s);
         GuardDecision {
             init,
             refined,
             sigma_median_rel,
-            accepted: by_init || by_sigma,
+            accepted: (by_init || by_sigma) && !beyond_sigma,
             anchored_vertices: 0,
         }
     }
@@ -330,6 +348,7 @@ mod tests {
             rel,
             radius_spacings: 1.0,
             worse_rel: 0.0,
+            worse_gate_rel: f64::INFINITY,
             fill_rel: 0.0,
         }
     }
@@ -559,6 +578,31 @@ mod tests {
         };
         let n_wider = anchor_vertices(&k, &init_b, &moved_b, &bump, &res_i, &res_r, &wider).1;
         assert!(by_rel < n_wider && n_wider < 81, "{by_rel} {n_wider}");
+        // The gate: the worse rule applies iff init's median residual is at most it.
+        let median = fit_of(res_i.clone()).median_rel;
+        assert!(median > 0.0);
+        for (gate, want) in [
+            (median, n_wider),
+            (f64::INFINITY, n_wider),
+            (median * (1.0 - 1e-9), by_rel),
+            (0.0, by_rel),
+        ] {
+            let gated = Anchoring {
+                worse_gate_rel: gate,
+                ..wider
+            };
+            let (out, n) = anchor_vertices(&k, &init_b, &moved_b, &bump, &res_i, &res_r, &gated);
+            let (want_mesh, _) = if want == n_wider {
+                anchor_vertices(&k, &init_b, &moved_b, &bump, &res_i, &res_r, &wider)
+            } else {
+                anchor_vertices(&k, &init_b, &moved_b, &bump, &res_i, &res_r, &by_init(1e-3))
+            };
+            assert_eq!(
+                (n, &out.vertices),
+                (want, &want_mesh.vertices),
+                "gate {gate}"
+            );
+        }
     }
 
     #[test]
@@ -610,5 +654,45 @@ mod tests {
         }
         .decide(&k, &noisy_init, &init, &noisy, None);
         assert!(!strict.accepted, "{strict:?}");
+    }
+
+    /// The sigma excess rule: exact keypoints (init fits them to 0) and a refinement 2 %
+    /// off them. A drone reporting sigma s: rejected iff 2 % > `sigma_excess_max` * s,
+    /// whatever the other rules say; without sigmas the rule has nothing to go on.
+    #[test]
+    fn sigma_excess_rejects_refinements_further_from_the_keypoints_than_their_sigmas() {
+        let (k, pts) = plane(50.0);
+        let init = Reconstructor::new()
+            .run(Method::Init { grid_n: 6 }, &k, &pts)
+            .expect("init");
+        let mut off = init.clone();
+        for v in &mut off.vertices {
+            *v *= 1.02;
+        }
+        let d0 = RefineGuard::default().decide(&k, &init, &off, &pts, None);
+        let excess = d0.refined.median_rel - d0.init.median_rel;
+        assert!((excess - 0.02).abs() < 1e-6 && d0.accepted, "{d0:?}");
+        let g = RefineGuard {
+            sigma_excess_max: 3.0,
+            ..Default::default()
+        };
+        assert!(g.decide(&k, &init, &off, &pts, None).accepted);
+        for (sigma_rel, accepted) in [
+            (0.002, false),
+            (excess / 3.0 * 0.999, false),
+            (excess / 3.0 * 1.001, true),
+            (0.05, true),
+        ] {
+            let sig: Vec<f64> = pts.iter().map(|p| sigma_rel * p.depth_m).collect();
+            let d = g.decide(&k, &init, &off, &pts, Some(&sig));
+            assert_eq!(d.accepted, accepted, "sigma {sigma_rel}: {d:?}");
+        }
+        // It overrides the sigma acceptance rule.
+        let both = RefineGuard {
+            sigma_factor: 100.0,
+            ..g
+        };
+        let sig: Vec<f64> = pts.iter().map(|p| 0.002 * p.depth_m).collect();
+        assert!(!both.decide(&k, &init, &off, &pts, Some(&sig)).accepted);
     }
 }
