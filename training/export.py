@@ -79,7 +79,8 @@ def main():
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d")
     epoch = ck["state"]["epoch"]
     best = min(ck["state"]["history"], key=lambda h: h["val_depth"])
-    model_id = f"terrainmesh-refine-v3-w{args['width']}-e{best['epoch']}-{stamp}"
+    size_tag = "" if s == 256 else f"-s{s}"
+    model_id = f"terrainmesh-refine-v3-w{args['width']}{size_tag}-e{best['epoch']}-{stamp}"
     m = onnx.load(str(out))
     props = {
         "terrainmesh.contract": CONTRACT,

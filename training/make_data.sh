@@ -27,6 +27,11 @@ DATA=${TERRAINMESH_DATA:-../shared/data}
 OUT=${TRAINING_DATA:-training/data}
 FRAMES=${TRAIN_FRAMES:-30}
 TEST_FRAMES=${TEST_FRAMES:-6}
+# Side of the exported network input (the committed model's: 256). Exports of another
+# size go to their own folder, e.g. INPUT_SIZE=224 TRAINING_EXPORTS=training/data224 (the
+# flights stay under $OUT/flights); an export of another size than INPUT_SIZE is redone.
+INPUT_SIZE=${INPUT_SIZE:-256}
+EXPORTS=${TRAINING_EXPORTS:-$OUT}
 TM=target/release/terrainmesh
 cargo build --release --bin terrainmesh
 
@@ -45,8 +50,12 @@ render() {
 }
 export_split() {
   local split=$1 name=$2 points=$3
-  if [ ! -f "$OUT/$split/$name/meta.json" ]; then
-    "$TM" dataset export-training --dataset "$OUT/flights/$name" --out "$OUT/$split/$name" --points "$points" --sigma alternate > /dev/null
+  local meta="$EXPORTS/$split/$name/meta.json"
+  # An export of another input size is made again.
+  if [ ! -f "$meta" ] || ! grep -q "\"input_size\": $INPUT_SIZE," "$meta"; then
+    rm -rf "$EXPORTS/$split/$name"
+    "$TM" dataset export-training --dataset "$OUT/flights/$name" --out "$EXPORTS/$split/$name" \
+      --points "$points" --sigma alternate --input-size "$INPUT_SIZE" > /dev/null
     echo "exported $split/$name"
   fi
 }
