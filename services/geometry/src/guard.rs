@@ -361,17 +361,27 @@ mod tests {
         (k, pts)
     }
 
-    #[test]
-    fn fit_is_relative_and_exact_on_a_plane() {
-        let (k, pts) = plane(80.0);
-        let mesh = Reconstructor::new()
+    /// [`plane`], its 6x6 init mesh and that mesh with every vertex scaled by `factor`
+    /// (each depth along its ray times `factor`).
+    fn plane_init_and_scaled(
+        depth: f64,
+        factor: f64,
+    ) -> (Intrinsics, Vec<SparsePoint>, TriMesh, TriMesh) {
+        let (k, pts) = plane(depth);
+        let init = Reconstructor::new()
             .run(Method::Init { grid_n: 6 }, &k, &pts)
             .expect("init");
-        assert!(keypoint_fit(&k, &mesh, &pts).median_rel < 1e-9);
-        let mut pushed = mesh.clone();
-        for v in &mut pushed.vertices {
-            *v *= 1.05;
+        let mut scaled = init.clone();
+        for v in &mut scaled.vertices {
+            *v *= factor;
         }
+        (k, pts, init, scaled)
+    }
+
+    #[test]
+    fn fit_is_relative_and_exact_on_a_plane() {
+        let (k, pts, mesh, pushed) = plane_init_and_scaled(80.0, 1.05);
+        assert!(keypoint_fit(&k, &mesh, &pts).median_rel < 1e-9);
         let f = keypoint_fit(&k, &pushed, &pts).median_rel;
         assert!((f - 0.05).abs() < 1e-6, "{f}");
     }
@@ -607,13 +617,8 @@ mod tests {
 
     #[test]
     fn rejects_a_refinement_that_leaves_accurate_points_and_accepts_one_within_the_noise() {
-        let (k, pts) = plane(50.0);
+        let (k, pts, init, off) = plane_init_and_scaled(50.0, 1.02);
         let rec = Reconstructor::new();
-        let init = rec.run(Method::Init { grid_n: 6 }, &k, &pts).expect("init");
-        let mut off = init.clone();
-        for v in &mut off.vertices {
-            *v *= 1.02;
-        }
         let g = RefineGuard {
             max_ratio: 1.1,
             sigma_factor: 1.0,
@@ -661,14 +666,7 @@ mod tests {
     /// whatever the other rules say; without sigmas the rule has nothing to go on.
     #[test]
     fn sigma_excess_rejects_refinements_further_from_the_keypoints_than_their_sigmas() {
-        let (k, pts) = plane(50.0);
-        let init = Reconstructor::new()
-            .run(Method::Init { grid_n: 6 }, &k, &pts)
-            .expect("init");
-        let mut off = init.clone();
-        for v in &mut off.vertices {
-            *v *= 1.02;
-        }
+        let (k, pts, init, off) = plane_init_and_scaled(50.0, 1.02);
         let d0 = RefineGuard::default().decide(&k, &init, &off, &pts, None);
         let excess = d0.refined.median_rel - d0.init.median_rel;
         assert!((excess - 0.02).abs() < 1e-6 && d0.accepted, "{d0:?}");
