@@ -52,7 +52,7 @@ pub(crate) fn bench_frame() -> (terrainmesh_dataset::layout::FrameData, Intrinsi
     (render_frame(&hf, &settings, &pose, 1), k)
 }
 
-pub fn run(json_out: bool, repeats: usize) -> Result<()> {
+pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> Result<()> {
     let (frame, k) = bench_frame();
     let sparse = &frame.sparse[0].1;
     let points = sparse_points(sparse);
@@ -81,11 +81,10 @@ pub fn run(json_out: bool, repeats: usize) -> Result<()> {
         std::hint::black_box(point_metrics(&p, &q, 0.5).ok());
     });
     // The whole worker pipeline on one PNG keyframe: decode, init, render, EDT, network,
-    // offsets, guard, colours, with the committed model on this build's backend.
+    // offsets, guard, colours, with the committed model (or `model`) on this build's
+    // backend.
     let kf = terrainmesh::drone::keyframe_from_frame(&frame, k, 1, "bench", "bench")?;
-    let refiner = std::sync::Arc::new(terrainmesh_refine::Refiner::default_model(
-        Default::default(),
-    )?);
+    let refiner = std::sync::Arc::new(crate::evaluate::load_refiner(model)?);
     let pipeline = terrainmesh_reconstruct::pipeline::Pipeline::refining(
         terrainmesh_geometry::reconstruct::Method::Init { grid_n: 32 },
         refiner.clone(),

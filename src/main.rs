@@ -151,6 +151,10 @@ enum Command {
         /// Flight sizes for `--merge`, keyframes.
         #[arg(long, value_delimiter = ',', default_value = "100,1000,5000")]
         flights: Vec<usize>,
+        /// Refinement model file (default: the committed one), e.g. to time a re-exported
+        /// graph against the committed one in the same build.
+        #[arg(long, conflicts_with = "merge")]
+        model: Option<PathBuf>,
     },
 }
 
@@ -296,11 +300,12 @@ fn main() -> Result<()> {
             repeats,
             merge,
             flights,
+            model,
         } => {
             if merge {
                 bench_merge::run(json, &flights)?
             } else {
-                bench::run(json, repeats)?
+                bench::run(json, repeats, model.as_deref())?
             }
         }
     }

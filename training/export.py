@@ -3,6 +3,16 @@ onnxruntime against PyTorch, writes the numerics fixture the Rust test compares 
 and writes the manifest beside the committed model.
 
     training/.venv/bin/python training/export.py [--run training/runs/default]
+    training/.venv/bin/python training/export.py --from-onnx services/refine/model/terrainmesh-refine.onnx
+
+The graph written is `export_graph.TractGraph`, the same function as the trained
+`RefineNet` rewritten for tract; every check compares it with the plain `RefineNet`
+(PyTorch), so the fixture's outputs are the training-time form's.
+
+`--from-onnx` re-exports a committed model's weights (read back through the warm start)
+with the current graph code, without its checkpoint: the model id, metadata and manifest
+stay, the file's hash, size and graph note change, and the fixture is not rewritten but
+checked: PyTorch on the weights read back must reproduce its stored outputs.
 """
 
 import argparse
@@ -18,7 +28,9 @@ import onnx
 import torch
 
 from terrainmesh_train.data import ExportSet
+from terrainmesh_train.export_graph import GRAPH, TractGraph
 from terrainmesh_train.model import RefineNet
+from terrainmesh_train.warm_start import load_onnx_weights, named_initializers
 
 CONTRACT = "terrainmesh-refine/3"
 NORMALIZATION = (
@@ -43,6 +55,108 @@ class Exported(torch.nn.Module):
         return out[-1] - vertices, out[0] - vertices
 
 
+def export_graph(net, example, out):
+    """Writes `TractGraph(net)` to `out` as ONNX (the committed inputs and outputs)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(
+        Exported(TractGraph(net)).eval(),
+        example,
+        str(out),
+        input_names=["image", "vertices", "camera"],
+        output_names=["offsets", "offsets_stage1"],
+        opset_version=17,
+        dynamo=False,
+        do_constant_folding=True,
+    )
+
+
+def ort_vs_torch(path, reference, batches):
+    """Largest |onnxruntime on `path` - PyTorch `reference`| over both outputs."""
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    worst = 0.0
+    with torch.no_grad():
+        for img, verts, cam in batches:
+            ref = reference(img, verts, cam)
+            got = sess.run(None, {"image": img.numpy(), "vertices": verts.numpy(), "camera": cam.numpy()})
+            for r, g in zip(ref, got):
+                worst = max(worst, float(np.abs(r.numpy() - g).max()))
+    return worst
+
+
+def fixture_inputs(fixture):
+    return tuple(torch.from_numpy(np.load(fixture / f)) for f in ("inputs.npy", "vertices.npy", "camera.npy"))
+
+
+def reexport(a):
+    """`--from-onnx`: the committed model's weights with the current graph code."""
+    src = Path(a.from_onnx)
+    src_sha = hashlib.sha256(src.read_bytes()).hexdigest()
+    old = onnx.load(str(src))
+    init = named_initializers(old)
+    meta = {p.key: p.value for p in old.metadata_props}
+    dims = [d.dim_value for d in old.graph.input[0].type.tensor_type.shape.dim]
+    width = int(meta["terrainmesh.backbone"].split("width ")[1].split(",")[0])
+    hidden = int(init["stages.0.bottleneck.bias"].shape[0])
+    net = RefineNet(torch.from_numpy(init["neighbours"].astype(np.int64)), width=width,
+                    hidden=hidden, stages=int(meta["terrainmesh.stages"]))
+    if net.backbone.stem[0].in_channels != dims[1]:
+        raise ValueError(f"{src}: {dims[1]} input channels, RefineNet has {net.backbone.stem[0].in_channels}")
+    print(load_onnx_weights(net, src))
+    net.eval()
+    reference = Exported(net).eval()
+    fixture = Path(a.fixture)
+    example = fixture_inputs(fixture)
+    # PyTorch on the weights read back must reproduce what the fixture stored at training
+    # time: otherwise this is not the same model and must not keep its id
+    with torch.no_grad():
+        got = reference(*example)
+    stored = [np.load(fixture / f) for f in ("offsets_torch.npy", "offsets_stage1_torch.npy")]
+    drift = max(float(np.abs(g.numpy() - w).max()) for g, w in zip(got, stored))
+    print(f"read-back PyTorch vs the fixture's stored outputs: max {drift:.2e}")
+    if drift > 1e-6 or (fixture / "model_id.txt").read_text().strip() != meta["terrainmesh.model_id"]:
+        raise SystemExit(f"{fixture} does not belong to {src}: re-export from the checkpoint instead")
+    old_worst = ort_vs_torch(src, reference, [example])
+    out = Path(a.out)
+    tmp = out.with_suffix(".tmp.onnx")
+    export_graph(net, example, tmp)
+    m = onnx.load(str(tmp))
+    del m.metadata_props[:]
+    for k, val_ in {**meta, "terrainmesh.graph": GRAPH}.items():
+        e = m.metadata_props.add()
+        e.key, e.value = k, val_
+    m.producer_name = old.producer_name
+    m.doc_string = old.doc_string
+    onnx.checker.check_model(m)
+    onnx.save(m, str(tmp))
+    gen = torch.Generator().manual_seed(0)
+    batches = [example] + [
+        (torch.rand(example[0].shape, generator=gen), example[1] * (1 + 0.05 * torch.randn(example[1].shape, generator=gen)),
+         example[2]) for _ in range(3)
+    ]
+    worst = ort_vs_torch(tmp, reference, batches)
+    print(f"onnxruntime on the new graph vs PyTorch: max {worst:.2e} (old graph on the fixture: {old_worst:.2e})")
+    if worst > 1e-5:
+        tmp.unlink()
+        raise SystemExit("the rewritten graph does not compute the trained function")
+    tmp.replace(out)
+    manifest_path = out.parent / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest.update({
+        "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
+        "bytes": out.stat().st_size,
+        "graph": GRAPH,
+        "onnxruntime_vs_pytorch_max_abs": worst,
+        "reexported": f"{a.command}: the same weights in the current graph; the fixture's "
+                      "stored outputs reproduced, not rewritten",
+    })
+    # the file the checkpoint's export wrote, kept through any number of re-exports
+    manifest.setdefault("checkpoint_export_sha256", src_sha)
+    manifest_path.write_text(json.dumps(manifest, indent=1) + "\n")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB), model id {meta['terrainmesh.model_id']} (re-exported)")
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--run", default="training/runs/default")
@@ -51,7 +165,13 @@ def main():
     p.add_argument("--fixture", default="services/refine/tests/fixtures/procedural",
                    help="export folder (from make_fixture.sh) to write PyTorch outputs into")
     p.add_argument("--command", default="bash training/train.sh")
+    p.add_argument("--from-onnx", default=None,
+                   help="re-export this committed model's weights with the current graph code")
     a = p.parse_args()
+    if a.from_onnx:
+        if a.command == "bash training/train.sh":
+            a.command = f"training/export.py --from-onnx {a.from_onnx}"
+        return reexport(a)
     run = Path(a.run)
     ck = torch.load(run / a.checkpoint, weights_only=False)
     args = ck["args"]
@@ -65,17 +185,7 @@ def main():
     val = ExportSet(Path(args["data"]) / "val", args["loss_size"])
     img, verts, cam, _ = val.batch([0])
     out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    torch.onnx.export(
-        model,
-        (img, verts, cam),
-        str(out),
-        input_names=["image", "vertices", "camera"],
-        output_names=["offsets", "offsets_stage1"],
-        opset_version=17,
-        dynamo=False,
-        do_constant_folding=True,
-    )
+    export_graph(net, (img, verts, cam), out)
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d")
     epoch = ck["state"]["epoch"]
     best = min(ck["state"]["history"], key=lambda h: h["val_depth"])
@@ -92,6 +202,7 @@ def main():
         + (f"warm-started from {ck['warm_start']}" if ck.get("warm_start") else "trained from scratch"),
         "terrainmesh.normalization": NORMALIZATION,
         "terrainmesh.trained_on": ", ".join(name for name, _ in ck["train_sources"]),
+        "terrainmesh.graph": GRAPH,
     }
     del m.metadata_props[:]
     for k, val_ in props.items():
@@ -107,16 +218,7 @@ def main():
     for o in m.graph.output:
         print("output", o.name, [d.dim_value for d in o.type.tensor_type.shape.dim])
 
-    import onnxruntime as ort
-
-    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-    worst = 0.0
-    with torch.no_grad():
-        for i in range(min(8, len(val))):
-            img, verts, cam, _ = val.batch([i])
-            ref = model(img, verts, cam)[0].numpy()
-            got = sess.run(None, {"image": img.numpy(), "vertices": verts.numpy(), "camera": cam.numpy()})[0]
-            worst = max(worst, float(np.abs(ref - got).max()))
+    worst = ort_vs_torch(out, model, [val.batch([i])[:3] for i in range(min(8, len(val)))])
     print(f"onnxruntime vs PyTorch on 8 validation samples: max |offset difference| {worst:.2e} (units of the depth scale)")
 
     fixture = Path(a.fixture)
@@ -163,6 +265,7 @@ def main():
         },
         "history": hist,
         "onnxruntime_vs_pytorch_max_abs": worst,
+        "graph": GRAPH,
         "normalization": NORMALIZATION,
     }
     (out.parent / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")

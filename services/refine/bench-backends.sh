@@ -4,6 +4,7 @@
 # run back to back, then their frame_ms / network_ms and the tract / ONNX Runtime ratios.
 #
 #   bash services/refine/bench-backends.sh [REPEATS]
+#   MODEL=path/to/other.onnx bash services/refine/bench-backends.sh   # another model file
 #
 # The onnxruntime build goes to target/ort (it cannot share target/release: the two
 # features are exclusive). The ONNX Runtime library comes from ORT_DYLIB_PATH, else from
@@ -25,8 +26,10 @@ fi
 export ORT_DYLIB_PATH
 cargo build --release --bin terrainmesh
 cargo build --release --no-default-features --features onnxruntime --target-dir target/ort --bin terrainmesh
-target/release/terrainmesh bench --json --repeats "$REPEATS" > "$OUT/tract.json"
-target/ort/release/terrainmesh bench --json --repeats "$REPEATS" > "$OUT/onnxruntime.json"
+MODEL_ARGS=()
+[ -n "${MODEL:-}" ] && MODEL_ARGS=(--model "$MODEL")
+target/release/terrainmesh bench --json --repeats "$REPEATS" "${MODEL_ARGS[@]}" > "$OUT/tract.json"
+target/ort/release/terrainmesh bench --json --repeats "$REPEATS" "${MODEL_ARGS[@]}" > "$OUT/onnxruntime.json"
 python3 - "$OUT" "$ORT_DYLIB_PATH" <<'PY'
 import json, pathlib, sys
 out = pathlib.Path(sys.argv[1])

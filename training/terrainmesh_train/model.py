@@ -130,7 +130,12 @@ class RefineStage(nn.Module):
         nn.init.zeros_(self.offset.bias)
 
     def forward(self, feats, pos, prev, neighbours):
-        h = torch.relu(self.bottleneck(feats))
+        return self.after_bottleneck(self.bottleneck(feats), pos, prev, neighbours)
+
+    def after_bottleneck(self, pre, pos, prev, neighbours):
+        """Everything after the bottleneck's linear map (`pre` [B, V, hidden], before its
+        ReLU): the export's graph (export_graph.py) computes `pre` another way."""
+        h = torch.relu(pre)
         x = torch.cat([h, pos] + ([prev] if prev is not None else []), dim=-1)
         for g in self.gconvs:
             h = torch.relu(g(x, neighbours))

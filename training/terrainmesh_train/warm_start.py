@@ -22,6 +22,19 @@ def _initializers(model):
     return {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
 
 
+def module_path(name):
+    """An initializer's `RefineNet` parameter path: the exporter's wrappers add one `net.`
+    (plain graph) or two (`export_graph.TractGraph`) in front."""
+    while name.startswith("net."):
+        name = name[len("net."):]
+    return name
+
+
+def named_initializers(model):
+    """The named (not folded) initializers by `RefineNet` path, e.g. `neighbours`."""
+    return {module_path(k): v for k, v in _initializers(model).items() if k.startswith("net.")}
+
+
 def _conv_modules(net):
     """Conv2d modules in the order the forward pass runs them, each with its BatchNorm."""
     convs = []
@@ -55,8 +68,13 @@ def load_onnx_weights(net, path):
     init = _initializers(model)
     conv_nodes = [n for n in model.graph.node if n.op_type == "Conv"]
     convs = _conv_modules(net)
-    if len(conv_nodes) != len(convs):
-        raise ValueError(f"{path}: {len(conv_nodes)} Conv nodes, the network has {len(convs)}")
+    levels = len(net.backbone.channels)
+    # A TractGraph export (export_graph.py) adds one 1x1 convolution per stage and level
+    # after the backbone's: the bottleneck's columns for that level
+    projections = conv_nodes[len(convs):]
+    if len(projections) not in (0, levels * len(net.stages)):
+        raise ValueError(f"{path}: {len(conv_nodes)} Conv nodes, the network has {len(convs)} "
+                         f"(+ {levels * len(net.stages)} in the exported graph's form)")
     for node, (conv, bn) in zip(conv_nodes, convs):
         w = torch.from_numpy(init[node.input[1]].copy())
         b = torch.from_numpy(init[node.input[2]].copy())
@@ -71,8 +89,20 @@ def load_onnx_weights(net, path):
         bn.bias.copy_(b)
         bn.running_mean.zero_()
         bn.running_var.fill_(1.0 - bn.eps)
-    matmuls = [n for n in model.graph.node if n.op_type == "MatMul" and n.input[1] in init]
     linears = _linear_modules(net)
+    if projections:
+        for i, stage in enumerate(net.stages):
+            parts = []
+            for level, node in enumerate(projections[i * levels : (i + 1) * levels]):
+                w = torch.from_numpy(init[node.input[1]].copy())
+                want = (stage.bottleneck.out_features, net.backbone.channels[level], 1, 1)
+                if tuple(w.shape) != want:
+                    raise ValueError(f"{node.name}: weight {tuple(w.shape)}, stage {i} level {level} needs {want}")
+                parts.append(w[:, :, 0, 0])
+            stage.bottleneck.weight.copy_(torch.cat(parts, dim=1))
+        bottlenecks = {id(stage.bottleneck) for stage in net.stages}
+        linears = [lin for lin in linears if id(lin) not in bottlenecks]
+    matmuls = [n for n in model.graph.node if n.op_type == "MatMul" and n.input[1] in init]
     if len(matmuls) != len(linears):
         raise ValueError(f"{path}: {len(matmuls)} weight MatMuls, the network has {len(linears)}")
     for node, lin in zip(matmuls, linears):
@@ -82,12 +112,13 @@ def load_onnx_weights(net, path):
         lin.weight.copy_(w)
     names = dict(net.named_parameters())
     biases = 0
-    for name, value in init.items():
-        if name.startswith("net.") and name.endswith(".bias"):
-            names[name[len("net."):]].copy_(torch.from_numpy(value.copy()))
+    for name, value in named_initializers(model).items():
+        if name.endswith(".bias"):
+            names[name].copy_(torch.from_numpy(value.copy()))
             biases += 1
     meta = {p.key: p.value for p in model.metadata_props}
-    return f"{meta.get('terrainmesh.model_id', path)}: {len(convs)} convs, {len(linears)} linears, {biases} biases"
+    form = f", bottlenecks from {len(projections)} level convolutions" if projections else ""
+    return f"{meta.get('terrainmesh.model_id', path)}: {len(convs)} convs, {len(linears)} linears, {biases} biases{form}"
 
 
 def freeze_batchnorm(net):

@@ -12,23 +12,22 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import torch
-from onnx import numpy_helper
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from terrainmesh_train.model import RefineNet  # noqa: E402
-from terrainmesh_train.warm_start import freeze_batchnorm, load_onnx_weights  # noqa: E402
+from terrainmesh_train.warm_start import freeze_batchnorm, load_onnx_weights, named_initializers  # noqa: E402
 
 
 def main():
     path = sys.argv[1] if len(sys.argv) > 1 else "services/refine/model/terrainmesh-refine.onnx"
     m = onnx.load(path)
-    init = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
+    init = named_initializers(m)
     meta = {p.key: p.value for p in m.metadata_props}
     dims = [d.dim_value for d in m.graph.input[0].type.tensor_type.shape.dim]
     channels, size = dims[1], dims[2]
     width = int(meta["terrainmesh.backbone"].split("width ")[1].split(",")[0])
     stages = int(meta["terrainmesh.stages"])
-    nbrs = torch.from_numpy(init["net.neighbours"].astype(np.int64))
+    nbrs = torch.from_numpy(init["neighbours"].astype(np.int64))
     net = RefineNet(nbrs, width=width, hidden=32, stages=stages)
     net.backbone.stem[0] = torch.nn.Conv2d(channels + 1, width, 7, 2, 3, bias=False)
     print(load_onnx_weights(net, path))

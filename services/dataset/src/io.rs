@@ -39,7 +39,7 @@ where
 
 /// Reads an RGB image (any PNG/JPEG colour type is converted to RGB8).
 pub fn read_rgb(path: &Path) -> Result<Image<u8>, DatasetError> {
-    let img = open(path)?.to_rgb8();
+    let img = open(path)?.into_rgb8();
     let (w, h) = img.dimensions();
     Ok(Image::from_vec(w, h, 3, img.into_raw())?)
 }
@@ -64,7 +64,7 @@ pub fn read_depth(path: &Path) -> Result<DepthImage, DatasetError> {
             ),
         });
     }
-    let img = img.to_luma16();
+    let img = img.into_luma16();
     let (w, h) = img.dimensions();
     let data = img
         .into_raw()
@@ -95,7 +95,7 @@ pub fn write_depth(path: &Path, depth: &DepthImage) -> Result<(), DatasetError> 
 
 /// Reads an 8-bit label image (class ids).
 pub fn read_labels(path: &Path) -> Result<Image<u8>, DatasetError> {
-    let img = open(path)?.to_luma8();
+    let img = open(path)?.into_luma8();
     let (w, h) = img.dimensions();
     Ok(Image::from_vec(w, h, 1, img.into_raw())?)
 }

@@ -7,42 +7,54 @@ use crate::Image;
 const INF: f64 = 1e20;
 
 /// 1-D squared distance transform of `f` (seeds 0, others `INF`) into `d`.
-fn dt_1d(f: &[f64], d: &mut [f64], v: &mut [usize], z: &mut [f64]) {
+///
+/// The lower envelope of the parabolas `(x - p)^2 + f[p]` over the finite `f[p]` (an
+/// `INF` one is never the lowest at any pixel while a finite one exists, and a row of
+/// `INF` only happens without seeds, which `squared_edt` answers before). Every `f` here
+/// is a squared pixel distance, an integer, so the envelope's breakpoints are kept as
+/// fractions `z_num / z_den` and compared by cross-multiplication: exact in `f64` (the
+/// products stay below 2^53 for images up to 2^17 pixels a side), and without the
+/// division per step that dominated the EDT.
+fn dt_1d(f: &[f64], d: &mut [f64], v: &mut [usize], z_num: &mut [f64], z_den: &mut [f64]) {
     let n = f.len();
-    if n == 0 {
+    let Some(first) = f.iter().position(|x| *x < INF) else {
+        d.copy_from_slice(f);
         return;
-    }
+    };
     let mut k = 0usize;
-    v[0] = 0;
-    z[0] = -INF;
-    z[1] = INF;
-    for q in 1..n {
-        let mut s;
+    v[0] = first;
+    z_num[0] = -INF;
+    z_den[0] = 1.0;
+    z_num[1] = INF;
+    z_den[1] = 1.0;
+    for q in first + 1..n {
+        if f[q] >= INF {
+            continue;
+        }
+        let fq = f[q] + (q * q) as f64;
+        let (mut num, mut den);
         loop {
             let p = v[k];
-            s = ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64))
-                / (2.0 * q as f64 - 2.0 * p as f64);
-            if s <= z[k] && k > 0 {
+            num = fq - (f[p] + (p * p) as f64);
+            den = 2.0 * (q - p) as f64;
+            // s = num / den <= z[k], both denominators positive
+            if k > 0 && num * z_den[k] <= z_num[k] * den {
                 k -= 1;
             } else {
                 break;
             }
         }
-        if s <= z[k] {
-            // k == 0 and the new parabola dominates everywhere.
-            v[0] = q;
-            z[0] = -INF;
-            z[1] = INF;
-            continue;
-        }
         k += 1;
         v[k] = q;
-        z[k] = s;
-        z[k + 1] = INF;
+        z_num[k] = num;
+        z_den[k] = den;
+        z_num[k + 1] = INF;
+        z_den[k + 1] = 1.0;
     }
     k = 0;
     for q in 0..n {
-        while z[k + 1] < q as f64 {
+        // z[k + 1] < q
+        while z_num[k + 1] < q as f64 * z_den[k + 1] {
             k += 1;
         }
         let p = v[k];
@@ -90,10 +102,11 @@ pub fn squared_edt(seeds: &[bool], width: usize, height: usize) -> Vec<f64> {
     // Horizontal pass.
     let mut d = vec![0.0; width];
     let mut v = vec![0usize; width];
-    let mut z = vec![0.0; width + 1];
+    let mut z_num = vec![0.0; width + 1];
+    let mut z_den = vec![0.0; width + 1];
     for r in 0..height {
         let row = &mut grid[r * width..(r + 1) * width];
-        dt_1d(row, &mut d, &mut v, &mut z);
+        dt_1d(row, &mut d, &mut v, &mut z_num, &mut z_den);
         row.copy_from_slice(&d);
     }
     grid
@@ -135,6 +148,9 @@ mod tests {
             (1, 17, 2),
             (40, 1, 3),
             (30, 30, 1),
+            (200, 150, 300),
+            (512, 7, 4),
+            (7, 512, 4),
         ] {
             let mut seeds = vec![false; w * h];
             let mut pts = Vec::new();
