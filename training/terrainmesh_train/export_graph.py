@@ -14,7 +14,7 @@ The rewrites, each exact in real arithmetic (float32 results differ by rounding 
 - **zero-padding masks by arithmetic.** For an integer-valued corner coordinate q on an
   axis of n pixels, clamp(q + 1, 0, 1) * clamp(n - q, 0, 1) is 1 inside and 0 outside:
   the same 0/1 as the comparisons, And and Cast of `sample_bilinear`, in fewer and
-  fusable operators.
+  fusable operators (`sample_bilinear(..., arithmetic_masks=True)`).
 - **separable stem max-pool.** MaxPool(3, stride 2, pad 1) = a 3x1/2 pool, then a 1x3/2
   pool (a maximum over a box is the maximum of the row maxima; both pad with -inf).
 """
@@ -23,39 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .model import project
-
-
-def _inside(q, n):
-    """1 where the integer-valued coordinate q is in [0, n - 1], else 0 (same dtype)."""
-    return (q + 1).clamp(0, 1) * (n - q).clamp(0, 1)
-
-
-def sample_bilinear_masked(feat, uv):
-    """`model.sample_bilinear` with arithmetic zero-padding masks: [B, V, C]."""
-    b, c, h, w = feat.shape
-    x = uv[..., 0] * w - 0.5
-    y = uv[..., 1] * h - 0.5
-    x0 = torch.floor(x)
-    y0 = torch.floor(y)
-    fx = x - x0
-    fy = y - y0
-    flat = feat.flatten(2).transpose(1, 2).reshape(b * h * w, c)
-    base = (torch.arange(b, device=feat.device) * (h * w)).view(b, 1)
-    mx = (_inside(x0, w), _inside(x0 + 1, w))
-    my = (_inside(y0, h), _inside(y0 + 1, h))
-    out = 0.0
-    for dx, dy, wt in (
-        (0, 0, (1 - fx) * (1 - fy)),
-        (1, 0, fx * (1 - fy)),
-        (0, 1, (1 - fx) * fy),
-        (1, 1, fx * fy),
-    ):
-        xi = x0 + dx
-        yi = y0 + dy
-        idx = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1)).long() + base
-        out = out + flat[idx] * (wt * (mx[dx] * my[dy])).unsqueeze(-1)
-    return out
+from .model import project, sample_bilinear
 
 
 class SeparableMaxPool(nn.Module):
@@ -92,7 +60,7 @@ class TractGraph(nn.Module):
             for m in fmaps:
                 c = m.shape[1]
                 weight = stage.bottleneck.weight[:, start : start + c, None, None]
-                pre = pre + sample_bilinear_masked(F.conv2d(m, weight), uv)
+                pre = pre + sample_bilinear(F.conv2d(m, weight), uv, arithmetic_masks=True)
                 start += c
             off, prev = stage.after_bottleneck(pre, v, prev, net.neighbours)
             v = v + off

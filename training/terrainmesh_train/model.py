@@ -63,9 +63,18 @@ class Backbone(nn.Module):
         return feats
 
 
-def sample_bilinear(feat, uv):
+def _inside(q, n):
+    """1 where the integer-valued coordinate q is in [0, n - 1], else 0 (same dtype)."""
+    return (q + 1).clamp(0, 1) * (n - q).clamp(0, 1)
+
+
+def sample_bilinear(feat, uv, arithmetic_masks=False):
     """Samples `feat` [B, C, H, W] at `uv` [B, V, 2] (fractions of the image width and
-    height, pixel centres at (c + 0.5) / W) bilinearly with zero padding: [B, V, C]."""
+    height, pixel centres at (c + 0.5) / W) bilinearly with zero padding: [B, V, C].
+
+    `arithmetic_masks` (the exported graph, export_graph.py): the zero-padding masks as
+    clamp(q + 1, 0, 1) * clamp(n - q, 0, 1) of the integer corner coordinate q instead of
+    comparisons, And and Cast. Same 0/1 values, fewer and fusable operators for tract."""
     b, c, h, w = feat.shape
     x = uv[..., 0] * w - 0.5
     y = uv[..., 1] * h - 0.5
@@ -75,6 +84,9 @@ def sample_bilinear(feat, uv):
     fy = y - y0
     flat = feat.flatten(2).transpose(1, 2).reshape(b * h * w, c)
     base = (torch.arange(b, device=feat.device) * (h * w)).view(b, 1)
+    if arithmetic_masks:
+        mx = (_inside(x0, w), _inside(x0 + 1, w))
+        my = (_inside(y0, h), _inside(y0 + 1, h))
     out = 0.0
     for dx, dy, wt in (
         (0, 0, (1 - fx) * (1 - fy)),
@@ -84,9 +96,13 @@ def sample_bilinear(feat, uv):
     ):
         xi = x0 + dx
         yi = y0 + dy
-        inside = (xi >= 0) & (xi <= w - 1) & (yi >= 0) & (yi <= h - 1)
-        idx = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1)).long() + base
-        out = out + flat[idx] * (wt * inside.to(wt.dtype)).unsqueeze(-1)
+        if arithmetic_masks:
+            idx = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1)).long() + base
+            out = out + flat[idx] * (wt * (mx[dx] * my[dy])).unsqueeze(-1)
+        else:
+            inside = (xi >= 0) & (xi <= w - 1) & (yi >= 0) & (yi <= h - 1)
+            idx = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1)).long() + base
+            out = out + flat[idx] * (wt * inside.to(wt.dtype)).unsqueeze(-1)
     return out
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from terrainmesh_train.export_graph import TractGraph, sample_bilinear_masked  # noqa: E402
+from terrainmesh_train.export_graph import TractGraph  # noqa: E402
 from terrainmesh_train.model import RefineNet, neighbour_table, sample_bilinear  # noqa: E402
 
 
@@ -62,7 +62,7 @@ def main():
     # and the masked sampling alone, exactly (same weights, same indices, same order)
     feat = torch.randn(2, 8, 16, 16)
     uv = torch.rand(2, 500, 2) * 1.6 - 0.3
-    exact = float((sample_bilinear_masked(feat, uv) - sample_bilinear(feat, uv)).abs().max())
+    exact = float((sample_bilinear(feat, uv, arithmetic_masks=True) - sample_bilinear(feat, uv)).abs().max())
     print(f"TractGraph vs RefineNet: max |vertex difference| {worst:.2e} (largest offset {scale:.2e}, "
           f"{outside:.0%} of the vertices outside the image); masked sampling: {exact:.1e}")
     assert outside > 0.1, "the test must reach the zero padding"
