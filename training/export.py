@@ -164,14 +164,16 @@ def main():
     p.add_argument("--out", default="services/refine/model/terrainmesh-refine.onnx")
     p.add_argument("--fixture", default="services/refine/tests/fixtures/procedural",
                    help="export folder (from make_fixture.sh) to write PyTorch outputs into")
-    p.add_argument("--command", default="bash training/train.sh")
+    p.add_argument("--command", default=None,
+                   help="the command to record in the manifest (default: the training "
+                        "command, or this re-export)")
     p.add_argument("--from-onnx", default=None,
                    help="re-export this committed model's weights with the current graph code")
     a = p.parse_args()
     if a.from_onnx:
-        if a.command == "bash training/train.sh":
-            a.command = f"training/export.py --from-onnx {a.from_onnx}"
+        a.command = a.command or f"training/export.py --from-onnx {a.from_onnx}"
         return reexport(a)
+    a.command = a.command or "bash training/train.sh"
     run = Path(a.run)
     ck = torch.load(run / a.checkpoint, weights_only=False)
     args = ck["args"]

@@ -96,12 +96,11 @@ def sample_bilinear(feat, uv, arithmetic_masks=False):
     ):
         xi = x0 + dx
         yi = y0 + dy
+        idx = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1)).long() + base
         if arithmetic_masks:
-            idx = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1)).long() + base
             out = out + flat[idx] * (wt * (mx[dx] * my[dy])).unsqueeze(-1)
         else:
             inside = (xi >= 0) & (xi <= w - 1) & (yi >= 0) & (yi <= h - 1)
-            idx = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1)).long() + base
             out = out + flat[idx] * (wt * inside.to(wt.dtype)).unsqueeze(-1)
     return out
 

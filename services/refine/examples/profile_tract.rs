@@ -62,7 +62,7 @@ fn main() -> Result<()> {
         .next()
         .unwrap_or_else(|| "services/refine/model/terrainmesh-refine.onnx".into());
     let runs: usize = match args.next() {
-        Some(s) => s.parse().context("RUNS must be a number")?,
+        Some(s) => s.parse::<usize>().context("RUNS must be a number")?.max(1),
         None => 20,
     };
     let model = tract_onnx::onnx()
@@ -80,7 +80,7 @@ fn main() -> Result<()> {
         state.run(inputs.clone())?;
     }
     let mut wall: Vec<f64> = Vec::with_capacity(runs);
-    for _ in 0..runs.max(1) {
+    for _ in 0..runs {
         let t = Instant::now();
         state.run(inputs.clone())?;
         wall.push(t.elapsed().as_secs_f64() * 1e3);
@@ -93,11 +93,11 @@ fn main() -> Result<()> {
         wall.len()
     );
     let mut per_node: BTreeMap<usize, (String, String, f64)> = BTreeMap::new();
-    for _ in 0..runs.max(1) {
+    for _ in 0..runs {
         state.run_plan_with_eval(inputs.clone(), |ctx, op_state, node, input| {
             let t = Instant::now();
             let r = tract_onnx::tract_core::plan::eval(ctx, op_state, node, input);
-            let ms = t.elapsed().as_secs_f64() * 1e3 / runs.max(1) as f64;
+            let ms = t.elapsed().as_secs_f64() * 1e3 / runs as f64;
             per_node
                 .entry(node.id)
                 .or_insert_with(|| (node.op().name().to_string(), node.name.clone(), 0.0))
