@@ -92,9 +92,14 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
     )?;
     pipeline.run(&kf)?;
     let frame_repeats = repeats.clamp(1, 20);
+    // Each run's stage timings too, for the per-stage medians.
+    let mut stage_runs: Vec<Vec<terrainmesh_geometry::keyframe::StageTiming>> = Vec::new();
     let frame_ms = median_ms(frame_repeats, || {
-        std::hint::black_box(pipeline.run(&kf).ok());
+        if let Ok(out) = std::hint::black_box(pipeline.run(&kf)) {
+            stage_runs.push(out.timings);
+        }
     });
+    let frame_stages_ms = stage_medians(&stage_runs);
     // Its two refinement parts alone: the network's input tensor (resampled image, init
     // depth, EDT, sigma and disagreement channels) and one network run on it.
     let input_size = refiner.contract().input_size;
@@ -111,6 +116,14 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
     });
     let network_ms = median_ms(frame_repeats, || {
         std::hint::black_box(refiner.run(&input).ok());
+    });
+    // The refinement guard as the worker runs it (fit of both meshes at the keypoints,
+    // anchoring), on the init raster the network's input was built from.
+    let init_raster = terrainmesh_geometry::raster::rasterize_depth(&k, &mesh);
+    let refined = refiner.refine_mesh_in(&k, &frame.rgb, &mesh, &init_raster, &points, None)?;
+    let guard = terrainmesh_geometry::guard::RefineGuard::default();
+    let guard_ms = median_ms(repeats, || {
+        std::hint::black_box(guard.apply(&k, &mesh, &init_raster, &refined, &points, None));
     });
     // Non-rigid CPD on the fixture's point sets (tests/fixtures/cpd: the same sets pycpd
     // registered; its script prints pycpd's time on them).
@@ -189,6 +202,8 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
         frame_key: frame_ms,
         network_key: network_ms,
         "refine_input_ms": refine_input_ms,
+        "guard_ms": guard_ms,
+        "frame_stages_ms": frame_stages_ms.iter().map(|(name, ms)| json!({"stage": name, "ms": ms})).collect::<Vec<_>>(),
         "model": refiner.model_id(),
         "backend": terrainmesh_refine::backend_name(),
         "init_ms": init_ms,
@@ -237,12 +252,37 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
             terrainmesh_refine::backend_name()
         );
         println!(
+            "guard_ms   {guard_ms:8.3}  (the refinement guard: both meshes' keypoint fit, anchoring)"
+        );
+        for (name, ms) in &frame_stages_ms {
+            println!("  stage {name:<8} {ms:8.3}  (median over the frame runs)");
+        }
+        println!(
             "{frame_key:<10} {frame_ms:8.3}  (whole worker pipeline, 512x512 PNG keyframe, model {}, {} backend, median of {frame_repeats})",
             refiner.model_id(),
             terrainmesh_refine::backend_name()
         );
     }
     Ok(())
+}
+
+/// Per stage (in pipeline order), the median of its duration over `runs`, milliseconds.
+fn stage_medians(runs: &[Vec<terrainmesh_geometry::keyframe::StageTiming>]) -> Vec<(String, f64)> {
+    let Some(first) = runs.first() else {
+        return Vec::new();
+    };
+    first
+        .iter()
+        .enumerate()
+        .map(|(i, stage)| {
+            let mut t: Vec<f64> = runs
+                .iter()
+                .filter_map(|run| run.get(i).map(|s| s.duration_ms))
+                .collect();
+            t.sort_unstable_by(f64::total_cmp);
+            (stage.stage.clone(), t[t.len() / 2])
+        })
+        .collect()
 }
 
 /// `src` repeated to fill `width` x `height` (RGB8): camera-sized content for benchmarks.

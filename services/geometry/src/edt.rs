@@ -18,7 +18,8 @@ const INF: f64 = 1e20;
 fn dt_1d(f: &[f64], d: &mut [f64], v: &mut [usize], z_num: &mut [f64], z_den: &mut [f64]) {
     let n = f.len();
     let Some(first) = f.iter().position(|x| *x < INF) else {
-        d.copy_from_slice(f);
+        // No parabola in this line (every column's seeds beyond the limit).
+        d.fill(f64::INFINITY);
         return;
     };
     let mut k = 0usize;
@@ -70,33 +71,44 @@ fn dt_1d(f: &[f64], d: &mut [f64], v: &mut [usize], z_num: &mut [f64], z_den: &m
 /// in the same column, found with two linear scans; the second (horizontal) pass is the
 /// lower envelope of parabolas.
 pub fn squared_edt(seeds: &[bool], width: usize, height: usize) -> Vec<f64> {
+    squared_edt_within(seeds, width, height, f64::INFINITY)
+}
+
+/// [`squared_edt`] for a caller that only tells distances below `limit_px` apart: exact
+/// wherever the distance is less than `limit_px`, and elsewhere some value at least
+/// `limit_px^2` (`f64::INFINITY` where no seed is within `limit_px` rows of any pixel
+/// of the row). A seed whose column distance is `limit_px` or more cannot be the nearest
+/// of a pixel nearer than that, so the horizontal pass leaves those parabolas out: with
+/// sparse seeds most of them.
+pub fn squared_edt_within(seeds: &[bool], width: usize, height: usize, limit_px: f64) -> Vec<f64> {
     if !seeds.iter().any(|s| *s) {
         return vec![f64::INFINITY; width * height];
     }
     // Vertical pass, row by row so memory is read sequentially: distance (in rows) to the
-    // nearest seed above, then below.
+    // nearest seed above (kept in `grid`), then below, and the square of the smaller.
     let far = (width + height) as f64;
-    let mut up = vec![far; width * height];
-    for r in 0..height {
-        for c in 0..width {
-            let i = r * width + c;
-            up[i] = if seeds[i] {
-                0.0
-            } else if r > 0 {
-                up[i - width] + 1.0
-            } else {
-                far
-            };
+    let mut grid = vec![far; width * height];
+    let mut above = vec![far; width];
+    for (row_seeds, row) in seeds.chunks_exact(width).zip(grid.chunks_exact_mut(width)) {
+        for ((seed, a), g) in row_seeds.iter().zip(&mut above).zip(row) {
+            *a = if *seed { 0.0 } else { *a + 1.0 };
+            *g = *a;
         }
     }
-    let mut grid = vec![0.0f64; width * height];
     let mut below = vec![far; width];
-    for r in (0..height).rev() {
-        for c in 0..width {
-            let i = r * width + c;
-            below[c] = if seeds[i] { 0.0 } else { below[c] + 1.0 };
-            let d = up[i].min(below[c]);
-            grid[i] = if d >= far { INF } else { d * d };
+    for (row_seeds, row) in seeds
+        .chunks_exact(width)
+        .zip(grid.chunks_exact_mut(width))
+        .rev()
+    {
+        for ((seed, b), g) in row_seeds.iter().zip(&mut below).zip(row) {
+            *b = if *seed { 0.0 } else { *b + 1.0 };
+            let d = g.min(*b);
+            *g = if d >= far || d >= limit_px {
+                INF
+            } else {
+                d * d
+            };
         }
     }
     // Horizontal pass.
@@ -139,6 +151,31 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
+    /// `count` random seed pixels of a `w x h` image (repeats allowed), and their (row,
+    /// column) list.
+    fn random_seeds(
+        rng: &mut impl Rng,
+        w: usize,
+        h: usize,
+        count: usize,
+    ) -> (Vec<bool>, Vec<(f64, f64)>) {
+        let mut seeds = vec![false; w * h];
+        let mut pts = Vec::new();
+        for _ in 0..count {
+            let (r, c) = (rng.random_range(0..h), rng.random_range(0..w));
+            seeds[r * w + c] = true;
+            pts.push((r as f64, c as f64));
+        }
+        (seeds, pts)
+    }
+
+    /// The squared distance from pixel (r, c) to the nearest of `pts`, by trying them all.
+    fn brute_force(pts: &[(f64, f64)], r: usize, c: usize) -> f64 {
+        pts.iter()
+            .map(|(pr, pc)| (pr - r as f64).powi(2) + (pc - c as f64).powi(2))
+            .fold(f64::INFINITY, f64::min)
+    }
+
     #[test]
     fn matches_brute_force() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
@@ -152,23 +189,45 @@ mod tests {
             (512, 7, 4),
             (7, 512, 4),
         ] {
-            let mut seeds = vec![false; w * h];
-            let mut pts = Vec::new();
-            for _ in 0..count {
-                let (r, c) = (rng.random_range(0..h), rng.random_range(0..w));
-                seeds[r * w + c] = true;
-                pts.push((r as f64, c as f64));
-            }
+            let (seeds, pts) = random_seeds(&mut rng, w, h, count);
             let got = squared_edt(&seeds, w, h);
             for r in 0..h {
                 for c in 0..w {
-                    let brute = pts
-                        .iter()
-                        .map(|(pr, pc)| (pr - r as f64).powi(2) + (pc - c as f64).powi(2))
-                        .fold(f64::INFINITY, f64::min);
+                    let brute = brute_force(&pts, r, c);
                     assert_eq!(got[r * w + c], brute, "at ({r}, {c}) of {w}x{h}");
                 }
             }
+        }
+    }
+
+    /// Within the limit the distances are exact; beyond it they are at least the limit
+    /// (squared), including lines that keep no parabola at all.
+    #[test]
+    fn within_a_limit_is_exact_below_it() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for &(w, h, count, limit) in &[
+            (64usize, 48usize, 12usize, 6.0f64),
+            (120, 90, 40, 9.5),
+            (200, 150, 60, 20.0),
+            (33, 70, 1, 3.0),
+            (50, 50, 5, 1.0),
+        ] {
+            let (seeds, pts) = random_seeds(&mut rng, w, h, count);
+            let got = squared_edt_within(&seeds, w, h, limit);
+            let mut beyond = 0;
+            for r in 0..h {
+                for c in 0..w {
+                    let brute = brute_force(&pts, r, c);
+                    let g = got[r * w + c];
+                    if brute < limit * limit {
+                        assert_eq!(g, brute, "at ({r}, {c}) of {w}x{h}, limit {limit}");
+                    } else {
+                        assert!(g >= limit * limit, "at ({r}, {c}): {g} < {limit}^2");
+                        beyond += 1;
+                    }
+                }
+            }
+            assert!(beyond > 0, "{w}x{h}: the limit never mattered");
         }
     }
 

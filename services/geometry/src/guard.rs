@@ -10,7 +10,7 @@
 //! Everything is relative (residual / depth), so the decision does not depend on the
 //! altitude.
 
-use crate::raster::{Raster, rasterize};
+use crate::raster::{DepthRaster, depths_at_pixels};
 use crate::{Intrinsics, SparsePoint, TriMesh};
 
 /// How well a mesh fits the keypoints.
@@ -37,20 +37,30 @@ fn fit_of(mut rel: Vec<f64>) -> KeypointFit {
 }
 
 /// Per keypoint, `|mesh depth - keypoint depth| / keypoint depth` at its pixel (1.0
-/// where the mesh draws nothing there), in the keypoints' order.
+/// where the mesh draws nothing there), in the keypoints' order. The mesh is drawn only
+/// at the keypoints' pixels ([`depths_at_pixels`], the same depths as a full raster).
 pub fn keypoint_residuals(k: &Intrinsics, mesh: &TriMesh, points: &[SparsePoint]) -> Vec<f64> {
-    residuals_in(&rasterize(k, mesh), points)
+    let points_px: Vec<(f64, f64)> = points.iter().map(|p| (p.u, p.v)).collect();
+    depths_at_pixels(k, &mesh.vertices, &mesh.faces, &points_px)
+        .into_iter()
+        .zip(points)
+        .map(|(d, p)| relative_residual(d, p))
+        .collect()
 }
 
 /// [`keypoint_residuals`] of a mesh already rasterized.
-pub fn residuals_in(raster: &Raster, points: &[SparsePoint]) -> Vec<f64> {
+pub fn residuals_in(raster: &DepthRaster, points: &[SparsePoint]) -> Vec<f64> {
     points
         .iter()
-        .map(|p| match raster.depth_at(p.u, p.v) {
-            Some(d) if p.depth_m > 0.0 => ((d - p.depth_m) / p.depth_m).abs(),
-            _ => 1.0,
-        })
+        .map(|p| relative_residual(raster.depth_at(p.u, p.v), p))
         .collect()
+}
+
+fn relative_residual(mesh_depth_m: Option<f64>, p: &SparsePoint) -> f64 {
+    match mesh_depth_m {
+        Some(d) if p.depth_m > 0.0 => ((d - p.depth_m) / p.depth_m).abs(),
+        _ => 1.0,
+    }
 }
 
 /// How anchoring picks the vertices that go back to their initialized position (see
@@ -273,14 +283,15 @@ impl RefineGuard {
 
     /// The whole guard as a worker runs it: the decision, and the mesh to ship (the
     /// initialized one when rejected, else the refined one with anchoring applied).
-    /// `init_raster` is [`rasterize`] of `init_mesh` (the worker draws it once for the
-    /// network's input and the guard); the refined mesh is rasterized once here for both
-    /// its fit and the anchoring.
+    /// `init_raster` is [`rasterize_depth`](crate::raster::rasterize_depth) of
+    /// `init_mesh` (the worker draws it once for the network's input and the guard); the
+    /// refined mesh is drawn at the keypoints' pixels once here, for both its fit and the
+    /// anchoring.
     pub fn apply(
         &self,
         k: &Intrinsics,
         init_mesh: &TriMesh,
-        init_raster: &Raster,
+        init_raster: &DepthRaster,
         refined_mesh: &TriMesh,
         points: &[SparsePoint],
         sigma_m: Option<&[f64]>,

@@ -37,9 +37,9 @@
 //! image width (pixel centres at `(c + 0.5) / W`), and likewise `v`; projection does not
 //! depend on the depth scale.
 
-use crate::edt::squared_edt;
+use crate::edt::squared_edt_within;
 use crate::init::validate_sigmas;
-use crate::raster::{Raster, rasterize};
+use crate::raster::{DepthRaster, rasterize_depth};
 use crate::{GeometryError, Image, Intrinsics, SparsePoint, TriMesh};
 
 /// The contract name written into (and checked against) the model's metadata.
@@ -157,10 +157,11 @@ fn nearest_point_index(points: &[SparsePoint], w: usize, h: usize, s: usize) -> 
             return;
         }
         let cand = nearest[nr as usize * s + nc as usize];
-        if cand == NONE {
+        let k = r * s + c;
+        // Most neighbours share the pixel's nearest point: nothing to compare.
+        if cand == NONE || cand == nearest[k] {
             return;
         }
-        let k = r * s + c;
         if nearest[k] == NONE || dist2(cand, r, c) < dist2(nearest[k], r, c) {
             nearest[k] = cand;
         }
@@ -207,7 +208,7 @@ pub fn build_refine_input(
         k,
         rgb,
         init_mesh,
-        &rasterize(k, init_mesh),
+        &rasterize_depth(k, init_mesh),
         points,
         sigma_m,
         size,
@@ -215,13 +216,13 @@ pub fn build_refine_input(
 }
 
 /// [`build_refine_input`] with the initialized mesh already rasterized (`init_raster`,
-/// [`rasterize`] of `init_mesh` with `k`), so a worker that also needs the raster for the
-/// guard draws the mesh once.
+/// [`rasterize_depth`] of `init_mesh` with `k`), so a worker that also needs the raster
+/// for the guard draws the mesh once.
 pub fn build_refine_input_in(
     k: &Intrinsics,
     rgb: &Image<u8>,
     init_mesh: &TriMesh,
-    init_raster: &Raster,
+    init_raster: &DepthRaster,
     points: &[SparsePoint],
     sigma_m: Option<&[f64]>,
     size: u32,
@@ -274,7 +275,13 @@ pub fn build_refine_input_in(
             seeds[r as usize * w + c as usize] = true;
         }
     }
-    for (dst, d2) in channel.iter_mut().zip(squared_edt(&seeds, w, h)) {
+    // Distances of EDT_DIVISOR_PX * EDT_CLAMP pixels or more all clamp to EDT_CLAMP, so
+    // only the nearer ones need to be exact.
+    let limit_px = (EDT_DIVISOR_PX * EDT_CLAMP) as f64;
+    for (dst, d2) in channel
+        .iter_mut()
+        .zip(squared_edt_within(&seeds, w, h, limit_px))
+    {
         *dst = (d2.sqrt() as f32 / EDT_DIVISOR_PX).clamp(0.0, EDT_CLAMP);
     }
     resample_into(&channel, w, h, s, &mut image[4 * plane..5 * plane]);
@@ -432,12 +439,12 @@ mod tests {
         let bad = Image::filled(32, 64, 3, 0u8);
         assert!(build_refine_input(&k, &bad, &mesh, &points, None, 32).is_err());
         // With the init raster given, the same tensor; a raster of another size is refused.
-        let raster = rasterize(&k, &mesh);
+        let raster = rasterize_depth(&k, &mesh);
         assert_eq!(
             build_refine_input_in(&k, &rgb, &mesh, &raster, &points, None, 32).expect("input"),
             input
         );
-        let small = Raster::new(32, 32);
+        let small = DepthRaster::new(32, 32);
         assert!(build_refine_input_in(&k, &rgb, &mesh, &small, &points, None, 32).is_err());
         let short = vec![1.0; 3];
         assert!(build_refine_input(&k, &rgb, &mesh, &points, Some(&short), 32).is_err());
@@ -525,7 +532,7 @@ mod tests {
             .expect("init");
         let input = build_refine_input(&k, &rgb, &mesh, &points, None, 64).expect("input");
         let ch = &input.image[6 * 4096..];
-        let raster = rasterize(&k, &mesh);
+        let raster = rasterize_depth(&k, &mesh);
         let scale = input.scale_m;
         assert_eq!(scale, 80.0);
         for (i, p) in points.iter().enumerate() {

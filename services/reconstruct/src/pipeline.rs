@@ -9,7 +9,7 @@ use std::sync::Arc;
 use std::time::Instant;
 use terrainmesh_geometry::guard::{GuardDecision, RefineGuard};
 use terrainmesh_geometry::keyframe::{Keyframe, StageTiming};
-use terrainmesh_geometry::raster::{rasterize, sample_bilinear};
+use terrainmesh_geometry::raster::{rasterize_depth, sample_bilinear};
 use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
 use terrainmesh_geometry::{Image, TriMesh};
 use terrainmesh_refine::Refiner;
@@ -146,7 +146,7 @@ impl Stage for Refine {
             )));
         }
         // Drawn once: the network's init-depth and disagreement channels and the guard.
-        let init_raster = rasterize(&kf.intrinsics, mesh);
+        let init_raster = rasterize_depth(&kf.intrinsics, mesh);
         let refined = self
             .refiner
             .refine_mesh_in(

@@ -16,7 +16,7 @@ use ort::session::builder::GraphOptimizationLevel;
 use ort::value::Tensor;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
-use terrainmesh_geometry::raster::{Raster, rasterize};
+use terrainmesh_geometry::raster::{DepthRaster, rasterize_depth};
 use terrainmesh_geometry::refine_input::{CHANNELS, RefineInput, build_refine_input_in};
 use terrainmesh_geometry::{GeometryError, Image, Intrinsics, SparsePoint, TriMesh};
 
@@ -232,6 +232,12 @@ impl Refiner {
 
     /// Runs the network on prepared inputs.
     pub fn run(&self, input: &RefineInput) -> Result<RefineOutput, RefineError> {
+        self.run_owned(input.clone())
+    }
+
+    /// [`Refiner::run`] on inputs it may consume: the image tensor (1.8 MB at 256 x 256)
+    /// goes to the backend without a copy.
+    pub fn run_owned(&self, input: RefineInput) -> Result<RefineOutput, RefineError> {
         let c = &self.contract;
         let v = c.vertex_count();
         if input.size != c.input_size {
@@ -256,10 +262,10 @@ impl Refiner {
                 input.image.len()
             )));
         }
-        let image = Tensor::from_array(([1usize, CHANNELS, s, s], input.image.clone()))
-            .map_err(backend_err)?;
-        let vertices = Tensor::from_array(([1usize, v, 3], input.vertices_scaled.clone()))
-            .map_err(backend_err)?;
+        let image =
+            Tensor::from_array(([1usize, CHANNELS, s, s], input.image)).map_err(backend_err)?;
+        let vertices =
+            Tensor::from_array(([1usize, v, 3], input.vertices_scaled)).map_err(backend_err)?;
         let camera =
             Tensor::from_array(([1usize, 4], input.camera.to_vec())).map_err(backend_err)?;
         let mut session = self.take_session()?;
@@ -309,17 +315,24 @@ impl Refiner {
         points: &[SparsePoint],
         sigma_m: Option<&[f64]>,
     ) -> Result<TriMesh, RefineError> {
-        self.refine_mesh_in(k, rgb, init_mesh, &rasterize(k, init_mesh), points, sigma_m)
+        self.refine_mesh_in(
+            k,
+            rgb,
+            init_mesh,
+            &rasterize_depth(k, init_mesh),
+            points,
+            sigma_m,
+        )
     }
 
     /// [`Refiner::refine_mesh`] with the initialized mesh already rasterized
-    /// (`init_raster`, [`rasterize`] of `init_mesh` with `k`).
+    /// (`init_raster`, [`rasterize_depth`] of `init_mesh` with `k`).
     pub fn refine_mesh_in(
         &self,
         k: &Intrinsics,
         rgb: &Image<u8>,
         init_mesh: &TriMesh,
-        init_raster: &Raster,
+        init_raster: &DepthRaster,
         points: &[SparsePoint],
         sigma_m: Option<&[f64]>,
     ) -> Result<TriMesh, RefineError> {
@@ -332,8 +345,8 @@ impl Refiner {
             sigma_m,
             self.contract.input_size,
         )?;
-        let out = self.run(&input)?;
         let scale = input.scale_m;
+        let out = self.run_owned(input)?;
         let vertices = init_mesh
             .vertices
             .iter()
