@@ -10,8 +10,8 @@
 //! Everything is relative (residual / depth), so the decision does not depend on the
 //! altitude.
 
-use crate::raster::{DepthRaster, depths_at_pixels};
-use crate::{Intrinsics, SparsePoint, TriMesh};
+use crate::raster::depths_at_pixels;
+use crate::{DepthImage, Intrinsics, SparsePoint, TriMesh};
 
 /// How well a mesh fits the keypoints.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -49,7 +49,7 @@ pub fn keypoint_residuals(k: &Intrinsics, mesh: &TriMesh, points: &[SparsePoint]
 }
 
 /// [`keypoint_residuals`] of a mesh already rasterized.
-pub fn residuals_in(raster: &DepthRaster, points: &[SparsePoint]) -> Vec<f64> {
+pub fn residuals_in(raster: &DepthImage, points: &[SparsePoint]) -> Vec<f64> {
     points
         .iter()
         .map(|p| relative_residual(raster.depth_at(p.u, p.v), p))
@@ -291,7 +291,7 @@ impl RefineGuard {
         &self,
         k: &Intrinsics,
         init_mesh: &TriMesh,
-        init_raster: &DepthRaster,
+        init_raster: &DepthImage,
         refined_mesh: &TriMesh,
         points: &[SparsePoint],
         sigma_m: Option<&[f64]>,

@@ -74,6 +74,13 @@ impl DepthImage {
         (d > 0.0 && d.is_finite()).then_some(d)
     }
 
+    /// Depth (metres) at the pixel containing image point `(u, v)` (pixel centres at
+    /// `c + 0.5`); `None` outside the image (or at a NaN coordinate) or where there is no
+    /// depth. A one-channel image.
+    pub fn depth_at(&self, u: f64, v: f64) -> Option<f64> {
+        depth_at_point(self.width, self.height, &self.data, u, v)
+    }
+
     /// Fraction of pixels with a valid depth.
     pub fn valid_fraction(&self) -> f64 {
         let valid = self
@@ -83,4 +90,22 @@ impl DepthImage {
             .count();
         valid as f64 / self.data.len().max(1) as f64
     }
+}
+
+/// The depth in row-major `depth_m` (`width` x `height`, 0 for none) at the pixel
+/// containing `(u, v)`: [`DepthImage::depth_at`] and the rasterizer's G-buffer.
+pub(crate) fn depth_at_point(
+    width: u32,
+    height: u32,
+    depth_m: &[f32],
+    u: f64,
+    v: f64,
+) -> Option<f64> {
+    let (c, r) = (u.floor(), v.floor());
+    // Written so that a NaN coordinate is outside too.
+    if !(c >= 0.0 && r >= 0.0 && c < width as f64 && r < height as f64) {
+        return None;
+    }
+    let d = depth_m[r as usize * width as usize + c as usize];
+    (d > 0.0).then_some(d as f64)
 }

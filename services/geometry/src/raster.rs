@@ -16,42 +16,6 @@ pub const NEAR_PLANE_M: f64 = 1e-3;
 /// Marks pixels that no face covers.
 pub const NO_FACE: u32 = u32::MAX;
 
-/// The depth drawn at the pixel of `depth_m` (`width` x `height`) containing `(u, v)`.
-fn depth_at_pixel(width: u32, height: u32, depth_m: &[f32], u: f64, v: f64) -> Option<f64> {
-    let (c, r) = (u.floor(), v.floor());
-    // Written so that a NaN coordinate is outside too.
-    if !(c >= 0.0 && r >= 0.0 && c < width as f64 && r < height as f64) {
-        return None;
-    }
-    let d = depth_m[r as usize * width as usize + c as usize];
-    (d > 0.0).then_some(d as f64)
-}
-
-/// A depth-only rasterization ([`rasterize_depth`]): all that the refinement's input and
-/// its guard read, without the face ids and barycentrics of a [`Raster`].
-#[derive(Debug, Clone, PartialEq)]
-pub struct DepthRaster {
-    pub width: u32,
-    pub height: u32,
-    /// Depth along camera z, metres; 0 where nothing was drawn.
-    pub depth_m: Vec<f32>,
-}
-
-impl DepthRaster {
-    pub fn new(width: u32, height: u32) -> Self {
-        Self {
-            width,
-            height,
-            depth_m: vec![0.0; (width * height) as usize],
-        }
-    }
-
-    /// As [`Raster::depth_at`].
-    pub fn depth_at(&self, u: f64, v: f64) -> Option<f64> {
-        depth_at_pixel(self.width, self.height, &self.depth_m, u, v)
-    }
-}
-
 /// Per-pixel rasterization result (a G-buffer).
 #[derive(Debug, Clone)]
 pub struct Raster {
@@ -97,7 +61,7 @@ impl Raster {
     /// Depth (metres) drawn at the pixel containing image point `(u, v)`; `None` outside
     /// the image (or at a NaN coordinate) or where nothing was drawn.
     pub fn depth_at(&self, u: f64, v: f64) -> Option<f64> {
-        depth_at_pixel(self.width, self.height, &self.depth_m, u, v)
+        crate::image::depth_at_point(self.width, self.height, &self.depth_m, u, v)
     }
 
     /// Fraction of pixels covered by some face.
@@ -465,15 +429,15 @@ pub fn rasterize_projected(
 
 /// The depth image of a camera-frame mesh: the same depths as [`rasterize`], without
 /// the face ids and barycentrics.
-pub fn rasterize_depth(k: &Intrinsics, mesh: &TriMesh) -> DepthRaster {
-    let mut out = DepthRaster::new(k.width, k.height);
+pub fn rasterize_depth(k: &Intrinsics, mesh: &TriMesh) -> DepthImage {
+    let mut out = DepthImage::empty_depth(k.width, k.height);
     let projected = project_vertices(k, &mesh.vertices);
     scan_projected(
         &projected,
         &mesh.faces,
         k.width,
         k.height,
-        &mut out.depth_m,
+        &mut out.data,
         |_, _, _, _, _, _| {},
     );
     out
@@ -729,7 +693,7 @@ mod tests {
         let mesh = TriMesh::new(vertices, faces);
         let full = rasterize(&k, &mesh);
         // The depth-only raster is the full one's depth image.
-        assert_eq!(rasterize_depth(&k, &mesh).depth_m, full.depth_m);
+        assert_eq!(rasterize_depth(&k, &mesh).data, full.depth_m);
         let mut points: Vec<(f64, f64)> = (0..k.height)
             .flat_map(|r| (0..k.width).map(move |c| (c as f64 + 0.5, r as f64 + 0.5)))
             .collect();

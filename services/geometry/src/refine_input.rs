@@ -39,8 +39,8 @@
 
 use crate::edt::squared_edt_within;
 use crate::init::validate_sigmas;
-use crate::raster::{DepthRaster, rasterize_depth};
-use crate::{GeometryError, Image, Intrinsics, SparsePoint, TriMesh};
+use crate::raster::rasterize_depth;
+use crate::{DepthImage, GeometryError, Image, Intrinsics, SparsePoint, TriMesh};
 
 /// The contract name written into (and checked against) the model's metadata.
 pub const CONTRACT: &str = "terrainmesh-refine/3";
@@ -222,7 +222,7 @@ pub fn build_refine_input_in(
     k: &Intrinsics,
     rgb: &Image<u8>,
     init_mesh: &TriMesh,
-    init_raster: &DepthRaster,
+    init_raster: &DepthImage,
     points: &[SparsePoint],
     sigma_m: Option<&[f64]>,
     size: u32,
@@ -264,7 +264,7 @@ pub fn build_refine_input_in(
         resample_with(at, w, h, s, &mut image[ch * plane..(ch + 1) * plane]);
     }
     let mut channel = vec![0f32; w * h];
-    for (dst, d) in channel.iter_mut().zip(&init_raster.depth_m) {
+    for (dst, d) in channel.iter_mut().zip(&init_raster.data) {
         *dst = (*d as f64 / scale_m) as f32;
     }
     resample_into(&channel, w, h, s, &mut image[3 * plane..4 * plane]);
@@ -444,7 +444,7 @@ mod tests {
             build_refine_input_in(&k, &rgb, &mesh, &raster, &points, None, 32).expect("input"),
             input
         );
-        let small = DepthRaster::new(32, 32);
+        let small = DepthImage::empty_depth(32, 32);
         assert!(build_refine_input_in(&k, &rgb, &mesh, &small, &points, None, 32).is_err());
         let short = vec![1.0; 3];
         assert!(build_refine_input(&k, &rgb, &mesh, &points, Some(&short), 32).is_err());
@@ -538,7 +538,7 @@ mod tests {
         for (i, p) in points.iter().enumerate() {
             let px = p.v.floor() as usize * 64 + p.u.floor() as usize;
             let want =
-                ((p.depth_m - raster.depth_m[px] as f64) / scale) as f32 * RESIDUAL_CHANNEL_GAIN;
+                ((p.depth_m - raster.data[px] as f64) / scale) as f32 * RESIDUAL_CHANNEL_GAIN;
             assert!(
                 (ch[px] - want.clamp(-RESIDUAL_CLAMP, RESIDUAL_CLAMP)).abs() < 1e-5,
                 "point {i}: {} vs {want}",

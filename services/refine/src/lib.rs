@@ -16,9 +16,9 @@ use ort::session::builder::GraphOptimizationLevel;
 use ort::value::Tensor;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
-use terrainmesh_geometry::raster::{DepthRaster, rasterize_depth};
+use terrainmesh_geometry::raster::rasterize_depth;
 use terrainmesh_geometry::refine_input::{CHANNELS, RefineInput, build_refine_input_in};
-use terrainmesh_geometry::{GeometryError, Image, Intrinsics, SparsePoint, TriMesh};
+use terrainmesh_geometry::{DepthImage, GeometryError, Image, Intrinsics, SparsePoint, TriMesh};
 
 #[cfg(all(feature = "tract", feature = "onnxruntime"))]
 compile_error!(
@@ -332,7 +332,7 @@ impl Refiner {
         k: &Intrinsics,
         rgb: &Image<u8>,
         init_mesh: &TriMesh,
-        init_raster: &DepthRaster,
+        init_raster: &DepthImage,
         points: &[SparsePoint],
         sigma_m: Option<&[f64]>,
     ) -> Result<TriMesh, RefineError> {
