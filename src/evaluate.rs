@@ -188,6 +188,10 @@ pub struct GuardOverrides {
     /// keypoints were all anchored with init fitting within this (0 off).
     #[arg(long)]
     pub guard_anchor_fill_rel: Option<f64>,
+    /// Calibration only: despiking moves a vertex of every face stretched beyond this many
+    /// times its initialized projected area to its neighbours' mean (`inf` off).
+    #[arg(long)]
+    pub guard_despike_max_stretch: Option<f64>,
 }
 
 impl GuardOverrides {
@@ -201,6 +205,9 @@ impl GuardOverrides {
         r.worse_rel = self.guard_anchor_worse_rel.unwrap_or(r.worse_rel);
         r.worse_gate_rel = self.guard_anchor_worse_gate_rel.unwrap_or(r.worse_gate_rel);
         r.fill_rel = self.guard_anchor_fill_rel.unwrap_or(r.fill_rel);
+        g.despiking.max_stretch = self
+            .guard_despike_max_stretch
+            .unwrap_or(g.despiking.max_stretch);
         g
     }
 }
@@ -489,6 +496,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
                     "sigma_median_rel": g.sigma_median_rel,
                     "accepted": g.accepted,
                     "anchored_vertices": g.anchored_vertices,
+                    "despiked_vertices": g.despiked_vertices,
                 });
             }
             frame_json.insert(names[m].clone(), v);

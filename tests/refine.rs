@@ -213,6 +213,7 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
             rel: 0.0,
             ..RefineGuard::default().anchoring
         },
+        ..RefineGuard::default()
     };
     let out = Pipeline::refining(m, refiner.clone(), Some(reject))
         .expect("pipeline")
@@ -231,6 +232,7 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
             rel: 0.0,
             ..RefineGuard::default().anchoring
         },
+        ..RefineGuard::default()
     };
     let out = Pipeline::refining(m, refiner, Some(accept))
         .expect("pipeline")

@@ -219,13 +219,20 @@ async fn two_drones_two_workers_one_map_and_one_worker_gives_the_same_bytes() {
     };
     assert_eq!(outcome("fallback"), fallbacks, "{metrics}");
     assert_eq!(outcome("accepted") + outcome("fallback"), 40, "{metrics}");
-    // Anchoring is counted (how many vertices depends on the flight, at most all of them).
-    let anchored: u64 = metrics
-        .lines()
-        .find_map(|l| l.strip_prefix("terrainmesh_refine_anchored_vertices_total "))
-        .map(|v| v.trim().parse().expect("counter"))
-        .expect("anchored vertices counter in /metrics");
-    assert!(anchored <= 40 * 1024, "{anchored}");
+    // Anchoring and despiking are counted (how many vertices depends on the flight, at
+    // most all of them).
+    let vertices_counter = |name: &str| -> u64 {
+        let key = format!("terrainmesh_refine_{name}_vertices_total ");
+        metrics
+            .lines()
+            .find_map(|l| l.strip_prefix(key.as_str()))
+            .map(|v| v.trim().parse().expect("counter"))
+            .unwrap_or_else(|| panic!("{name} vertices counter in /metrics"))
+    };
+    for name in ["anchored", "despiked"] {
+        let count = vertices_counter(name);
+        assert!(count <= 40 * 1024, "{name}: {count}");
+    }
     // Parse the GLB independently and check it against the flight: one layer, far fewer
     // vertices than stacking's 1024 per keyframe, a valid oriented manifold, no double
     // layer in any keyframe's view.

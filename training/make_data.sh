@@ -97,23 +97,43 @@ test_area() {
   done
 }
 
+# Harm lanes (calibrate_guard.py only, never trained on: no export): noiseless lanes at
+# the low altitudes where exact keypoints make the init best, 35 and 70 m, nadir and 15
+# degrees, 1000 points, over the training region. The random-pose noiseless training
+# flights average over 25-200 m, so a loss at 35 m hides in their flight mean.
+harm_area() {
+  local name=$1 region=$2 seed=$3; shift 3
+  local alt pitch
+  for alt in 35 70; do
+    for pitch in 0 15; do
+      render "harm-$name-a$alt-p$pitch-none" "$@" --region "$region" --altitude-m "$alt" \
+        --pitch-deg "$pitch" --heading-deg 45 --frames "$TEST_FRAMES" --noise none \
+        --points 1000 --seed "$((seed + alt + pitch))"
+    done
+  done
+}
+
 have() { [ -f "$1" ] || { echo "no $1: training without it" >&2; return 1; }; }
 
 if have "$DATA/autzen/autzen_trim.laz"; then
   train_area train autzen 0.48,0,1,1 1000 "${AUTZEN[@]}"
   test_area autzen 0,0,0.2,1 1100 "${AUTZEN[@]}"
+  harm_area autzen 0.48,0,1,1 1200 "${AUTZEN[@]}"
 fi
 if have "$DATA/lidar-fr/las_with_several_extra_byte_bloc.laz"; then
   train_area train france 0,0,0.45,1 2000 "${FRANCE[@]}"
   test_area france 0.75,0,1,1 2100 "${FRANCE[@]}"
+  harm_area france 0,0,0.45,1 2200 "${FRANCE[@]}"
 fi
 if have "$DATA/delft/ahn3_cropped_1.laz"; then
   train_area train delft 0,0,0.45,1 3000 "${DELFT[@]}"
   test_area delft 0.75,0,1,1 3100 "${DELFT[@]}"
+  harm_area delft 0,0,0.45,1 3200 "${DELFT[@]}"
 fi
 if have "$DATA/sevilla/catedral.laz"; then
   train_area train sevilla 0,0,1,0.45 4000 "${SEVILLA[@]}"
   test_area sevilla 0,0.75,1,1 4100 "${SEVILLA[@]}"
+  harm_area sevilla 0,0,1,0.45 4200 "${SEVILLA[@]}"
 fi
 if have "$DATA/sevilla/PlazaNueva.laz"; then
   train_area val plazanueva 0,0,1,1 4500 "${PLAZA[@]}"

@@ -48,6 +48,7 @@ def main():
             ax[r, col].set_xscale("log")
             ax[r, col].set_xticks([35, 70, 100, 150])
             ax[r, col].set_xticklabels(["35", "70", "100", "150"])
+            ax[r, col].set_xticks([], minor=True)  # no log-scale minor labels (4x10^1)
         ax[1, col].set_xlabel("altitude (m)")
     ax[0, 0].legend(fontsize=7)
     fig.suptitle(f"held-out test areas, 1000 points, guarded refinement ({src.name})")

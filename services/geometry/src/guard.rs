@@ -1,17 +1,20 @@
 //! The refinement guard: a learned refinement must not contradict the keyframe's own
-//! measurements. The refined and the initialized mesh are both compared with the sparse
-//! keypoints (relative depth residual at each keypoint's pixel); when the refined mesh
-//! is much further from them than the initialized one, the worker keeps the initialized
-//! mesh. With accurate keypoints the initialized mesh fits them closely, so a refinement
-//! that moves the surface away from them is rejected ("do no harm"); with noisy keypoints
-//! the initialized mesh itself is off by about the noise, and a refinement that stays
-//! within a few times that is accepted.
+//! measurements, nor its own mesh's shape. Per keyframe (frame rule, off by calibration):
+//! the refined and the initialized mesh are both compared with the sparse keypoints
+//! (relative depth residual at each keypoint's pixel), and when the refined mesh is much
+//! further from them the worker keeps the initialized mesh. Per vertex: anchoring
+//! ([`anchor_vertices`]) puts back at init the vertices whose keypoints init already fits
+//! ("do no harm" with accurate keypoints; with noisy keypoints init itself is off by
+//! about the noise and the refinement is kept), and despiking ([`despike_vertices`])
+//! takes out vertices the refinement dragged across the image.
 //!
-//! Everything is relative (residual / depth), so the decision does not depend on the
-//! altitude.
+//! Everything is relative (residual / depth, projected area / initialized area), so the
+//! decisions do not depend on the altitude.
 
+use crate::mesh_check::cross2;
 use crate::raster::depths_at_pixels;
 use crate::{DepthImage, Intrinsics, SparsePoint, TriMesh};
+use nalgebra::Vector3;
 
 /// How well a mesh fits the keypoints.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -211,6 +214,112 @@ pub fn anchor_vertices(
     (out, anchored)
 }
 
+/// How the guard repairs spikes: single vertices the refinement dragged far across the
+/// image (see [`despike_vertices`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Despiking {
+    /// A face whose projected area is more than this many times its initialized area is
+    /// a spike's (`INFINITY` turns despiking off).
+    pub max_stretch: f64,
+}
+
+/// Despiking: the initialized grid is a height field over the image, every face one grid
+/// cell's two triangles, so a face the refinement stretched to many times its cell's area
+/// in the image is a spike: a vertex dragged across its neighbours, drawing a sliver of
+/// wrong depth over the pixels it crosses (on one held-out keyframe, one such sliver took
+/// the mean depth error from init's 0.9 m to 2.2 m). Of each such face, the vertex that moved furthest in the image (from
+/// its initialized projection) goes to the mean of its mesh neighbours' positions, so
+/// the refinement around it is kept; repeated while faces are still stretched, up to
+/// [`MAX_DESPIKE_PASSES`] passes, each vertex moving at most once. Not to init: where
+/// the keypoints were outliers, init's own vertex there is the spike the network took
+/// out (putting stretched faces back at init raised one held-out SfM keyframe's Chamfer
+/// from 22 to 592 m²). Faces init itself does not project (a vertex behind the camera, or zero
+/// area) are not judged. Returns the number of vertices moved.
+pub fn despike_vertices(
+    k: &Intrinsics,
+    init_mesh: &TriMesh,
+    mesh: &mut TriMesh,
+    rule: &Despiking,
+) -> usize {
+    let n = mesh.vertices.len();
+    if rule.max_stretch.is_nan()
+        || rule.max_stretch == f64::INFINITY
+        || init_mesh.vertices.len() != n
+    {
+        return 0;
+    }
+    let project = |v: &Vector3<f64>| k.project(v).map(|(u, w)| [u, w]);
+    let twice_area = |vs: &[Vector3<f64>], f: &[usize; 3]| -> Option<f64> {
+        Some(cross2(
+            project(&vs[f[0]])?,
+            project(&vs[f[1]])?,
+            project(&vs[f[2]])?,
+        ))
+    };
+    // Faces with valid indices, with twice their initialized projected area.
+    let faces: Vec<([usize; 3], f64)> = mesh
+        .faces
+        .iter()
+        .map(|f| f.map(|i| i as usize))
+        .filter(|f| f.iter().all(|&i| i < n))
+        .filter_map(|f| {
+            Some((
+                f,
+                twice_area(&init_mesh.vertices, &f).filter(|a| *a != 0.0)?,
+            ))
+        })
+        .collect();
+    let mut neighbours: Vec<Vec<usize>> = vec![Vec::new(); n];
+    for (f, _) in &faces {
+        for a in 0..3 {
+            for b in 0..3 {
+                if a != b && !neighbours[f[a]].contains(&f[b]) {
+                    neighbours[f[a]].push(f[b]);
+                }
+            }
+        }
+    }
+    let init_px: Vec<Option<[f64; 2]>> = init_mesh.vertices.iter().map(project).collect();
+    let stretched = |vs: &[Vector3<f64>], f: &[usize; 3], a0: f64| {
+        twice_area(vs, f).is_none_or(|a| a.abs() > rule.max_stretch * a0.abs())
+    };
+    let mut moved = vec![false; n];
+    let mut count = 0;
+    for _ in 0..MAX_DESPIKE_PASSES {
+        let mut changed = false;
+        for (f, a0) in &faces {
+            if !stretched(&mesh.vertices, f, *a0) {
+                continue;
+            }
+            let shift_px = |i: usize| match (project(&mesh.vertices[i]), init_px[i]) {
+                (Some(p), Some(q)) => (p[0] - q[0]).hypot(p[1] - q[1]),
+                _ => f64::INFINITY,
+            };
+            let Some(spike) = f
+                .iter()
+                .copied()
+                .filter(|&i| !moved[i])
+                .max_by(|&a, &b| shift_px(a).total_cmp(&shift_px(b)))
+            else {
+                continue;
+            };
+            let ring = &neighbours[spike];
+            mesh.vertices[spike] =
+                ring.iter().map(|&j| mesh.vertices[j]).sum::<Vector3<f64>>() / ring.len() as f64;
+            moved[spike] = true;
+            count += 1;
+            changed = true;
+        }
+        if !changed {
+            break;
+        }
+    }
+    count
+}
+
+/// The most passes of [`despike_vertices`] (a pass moves at least one vertex, or it ends).
+pub const MAX_DESPIKE_PASSES: usize = 8;
+
 /// The acceptance rule: keep the refined mesh iff
 /// `refined.median_rel <= max_ratio * init.median_rel + slack_rel`, or, when the keyframe
 /// reports sigmas, iff `refined.median_rel <= sigma_factor * median(sigma / depth)` (the
@@ -229,15 +338,21 @@ pub struct RefineGuard {
     /// After acceptance, the vertices whose nearby keypoints the initialized mesh already
     /// fits keep their initialized position ([`anchor_vertices`]).
     pub anchoring: Anchoring,
+    /// Then the spikes (vertices dragged far across the image) go to their neighbours'
+    /// mean ([`despike_vertices`]).
+    pub despiking: Despiking,
 }
 
 impl Default for RefineGuard {
     /// Calibrated for the committed model by `training/calibrate_guard.py` on the
-    /// validation flights and the noiseless training flights (never the test flights):
-    /// the frame rule is off (every finite ratio cost validation gain: the network
-    /// leaves noisy keypoints it should not follow, so its keypoint residual grows while
-    /// its error shrinks), and anchoring keeps exact, smooth-fitting keypoints' vertices
-    /// at init (training/README.md, "Refinement guard").
+    /// validation flights, the noiseless training flights and the noiseless harm lanes
+    /// over the training areas (never the test flights): the frame rule is off (every
+    /// finite ratio cost validation gain: the network leaves noisy keypoints it should not
+    /// follow, so its keypoint residual grows while its error shrinks); anchoring keeps
+    /// exact, smooth-fitting keypoints' vertices at init, and on keyframes whose
+    /// keypoints look exact (init's median residual at most 0.05 %) also those the
+    /// refinement fits worse; despiking takes out vertices dragged across the image
+    /// (training/README.md, "Refinement guard").
     fn default() -> Self {
         Self {
             max_ratio: f64::INFINITY,
@@ -247,10 +362,11 @@ impl Default for RefineGuard {
             anchoring: Anchoring {
                 rel: 0.002,
                 radius_spacings: 1.0,
-                worse_rel: 0.0,
-                worse_gate_rel: f64::INFINITY,
+                worse_rel: 0.03,
+                worse_gate_rel: 0.0005,
                 fill_rel: 0.0005,
             },
+            despiking: Despiking { max_stretch: 2.0 },
         }
     }
 }
@@ -265,6 +381,8 @@ pub struct GuardDecision {
     pub accepted: bool,
     /// Vertices put back at init by anchoring (set by the stage that applies it).
     pub anchored_vertices: usize,
+    /// Vertices moved by despiking, after anchoring.
+    pub despiked_vertices: usize,
 }
 
 impl RefineGuard {
@@ -282,7 +400,8 @@ impl RefineGuard {
     }
 
     /// The whole guard as a worker runs it: the decision, and the mesh to ship (the
-    /// initialized one when rejected, else the refined one with anchoring applied).
+    /// initialized one when rejected, else the refined one with anchoring and despiking
+    /// applied).
     /// `init_raster` is [`rasterize_depth`](crate::raster::rasterize_depth) of
     /// `init_mesh` (the worker draws it once for the network's input and the guard); the
     /// refined mesh is drawn at the keypoints' pixels once here, for both its fit and the
@@ -304,7 +423,7 @@ impl RefineGuard {
         if !d.accepted {
             return (d, init_mesh.clone());
         }
-        let (mesh, anchored) = anchor_vertices(
+        let (mut mesh, anchored) = anchor_vertices(
             k,
             init_mesh,
             refined_mesh,
@@ -314,6 +433,7 @@ impl RefineGuard {
             &self.anchoring,
         );
         d.anchored_vertices = anchored;
+        d.despiked_vertices = despike_vertices(k, init_mesh, &mut mesh, &self.despiking);
         (d, mesh)
     }
 
@@ -345,6 +465,7 @@ impl RefineGuard {
             sigma_median_rel,
             accepted: (by_init || by_sigma) && !beyond_sigma,
             anchored_vertices: 0,
+            despiked_vertices: 0,
         }
     }
 }
@@ -703,5 +824,96 @@ mod tests {
         };
         let sig: Vec<f64> = pts.iter().map(|p| 0.002 * p.depth_m).collect();
         assert!(!both.decide(&k, &init, &off, &pts, Some(&sig)).accepted);
+    }
+
+    /// The vertices of `mesh` sharing a face with vertex `i`, each once.
+    fn ring_of(mesh: &TriMesh, i: u32) -> Vec<usize> {
+        let mut ring: Vec<usize> = mesh
+            .faces
+            .iter()
+            .filter(|f| f.contains(&i))
+            .flat_map(|f| f.iter().filter(|&&j| j != i).map(|&j| j as usize))
+            .collect();
+        ring.sort_unstable();
+        ring.dedup();
+        ring
+    }
+
+    /// Despiking against its definition on the 9 x 9 init of a plane at 50 m: a
+    /// refinement that moves every vertex a little (no face beyond twice its area) is
+    /// left alone to the bit; one vertex dragged 3 cells across the image (its faces
+    /// 3-4 times their area) goes to the mean of its 6 neighbours and nothing else
+    /// moves; the decisions are the same for the scene seen from 4 times as far (only
+    /// projected areas are compared); `INFINITY` is off.
+    #[test]
+    fn despiking_moves_only_the_dragged_vertex_to_its_neighbours_mean() {
+        let k = Intrinsics::square(64, 64.0);
+        let pts = exact_grid_points();
+        let (init, lifted) = init_and_lifted(&k, &pts);
+        let rule = Despiking { max_stretch: 2.0 };
+        // Every vertex moved by up to a tenth of a cell in the image and 1 % in depth.
+        let mut wobbly = lifted.clone();
+        for (i, v) in wobbly.vertices.iter_mut().enumerate() {
+            let t = i as f64 * 0.7;
+            v.x += 0.1 * 8.0 / 64.0 * v.z * t.sin();
+            v.y += 0.1 * 8.0 / 64.0 * v.z * t.cos();
+        }
+        let mut out = wobbly.clone();
+        assert_eq!(despike_vertices(&k, &init, &mut out, &rule), 0);
+        assert_eq!(out, wobbly);
+        // Vertex (4, 4), the middle of the grid, dragged 3 cells to the right.
+        let spike = 4 * 9 + 4;
+        let mut dragged = wobbly.clone();
+        dragged.vertices[spike].x += 3.0 * 8.0 / 64.0 * dragged.vertices[spike].z;
+        for (factor, label) in [(1.0, "50 m"), (4.0, "200 m")] {
+            let scale = |m: &TriMesh| {
+                let mut m = m.clone();
+                for v in &mut m.vertices {
+                    *v *= factor;
+                }
+                m
+            };
+            let (init_s, dragged_s) = (scale(&init), scale(&dragged));
+            let mut out = dragged_s.clone();
+            assert_eq!(despike_vertices(&k, &init_s, &mut out, &rule), 1, "{label}");
+            let ring = ring_of(&dragged_s, spike as u32);
+            assert_eq!(ring.len(), 6, "{label}");
+            let mean = ring
+                .iter()
+                .map(|&j| dragged_s.vertices[j])
+                .sum::<Vector3<f64>>()
+                / 6.0;
+            assert!((out.vertices[spike] - mean).norm() < 1e-12, "{label}");
+            for (j, (a, b)) in out.vertices.iter().zip(&dragged_s.vertices).enumerate() {
+                if j != spike {
+                    assert_eq!(a, b, "{label}: vertex {j}");
+                }
+            }
+        }
+        let mut out = dragged.clone();
+        let off = Despiking {
+            max_stretch: f64::INFINITY,
+        };
+        assert_eq!(despike_vertices(&k, &init, &mut out, &off), 0);
+        assert_eq!(out, dragged);
+    }
+
+    /// Through the guard: `apply` despikes after anchoring and reports the count.
+    #[test]
+    fn the_guard_reports_despiked_vertices() {
+        let k = Intrinsics::square(64, 64.0);
+        let pts = exact_grid_points();
+        let (init, mut dragged) = init_and_lifted(&k, &pts);
+        let spike = 4 * 9 + 4;
+        dragged.vertices[spike].x += 3.0 * 8.0 / 64.0 * dragged.vertices[spike].z;
+        let g = RefineGuard {
+            anchoring: by_init(0.0),
+            ..Default::default()
+        };
+        let raster = crate::raster::rasterize_depth(&k, &init);
+        let (d, shipped) = g.apply(&k, &init, &raster, &dragged, &pts, None);
+        assert!(d.accepted);
+        assert_eq!(d.despiked_vertices, 1);
+        assert_ne!(shipped.vertices[spike], dragged.vertices[spike]);
     }
 }

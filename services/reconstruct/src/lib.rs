@@ -231,6 +231,9 @@ async fn handle(
                     metrics
                         .refine_anchored_vertices
                         .inc_by(d.anchored_vertices as u64);
+                    metrics
+                        .refine_despiked_vertices
+                        .inc_by(d.despiked_vertices as u64);
                 }
                 metrics
                     .reconstruction_seconds

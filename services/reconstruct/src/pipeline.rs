@@ -114,8 +114,9 @@ impl Stage for Initialize {
 }
 
 /// Moves the initialized grid's vertices by the learned model's offsets; with a guard,
-/// keeps the initialized mesh when the refined one contradicts the keypoints, and puts
-/// back at init the vertices whose keypoints init already fits (anchoring).
+/// keeps the initialized mesh when the refined one contradicts the keypoints, puts back
+/// at init the vertices whose keypoints init already fits (anchoring) and moves vertices
+/// dragged across the image to their neighbours' mean (despiking).
 #[derive(Debug)]
 pub struct Refine {
     pub refiner: Arc<Refiner>,

@@ -51,6 +51,9 @@ pub struct Metrics {
     /// Vertices the guard's anchoring put back at their initialized position (init
     /// already fitted their keypoints), summed over keyframes.
     pub refine_anchored_vertices: Counter,
+    /// Vertices the guard's despiking moved to their neighbours' mean (the refinement
+    /// dragged them far across the image), summed over keyframes.
+    pub refine_despiked_vertices: Counter,
     /// Mesh results received by the merger but not yet applied (waiting for a gap).
     pub merge_pending: Gauge,
     /// Map versions.
@@ -97,6 +100,7 @@ impl Metrics {
             ]),
             refine_outcomes: Family::default(),
             refine_anchored_vertices: Counter::default(),
+            refine_despiked_vertices: Counter::default(),
             merge_pending: Gauge::default(),
             map_version: Family::default(),
             merge_ignored: Family::default(),
@@ -161,6 +165,11 @@ impl Metrics {
             "refine_anchored_vertices",
             "Refined vertices put back at init because init already fitted their keypoints",
             m.refine_anchored_vertices.clone(),
+        );
+        r.register(
+            "refine_despiked_vertices",
+            "Refined vertices moved to their neighbours' mean because the refinement dragged them far across the image",
+            m.refine_despiked_vertices.clone(),
         );
         r.register(
             "merge_pending",
