@@ -184,6 +184,10 @@ pub struct GuardOverrides {
     /// keypoint residual is at most this (`inf`: every keyframe).
     #[arg(long)]
     pub guard_anchor_worse_gate_rel: Option<f64>,
+    /// Calibration only: the worse rule's gate also asks the held-out keypoints (`true` or
+    /// `false`).
+    #[arg(long)]
+    pub guard_anchor_worse_held_out: Option<bool>,
     /// Calibration only: anchor a keypoint-less vertex when its grid neighbours with
     /// keypoints were all anchored with init fitting within this (0 off).
     #[arg(long)]
@@ -204,6 +208,9 @@ impl GuardOverrides {
         r.radius_spacings = self.guard_anchor_radius.unwrap_or(r.radius_spacings);
         r.worse_rel = self.guard_anchor_worse_rel.unwrap_or(r.worse_rel);
         r.worse_gate_rel = self.guard_anchor_worse_gate_rel.unwrap_or(r.worse_gate_rel);
+        r.worse_gate_held_out = self
+            .guard_anchor_worse_held_out
+            .unwrap_or(r.worse_gate_held_out);
         r.fill_rel = self.guard_anchor_fill_rel.unwrap_or(r.fill_rel);
         g.despiking.max_stretch = self
             .guard_despike_max_stretch

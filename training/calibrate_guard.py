@@ -30,9 +30,7 @@ within `--max-noiseless-loss` (default 2 %: a margin under the issue's 5 %, beca
 calibration gave -13 % on a test row) of init, and its noisy l3 gain is within
 `--l3-tolerance` points of the best admissible one. Among the admissible settings whose
 mean l2 gain over the noisy validation flights is within `--gain-tolerance` points of the
-best (default 0.5, do no harm first; it was 0 until stop 25, see training/README.md,
-"Refinement guard", for when and why it changed), the chosen one has the smallest
-noiseless loss (ties, to 0.1 point: the higher gain). Two evaluations at a time; standard
+best (default 0), the chosen one has the smallest noiseless loss (ties, to 0.1 point: the higher gain). Two evaluations at a time; standard
 library only. `TM` picks the binary (default target/release/terrainmesh).
 """
 
@@ -78,7 +76,7 @@ def main():
                    help="largest l2 loss (%%) any noiseless flight may take (a margin under the issue's 5 %%)")
     p.add_argument("--l3-tolerance", type=float, default=1.0,
                    help="noisy validation l3 gain (points) a setting may lose against the best admissible one")
-    p.add_argument("--gain-tolerance", type=float, default=0.5,
+    p.add_argument("--gain-tolerance", type=float, default=0.0,
                    help="noisy validation gain (points) traded for a smaller noiseless loss")
     a = p.parse_args()
     out = pathlib.Path(a.out)

@@ -10,6 +10,8 @@
 #   MODEL=path.onnx EVAL_OUT=dir bash training/eval_tables.sh # another model
 #   GUARD_ARGS="--guard-anchor-rel 0.001" EVAL_OUT=dir bash training/eval_tables.sh
 #                                                # other guard settings (eval's --guard-* flags)
+#   POINTS=250 bash training/eval_tables.sh      # the point-count sweep: the same lanes
+#                                                # with 250 or 4000 points (`sweep-*` flights)
 #
 # Writes one JSON per flight under $OUT and prints a markdown table (l2 = depth L1 in m,
 # l3 = Chamfer in m^2, gain = 1 - refine / init) plus the summary the issue asks for.
@@ -17,23 +19,28 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${TRAINING_DATA:-training/data}
 SIGMA=${SIGMA:-none}
-OUT=${EVAL_OUT:-training/runs/eval-sigma-$SIGMA}
+POINTS=${POINTS:-1000}
+# 1000 points: the test lanes; 250 or 4000: the same lanes rendered with those counts.
+if [ "$POINTS" = 1000 ]; then LANES=test; SUFFIX=""; else LANES=sweep; SUFFIX="-p$POINTS"; fi
+OUT=${EVAL_OUT:-training/runs/eval-sigma-$SIGMA$SUFFIX}
 TM=target/release/terrainmesh
 if [ -n "${GUARD_ARGS:-}${MODEL:-}" ] && [ -z "${EVAL_OUT:-}" ]; then
   echo "MODEL or GUARD_ARGS need their own EVAL_OUT (the default folder caches the shipped setting's results)" >&2
   exit 2
 fi
 mkdir -p "$OUT"
-ls -d "$DATA"/flights/test-* > "$OUT/flights.txt"
+ls -d "$DATA"/flights/$LANES-* > "$OUT/flights.txt"
 run_one() {
-  local seq=$1 json="$OUT/$(basename "$1").json" model=() guard=()
+  # Named test-<lane>.json whichever lanes, so the table below reads both.
+  local name; name=$(basename "$1")
+  local seq=$1 json="$OUT/test-${name#*-}.json" model=() guard=()
   [ -n "${MODEL:-}" ] && model=(--model "$MODEL")
   [ -n "${GUARD_ARGS:-}" ] && read -r -a guard <<< "$GUARD_ARGS"
-  [ -f "$json" ] || "$TM" eval --dataset "$seq" --methods init,refine,refine_raw --points 1000 \
+  [ -f "$json" ] || "$TM" eval --dataset "$seq" --methods init,refine,refine_raw --points "$POINTS" \
     --sigma "$SIGMA" "${model[@]}" "${guard[@]}" --json "$json" > /dev/null 2>&1 || echo "failed: $seq" >&2
 }
 export -f run_one
-export OUT SIGMA TM MODEL GUARD_ARGS
+export OUT SIGMA TM MODEL GUARD_ARGS POINTS
 # Two flights at a time (one per core; each evaluation is single-threaded).
 xargs -P 2 -I{} bash -c 'run_one "$1"' _ {} < "$OUT/flights.txt"
 python3 - "$OUT" <<'PY'
@@ -86,7 +93,7 @@ PY
 # The committed figure only for the committed model in the default place; another model's
 # or folder's figure goes beside its JSON.
 PNG="training/docs/eval_gain_sigma_$SIGMA.png"
-[ -n "${MODEL:-}${EVAL_OUT:-}${GUARD_ARGS:-}" ] && PNG="$OUT/eval_gain_sigma_$SIGMA.png"
+[ -n "${MODEL:-}${EVAL_OUT:-}${GUARD_ARGS:-}$SUFFIX" ] && PNG="$OUT/eval_gain_sigma_$SIGMA.png"
 if [ -x training/.venv/bin/python ]; then
   training/.venv/bin/python training/plot_eval.py "$OUT" "$PNG"
 fi

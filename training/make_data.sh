@@ -82,7 +82,7 @@ train_area() {
 }
 
 # Test flights: lanes at 35, 70, 100, 150 m, nadir and 15 degrees, noise none/slam/sfm,
-# 1000 points, focal 512.
+# 1000 points, focal 512; and the same lanes with 250 and 4000 points (`sweep-*`).
 test_area() {
   local name=$1 region=$2 seed=$3; shift 3
   local alt pitch noise
@@ -92,6 +92,11 @@ test_area() {
         render "test-$name-a$alt-p$pitch-$noise" "$@" --region "$region" --altitude-m "$alt" \
           --pitch-deg "$pitch" --heading-deg 45 --frames "$TEST_FRAMES" --noise "$noise" \
           --points 1000 --seed "$((seed + alt + pitch))"
+        # The same lane (same seed: same poses and images) with 250 and 4000 points, for
+        # the point-count sweep (`POINTS=250|4000 bash training/eval_tables.sh`).
+        render "sweep-$name-a$alt-p$pitch-$noise" "$@" --region "$region" --altitude-m "$alt" \
+          --pitch-deg "$pitch" --heading-deg 45 --frames "$TEST_FRAMES" --noise "$noise" \
+          --points 250,4000 --seed "$((seed + alt + pitch))"
       done
     done
   done

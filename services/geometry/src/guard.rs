@@ -13,6 +13,7 @@
 
 use crate::mesh_check::cross2;
 use crate::raster::depths_at_pixels;
+use crate::reconstruct::{Method, Reconstructor};
 use crate::{DepthImage, Intrinsics, SparsePoint, TriMesh};
 use nalgebra::Vector3;
 
@@ -85,6 +86,12 @@ pub struct Anchoring {
     /// keyframe). With accurate keypoints a larger residual is a larger error; with
     /// noisy ones the refinement rightly leaves keypoints it should not follow.
     pub worse_gate_rel: f64,
+    /// The gate also asks the keypoints the init did not see: the median relative
+    /// residual of every 5th keypoint against an init solved from the others must be at
+    /// most `worse_gate_rel` too ([`held_out_median_rel`]). Sparse keypoints are fitted
+    /// almost exactly by any init (250 SLAM points: 0.03 % in-sample against 0.8 % at
+    /// 1000), so the in-sample residual alone calls them exact.
+    pub worse_gate_held_out: bool,
     /// A vertex with no keypoint in its neighbourhood is anchored when at least one of
     /// its 8 grid neighbours has keypoints and every such neighbour was anchored with
     /// init fitting its keypoints within this relative depth; 0 off.
@@ -212,6 +219,41 @@ pub fn anchor_vertices(
         }
     }
     (out, anchored)
+}
+
+/// How well an init fits keypoints it did not see: every 5th keypoint is held out, the
+/// `grid_n` x `grid_n` init is solved from the others (with their sigmas when given), and
+/// the median relative depth residual of the held-out keypoints is returned. Exact
+/// keypoints on a surface the init can represent give about the in-sample residual;
+/// noisy ones give about the noise, however few there are. `INFINITY` when there are
+/// fewer than 10 keypoints on either side or the init fails (nothing can be told).
+pub fn held_out_median_rel(
+    k: &Intrinsics,
+    grid_n: usize,
+    points: &[SparsePoint],
+    sigma_m: Option<&[f64]>,
+) -> f64 {
+    let sigma_m = sigma_m.filter(|s| s.len() == points.len());
+    let held = |i: usize| i % 5 == 4;
+    let (mut seen, mut unseen, mut seen_sigma) = (Vec::new(), Vec::new(), Vec::new());
+    for (i, p) in points.iter().enumerate() {
+        if held(i) {
+            unseen.push(*p);
+        } else {
+            seen.push(*p);
+            if let Some(s) = sigma_m {
+                seen_sigma.push(s[i]);
+            }
+        }
+    }
+    if seen.len() < 10 || unseen.len() < 10 {
+        return f64::INFINITY;
+    }
+    let sigma = sigma_m.map(|_| seen_sigma.as_slice());
+    match Reconstructor::new().run_with_sigma(Method::Init { grid_n }, k, &seen, sigma) {
+        Ok(mesh) => fit_of(keypoint_residuals(k, &mesh, &unseen)).median_rel,
+        Err(_) => f64::INFINITY,
+    }
 }
 
 /// How the guard repairs spikes: single vertices the refinement dragged far across the
@@ -364,6 +406,7 @@ impl Default for RefineGuard {
                 radius_spacings: 1.0,
                 worse_rel: 0.03,
                 worse_gate_rel: 0.0005,
+                worse_gate_held_out: true,
                 fill_rel: 0.0005,
             },
             despiking: Despiking { max_stretch: 2.0 },
@@ -423,6 +466,16 @@ impl RefineGuard {
         if !d.accepted {
             return (d, init_mesh.clone());
         }
+        let mut rule = self.anchoring;
+        if rule.worse_rel > 0.0
+            && rule.worse_gate_held_out
+            && init.median_rel <= rule.worse_gate_rel
+        {
+            let side = (init_mesh.vertices.len() as f64).sqrt().round() as usize;
+            if held_out_median_rel(k, side, points, sigma_m) > rule.worse_gate_rel {
+                rule.worse_rel = 0.0;
+            }
+        }
         let (mut mesh, anchored) = anchor_vertices(
             k,
             init_mesh,
@@ -430,7 +483,7 @@ impl RefineGuard {
             points,
             &init_residuals,
             &refined_residuals,
-            &self.anchoring,
+            &rule,
         );
         d.anchored_vertices = anchored;
         d.despiked_vertices = despike_vertices(k, init_mesh, &mut mesh, &self.despiking);
@@ -481,6 +534,7 @@ mod tests {
             radius_spacings: 1.0,
             worse_rel: 0.0,
             worse_gate_rel: f64::INFINITY,
+            worse_gate_held_out: false,
             fill_rel: 0.0,
         }
     }
@@ -915,5 +969,53 @@ mod tests {
         assert!(d.accepted);
         assert_eq!(d.despiked_vertices, 1);
         assert_ne!(shipped.vertices[spike], dragged.vertices[spike]);
+    }
+
+    /// The held-out gate tells sparse noisy keypoints from exact ones where the in-sample
+    /// residual cannot: 60 keypoints on a plane at 50 m and a 9 x 9 init (81 vertices,
+    /// more than the keypoints). Exact: the held-out residual is 0 (a plane is what the
+    /// init represents exactly). With 1 % noise: the init bends towards the 48 keypoints
+    /// it sees, so their residual is well under the noise, while the 12 it did not see are
+    /// off by about the noise. Too few keypoints: `INFINITY`.
+    #[test]
+    fn held_out_residual_sees_noise_the_in_sample_residual_hides() {
+        let k = Intrinsics::square(64, 64.0);
+        let mut state = 12345u64;
+        let mut uniform = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let exact: Vec<SparsePoint> = (0..60)
+            .map(|_| {
+                SparsePoint::at_pixel(
+                    (uniform() * 64.0) as usize,
+                    (uniform() * 64.0) as usize,
+                    50.0,
+                )
+            })
+            .collect();
+        assert!(held_out_median_rel(&k, 9, &exact, None) < 1e-9);
+        let noisy: Vec<SparsePoint> = exact
+            .iter()
+            .map(|p| SparsePoint {
+                depth_m: p.depth_m * (1.0 + 0.02 * (uniform() - 0.5) * 2.0),
+                ..*p
+            })
+            .collect();
+        let init = Reconstructor::new()
+            .run(Method::Init { grid_n: 9 }, &k, &noisy)
+            .expect("init");
+        let in_sample = keypoint_fit(&k, &init, &noisy).median_rel;
+        let held_out = held_out_median_rel(&k, 9, &noisy, None);
+        assert!(
+            held_out > 0.003 && held_out > 2.0 * in_sample,
+            "{held_out} {in_sample}"
+        );
+        assert_eq!(
+            held_out_median_rel(&k, 9, &exact[..40], None),
+            f64::INFINITY
+        );
     }
 }
