@@ -974,9 +974,9 @@ mod tests {
     /// The held-out gate tells sparse noisy keypoints from exact ones where the in-sample
     /// residual cannot: 60 keypoints on a plane at 50 m and a 9 x 9 init (81 vertices,
     /// more than the keypoints). Exact: the held-out residual is 0 (a plane is what the
-    /// init represents exactly). With 1 % noise: the init bends towards the 48 keypoints
-    /// it sees, so their residual is well under the noise, while the 12 it did not see are
-    /// off by about the noise. Too few keypoints: `INFINITY`.
+    /// init represents exactly). With uniform ±2 % noise: the init bends towards the 48
+    /// keypoints it sees, so their residual is well under the noise, while the 12 it did
+    /// not see are off by about the noise. Too few keypoints: `INFINITY`.
     #[test]
     fn held_out_residual_sees_noise_the_in_sample_residual_hides() {
         let k = Intrinsics::square(64, 64.0);
