@@ -122,8 +122,18 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
     let init_raster = terrainmesh_geometry::raster::rasterize_depth(&k, &mesh);
     let refined = refiner.refine_mesh_in(&k, &frame.rgb, &mesh, &init_raster, &points, None)?;
     let guard = terrainmesh_geometry::guard::RefineGuard::default();
+    // A worker's solver cache, built on its first frame, serves the held-out init.
+    let reconstructor = terrainmesh_geometry::reconstruct::Reconstructor::new();
     let guard_ms = median_ms(repeats, || {
-        std::hint::black_box(guard.apply(&k, &mesh, &init_raster, &refined, &points, None));
+        std::hint::black_box(guard.apply(
+            &reconstructor,
+            &k,
+            &mesh,
+            &init_raster,
+            &refined,
+            &points,
+            None,
+        ));
     });
     // Non-rigid CPD on the fixture's point sets (tests/fixtures/cpd: the same sets pycpd
     // registered; its script prints pycpd's time on them).

@@ -222,12 +222,14 @@ pub fn anchor_vertices(
 }
 
 /// How well an init fits keypoints it did not see: every 5th keypoint is held out, the
-/// `grid_n` x `grid_n` init is solved from the others (with their sigmas when given), and
+/// `grid_n` x `grid_n` init is solved from the others (with their sigmas when given; by
+/// `reconstructor`, so the worker's solver cache serves it), and
 /// the median relative depth residual of the held-out keypoints is returned. Exact
 /// keypoints on a surface the init can represent give about the in-sample residual;
 /// noisy ones give about the noise, however few there are. `INFINITY` when there are
 /// fewer than 10 keypoints on either side or the init fails (nothing can be told).
 pub fn held_out_median_rel(
+    reconstructor: &Reconstructor,
     k: &Intrinsics,
     grid_n: usize,
     points: &[SparsePoint],
@@ -250,7 +252,7 @@ pub fn held_out_median_rel(
         return f64::INFINITY;
     }
     let sigma = sigma_m.map(|_| seen_sigma.as_slice());
-    match Reconstructor::new().run_with_sigma(Method::Init { grid_n }, k, &seen, sigma) {
+    match reconstructor.run_with_sigma(Method::Init { grid_n }, k, &seen, sigma) {
         Ok(mesh) => fit_of(keypoint_residuals(k, &mesh, &unseen)).median_rel,
         Err(_) => f64::INFINITY,
     }
@@ -448,9 +450,11 @@ impl RefineGuard {
     /// `init_raster` is [`rasterize_depth`](crate::raster::rasterize_depth) of
     /// `init_mesh` (the worker draws it once for the network's input and the guard); the
     /// refined mesh is drawn at the keypoints' pixels once here, for both its fit and the
-    /// anchoring.
+    /// anchoring. `reconstructor` solves the worse rule's held-out init (the worker passes
+    /// the one its init stage uses, whose solver is already built).
     pub fn apply(
         &self,
+        reconstructor: &Reconstructor,
         k: &Intrinsics,
         init_mesh: &TriMesh,
         init_raster: &DepthImage,
@@ -472,7 +476,7 @@ impl RefineGuard {
             && init.median_rel <= rule.worse_gate_rel
         {
             let side = (init_mesh.vertices.len() as f64).sqrt().round() as usize;
-            if held_out_median_rel(k, side, points, sigma_m) > rule.worse_gate_rel {
+            if held_out_median_rel(reconstructor, k, side, points, sigma_m) > rule.worse_gate_rel {
                 rule.worse_rel = 0.0;
             }
         }
@@ -965,7 +969,15 @@ mod tests {
             ..Default::default()
         };
         let raster = crate::raster::rasterize_depth(&k, &init);
-        let (d, shipped) = g.apply(&k, &init, &raster, &dragged, &pts, None);
+        let (d, shipped) = g.apply(
+            &Reconstructor::new(),
+            &k,
+            &init,
+            &raster,
+            &dragged,
+            &pts,
+            None,
+        );
         assert!(d.accepted);
         assert_eq!(d.despiked_vertices, 1);
         assert_ne!(shipped.vertices[spike], dragged.vertices[spike]);
@@ -996,7 +1008,7 @@ mod tests {
                 )
             })
             .collect();
-        assert!(held_out_median_rel(&k, 9, &exact, None) < 1e-9);
+        assert!(held_out_median_rel(&Reconstructor::new(), &k, 9, &exact, None) < 1e-9);
         let noisy: Vec<SparsePoint> = exact
             .iter()
             .map(|p| SparsePoint {
@@ -1008,13 +1020,13 @@ mod tests {
             .run(Method::Init { grid_n: 9 }, &k, &noisy)
             .expect("init");
         let in_sample = keypoint_fit(&k, &init, &noisy).median_rel;
-        let held_out = held_out_median_rel(&k, 9, &noisy, None);
+        let held_out = held_out_median_rel(&Reconstructor::new(), &k, 9, &noisy, None);
         assert!(
             held_out > 0.003 && held_out > 2.0 * in_sample,
             "{held_out} {in_sample}"
         );
         assert_eq!(
-            held_out_median_rel(&k, 9, &exact[..40], None),
+            held_out_median_rel(&Reconstructor::new(), &k, 9, &exact[..40], None),
             f64::INFINITY
         );
     }

@@ -121,6 +121,8 @@ impl Stage for Initialize {
 pub struct Refine {
     pub refiner: Arc<Refiner>,
     pub guard: Option<RefineGuard>,
+    /// The init stage's solver cache, for the guard's held-out init.
+    pub reconstructor: Arc<Reconstructor>,
 }
 
 impl Stage for Refine {
@@ -166,6 +168,7 @@ impl Stage for Refine {
             return Ok(());
         };
         let (decision, shipped) = guard.apply(
+            &self.reconstructor,
             &kf.intrinsics,
             mesh,
             &init_raster,
@@ -231,12 +234,16 @@ pub struct Pipeline {
 impl Pipeline {
     /// Decode, initialize with `method`, sample colours.
     pub fn standard(method: Method) -> Self {
+        Self::standard_with(method, Arc::new(Reconstructor::new()))
+    }
+
+    fn standard_with(method: Method, reconstructor: Arc<Reconstructor>) -> Self {
         Self {
             stages: vec![
                 Box::new(DecodeImage),
                 Box::new(Initialize {
                     method,
-                    reconstructor: Arc::new(Reconstructor::new()),
+                    reconstructor,
                 }),
                 Box::new(SampleColors),
             ],
@@ -262,8 +269,16 @@ impl Pipeline {
                 ),
             });
         }
-        let mut p = Self::standard(method);
-        p.stages.insert(2, Box::new(Refine { refiner, guard }));
+        let reconstructor = Arc::new(Reconstructor::new());
+        let mut p = Self::standard_with(method, reconstructor.clone());
+        p.stages.insert(
+            2,
+            Box::new(Refine {
+                refiner,
+                guard,
+                reconstructor,
+            }),
+        );
         Ok(p)
     }
 
