@@ -61,6 +61,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         max_frames: None,
         seed: 0,
         sigma: crate::evaluate::SigmaUse::None,
+        segmenter: "default".into(),
         guard: Default::default(),
         merge: false,
         every: 10,

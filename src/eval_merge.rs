@@ -445,7 +445,11 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
     if let Some(dir) = &a.figures {
         std::fs::create_dir_all(dir)?;
         for (m, st) in strategies.iter().enumerate() {
-            let png = terrainmesh_merger::http::preview_png(&meshes[m], 1024);
+            let png = terrainmesh_merger::http::preview_png(
+                &meshes[m],
+                1024,
+                terrainmesh_geometry::gltf::GlbColor::Rgb,
+            );
             if let Ok(png) = png {
                 std::fs::write(dir.join(format!("map_{}.png", st.key)), png)?;
             }

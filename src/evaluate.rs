@@ -11,8 +11,95 @@ use terrainmesh_geometry::metrics::{
 };
 use terrainmesh_geometry::raster::Raster;
 use terrainmesh_geometry::reconstruct::Method;
-use terrainmesh_geometry::{DepthImage, Intrinsics, TriMesh};
+use terrainmesh_geometry::semantics::{IouCounts, nearest_class, one_hot};
+use terrainmesh_geometry::{DepthImage, Image, Intrinsics, TriMesh, classes};
 use terrainmesh_reconstruct::pipeline::Pipeline;
+use terrainmesh_refine::Segmenter;
+
+/// Per-class IoU as JSON: `ground`, `vegetation`, `building`, `road` for the classes the
+/// ground truth has, and `miou` over them.
+pub fn iou_json(c: &IouCounts) -> Value {
+    let mut m = Map::new();
+    for (i, v) in c.iou().into_iter().enumerate() {
+        if let Some(v) = v {
+            m.insert(classes::NAMES[i].into(), json!(v));
+        }
+    }
+    if let Some(v) = c.miou() {
+        m.insert("miou".into(), json!(v));
+    }
+    Value::Object(m)
+}
+
+/// The pixel counts behind an IoU (per class id 0-4), so that flights can be pooled.
+pub fn iou_pixels_json(c: &IouCounts) -> Value {
+    json!({"intersection": c.intersection, "union": c.union, "truth": c.truth})
+}
+
+/// The mesh's label image (per-pixel argmax of its interpolated class scores) when it has
+/// class scores.
+pub fn mesh_labels(raster: &Raster, mesh: &TriMesh) -> Option<Image<u8>> {
+    mesh.class_scores
+        .as_ref()
+        .map(|s| raster.label_image(&mesh.faces, s))
+}
+
+/// `--segmenter`: the committed segmenter (`default`), none (`none`) or a file.
+pub fn load_segmenter(arg: &str) -> Result<Option<std::sync::Arc<Segmenter>>> {
+    let cfg = terrainmesh_refine::BackendConfig::default();
+    Ok(match arg {
+        "none" => None,
+        "default" => Some(std::sync::Arc::new(Segmenter::default_model(cfg)?)),
+        path => Some(std::sync::Arc::new(Segmenter::from_file(
+            Path::new(path),
+            cfg,
+        )?)),
+    })
+}
+
+/// The authors' refined mesh with its labels: geometry from `refine_depth.obj`, per-vertex
+/// classes read from `refine_semantic.obj`'s texture (each vertex's texture coordinate,
+/// the nearest class colour), as one-hot class scores.
+pub fn authors_semantic_mesh(dir: &Path) -> Result<TriMesh> {
+    let geometry = std::fs::read_to_string(dir.join("refine_depth.obj"))?;
+    let mut mesh = TriMesh::from_obj(&geometry)?;
+    let semantic_path = dir.join("refine_semantic.obj");
+    let semantic = std::fs::read_to_string(&semantic_path)
+        .with_context(|| format!("reading {}", semantic_path.display()))?;
+    let labelled = TriMesh::from_obj(&semantic)?;
+    if labelled.vertices.len() != mesh.vertices.len()
+        || labelled
+            .vertices
+            .iter()
+            .zip(&mesh.vertices)
+            .any(|(a, b)| (a - b).norm() > 1e-3)
+    {
+        bail!("refine_semantic.obj and refine_depth.obj have different vertices");
+    }
+    let texture = terrainmesh_dataset::io::read_rgb(&dir.join("refine_semantic_0.png"))?;
+    let uv = TriMesh::obj_vertex_texcoords(&semantic)?;
+    let scores = uv
+        .iter()
+        .map(|t| match t {
+            Some([u, v]) => {
+                // OBJ's v runs upwards; the image's rows downwards.
+                let c = ((u * texture.width as f64).floor() as i64)
+                    .clamp(0, texture.width as i64 - 1) as usize;
+                let r = (((1.0 - v) * texture.height as f64).floor() as i64)
+                    .clamp(0, texture.height as i64 - 1) as usize;
+                let i = (r * texture.width as usize + c) * 3;
+                one_hot(nearest_class([
+                    texture.data[i],
+                    texture.data[i + 1],
+                    texture.data[i + 2],
+                ]))
+            }
+            None => one_hot(classes::UNKNOWN),
+        })
+        .collect();
+    mesh.class_scores = Some(scores);
+    Ok(mesh)
+}
 
 /// Metrics as the JSON object of one method.
 pub fn metrics_json(m: &FrameMetrics) -> Value {
@@ -85,6 +172,8 @@ pub struct EvalFrameArgs<'a> {
     pub seed: u64,
     /// Refinement model (default: the committed one).
     pub model: Option<&'a Path>,
+    /// 2D segmenter: `default`, `none` or a file.
+    pub segmenter: &'a str,
 }
 
 /// `eval-frame DIR`: SD-tri, Init at 576 / 1024 / 2025 vertices and the learned
@@ -113,7 +202,9 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
     let mut out = Map::new();
     let mut rows = Vec::new();
     let refiner = std::sync::Arc::new(load_refiner(a.model)?);
+    let segmenter = load_segmenter(a.segmenter)?;
     let kf = terrainmesh::drone::local_keyframe(k, frame.rgb.clone(), points.clone(), None);
+    let mut seg_2d = None;
     let init = |grid_n| MethodSpec::Plain(Method::Init { grid_n });
     for spec in [
         MethodSpec::Plain(Method::SdTri),
@@ -123,26 +214,53 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
         MethodSpec::Refine,
         MethodSpec::RefineRaw,
     ] {
-        let pipeline = spec.pipeline(Some(&refiner))?;
+        let mut pipeline = spec.pipeline(Some(&refiner))?;
+        if let Some(sg) = &segmenter {
+            pipeline = pipeline.with_segmenter(sg.clone());
+        }
         let outp = pipeline.run(&kf)?;
-        let (m, _) = eval_mesh(&k, &outp.mesh, &frame.depth_m, &gts, &s)?;
+        let (m, raster) = eval_mesh(&k, &outp.mesh, &frame.depth_m, &gts, &s)?;
         let key = spec.json_key();
         rows.push(table_row(&key, &m));
         let mut v = metrics_json(&m);
+        if let Some(gt) = &frame.labels {
+            if let Some(labels) = mesh_labels(&raster, &outp.mesh) {
+                let mut c = IouCounts::default();
+                c.add(&labels, gt)?;
+                v["iou"] = iou_json(&c);
+            }
+            if let (None, Some(l)) = (&seg_2d, &outp.class_logits) {
+                let mut c = IouCounts::default();
+                c.add(&l.label_image(k.width, k.height), gt)?;
+                seg_2d = Some(json!({"iou": iou_json(&c), "model": outp.segmenter_id}));
+            }
+        }
         if matches!(spec, MethodSpec::Refine | MethodSpec::RefineRaw) {
             v["model"] = json!(refiner.model_id());
             v["method"] = json!(outp.method);
         }
         out.insert(key, v);
     }
+    if let Some(v) = seg_2d {
+        out.insert("seg_2d".into(), v);
+    }
     let refined = a.dir.join("refined_mesh").join("refine_depth.obj");
     if refined.is_file() {
         let text = std::fs::read_to_string(&refined)?;
         let mesh = TriMesh::from_obj(&text)?;
-        let (m, _) = eval_mesh(&k, &mesh, &frame.depth_m, &gts, &s)?;
+        let (m, raster) = eval_mesh(&k, &mesh, &frame.depth_m, &gts, &s)?;
         rows.push(table_row("authors", &m));
         let mut v = metrics_json(&m);
         v["source"] = json!(refined.display().to_string());
+        let dir = a.dir.join("refined_mesh");
+        if let (Some(gt), true) = (&frame.labels, dir.join("refine_semantic.obj").is_file()) {
+            let labelled = authors_semantic_mesh(&dir)?;
+            if let Some(labels) = mesh_labels(&raster, &labelled) {
+                let mut c = IouCounts::default();
+                c.add(&labels, gt)?;
+                v["iou"] = iou_json(&c);
+            }
+        }
         out.insert("authors_refined".into(), v);
     }
     let result = Value::Object(out);
@@ -153,6 +271,13 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
         println!("{}", table_header());
         for r in rows {
             println!("{r}");
+        }
+        if let Value::Object(o) = &result {
+            for (name, v) in o {
+                if let Some(iou) = v.get("iou") {
+                    println!("IoU {name:<16} {iou}");
+                }
+            }
         }
     }
     Ok(result)
@@ -257,6 +382,12 @@ pub struct EvalArgs {
     /// `Sigmas_N/`, as a drone that reports them).
     #[arg(long, default_value = "none")]
     pub sigma: SigmaUse,
+    /// 2D segmenter of the class scores (`default`, `none` or an ONNX file): with one, every
+    /// method's mesh gets class scores and the JSON per-class IoU against `Semantics_5/`
+    /// (dataset IoU: pixel counts summed over the frames), plus `seg_2d`, the segmentation
+    /// itself.
+    #[arg(long, default_value = "default")]
+    pub segmenter: String,
     #[command(flatten)]
     pub guard: GuardOverrides,
     /// Evaluate global maps instead: build one per merge strategy (stacking, the paper
@@ -428,10 +559,19 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     } else {
         None
     };
+    let segmenter = load_segmenter(&a.segmenter)?;
     let pipelines: Vec<Pipeline> = methods
         .iter()
-        .map(|m| m.pipeline_with_guard(refiner.as_ref(), m.guard().map(|g| a.guard.apply(g))))
+        .map(|m| {
+            let p = m.pipeline_with_guard(refiner.as_ref(), m.guard().map(|g| a.guard.apply(g)))?;
+            Ok(match &segmenter {
+                Some(s) => p.with_segmenter(s.clone()),
+                None => p,
+            })
+        })
         .collect::<Result<_>>()?;
+    let mut method_iou = vec![IouCounts::default(); methods.len()];
+    let mut seg_2d_iou = IouCounts::default();
     let model_grid = refiner
         .as_ref()
         .map(|r| r.contract().grid_n)
@@ -467,6 +607,12 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         };
         let mut rasters = Vec::new();
         let mut results = Vec::new();
+        let mut frame_labels = Vec::new();
+        let mut frame_seg_2d = None;
+        let gt_labels = match segmenter {
+            Some(_) => seq.semantics(i)?,
+            None => None,
+        };
         let rgb = seq.rgb(i)?;
         let kf = terrainmesh::drone::local_keyframe(k, rgb.clone(), points.clone(), sigma);
         let mut frame_methods = Vec::new();
@@ -477,7 +623,17 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
                 .and_then(|o| {
                     fallbacks[m] += o.method.ends_with("_fallback") as usize;
                     frame_methods.push((o.method.clone(), o.guard));
-                    eval_mesh(&k, &o.mesh, &gt, &gts, &s)
+                    let (metrics, raster) = eval_mesh(&k, &o.mesh, &gt, &gts, &s)?;
+                    if gt_labels.is_some() {
+                        frame_labels.push(mesh_labels(&raster, &o.mesh));
+                        if frame_seg_2d.is_none() {
+                            frame_seg_2d = o
+                                .class_logits
+                                .as_ref()
+                                .map(|l| l.label_image(k.width, k.height));
+                        }
+                    }
+                    Ok((metrics, raster))
                 });
             match r {
                 Ok(v) => results.push(v),
@@ -489,6 +645,16 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         }
         if results.len() != methods.len() {
             continue;
+        }
+        if let Some(gt) = &gt_labels {
+            for (m, labels) in frame_labels.iter().enumerate() {
+                if let Some(l) = labels {
+                    method_iou[m].add(l, gt)?;
+                }
+            }
+            if let Some(l) = &frame_seg_2d {
+                seg_2d_iou.add(l, gt)?;
+            }
         }
         let mut frame_json = Map::new();
         frame_json.insert("frame".into(), json!(seq.frames[i].name));
@@ -548,6 +714,11 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         let mean = FrameMetrics::mean(all);
         println!("{}", table_row(name, &mean));
         let mut v = metrics_json(&mean);
+        if method_iou[m] != IouCounts::default() {
+            v["iou"] = iou_json(&method_iou[m]);
+            v["iou_pixels"] = iou_pixels_json(&method_iou[m]);
+            println!("  IoU {}", v["iou"]);
+        }
         if matches!(methods[m], MethodSpec::Refine) {
             v["guard_fallbacks"] = json!(fallbacks[m]);
             println!(
@@ -560,6 +731,16 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     }
     if let Some(r) = &refiner {
         out.insert("model".into(), json!(r.model_id()));
+    }
+    if let Some(sg) = &segmenter {
+        out.insert("segmenter".into(), json!(sg.model_id()));
+        if seg_2d_iou != IouCounts::default() {
+            println!("seg_2d IoU {}", iou_json(&seg_2d_iou));
+            out.insert(
+                "seg_2d".into(),
+                json!({ "iou": iou_json(&seg_2d_iou), "iou_pixels": iou_pixels_json(&seg_2d_iou) }),
+            );
+        }
     }
     for s in &skipped {
         eprintln!("skipped {s}");

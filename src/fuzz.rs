@@ -214,6 +214,7 @@ pub fn seed_mesh_results() -> Vec<Vec<u8>> {
         method: "init".into(),
         worker_id: "worker-0".into(),
         model_id: String::new(),
+        segmenter_id: String::new(),
         geodetic_origin: kf.geodetic_origin,
     };
     vec![

@@ -225,6 +225,10 @@ pub struct WorkerArgs {
     /// Refinement model for `refine` (default: the committed model).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// 2D segmenter of the vertices' class scores: `default` (the committed one), `none`
+    /// (meshes without classes) or an ONNX file.
+    #[arg(long, default_value = "default")]
+    pub segmenter: String,
     #[command(flatten)]
     pub backend: BackendArgs,
 }
@@ -238,8 +242,19 @@ impl WorkerArgs {
             method,
             refine,
             guard,
+            segment: segment_mode(&self.segmenter),
             backend: self.backend.config()?,
         })
+    }
+}
+
+/// `--segmenter`: `default`, `none` or a file.
+pub fn segment_mode(arg: &str) -> terrainmesh_reconstruct::SegmentMode {
+    use terrainmesh_reconstruct::SegmentMode;
+    match arg {
+        "default" => SegmentMode::DefaultModel,
+        "none" => SegmentMode::Off,
+        path => SegmentMode::File(PathBuf::from(path)),
     }
 }
 
@@ -249,6 +264,7 @@ pub struct WorkerSettings {
     pub method: terrainmesh_geometry::reconstruct::Method,
     pub refine: terrainmesh_reconstruct::RefineMode,
     pub guard: Option<terrainmesh_geometry::guard::RefineGuard>,
+    pub segment: terrainmesh_reconstruct::SegmentMode,
     pub backend: terrainmesh_refine::BackendConfig,
 }
 
@@ -259,6 +275,7 @@ impl RunArgs {
             method,
             refine,
             guard,
+            segment,
             backend,
         } = self.worker.settings()?;
         let listen = match (&self.listen, &self.secure) {
@@ -284,6 +301,7 @@ impl RunArgs {
             method,
             refine,
             guard,
+            segment,
             backend,
             ingest: self.limits.config(terrainmesh_ingest::IngestConfig {
                 metrics: metrics.clone(),
@@ -827,6 +845,7 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
                 method,
                 refine,
                 guard,
+                segment,
                 backend,
             } = worker.settings()?;
             let config = terrainmesh_reconstruct::ReconstructConfig {
@@ -834,6 +853,7 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
                 method,
                 refine,
                 guard,
+                segment,
                 backend,
                 concurrency: *concurrency,
                 metrics,

@@ -110,6 +110,9 @@ enum Command {
         /// Refinement model for the `refine` entry (default: the committed model).
         #[arg(long)]
         model: Option<PathBuf>,
+        /// 2D segmenter of the class scores: `default`, `none` or an ONNX file.
+        #[arg(long, default_value = "default")]
+        segmenter: String,
     },
     /// Evaluate methods over a sequence: the paper-style table, JSON and figures.
     Eval(evaluate::EvalArgs),
@@ -209,6 +212,7 @@ fn main() -> Result<()> {
             camera,
             seed,
             model,
+            segmenter,
         } => {
             evaluate::eval_frame(&evaluate::EvalFrameArgs {
                 dir: &dir,
@@ -216,6 +220,7 @@ fn main() -> Result<()> {
                 json,
                 seed,
                 model: model.as_deref(),
+                segmenter: &segmenter,
             })?;
         }
         Command::OfflineDemo(args) => demo::run(&args)?,

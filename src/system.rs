@@ -24,6 +24,8 @@ pub struct SystemConfig {
     pub refine: terrainmesh_reconstruct::RefineMode,
     /// The keypoint guard on the refinement (`None`: ship the network's mesh as it is).
     pub guard: Option<terrainmesh_geometry::guard::RefineGuard>,
+    /// The 2D segmenter of the vertices' class scores (loaded once, shared).
+    pub segment: terrainmesh_reconstruct::SegmentMode,
     pub backend: terrainmesh_refine::BackendConfig,
     pub ingest: terrainmesh_ingest::IngestConfig,
     /// Maps whose GLB would be larger get 413 from the merger (default: glTF's 4 GiB).
@@ -58,6 +60,7 @@ impl Default for SystemConfig {
             method: Method::Init { grid_n: 32 },
             refine: terrainmesh_reconstruct::RefineMode::DefaultModel,
             guard: Some(Default::default()),
+            segment: terrainmesh_reconstruct::SegmentMode::DefaultModel,
             backend: Default::default(),
             ingest: terrainmesh_ingest::IngestConfig {
                 metrics: metrics.clone(),
@@ -122,11 +125,18 @@ fn loopback_of(endpoint: &str) -> String {
 impl System {
     /// Starts the router and every service; returns once HTTP is bound.
     pub async fn start(config: SystemConfig) -> Result<Self> {
-        let (mode, backend) = (config.refine.clone(), config.backend.clone());
-        let refine = match tokio::task::spawn_blocking(move || mode.load(&backend)).await?? {
-            Some(r) => terrainmesh_reconstruct::RefineMode::Loaded(r),
-            None => terrainmesh_reconstruct::RefineMode::Off,
-        };
+        let (mode, segment, backend) = (
+            config.refine.clone(),
+            config.segment.clone(),
+            config.backend.clone(),
+        );
+        let (refine, segment) = tokio::task::spawn_blocking(move || {
+            Ok::<_, terrainmesh_reconstruct::ReconstructError>((
+                mode.loaded(&backend)?,
+                segment.loaded(&backend)?,
+            ))
+        })
+        .await??;
         let default_endpoint = match config.security {
             Some(_) => "tls/127.0.0.1:0",
             None => "tcp/127.0.0.1:0",
@@ -196,6 +206,7 @@ impl System {
                 worker_id: Some(format!("worker-{i}")),
                 method: config.method,
                 refine: refine.clone(),
+                segment: segment.clone(),
                 backend: config.backend.clone(),
                 guard: config.guard,
                 concurrency: 1,

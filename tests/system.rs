@@ -89,6 +89,174 @@ fn glb_mesh(glb: &[u8]) -> terrainmesh_geometry::TriMesh {
     terrainmesh_geometry::TriMesh::new(vertices, faces)
 }
 
+/// The JSON chunk of a GLB and its binary chunk.
+fn glb_chunks(glb: &[u8]) -> (serde_json::Value, Vec<u8>) {
+    let json_len = u32::from_le_bytes([glb[12], glb[13], glb[14], glb[15]]) as usize;
+    let doc: serde_json::Value = serde_json::from_slice(&glb[20..20 + json_len]).expect("json");
+    let bin = glb[20 + json_len + 8..].to_vec();
+    (doc, bin)
+}
+
+/// The bytes of one vertex attribute's elements (`size` bytes each, the view's stride apart).
+fn attribute_elements(
+    doc: &serde_json::Value,
+    bin: &[u8],
+    name: &str,
+    size: usize,
+) -> Vec<Vec<u8>> {
+    let a = &doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"][name]
+        .as_u64()
+        .unwrap_or_else(|| panic!("attribute {name}")) as usize];
+    let v = &doc["bufferViews"][a["bufferView"].as_u64().expect("view") as usize];
+    let offset = v["byteOffset"].as_u64().unwrap_or(0) as usize;
+    let stride = v["byteStride"].as_u64().map_or(size, |s| s as usize);
+    (0..a["count"].as_u64().expect("count") as usize)
+        .map(|i| bin[offset + i * stride..offset + i * stride + size].to_vec())
+        .collect()
+}
+
+/// The map's colour variants: `?color=semantic` colours every vertex with its class, whose
+/// id `_FEATURE_ID_0` (EXT_mesh_features) carries and the EXT_structural_metadata table
+/// names; `?color=elevation` runs the ramp from the lowest to the highest vertex; each
+/// variant has its own ETag; `/maps/{map}` gives the area per class, which sums to the
+/// mesh's area; the frames name the committed segmenter.
+async fn check_semantic_map(
+    addr: std::net::SocketAddr,
+    rgb_etag: &str,
+    frames: &serde_json::Value,
+) {
+    let segmenter = terrainmesh_refine::read_segment_contract(
+        terrainmesh_refine::segment::DEFAULT_SEGMENTER_ONNX,
+    )
+    .expect("committed segmenter");
+    for f in frames.as_array().expect("frames") {
+        assert_eq!(
+            f["segmenter_id"].as_str(),
+            Some(segmenter.model_id.as_str()),
+            "{f}"
+        );
+    }
+    let etag_of = |head: &str| {
+        head.lines()
+            .find_map(|l| {
+                l.to_ascii_lowercase()
+                    .starts_with("etag:")
+                    .then(|| l[5..].trim().to_string())
+            })
+            .expect("etag")
+    };
+    let (status, head, semantic) = http_get(addr, "/maps/valley/mesh.glb?color=semantic", "").await;
+    assert_eq!(status, 200, "{}", String::from_utf8_lossy(&semantic));
+    let semantic_etag = etag_of(&head);
+    assert_ne!(semantic_etag, rgb_etag);
+    let (status, _, _) = http_get(
+        addr,
+        "/maps/valley/mesh.glb?color=semantic",
+        &format!("If-None-Match: {semantic_etag}\r\n"),
+    )
+    .await;
+    assert_eq!(status, 304);
+    // The rgb variant's ETag does not stand for the semantic one.
+    let (status, _, _) = http_get(
+        addr,
+        "/maps/valley/mesh.glb?color=semantic",
+        &format!("If-None-Match: {rgb_etag}\r\n"),
+    )
+    .await;
+    assert_eq!(status, 200);
+    save_glb("procedural-semantic.glb", &semantic);
+    let (doc, bin) = glb_chunks(&semantic);
+    let used: Vec<&str> = doc["extensionsUsed"]
+        .as_array()
+        .expect("extensionsUsed")
+        .iter()
+        .filter_map(|v| v.as_str())
+        .collect();
+    assert!(used.contains(&"EXT_mesh_features") && used.contains(&"EXT_structural_metadata"));
+    // The class table, decoded as EXT_structural_metadata lays it out: names as UTF-8 with
+    // UINT32 string offsets, colours as UINT8 VEC3, every view 8-byte aligned.
+    let table = &doc["extensions"]["EXT_structural_metadata"]["propertyTables"][0];
+    assert_eq!(table["count"], 5);
+    let view_bytes = |i: &serde_json::Value| -> &[u8] {
+        let v = &doc["bufferViews"][i.as_u64().expect("view") as usize];
+        let offset = v["byteOffset"].as_u64().unwrap_or(0) as usize;
+        assert_eq!(offset % 8, 0, "property views are 8-byte aligned");
+        &bin[offset..offset + v["byteLength"].as_u64().expect("length") as usize]
+    };
+    let names = view_bytes(&table["properties"]["name"]["values"]);
+    let offsets: Vec<usize> = view_bytes(&table["properties"]["name"]["stringOffsets"])
+        .chunks_exact(4)
+        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+        .collect();
+    let decoded: Vec<&str> = offsets
+        .windows(2)
+        .map(|w| std::str::from_utf8(&names[w[0]..w[1]]).expect("utf-8"))
+        .collect();
+    assert_eq!(decoded, terrainmesh_geometry::classes::NAMES);
+    let table_colors: Vec<[u8; 3]> = view_bytes(&table["properties"]["color"]["values"])
+        .chunks_exact(3)
+        .map(|c| [c[0], c[1], c[2]])
+        .collect();
+    assert_eq!(table_colors, terrainmesh_geometry::classes::COLORS);
+    let ids: Vec<u8> = attribute_elements(&doc, &bin, "_FEATURE_ID_0", 1)
+        .into_iter()
+        .map(|b| b[0])
+        .collect();
+    let colors = attribute_elements(&doc, &bin, "COLOR_0", 4);
+    assert_eq!(ids.len(), colors.len());
+    let mut seen = BTreeSet::new();
+    for (id, c) in ids.iter().zip(&colors) {
+        assert!((*id as usize) < terrainmesh_geometry::classes::COUNT);
+        assert_eq!(c[..3], terrainmesh_geometry::classes::COLORS[*id as usize]);
+        seen.insert(*id);
+    }
+    let fc = &doc["meshes"][0]["primitives"][0]["extensions"]["EXT_mesh_features"]["featureIds"][0];
+    assert_eq!(fc["featureCount"].as_u64(), Some(seen.len() as u64));
+    assert!(seen.len() >= 2, "one class everywhere: {seen:?}");
+    let (status, _, elevation) = http_get(addr, "/maps/valley/mesh.glb?color=elevation", "").await;
+    assert_eq!(status, 200);
+    save_glb("procedural-elevation.glb", &elevation);
+    let mesh = glb_mesh(&elevation);
+    let (doc, bin) = glb_chunks(&elevation);
+    let colors = attribute_elements(&doc, &bin, "COLOR_0", 4);
+    // Positions are ENU (the node turns them y-up): the lowest vertex is blue-violet, the
+    // highest red.
+    let by_height = |pick: fn(f64, f64) -> bool| {
+        let mut best = 0;
+        for (i, v) in mesh.vertices.iter().enumerate() {
+            if pick(v.z, mesh.vertices[best].z) {
+                best = i;
+            }
+        }
+        colors[best][..3].to_vec()
+    };
+    assert_eq!(
+        by_height(|a, b| a < b),
+        terrainmesh_geometry::gltf::elevation_color(0.0)
+    );
+    assert_eq!(
+        by_height(|a, b| a > b),
+        terrainmesh_geometry::gltf::elevation_color(1.0)
+    );
+    let (status, _, body) = http_get(addr, "/maps/valley/mesh.glb?color=infrared", "").await;
+    assert_eq!(status, 400, "{}", String::from_utf8_lossy(&body));
+    let summary = get_json(addr, "/maps/valley").await;
+    let areas = summary["class_area_m2"].as_object().expect("class areas");
+    let total: f64 = areas.values().map(|v| v.as_f64().expect("area")).sum();
+    let mesh_area: f64 = mesh
+        .faces
+        .iter()
+        .map(|f| {
+            let [a, b, c] = f.map(|i| mesh.vertices[i as usize]);
+            0.5 * (b - a).cross(&(c - a)).norm()
+        })
+        .sum();
+    assert!(
+        (total - mesh_area).abs() < 1e-3 * mesh_area,
+        "class areas {total} m², mesh {mesh_area} m²"
+    );
+}
+
 async fn drone(sys: &System, id: &str) -> Drone {
     Drone::new(common::session(sys).await, "valley", id)
 }
@@ -140,6 +308,7 @@ async fn run_flight(
     .await;
     assert_eq!(status, 304);
     let frames = get_json(sys.http_addr, "/maps/valley/frames").await;
+    check_semantic_map(sys.http_addr, &etag, &frames).await;
     // The paper merge keeps one global mesh, not one per keyframe.
     let (status, _, body) = http_get(sys.http_addr, "/maps/valley/frames/0/mesh.glb", "").await;
     assert_eq!(status, 404);

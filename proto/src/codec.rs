@@ -641,6 +641,7 @@ pub fn local_mesh_to_wire(m: &LocalMesh) -> pb::LocalMesh {
         method: m.method.clone(),
         worker_id: m.worker_id.clone(),
         model_id: m.model_id.clone(),
+        segmenter_id: m.segmenter_id.clone(),
         geodetic_origin: m.geodetic_origin.as_ref().map(origin_to_wire),
     }
 }
@@ -689,6 +690,9 @@ pub fn local_mesh_from_wire(m: pb::LocalMesh) -> Result<LocalMesh, WireError> {
                 classes::COUNT
             )));
         }
+        if m.class_scores.iter().any(|s| !s.is_finite()) {
+            return Err(bad("`class_scores` has non-finite values".into()));
+        }
         mesh.class_scores = Some(
             m.class_scores
                 .chunks_exact(classes::COUNT)
@@ -734,6 +738,7 @@ pub fn local_mesh_from_wire(m: pb::LocalMesh) -> Result<LocalMesh, WireError> {
         method: m.method,
         worker_id: m.worker_id,
         model_id: m.model_id,
+        segmenter_id: m.segmenter_id,
         geodetic_origin,
     })
 }
@@ -1122,6 +1127,7 @@ mod tests {
             method: "sdtri".into(),
             worker_id: "w".into(),
             model_id: String::new(),
+            segmenter_id: String::new(),
             geodetic_origin: Some(GeodeticOrigin::new(44.05, -123.08, 120.5).expect("origin")),
         };
         let r = MeshResult::Mesh(Box::new(lm));

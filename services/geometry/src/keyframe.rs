@@ -66,6 +66,8 @@ pub struct LocalMesh {
     pub worker_id: String,
     /// The refinement model that moved the vertices (empty when none did).
     pub model_id: String,
+    /// The 2D segmenter the class scores come from (empty when the mesh has none).
+    pub segmenter_id: String,
     /// The keyframe's geodetic origin (None: the pose is in the map's frame).
     pub geodetic_origin: Option<crate::geodesy::GeodeticOrigin>,
 }

@@ -31,6 +31,7 @@ pub mod raster;
 pub mod reconstruct;
 pub mod refine_input;
 pub mod sdtri;
+pub mod semantics;
 pub mod tiles;
 
 pub use camera::{Intrinsics, Pose};

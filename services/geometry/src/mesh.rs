@@ -121,6 +121,49 @@ impl TriMesh {
         s
     }
 
+    /// The texture coordinate of every vertex of an OBJ file (`f v/vt ...` lines; the first
+    /// use of each vertex wins; `None` for a vertex no face gives one), for reading a
+    /// per-vertex attribute back from a texture.
+    pub fn obj_vertex_texcoords(text: &str) -> Result<Vec<Option<[f64; 2]>>, GeometryError> {
+        let bad = |ln: usize, what: &str| {
+            GeometryError::Mismatch("obj", format!("line {}: {what}", ln + 1))
+        };
+        let (mut nv, mut vts, mut uv) = (0usize, Vec::new(), Vec::new());
+        for (ln, line) in text.lines().enumerate() {
+            let mut it = line.split_whitespace();
+            match it.next() {
+                Some("v") => nv += 1,
+                Some("vt") => {
+                    let t: Vec<f64> = it.take(2).filter_map(|s| s.parse().ok()).collect();
+                    if t.len() != 2 || t.iter().any(|v| !v.is_finite()) {
+                        return Err(bad(ln, "bad texture coordinate"));
+                    }
+                    vts.push([t[0], t[1]]);
+                }
+                Some("f") => {
+                    uv.resize(nv, None);
+                    for tok in it {
+                        let mut parts = tok.split('/');
+                        let (Some(v), Some(t)) = (parts.next(), parts.next()) else {
+                            return Err(bad(ln, "face without texture coordinates"));
+                        };
+                        let (v, t): (usize, usize) = match (v.parse(), t.parse()) {
+                            (Ok(v), Ok(t)) if v >= 1 && t >= 1 => (v, t),
+                            _ => return Err(bad(ln, "bad face index")),
+                        };
+                        let (Some(slot), Some(coord)) = (uv.get_mut(v - 1), vts.get(t - 1)) else {
+                            return Err(bad(ln, "face index out of range"));
+                        };
+                        slot.get_or_insert(*coord);
+                    }
+                }
+                _ => {}
+            }
+        }
+        uv.resize(nv, None);
+        Ok(uv)
+    }
+
     /// Parses the positions and triangles of a Wavefront OBJ file (`v` and `f` records;
     /// texture/normal references and polygons are handled, polygons fan-triangulated).
     pub fn from_obj(text: &str) -> Result<Self, GeometryError> {

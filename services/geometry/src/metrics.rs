@@ -9,7 +9,7 @@
 //! fraction of P / Q within the threshold of the other set, F-score their harmonic mean.
 
 use crate::raster::{Raster, rasterize};
-use crate::{DepthImage, GeometryError, Image, Intrinsics, TriMesh, classes};
+use crate::{DepthImage, GeometryError, Intrinsics, TriMesh};
 use kiddo::SquaredEuclidean;
 use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use rand::SeedableRng;
@@ -300,43 +300,10 @@ pub fn evaluate_mesh(
     Ok((FrameMetrics::combine(&d, &p), raster))
 }
 
-/// Per-class intersection over union of two label images; `None` for a class absent from
-/// both. Pixels labelled unknown in the ground truth are ignored.
-pub fn class_iou(
-    pred: &Image<u8>,
-    gt: &Image<u8>,
-) -> Result<[Option<f64>; classes::COUNT], GeometryError> {
-    if pred.data.len() != gt.data.len() {
-        return Err(GeometryError::Mismatch("label", "different sizes".into()));
-    }
-    let mut inter = [0usize; classes::COUNT];
-    let mut union = [0usize; classes::COUNT];
-    for (&p, &g) in pred.data.iter().zip(&gt.data) {
-        if g == classes::UNKNOWN || g as usize >= classes::COUNT {
-            continue;
-        }
-        let p = (p as usize).min(classes::COUNT - 1);
-        let g = g as usize;
-        if p == g {
-            inter[g] += 1;
-            union[g] += 1;
-        } else {
-            union[g] += 1;
-            union[p] += 1;
-        }
-    }
-    let mut out = [None; classes::COUNT];
-    for c in 1..classes::COUNT {
-        if union[c] > 0 {
-            out[c] = Some(inter[c] as f64 / union[c] as f64);
-        }
-    }
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Image;
     use nalgebra::Vector3;
 
     #[test]
@@ -412,15 +379,5 @@ mod tests {
         let (m, _) = evaluate_mesh(&k, &mesh, &gt, &gts, &s).expect("eval");
         assert!(m.l1_m < 1e-5 && m.coverage == 1.0);
         assert!(m.precision > 0.99 && m.recall > 0.99);
-    }
-
-    #[test]
-    fn iou_by_counting() {
-        let gt = Image::from_vec(4, 1, 1, vec![1, 1, 3, 0]).expect("img");
-        let pred = Image::from_vec(4, 1, 1, vec![1, 3, 3, 2]).expect("img");
-        let iou = class_iou(&pred, &gt).expect("iou");
-        assert_eq!(iou[1], Some(0.5));
-        assert_eq!(iou[3], Some(0.5));
-        assert_eq!(iou[2], None);
     }
 }

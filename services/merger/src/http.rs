@@ -3,11 +3,11 @@
 //! | route | answer |
 //! |---|---|
 //! | `GET /maps` | JSON list: id, version, keyframes, vertices, faces, bounds, pending, failed, strategy |
-//! | `GET /maps/{map}/mesh.glb` | the merged map (GLB), encoded off the async runtime and outside the map lock, once per version for concurrent downloads (shared bytes, not kept between downloads); `ETag` from map id, incarnation and version, `If-None-Match` gives 304; unknown map 404 with a JSON error; a map too large for one GLB (4 GiB) 413 naming the tiled endpoint |
-//! | `GET /maps/{map}/preview.png` | a 1024-pixel top-down picture of the merged map (north up) |
-//! | `GET /maps/{map}/frames` | JSON list of applied keyframes: map_seq, drone, drone_seq, worker, method, refinement model id, what the merge did (`merge`: stacked, merged, duplicate or rejected; `duplicate`; `coverage`; `added_faces`), part sizes (stacking), or the failure |
+//! | `GET /maps/{map}/mesh.glb[?color=rgb\|semantic\|elevation]` | the merged map (GLB; `COLOR_0` shows the image colours (default), the class colours or an elevation ramp; with class scores on every vertex, `_FEATURE_ID_0` + `EXT_mesh_features` class ids and the `EXT_structural_metadata` class table), encoded off the async runtime and outside the map lock, once per version and colour for concurrent downloads (shared bytes, not kept between downloads); `ETag` from map id, incarnation, version and colour (rgb: without it), `If-None-Match` gives 304; unknown map 404 with a JSON error; an unknown colour 400; `semantic` on a map with keyframes without class scores 409; a map too large for one GLB (4 GiB) 413 naming the tiled endpoint |
+//! | `GET /maps/{map}/preview.png[?color=rgb\|semantic\|elevation]` | a 1024-pixel top-down picture of the merged map (north up), in image, class or elevation colours |
+//! | `GET /maps/{map}/frames` | JSON list of applied keyframes: map_seq, drone, drone_seq, worker, method, refinement model id, segmenter id, what the merge did (`merge`: stacked, merged, duplicate or rejected; `duplicate`; `coverage`; `added_faces`), part sizes (stacking), or the failure |
 //! | `GET /maps/{map}/frames/{seq}/mesh.glb` | one keyframe's world-frame local mesh (stacking maps only: the paper merge keeps one global mesh) |
-//! | `GET /maps/{map}` | one map's summary (as in `/maps`), with its geodetic origin, `ecef_from_enu` and geographic bounds when georeferenced |
+//! | `GET /maps/{map}` | one map's summary (as in `/maps`), with its geodetic origin, `ecef_from_enu` and geographic bounds when georeferenced, and `class_area_m2` (surface area per class, each face counted for the class of its vertices' mean scores; `null` unless every keyframe has class scores) |
 //! | `GET /maps/{map}/events` | server-sent events: `map` events with the summary, on every change (at most 5 a second) and every 2 s |
 //! | `GET /maps/{map}/tileset.json` | 3D Tiles 1.1 tileset of the map (quadtree, levels of detail, ENU-to-ECEF root transform when georeferenced); `ETag` as the GLB's |
 //! | `GET /maps/{map}/tiles/{level}/{x}/{y}.glb` | one tile's GLB (the tileset names them with `?v=` its content hash) |
@@ -26,7 +26,7 @@ use axum::routing::get;
 use axum::{Json, Router};
 use serde_json::json;
 use std::sync::Arc;
-use terrainmesh_geometry::gltf::parts_to_glb;
+use terrainmesh_geometry::gltf::{GlbColor, parts_to_glb};
 use terrainmesh_geometry::tiles::{TileKey, TileParams, TileTree};
 use terrainmesh_runtime::http::Readiness;
 use terrainmesh_runtime::{Metrics, Shutdown};
@@ -231,14 +231,52 @@ async fn list(
 }
 
 async fn map_summary(State(s): State<AppState>, JsonPath(map): JsonPath<String>) -> Response {
-    match s.maps.read().await.get(&map) {
+    let (mut j, areas, version, snapshot) = match s.maps.read().await.get(&map) {
         Some(m) => {
             let mut j = summary(m);
             j["ingest"] = ingest_json(&s.ingest, &map);
-            Json(j).into_response()
+            let areas = m.cached_class_areas();
+            let snapshot = areas.is_none().then(|| m.parts());
+            (j, areas, m.version, snapshot)
         }
-        None => error(StatusCode::NOT_FOUND, format!("no map `{map}`")),
-    }
+        None => return error(StatusCode::NOT_FOUND, format!("no map `{map}`")),
+    };
+    // Computed once per version, off the async runtime and outside the map lock.
+    let areas = match (areas, snapshot) {
+        (Some(a), _) => a,
+        (None, Some(parts)) => {
+            match tokio::task::spawn_blocking(move || {
+                terrainmesh_geometry::semantics::class_areas_m2(&parts)
+            })
+            .await
+            {
+                Ok(a) => {
+                    if let Some(m) = s.maps.read().await.get(&map) {
+                        m.cache_class_areas(version, a);
+                    }
+                    a
+                }
+                Err(e) => {
+                    return error(
+                        StatusCode::INTERNAL_SERVER_ERROR,
+                        format!("class areas: {e}"),
+                    );
+                }
+            }
+        }
+        (None, None) => None,
+    };
+    j["class_area_m2"] = match areas {
+        Some(a) => json!(
+            terrainmesh_geometry::classes::NAMES
+                .iter()
+                .zip(a)
+                .map(|(n, v)| (n.to_string(), json!(v)))
+                .collect::<serde_json::Map<_, _>>()
+        ),
+        None => serde_json::Value::Null,
+    };
+    Json(j).into_response()
 }
 
 /// Server-sent `map` events with the map's summary: one at once, then after changes (at
@@ -442,21 +480,33 @@ impl AsRef<[u8]> for SharedBytes {
     }
 }
 
+/// `?color=` of the map GLB.
+#[derive(Debug, serde::Deserialize)]
+struct GlbQuery {
+    color: Option<String>,
+}
+
 async fn map_glb(
     State(s): State<AppState>,
     JsonPath(map): JsonPath<String>,
+    Query(q): Query<GlbQuery>,
     headers: HeaderMap,
 ) -> Response {
+    let color = match q.color.as_deref().map(str::parse::<GlbColor>) {
+        None => GlbColor::Rgb,
+        Some(Ok(c)) => c,
+        Some(Err(e)) => return error(StatusCode::BAD_REQUEST, e),
+    };
     let (etag, version, origin, snapshot) = {
         let maps = s.maps.read().await;
         let Some(m) = maps.get(&map) else {
             return error(StatusCode::NOT_FOUND, format!("no map `{map}`"));
         };
-        let etag = m.etag();
+        let etag = m.glb_etag(color);
         if none_match(&headers, &etag) {
             return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response();
         }
-        if let Some(bytes) = m.cached_glb() {
+        if let Some(bytes) = m.cached_glb(color) {
             return glb_response(
                 axum::body::Body::from(bytes::Bytes::from_owner(SharedBytes(bytes))),
                 Some(etag),
@@ -477,10 +527,22 @@ async fn map_glb(
         // A snapshot is a copy of `Arc`s; the encoding runs without the lock.
         (etag, m.version, m.origin, m.parts())
     };
+    if color == GlbColor::Semantic
+        && !snapshot.is_empty()
+        && !terrainmesh_geometry::gltf::parts_have_classes(&snapshot)
+    {
+        return error(
+            StatusCode::CONFLICT,
+            format!(
+                "map `{map}` has keyframes without class scores (reconstructed without a \
+                 segmenter): no semantic colours; try ?color=rgb or ?color=elevation"
+            ),
+        );
+    }
     let name = map.clone();
     let encoded = tokio::task::spawn_blocking(move || {
         let extras = terrainmesh_geometry::gltf::georeference_extras(origin.as_ref());
-        terrainmesh_geometry::gltf::parts_to_glb_with(&snapshot, &name, Some(&extras))
+        terrainmesh_geometry::gltf::parts_to_glb_colored(&snapshot, &name, Some(&extras), color)
     })
     .await
     .map_err(|e| e.to_string())
@@ -489,7 +551,7 @@ async fn map_glb(
         Ok(bytes) => {
             let bytes = Arc::new(bytes);
             if let Some(m) = s.maps.read().await.get(&map) {
-                m.cache_glb(version, &bytes);
+                m.cache_glb(version, color, &bytes);
             }
             glb_response(
                 axum::body::Body::from(bytes::Bytes::from_owner(SharedBytes(bytes))),
@@ -586,7 +648,7 @@ async fn frames(
                 };
                 json!({
                     "map_seq": seq, "drone_id": r.drone_id, "drone_seq": r.drone_seq, "worker_id": r.worker_id,
-                    "method": r.method, "model_id": r.model_id,
+                    "method": r.method, "model_id": r.model_id, "segmenter_id": r.segmenter_id,
                     "merge": r.outcome.name(),
                     "duplicate": matches!(r.outcome, FrameOutcome::Duplicate { .. }),
                     "coverage": coverage, "added_faces": added_faces, "rejected": rejected,
@@ -603,7 +665,11 @@ async fn frames(
 
 /// A top-down picture of the merged map: a virtual nadir camera far above the map's
 /// centre (nearly orthographic), image `size` pixels on the longer side.
-pub fn preview_png(mesh: &terrainmesh_geometry::TriMesh, size: u32) -> Result<Vec<u8>, String> {
+pub fn preview_png(
+    mesh: &terrainmesh_geometry::TriMesh,
+    size: u32,
+    color: GlbColor,
+) -> Result<Vec<u8>, String> {
     use nalgebra::{Matrix3, Vector3};
     let (lo, hi) = mesh.bounds().ok_or("the map is empty")?;
     let span = (hi.x - lo.x).max(hi.y - lo.y).max(1.0);
@@ -624,13 +690,57 @@ pub fn preview_png(mesh: &terrainmesh_geometry::TriMesh, size: u32) -> Result<Ve
         .collect();
     let mut raster = terrainmesh_geometry::raster::Raster::new(size, size);
     terrainmesh_geometry::raster::rasterize_into(&k, &cam, &mesh.faces, &mut raster);
-    let gray = vec![[160u8, 160, 160]; mesh.vertices.len()];
-    let colors = mesh.colors.as_deref().unwrap_or(&gray);
-    let img = raster.color_image(&mesh.faces, colors, [255, 255, 255]);
+    let img = match color {
+        GlbColor::Rgb => {
+            let gray = vec![[160u8, 160, 160]; mesh.vertices.len()];
+            let colors = mesh.colors.as_deref().unwrap_or(&gray);
+            raster.color_image(&mesh.faces, colors, [255, 255, 255])
+        }
+        GlbColor::Semantic => {
+            let scores = mesh
+                .class_scores
+                .as_deref()
+                .ok_or("the map's keyframes do not all have class scores")?;
+            // Per-pixel argmax of the interpolated scores: class borders stay sharp.
+            let labels = raster.label_image(&mesh.faces, scores);
+            let mut data = Vec::with_capacity(labels.data.len() * 3);
+            for (&l, &face) in labels.data.iter().zip(&raster.face) {
+                data.extend_from_slice(&if face == terrainmesh_geometry::raster::NO_FACE {
+                    [255, 255, 255]
+                } else {
+                    terrainmesh_geometry::classes::COLORS[l as usize]
+                });
+            }
+            terrainmesh_geometry::Image {
+                width: size,
+                height: size,
+                channels: 3,
+                data,
+            }
+        }
+        GlbColor::Elevation => {
+            let (zl, zh) = (lo.z as f32, (hi.z as f32).max(lo.z as f32 + 1e-6));
+            let colors: Vec<[u8; 3]> = mesh
+                .vertices
+                .iter()
+                .map(|v| terrainmesh_geometry::gltf::elevation_color((v.z as f32 - zl) / (zh - zl)))
+                .collect();
+            raster.color_image(&mesh.faces, &colors, [255, 255, 255])
+        }
+    };
     terrainmesh_proto::codec::encode_png(&img).map_err(|e| e.to_string())
 }
 
-async fn preview(State(s): State<AppState>, JsonPath(map): JsonPath<String>) -> Response {
+async fn preview(
+    State(s): State<AppState>,
+    JsonPath(map): JsonPath<String>,
+    Query(q): Query<GlbQuery>,
+) -> Response {
+    let color = match q.color.as_deref().map(str::parse::<GlbColor>) {
+        None => GlbColor::Rgb,
+        Some(Ok(c)) => c,
+        Some(Err(e)) => return error(StatusCode::BAD_REQUEST, e),
+    };
     let snapshot = {
         let maps = s.maps.read().await;
         let Some(m) = maps.get(&map) else {
@@ -639,7 +749,11 @@ async fn preview(State(s): State<AppState>, JsonPath(map): JsonPath<String>) -> 
         m.parts()
     };
     let png = tokio::task::spawn_blocking(move || {
-        preview_png(&terrainmesh_geometry::merge::concat_parts(&snapshot), 1024)
+        preview_png(
+            &terrainmesh_geometry::merge::concat_parts(&snapshot),
+            1024,
+            color,
+        )
     })
     .await
     .map_err(|e| e.to_string())

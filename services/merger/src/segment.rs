@@ -4,17 +4,19 @@
 //! `segment_keyframes` stored results by one segment, so its state holds a snapshot plus a
 //! short tail of results, and a restart does not decode and re-transform every result.
 //!
-//! Format (version 3): `"TMSG"`, u32 version, u64 first map_seq, (version 3) u8 has_origin
+//! Format (version 4): `"TMSG"`, u32 version, u64 first map_seq, (version 3) u8 has_origin
 //! and the map's geodetic origin (3 x f64: latitude_deg, longitude_deg, height_m), u32
 //! topologies, each u32 face count + faces (3 x u32); u32 entries, each u8 kind: 0 mesh
-//! (str drone_id, u64 drone_seq, str worker_id, str method, str model_id, outcome (u8: 0
+//! (str drone_id, u64 drone_seq, str worker_id, str method, str model_id, (version 4) str
+//! segmenter_id, outcome (u8: 0
 //! stacked, 1 merged + f32 coverage + u32 added faces, 2 duplicate + f32 coverage, 3
 //! rejected + str reason; absent in version 1, which is read as stacked), (version 3) u8
 //! has_camera + camera (u64 capture_time_ns, 7 x f64 world_from_camera in the map frame:
 //! t xyz, q xyzw; 4 x f64 fx fy cx cy, 2 x u32 width height), u8 has_part; part: u32
-//! vertices, 3 x f32 each, u32 topology index, u8 has_colors + 3 x u8 each) or 1 failed
-//! (str reason). Versions 1 and 2 are still read (no origin, no cameras).
-//! Strings are u32 length + UTF-8. Class scores are not stored yet (no mesh carries them).
+//! vertices, 3 x f32 each, u32 topology index, u8 has_colors + 3 x u8 each, (version 4) u8
+//! has_class_scores + 5 x f32 each) or 1 failed (str reason). Versions 1 to 3 are still
+//! read (no origin, no cameras before 3; no class scores or segmenter before 4).
+//! Strings are u32 length + UTF-8.
 //! The paper merge's map is one mesh, not parts: its segments hold the records only, and
 //! the mesh is stored beside them as a strategy state ([`crate::store`]).
 
@@ -22,10 +24,10 @@ use crate::state::{Applied, FrameCamera, FrameOutcome, FrameRecord};
 use std::sync::Arc;
 use terrainmesh_geometry::geodesy::GeodeticOrigin;
 use terrainmesh_geometry::merge::MapPart;
-use terrainmesh_geometry::{Intrinsics, Pose};
+use terrainmesh_geometry::{Intrinsics, Pose, classes};
 
 const MAGIC: &[u8; 4] = b"TMSG";
-const VERSION: u32 = 3;
+const VERSION: u32 = 4;
 
 /// A segment that does not decode.
 #[derive(Debug, thiserror::Error)]
@@ -36,7 +38,7 @@ pub struct SegmentError(String);
 #[derive(Debug)]
 pub enum Entry {
     Mesh {
-        record: FrameRecord,
+        record: Box<FrameRecord>,
         part: Option<MapPart>,
     },
     Failed {
@@ -90,6 +92,7 @@ pub fn encode(first_seq: u64, origin: Option<&GeodeticOrigin>, entries: &[&Appli
                 put_str(&mut body, &r.worker_id);
                 put_str(&mut body, &r.method);
                 put_str(&mut body, &r.model_id);
+                put_str(&mut body, &r.segmenter_id);
                 match &r.outcome {
                     FrameOutcome::Stacked => body.push(0),
                     FrameOutcome::Merged {
@@ -150,6 +153,15 @@ pub fn encode(first_seq: u64, origin: Option<&GeodeticOrigin>, entries: &[&Appli
                             Some(c) if c.len() == p.positions_m.len() => {
                                 body.push(1);
                                 body.extend(c.iter().flatten());
+                            }
+                            _ => body.push(0),
+                        }
+                        match &p.class_scores {
+                            Some(s) if s.len() == p.positions_m.len() => {
+                                body.push(1);
+                                for x in s.iter().flatten() {
+                                    body.extend_from_slice(&x.to_le_bytes());
+                                }
                             }
                             _ => body.push(0),
                         }
@@ -272,6 +284,11 @@ pub fn decode(bytes: &[u8]) -> Result<Segment, SegmentError> {
                 let worker_id = r.str()?;
                 let method = r.str()?;
                 let model_id = r.str()?;
+                let segmenter_id = if version >= 4 {
+                    r.str()?
+                } else {
+                    String::new()
+                };
                 let outcome = if version == 1 {
                     FrameOutcome::Stacked
                 } else {
@@ -344,25 +361,43 @@ pub fn decode(bytes: &[u8]) -> Result<Segment, SegmentError> {
                                     .collect(),
                             ),
                         };
+                        let class_scores = if version >= 4 && r.u8()? != 0 {
+                            let raw = r.take(nv * 4 * classes::COUNT)?;
+                            let mut scores = Vec::with_capacity(nv);
+                            for v in raw.chunks_exact(4 * classes::COUNT) {
+                                let s: [f32; classes::COUNT] = std::array::from_fn(|c| {
+                                    let k = 4 * c;
+                                    f32::from_le_bytes([v[k], v[k + 1], v[k + 2], v[k + 3]])
+                                });
+                                if s.iter().any(|x| !x.is_finite()) {
+                                    return Err(SegmentError("non-finite class scores".into()));
+                                }
+                                scores.push(s);
+                            }
+                            Some(scores)
+                        } else {
+                            None
+                        };
                         Some(MapPart {
                             positions_m,
                             faces,
                             colors,
-                            class_scores: None,
+                            class_scores,
                         })
                     }
                 };
                 Entry::Mesh {
-                    record: FrameRecord {
+                    record: Box::new(FrameRecord {
                         drone_id,
                         drone_seq,
                         worker_id,
                         method,
                         model_id,
+                        segmenter_id,
                         part: None,
                         outcome,
                         camera,
-                    },
+                    }),
                     part,
                 }
             }
@@ -411,6 +446,14 @@ mod tests {
             .collect();
         let mut mesh = TriMesh::new(vertices, grid.faces.clone());
         mesh.colors = Some((0..16).map(|i| [i as u8, seq as u8, 7]).collect());
+        // Class scores on all but keyframe 5 (a worker without a segmenter).
+        if seq != 5 {
+            mesh.class_scores = Some(
+                (0..16)
+                    .map(|i| std::array::from_fn(|c| ((i + c as u64 + seq) % 5) as f32 * 0.1))
+                    .collect(),
+            );
+        }
         MeshResult::Mesh(Box::new(LocalMesh {
             id: KeyframeId {
                 map_id: "m".into(),
@@ -427,6 +470,7 @@ mod tests {
             method: "init_16".into(),
             worker_id: "w".into(),
             model_id: String::new(),
+            segmenter_id: String::new(),
             geodetic_origin: origin(seq),
         }))
     }
@@ -502,6 +546,12 @@ mod tests {
             terrainmesh_geometry::gltf::parts_to_glb(&built.parts(), "m").expect("glb"),
             "byte-identical GLB"
         );
+        // Class scores survive exactly, and so does their absence (keyframe 5).
+        let scores = |m: &MapState| -> Vec<Option<Vec<[f32; classes::COUNT]>>> {
+            m.parts().iter().map(|p| p.class_scores.clone()).collect()
+        };
+        assert_eq!(scores(&restored), scores(&built));
+        assert_eq!(scores(&built).iter().filter(|s| s.is_none()).count(), 1);
         assert_eq!(restored.keyframes(), 9);
         // Restored grid parts share one face list.
         let p = restored.parts();
@@ -567,6 +617,7 @@ mod paper_tests {
             method: "init_64".into(),
             worker_id: "w".into(),
             model_id: String::new(),
+            segmenter_id: String::new(),
             geodetic_origin: None,
         }))
     }

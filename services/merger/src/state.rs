@@ -5,10 +5,14 @@ use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, Weak};
 use std::time::{Duration, Instant};
 use terrainmesh_geometry::geodesy::GeodeticOrigin;
+use terrainmesh_geometry::gltf::GlbColor;
 use terrainmesh_geometry::merge::{MapPart, MergeOutcome, MergeStrategy, Observation};
 use terrainmesh_geometry::tiles::TileTree;
 use terrainmesh_geometry::{Intrinsics, Pose};
 use terrainmesh_proto::codec::{MapProgress, MeshResult};
+
+/// The version of a GLB variant and its bytes while downloads hold them.
+type GlbSlot = Option<(u64, Weak<Vec<u8>>)>;
 
 /// One applied keyframe. Its world mesh is not copied: it shares the map's part.
 #[derive(Debug, Clone)]
@@ -19,6 +23,8 @@ pub struct FrameRecord {
     pub method: String,
     /// Refinement model id ("" when the mesh was not refined).
     pub model_id: String,
+    /// The segmenter of the class scores ("" when the mesh had none).
+    pub segmenter_id: String,
     /// The part the keyframe became in the map (stacking; `None` for the paper merge,
     /// whose map is one mesh).
     pub part: Option<Arc<MapPart>>,
@@ -98,7 +104,11 @@ pub struct MapState {
     gap_asked: Option<Instant>,
     /// The GLB of a version while any download of it is in flight (weak: shared by
     /// concurrent downloads, freed when the last one ends, never held between them).
-    glb_cache: Mutex<Option<(u64, Weak<Vec<u8>>)>>,
+    /// Per colour variant (rgb, semantic, elevation): the version and the bytes of the GLB
+    /// downloads of it in flight share.
+    glb_cache: Mutex<[GlbSlot; 3]>,
+    /// Area per class of one version (`None` inside when the map has no class scores).
+    class_area_cache: Mutex<Option<(u64, Option<[f64; terrainmesh_geometry::classes::COUNT]>)>>,
     /// The tile tree of the latest version anyone asked for (held: a viewer asks for its
     /// tiles one by one after the tileset; about one more copy of the map's mesh).
     tiles_cache: Mutex<Option<TilesCache>>,
@@ -150,7 +160,8 @@ impl MapState {
             version: 0,
             compacted_to: 0,
             gap_asked: None,
-            glb_cache: Mutex::new(None),
+            glb_cache: Mutex::new([None, None, None]),
+            class_area_cache: Mutex::new(None),
             tiles_cache: Mutex::new(None),
             tiles_build: Arc::new(tokio::sync::Mutex::new(())),
         }
@@ -171,7 +182,7 @@ impl MapState {
                     None => None,
                 };
                 self.version += 1;
-                Applied::Mesh(record)
+                Applied::Mesh(*record)
             }
             crate::segment::Entry::Failed { reason } => Applied::Failed { reason },
         };
@@ -239,6 +250,7 @@ impl MapState {
                         worker_id: m.worker_id.clone(),
                         method: m.method.clone(),
                         model_id: m.model_id.clone(),
+                        segmenter_id: m.segmenter_id.clone(),
                         part,
                         outcome,
                         camera: Some(Box::new(FrameCamera {
@@ -314,7 +326,11 @@ impl MapState {
                 .values()
                 .map(|f| match f {
                     Applied::Mesh(r) => {
-                        r.drone_id.len() + r.worker_id.len() + r.method.len() + r.model_id.len()
+                        r.drone_id.len()
+                            + r.worker_id.len()
+                            + r.method.len()
+                            + r.model_id.len()
+                            + r.segmenter_id.len()
                     }
                     Applied::Failed { reason } => reason.len(),
                 })
@@ -349,18 +365,71 @@ impl MapState {
         format!("\"{}-{:016x}-{}\"", self.id, self.incarnation, version)
     }
 
-    /// An upper bound of the GLB size of the merged mesh, bytes.
-    pub fn glb_bytes_estimate(&self) -> u64 {
-        // Position, normal and RGBA colour per vertex; three u32 per face.
-        4096 + self.strategy.vertex_count() as u64 * 28 + self.strategy.face_count() as u64 * 12
+    /// The ETag of the current version's GLB with `color` (rgb: [`MapState::etag`]; the
+    /// other variants add their name, so a cache never answers one with another).
+    pub fn glb_etag(&self, color: GlbColor) -> String {
+        match color {
+            GlbColor::Rgb => self.etag(),
+            other => format!(
+                "\"{}-{:016x}-{}-{}\"",
+                self.id,
+                self.incarnation,
+                self.version,
+                other.name()
+            ),
+        }
     }
 
-    /// The GLB of this version, if a download of it is still in flight.
-    pub fn cached_glb(&self) -> Option<Arc<Vec<u8>>> {
+    /// An upper bound of the GLB size of the merged mesh, bytes.
+    pub fn glb_bytes_estimate(&self) -> u64 {
+        // Position, normal, RGBA colour and a 4-byte feature id per vertex; three u32 per
+        // face; the class table.
+        8192 + self.strategy.vertex_count() as u64 * 32 + self.strategy.face_count() as u64 * 12
+    }
+
+    fn variant(color: GlbColor) -> usize {
+        match color {
+            GlbColor::Rgb => 0,
+            GlbColor::Semantic => 1,
+            GlbColor::Elevation => 2,
+        }
+    }
+
+    /// The GLB of this version with `color`, if a download of it is still in flight.
+    pub fn cached_glb(&self, color: GlbColor) -> Option<Arc<Vec<u8>>> {
         let c = self.glb_cache.lock().unwrap_or_else(|p| p.into_inner());
-        c.as_ref()
+        c[Self::variant(color)]
+            .as_ref()
             .filter(|(v, _)| *v == self.version)
             .and_then(|(_, b)| b.upgrade())
+    }
+
+    /// The area per class of `version`, if computed ([`MapState::cache_class_areas`]).
+    pub fn cached_class_areas(
+        &self,
+    ) -> Option<Option<[f64; terrainmesh_geometry::classes::COUNT]>> {
+        let c = self
+            .class_area_cache
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        c.as_ref()
+            .filter(|(v, _)| *v == self.version)
+            .map(|(_, a)| *a)
+    }
+
+    /// Keeps the area per class computed for `version`.
+    pub fn cache_class_areas(
+        &self,
+        version: u64,
+        areas: Option<[f64; terrainmesh_geometry::classes::COUNT]>,
+    ) {
+        let mut c = self
+            .class_area_cache
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        if c.as_ref().is_none_or(|(v, _)| *v <= version) {
+            *c = Some((version, areas));
+        }
     }
 
     /// The kept tile tree, if one was built.
@@ -389,9 +458,9 @@ impl MapState {
 
     /// Shares the GLB encoded for `version` with concurrent downloads (ignored if the map
     /// moved on).
-    pub fn cache_glb(&self, version: u64, bytes: &Arc<Vec<u8>>) {
+    pub fn cache_glb(&self, version: u64, color: GlbColor, bytes: &Arc<Vec<u8>>) {
         if version == self.version {
-            *self.glb_cache.lock().unwrap_or_else(|p| p.into_inner()) =
+            self.glb_cache.lock().unwrap_or_else(|p| p.into_inner())[Self::variant(color)] =
                 Some((version, Arc::downgrade(bytes)));
         }
     }

@@ -17,38 +17,95 @@ use terrainmesh_geometry::keyframe::LocalMesh;
 use terrainmesh_geometry::reconstruct::Method;
 use terrainmesh_proto::codec::{self, MeshResult};
 use terrainmesh_proto::{ErrorCode, keys};
-use terrainmesh_refine::{BackendConfig, Refiner};
+use terrainmesh_refine::{BackendConfig, Refiner, Segmenter};
 use terrainmesh_runtime::{Metrics, Shutdown};
 use tokio::sync::Semaphore;
 use tracing::{Instrument, info, warn};
 
-/// Which learned refinement model the worker runs after initialization.
-#[derive(Debug, Clone, Default)]
-pub enum RefineMode {
-    /// None: the worker publishes the initialized mesh.
+/// Which learned model (refinement or segmenter) the worker runs.
+#[derive(Debug, Default)]
+pub enum ModelMode<M> {
+    /// None: the refinement mode publishes the initialized mesh; the segment mode, meshes
+    /// without class scores.
     Off,
-    /// The committed model (`terrainmesh_refine::DEFAULT_MODEL_ONNX`).
+    /// The committed model (`terrainmesh_refine::DEFAULT_MODEL_ONNX`,
+    /// `terrainmesh_refine::segment::DEFAULT_SEGMENTER_ONNX`).
     #[default]
     DefaultModel,
-    /// An ONNX file following the contract.
+    /// An ONNX file following the model's contract.
     File(PathBuf),
     /// A model already loaded (shared by the workers of one process).
-    Loaded(Arc<Refiner>),
+    Loaded(Arc<M>),
 }
 
-impl RefineMode {
-    /// Loads the model (validating its contract), or `None` for [`RefineMode::Off`].
-    pub fn load(&self, backend: &BackendConfig) -> Result<Option<Arc<Refiner>>, ReconstructError> {
+impl<M> Clone for ModelMode<M> {
+    fn clone(&self) -> Self {
+        match self {
+            Self::Off => Self::Off,
+            Self::DefaultModel => Self::DefaultModel,
+            Self::File(p) => Self::File(p.clone()),
+            Self::Loaded(m) => Self::Loaded(m.clone()),
+        }
+    }
+}
+
+/// Which learned refinement model the worker runs after initialization.
+pub type RefineMode = ModelMode<Refiner>;
+/// Which 2D segmenter gives the worker's meshes their class scores.
+pub type SegmentMode = ModelMode<Segmenter>;
+
+/// A model the worker can load.
+pub trait LoadModel: Sized {
+    fn default_model(backend: BackendConfig) -> Result<Self, terrainmesh_refine::RefineError>;
+    fn from_file(
+        path: &std::path::Path,
+        backend: BackendConfig,
+    ) -> Result<Self, terrainmesh_refine::RefineError>;
+}
+
+impl LoadModel for Refiner {
+    fn default_model(backend: BackendConfig) -> Result<Self, terrainmesh_refine::RefineError> {
+        Refiner::default_model(backend)
+    }
+    fn from_file(
+        path: &std::path::Path,
+        backend: BackendConfig,
+    ) -> Result<Self, terrainmesh_refine::RefineError> {
+        Refiner::from_file(path, backend)
+    }
+}
+
+impl LoadModel for Segmenter {
+    fn default_model(backend: BackendConfig) -> Result<Self, terrainmesh_refine::RefineError> {
+        Segmenter::default_model(backend)
+    }
+    fn from_file(
+        path: &std::path::Path,
+        backend: BackendConfig,
+    ) -> Result<Self, terrainmesh_refine::RefineError> {
+        Segmenter::from_file(path, backend)
+    }
+}
+
+impl<M: LoadModel> ModelMode<M> {
+    /// Loads the model (validating its contract), or `None` for [`ModelMode::Off`].
+    pub fn load(&self, backend: &BackendConfig) -> Result<Option<Arc<M>>, ReconstructError> {
         let model = |e: terrainmesh_refine::RefineError| ReconstructError::Model(e.to_string());
         Ok(match self {
-            RefineMode::Off => None,
-            RefineMode::DefaultModel => Some(Arc::new(
-                Refiner::default_model(backend.clone()).map_err(model)?,
-            )),
-            RefineMode::File(p) => Some(Arc::new(
-                Refiner::from_file(p, backend.clone()).map_err(model)?,
-            )),
-            RefineMode::Loaded(r) => Some(r.clone()),
+            ModelMode::Off => None,
+            ModelMode::DefaultModel => {
+                Some(Arc::new(M::default_model(backend.clone()).map_err(model)?))
+            }
+            ModelMode::File(p) => Some(Arc::new(M::from_file(p, backend.clone()).map_err(model)?)),
+            ModelMode::Loaded(r) => Some(r.clone()),
+        })
+    }
+
+    /// The loaded form of this mode (shared by the workers of one process).
+    pub fn loaded(&self, backend: &BackendConfig) -> Result<Self, ReconstructError> {
+        Ok(match self.load(backend)? {
+            Some(m) => ModelMode::Loaded(m),
+            None => ModelMode::Off,
         })
     }
 }
@@ -65,6 +122,9 @@ pub struct ReconstructConfig {
     /// The keypoint guard on the refinement (on by default; `None` ships every
     /// refinement as the network made it).
     pub guard: Option<RefineGuard>,
+    /// The 2D segmenter whose classes every vertex gets (on by default, the committed
+    /// one).
+    pub segment: SegmentMode,
     pub backend: BackendConfig,
     /// Keyframes reconstructed at once (each on a blocking thread).
     pub concurrency: usize,
@@ -80,6 +140,7 @@ impl Default for ReconstructConfig {
             method: Method::Init { grid_n: 32 },
             refine: RefineMode::DefaultModel,
             guard: Some(RefineGuard::default()),
+            segment: SegmentMode::DefaultModel,
             backend: BackendConfig::default(),
             concurrency: 1,
             metrics: Metrics::new(),
@@ -112,16 +173,27 @@ pub async fn run(
         .unwrap_or_else(|| session.zid().to_string());
     // Load (and check) the model before announcing the worker, so a bad model never
     // takes work.
-    let (mode, backend) = (config.refine.clone(), config.backend.clone());
-    let refiner = tokio::task::spawn_blocking(move || mode.load(&backend))
-        .await
-        .map_err(|e| ReconstructError::Model(format!("loading thread: {e}")))??;
-    let pipeline = Arc::new(match &refiner {
+    let (mode, segment, backend) = (
+        config.refine.clone(),
+        config.segment.clone(),
+        config.backend.clone(),
+    );
+    let (refiner, segmenter) =
+        tokio::task::spawn_blocking(move || Ok((mode.load(&backend)?, segment.load(&backend)?)))
+            .await
+            .map_err(|e| ReconstructError::Model(format!("loading thread: {e}")))?
+            .map_err(|e: ReconstructError| e)?;
+    let pipeline = match &refiner {
         Some(r) => Pipeline::refining(config.method, r.clone(), config.guard)
             .map_err(|e| ReconstructError::Model(e.to_string()))?,
         None => Pipeline::standard(config.method),
+    };
+    let pipeline = Arc::new(match &segmenter {
+        Some(s) => pipeline.with_segmenter(s.clone()),
+        None => pipeline,
     });
     let model_id = refiner.as_ref().map(|r| r.model_id().to_string());
+    let segmenter_id = segmenter.as_ref().map(|s| s.model_id().to_string());
     let queryable = session
         .declare_queryable(keys::worker_queue(&worker_id))
         .await
@@ -134,7 +206,7 @@ pub async fn run(
     config
         .started
         .store(true, std::sync::atomic::Ordering::SeqCst);
-    info!(worker = %worker_id, method = %config.method.name(), model = model_id.as_deref().unwrap_or("none"), "reconstruction worker ready");
+    info!(worker = %worker_id, method = %config.method.name(), model = model_id.as_deref().unwrap_or("none"), segmenter = segmenter_id.as_deref().unwrap_or("none"), "reconstruction worker ready");
     let permits = Arc::new(Semaphore::new(config.concurrency.max(1)));
     let mut running = tokio::task::JoinSet::new();
     loop {
@@ -218,6 +290,8 @@ async fn handle(
                 method,
                 model_id,
                 guard,
+                class_logits: _,
+                segmenter_id,
                 timings,
             }) => {
                 if let Some(d) = guard {
@@ -256,6 +330,7 @@ async fn handle(
                     method,
                     worker_id: worker_id.to_string(),
                     model_id,
+                    segmenter_id,
                     geodetic_origin: kf.geodetic_origin,
                 }))
             }

@@ -2,8 +2,9 @@
 //! context: decode the image, build the mesh (closed-form initialization or SD-tri,
 //! weighting keypoints by their sigmas when the keyframe has them), refine it with the
 //! learned model (when one is loaded; the keypoint guard may keep the initialized mesh),
-//! sample vertex colours. The workers, `terrainmesh eval`, `eval-frame` and `bench` all
-//! run this pipeline.
+//! segment the image and give every vertex the class scores at its projection (when a
+//! segmenter is loaded), sample vertex colours. The workers, `terrainmesh eval`,
+//! `eval-frame` and `bench` all run this pipeline.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -11,8 +12,10 @@ use terrainmesh_geometry::guard::{GuardDecision, RefineGuard};
 use terrainmesh_geometry::keyframe::{Keyframe, StageTiming};
 use terrainmesh_geometry::raster::{rasterize_depth, sample_bilinear};
 use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
+use terrainmesh_geometry::refine_input::{RefineInput, build_refine_input_in};
+use terrainmesh_geometry::semantics::ClassLogits;
 use terrainmesh_geometry::{Image, TriMesh};
-use terrainmesh_refine::Refiner;
+use terrainmesh_refine::{Refiner, Segmenter};
 
 /// Errors of a stage, with the stage's name.
 #[derive(Debug, thiserror::Error)]
@@ -35,6 +38,61 @@ pub struct FrameContext<'a> {
     pub model_id: String,
     /// The refinement guard's decision, when the refine stage ran with one.
     pub guard: Option<GuardDecision>,
+    /// The networks' input tensor, made from the initialized mesh by the first stage that
+    /// needs it (refine or segment) and kept for the other.
+    pub network_input: Option<RefineInput>,
+    /// The 2D segmentation, once the segment stage ran.
+    pub class_logits: Option<ClassLogits>,
+    /// The segmenter's id once the segment stage ran.
+    pub segmenter_id: String,
+}
+
+impl FrameContext<'_> {
+    /// The networks' input tensor from the current (initialized) mesh, made once.
+    fn network_input(
+        &mut self,
+        stage: &'static str,
+        size: u32,
+        init_raster: Option<&terrainmesh_geometry::DepthImage>,
+    ) -> Result<&RefineInput, StageError> {
+        let err = |reason: String| StageError { stage, reason };
+        if self.network_input.as_ref().is_some_and(|i| i.size != size) {
+            return Err(err(format!(
+                "the networks disagree on the input size ({} and {size})",
+                self.network_input.as_ref().map_or(0, |i| i.size)
+            )));
+        }
+        if self.network_input.is_none() {
+            let kf = self.keyframe;
+            let (Some(rgb), Some(mesh)) = (self.rgb.as_ref(), self.mesh.as_ref()) else {
+                return Err(err(
+                    "needs the decoded image and the initialized mesh".into()
+                ));
+            };
+            let drawn;
+            let raster = match init_raster {
+                Some(r) => r,
+                None => {
+                    drawn = rasterize_depth(&kf.intrinsics, mesh);
+                    &drawn
+                }
+            };
+            let input = build_refine_input_in(
+                &kf.intrinsics,
+                rgb,
+                mesh,
+                raster,
+                &kf.keypoints,
+                kf.sigma_m.as_deref(),
+                size,
+            )
+            .map_err(|e| err(e.to_string()))?;
+            self.network_input = Some(input);
+        }
+        self.network_input
+            .as_ref()
+            .ok_or_else(|| err("no network input".into()))
+    }
 }
 
 /// What the pipeline made of one keyframe.
@@ -47,6 +105,11 @@ pub struct PipelineOutput {
     pub method: String,
     pub model_id: String,
     pub guard: Option<GuardDecision>,
+    /// The 2D segmentation (when the pipeline has a segment stage); the mesh's
+    /// `class_scores` are sampled from it.
+    pub class_logits: Option<ClassLogits>,
+    /// The segmenter's id (empty without one).
+    pub segmenter_id: String,
     pub timings: Vec<StageTiming>,
 }
 
@@ -135,11 +198,6 @@ impl Stage for Refine {
             reason,
         };
         let kf = ctx.keyframe;
-        let (Some(rgb), Some(mesh)) = (ctx.rgb.as_ref(), ctx.mesh.as_ref()) else {
-            return Err(err(
-                "needs the decoded image and the initialized mesh".into()
-            ));
-        };
         let n = self.refiner.contract().grid_n;
         if ctx.grid_n as usize != n {
             return Err(err(format!(
@@ -148,18 +206,24 @@ impl Stage for Refine {
                 ctx.method
             )));
         }
+        let Some(mesh) = ctx.mesh.as_ref() else {
+            return Err(err("needs the initialized mesh".into()));
+        };
         // Drawn once: the network's init-depth and disagreement channels and the guard.
         let init_raster = rasterize_depth(&kf.intrinsics, mesh);
+        let input = ctx
+            .network_input(
+                "refine",
+                self.refiner.contract().input_size,
+                Some(&init_raster),
+            )?
+            .clone();
+        let Some(mesh) = ctx.mesh.as_ref() else {
+            return Err(err("needs the initialized mesh".into()));
+        };
         let refined = self
             .refiner
-            .refine_mesh_in(
-                &kf.intrinsics,
-                rgb,
-                mesh,
-                &init_raster,
-                &kf.keypoints,
-                kf.sigma_m.as_deref(),
-            )
+            .refine_prepared(mesh, input)
             .map_err(|e| err(e.to_string()))?;
         ctx.model_id = self.refiner.model_id().to_string();
         let Some(guard) = self.guard else {
@@ -188,6 +252,46 @@ impl Stage for Refine {
         }
         ctx.guard = Some(decision);
         ctx.mesh = Some(shipped);
+        Ok(())
+    }
+}
+
+/// Segments the keyframe's image (from the networks' input tensor, made from the
+/// initialized mesh) and gives every vertex of the mesh the class probabilities at its
+/// projection: the paper's semantic initialization, on whatever mesh the earlier stages
+/// shipped (Geo Init on an init mesh, Geo Refine on a refined one).
+#[derive(Debug)]
+pub struct Segment {
+    pub segmenter: Arc<Segmenter>,
+}
+
+impl Stage for Segment {
+    fn name(&self) -> &'static str {
+        "segment"
+    }
+    fn run(&self, ctx: &mut FrameContext<'_>) -> Result<(), StageError> {
+        let err = |reason: String| StageError {
+            stage: "segment",
+            reason,
+        };
+        ctx.network_input("segment", self.segmenter.contract().input_size, None)?;
+        // The last user of the tensor: it goes to the backend without a copy.
+        let input = ctx
+            .network_input
+            .take()
+            .ok_or_else(|| err("no network input".into()))?;
+        let logits = self
+            .segmenter
+            .run_image(input.size, input.image)
+            .map_err(|e| err(e.to_string()))?;
+        let k = ctx.keyframe.intrinsics;
+        let mesh = ctx
+            .mesh
+            .as_mut()
+            .ok_or_else(|| err("needs a mesh".into()))?;
+        mesh.class_scores = Some(logits.vertex_scores(&k, mesh));
+        ctx.class_logits = Some(logits);
+        ctx.segmenter_id = self.segmenter.model_id().to_string();
         Ok(())
     }
 }
@@ -282,6 +386,18 @@ impl Pipeline {
         Ok(p)
     }
 
+    /// The same pipeline with a segment stage before the colours: its meshes carry class
+    /// scores.
+    pub fn with_segmenter(mut self, segmenter: Arc<Segmenter>) -> Self {
+        let at = self
+            .stages
+            .iter()
+            .position(|s| s.name() == "colors")
+            .unwrap_or(self.stages.len());
+        self.stages.insert(at, Box::new(Segment { segmenter }));
+        self
+    }
+
     /// Runs every stage.
     pub fn run(&self, keyframe: &Keyframe) -> Result<PipelineOutput, StageError> {
         let mut ctx = FrameContext {
@@ -292,6 +408,9 @@ impl Pipeline {
             method: String::new(),
             model_id: String::new(),
             guard: None,
+            network_input: None,
+            class_logits: None,
+            segmenter_id: String::new(),
         };
         let mut timings = Vec::with_capacity(self.stages.len());
         for stage in &self.stages {
@@ -313,6 +432,8 @@ impl Pipeline {
             method: ctx.method,
             model_id: ctx.model_id,
             guard: ctx.guard,
+            class_logits: ctx.class_logits,
+            segmenter_id: ctx.segmenter_id,
             timings,
         })
     }

@@ -114,7 +114,7 @@ impl ModelContract {
     }
 }
 
-fn bad(msg: impl Into<String>) -> RefineError {
+pub(crate) fn bad(msg: impl Into<String>) -> RefineError {
     RefineError::Contract(msg.into())
 }
 
@@ -150,7 +150,50 @@ fn declared(
     Ok(out)
 }
 
-fn expect_shape(
+/// What an ONNX file declares: its metadata and the shapes of its float32 inputs and
+/// outputs (every input and output must be float32).
+pub(crate) struct ModelHeader {
+    pub(crate) metadata: BTreeMap<String, String>,
+    pub(crate) inputs: BTreeMap<String, Vec<i64>>,
+    pub(crate) outputs: BTreeMap<String, Vec<i64>>,
+}
+
+impl ModelHeader {
+    pub(crate) fn read(model: &[u8]) -> Result<Self, RefineError> {
+        let proto = ModelProto::decode(model)
+            .map_err(|e| bad(format!("not an ONNX model (protobuf: {e})")))?;
+        let metadata = proto
+            .metadata_props
+            .into_iter()
+            .map(|e| (e.key, e.value))
+            .collect();
+        let graph = proto.graph.ok_or_else(|| bad("the model has no graph"))?;
+        Ok(Self {
+            metadata,
+            inputs: declared(&graph.input, "input")?,
+            outputs: declared(&graph.output, "output")?,
+        })
+    }
+
+    pub(crate) fn get(&self, key: &str) -> Result<&String, RefineError> {
+        self.metadata
+            .get(key)
+            .ok_or_else(|| bad(format!("metadata `{key}` is missing")))
+    }
+
+    /// Checks `terrainmesh.contract` and returns `terrainmesh.model_id`.
+    pub(crate) fn expect_contract(&self, want: &str) -> Result<String, RefineError> {
+        let contract = self.get("terrainmesh.contract")?;
+        if contract != want {
+            return Err(bad(format!(
+                "model contract is `{contract}`, this build runs `{want}`"
+            )));
+        }
+        Ok(self.get("terrainmesh.model_id")?.clone())
+    }
+}
+
+pub(crate) fn expect_shape(
     found: &BTreeMap<String, Vec<i64>>,
     what: &str,
     name: &str,
@@ -170,25 +213,9 @@ fn expect_shape(
 
 /// Reads and checks the contract of an ONNX model file's bytes.
 pub fn read_contract(model: &[u8]) -> Result<ModelContract, RefineError> {
-    let proto =
-        ModelProto::decode(model).map_err(|e| bad(format!("not an ONNX model (protobuf: {e})")))?;
-    let metadata: BTreeMap<String, String> = proto
-        .metadata_props
-        .into_iter()
-        .map(|e| (e.key, e.value))
-        .collect();
-    let get = |k: &str| {
-        metadata
-            .get(k)
-            .ok_or_else(|| bad(format!("metadata `{k}` is missing")))
-    };
-    let contract = get("terrainmesh.contract")?;
-    if contract != CONTRACT {
-        return Err(bad(format!(
-            "model contract is `{contract}`, this build runs `{CONTRACT}`"
-        )));
-    }
-    let model_id = get("terrainmesh.model_id")?.clone();
+    let header = ModelHeader::read(model)?;
+    let get = |k: &str| header.get(k);
+    let model_id = header.expect_contract(CONTRACT)?;
     let grid_n: usize = get("terrainmesh.grid_n")?
         .parse()
         .map_err(|e| bad(format!("terrainmesh.grid_n: {e}")))?;
@@ -200,26 +227,24 @@ pub fn read_contract(model: &[u8]) -> Result<ModelContract, RefineError> {
             "grid_n {grid_n} / input_size {input_size} are not usable"
         )));
     }
-    let graph = proto.graph.ok_or_else(|| bad("the model has no graph"))?;
-    let inputs = declared(&graph.input, "input")?;
-    let outputs = declared(&graph.output, "output")?;
+    let (inputs, outputs) = (&header.inputs, &header.outputs);
     let (s, v) = (input_size as i64, (grid_n * grid_n) as i64);
-    expect_shape(&inputs, "input", INPUT_IMAGE, &[1, CHANNELS as i64, s, s])?;
-    expect_shape(&inputs, "input", INPUT_VERTICES, &[1, v, 3])?;
-    expect_shape(&inputs, "input", INPUT_CAMERA, &[1, 4])?;
+    expect_shape(inputs, "input", INPUT_IMAGE, &[1, CHANNELS as i64, s, s])?;
+    expect_shape(inputs, "input", INPUT_VERTICES, &[1, v, 3])?;
+    expect_shape(inputs, "input", INPUT_CAMERA, &[1, 4])?;
     if inputs.len() != 3 {
         return Err(bad(format!(
             "the model takes {} inputs, the contract has 3",
             inputs.len()
         )));
     }
-    expect_shape(&outputs, "output", OUTPUT_OFFSETS, &[1, v, 3])?;
-    expect_shape(&outputs, "output", OUTPUT_OFFSETS_STAGE1, &[1, v, 3])?;
+    expect_shape(outputs, "output", OUTPUT_OFFSETS, &[1, v, 3])?;
+    expect_shape(outputs, "output", OUTPUT_OFFSETS_STAGE1, &[1, v, 3])?;
     Ok(ModelContract {
         model_id,
         grid_n,
         input_size,
-        metadata,
+        metadata: header.metadata,
     })
 }
 

@@ -8,8 +8,10 @@
 //! sessions and every concurrently refining thread uses its own.
 
 pub mod contract;
+pub mod segment;
 
 pub use contract::{ModelContract, read_contract};
+pub use segment::{SegmentContract, Segmenter, read_segment_contract};
 
 use ort::session::Session;
 use ort::session::builder::GraphOptimizationLevel;
@@ -51,7 +53,7 @@ pub enum RefineError {
     Output(String),
 }
 
-fn backend_err(e: impl std::fmt::Display) -> RefineError {
+pub(crate) fn backend_err(e: impl std::fmt::Display) -> RefineError {
     RefineError::Backend(e.to_string())
 }
 
@@ -132,51 +134,27 @@ pub struct RefineOutput {
     pub offsets_stage1_scaled: Vec<[f32; 3]>,
 }
 
-/// A loaded, validated refinement model with its pool of backend sessions.
+/// A model's bytes and a pool of backend sessions over them: a session runs one
+/// inference at a time, so every concurrently inferring thread takes its own.
 #[derive(Debug)]
-pub struct Refiner {
-    contract: ModelContract,
+pub(crate) struct SessionPool {
     model: Vec<u8>,
     config: BackendConfig,
     sessions: Mutex<Vec<Session>>,
 }
 
-impl Refiner {
-    /// Validates `model` against the contract and builds a first session (so an
-    /// operator the backend lacks fails here, not on the first keyframe).
-    pub fn new(model: Vec<u8>, config: BackendConfig) -> Result<Self, RefineError> {
-        let contract = read_contract(&model)?;
-        let refiner = Self {
-            contract,
+impl SessionPool {
+    /// Builds a first session, so an operator the backend lacks fails here, not on the
+    /// first keyframe.
+    pub(crate) fn new(model: Vec<u8>, config: BackendConfig) -> Result<Self, RefineError> {
+        let pool = Self {
             model,
             config,
             sessions: Mutex::new(Vec::new()),
         };
-        let first = refiner.new_session()?;
-        refiner.put_back(first);
-        Ok(refiner)
-    }
-
-    /// The committed model on the given backend.
-    pub fn default_model(config: BackendConfig) -> Result<Self, RefineError> {
-        Self::new(DEFAULT_MODEL_ONNX.to_vec(), config)
-    }
-
-    /// A model file.
-    pub fn from_file(path: &Path, config: BackendConfig) -> Result<Self, RefineError> {
-        let model = std::fs::read(path).map_err(|source| RefineError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::new(model, config)
-    }
-
-    pub fn contract(&self) -> &ModelContract {
-        &self.contract
-    }
-
-    pub fn model_id(&self) -> &str {
-        &self.contract.model_id
+        let first = pool.new_session()?;
+        pool.put_back(first);
+        Ok(pool)
     }
 
     fn new_session(&self) -> Result<Session, RefineError> {
@@ -211,7 +189,7 @@ impl Refiner {
         builder.commit_from_memory(&self.model).map_err(backend_err)
     }
 
-    fn take_session(&self) -> Result<Session, RefineError> {
+    pub(crate) fn take(&self) -> Result<Session, RefineError> {
         let pooled = self
             .sessions
             .lock()
@@ -223,11 +201,51 @@ impl Refiner {
         }
     }
 
-    fn put_back(&self, s: Session) {
+    pub(crate) fn put_back(&self, s: Session) {
         self.sessions
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .push(s);
+    }
+}
+
+/// A loaded, validated refinement model with its pool of backend sessions.
+#[derive(Debug)]
+pub struct Refiner {
+    contract: ModelContract,
+    pool: SessionPool,
+}
+
+impl Refiner {
+    /// Validates `model` against the contract and builds a first session.
+    pub fn new(model: Vec<u8>, config: BackendConfig) -> Result<Self, RefineError> {
+        let contract = read_contract(&model)?;
+        Ok(Self {
+            contract,
+            pool: SessionPool::new(model, config)?,
+        })
+    }
+
+    /// The committed model on the given backend.
+    pub fn default_model(config: BackendConfig) -> Result<Self, RefineError> {
+        Self::new(DEFAULT_MODEL_ONNX.to_vec(), config)
+    }
+
+    /// A model file.
+    pub fn from_file(path: &Path, config: BackendConfig) -> Result<Self, RefineError> {
+        let model = std::fs::read(path).map_err(|source| RefineError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::new(model, config)
+    }
+
+    pub fn contract(&self) -> &ModelContract {
+        &self.contract
+    }
+
+    pub fn model_id(&self) -> &str {
+        &self.contract.model_id
     }
 
     /// Runs the network on prepared inputs.
@@ -268,7 +286,7 @@ impl Refiner {
             Tensor::from_array(([1usize, v, 3], input.vertices_scaled)).map_err(backend_err)?;
         let camera =
             Tensor::from_array(([1usize, 4], input.camera.to_vec())).map_err(backend_err)?;
-        let mut session = self.take_session()?;
+        let mut session = self.pool.take()?;
         let result = (|| {
             let outputs = session
                 .run(ort::inputs! {
@@ -299,7 +317,7 @@ impl Refiner {
                 offsets_stage1_scaled: read(contract::OUTPUT_OFFSETS_STAGE1)?,
             })
         })();
-        self.put_back(session);
+        self.pool.put_back(session);
         result
     }
 
@@ -345,6 +363,16 @@ impl Refiner {
             sigma_m,
             self.contract.input_size,
         )?;
+        self.refine_prepared(init_mesh, input)
+    }
+
+    /// Refines `init_mesh` from inputs already built from it
+    /// ([`build_refine_input_in`] with this model's input size).
+    pub fn refine_prepared(
+        &self,
+        init_mesh: &TriMesh,
+        input: RefineInput,
+    ) -> Result<TriMesh, RefineError> {
         let scale = input.scale_m;
         let out = self.run_owned(input)?;
         let vertices = init_mesh

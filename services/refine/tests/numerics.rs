@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use terrainmesh_dataset::npy::read_npy;
 use terrainmesh_geometry::refine_input::{CHANNELS, RefineInput};
-use terrainmesh_refine::{BackendConfig, Refiner};
+use terrainmesh_refine::{BackendConfig, Refiner, Segmenter};
 
 /// Largest allowed |tract - PyTorch| of any offset coordinate, in units of the
 /// keyframe's depth scale (1e-5 of 100 m = 1 mm).
@@ -16,6 +16,67 @@ fn fixture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/procedural")
         .join(name)
+}
+
+/// The committed segmenter run by tract against PyTorch's logits for the fixture's inputs
+/// (written by `training/train_segmenter.py`), and the class scores the workers sample from
+/// them: probabilities that sum to one, and the argmax of tract's logits wherever PyTorch's
+/// top two logits are not within the tolerance of each other.
+#[test]
+fn segmenter_matches_pytorch_on_the_fixture() {
+    let (ishape, image) = read_npy::<f32>(&fixture("inputs.npy")).expect("inputs");
+    let segmenter = Segmenter::default_model(BackendConfig::default()).expect("segmenter");
+    let want_id = std::fs::read_to_string(fixture("segment_model_id.txt")).expect("model id");
+    assert_eq!(
+        segmenter.model_id(),
+        want_id.trim(),
+        "the fixture's PyTorch logits belong to another segmenter: rerun training/train_segmenter.py --export-only"
+    );
+    let got = segmenter
+        .run_image(ishape[2] as u32, image.clone())
+        .expect("segmentation");
+    let (shape, want) = read_npy::<f32>(&fixture("segment_logits_torch.npy")).expect("logits");
+    let side = got.side;
+    assert_eq!(shape, vec![1, 5, side, side]);
+    let diffs: Vec<f32> = got
+        .data
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (a - b).abs())
+        .collect();
+    let max = diffs.iter().cloned().fold(0.0, f32::max);
+    let mean = diffs.iter().sum::<f32>() / diffs.len() as f32;
+    let scale = want.iter().map(|v| v.abs()).sum::<f32>() / want.len() as f32;
+    println!(
+        "segment logits: max |tract - torch| {max:.2e}, mean {mean:.2e} (mean |logit| {scale:.3})"
+    );
+    assert!(max <= 1e-3 && mean <= 1e-4, "max {max}, mean {mean}");
+    assert!(
+        scale > 0.1,
+        "the logits are all near zero: the test would prove nothing"
+    );
+    let plane = side * side;
+    let mut classes_seen = std::collections::BTreeSet::new();
+    for i in 0..plane {
+        let cell = |d: &[f32]| -> [f32; 5] { std::array::from_fn(|c| d[c * plane + i]) };
+        let (g, w) = (cell(&got.data), cell(&want));
+        let mut sorted = w;
+        sorted.sort_by(|a, b| b.total_cmp(a));
+        if sorted[0] - sorted[1] > 1e-3 {
+            assert_eq!(
+                terrainmesh_geometry::semantics::argmax(&g),
+                terrainmesh_geometry::semantics::argmax(&w),
+                "cell {i}"
+            );
+        }
+        classes_seen.insert(terrainmesh_geometry::semantics::argmax(&w));
+    }
+    assert!(
+        classes_seen.len() >= 2,
+        "one class everywhere: {classes_seen:?}"
+    );
+    let p = got.probabilities_at(0.37, 0.61);
+    assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-5 && p.iter().all(|&v| v >= 0.0));
 }
 
 #[test]
