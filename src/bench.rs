@@ -81,15 +81,19 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
         std::hint::black_box(point_metrics(&p, &q, 0.5).ok());
     });
     // The whole worker pipeline on one PNG keyframe: decode, init, render, EDT, network,
-    // offsets, guard, colours, with the committed model (or `model`) on this build's
-    // backend.
+    // offsets, guard, segmenter, colours, with the committed models (or `model`) on this
+    // build's backend, as the default workers run it.
     let kf = terrainmesh::drone::keyframe_from_frame(&frame, k, 1, "bench", "bench")?;
     let refiner = std::sync::Arc::new(crate::evaluate::load_refiner(model)?);
+    let segmenter = std::sync::Arc::new(terrainmesh_refine::Segmenter::default_model(
+        terrainmesh_refine::BackendConfig::default(),
+    )?);
     let pipeline = terrainmesh_reconstruct::pipeline::Pipeline::refining(
         terrainmesh_geometry::reconstruct::Method::Init { grid_n: 32 },
         refiner.clone(),
         Some(terrainmesh_geometry::guard::RefineGuard::default()),
-    )?;
+    )?
+    .with_segmenter(segmenter.clone());
     pipeline.run(&kf)?;
     let frame_repeats = repeats.clamp(1, 20);
     // Each run's stage timings too, for the per-stage medians.
@@ -116,6 +120,10 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
     });
     let network_ms = median_ms(frame_repeats, || {
         std::hint::black_box(refiner.run(&input).ok());
+    });
+    // The segmenter alone on the same input (the workers share it with the refinement).
+    let segment_network_ms = median_ms(frame_repeats, || {
+        std::hint::black_box(segmenter.run(&input).ok());
     });
     // The refinement guard as the worker runs it (fit of both meshes at the keypoints,
     // anchoring), on the init raster the network's input was built from.
@@ -212,6 +220,8 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
         frame_key: frame_ms,
         network_key: network_ms,
         "refine_input_ms": refine_input_ms,
+        "segment_network_ms": segment_network_ms,
+        "segmenter": segmenter.model_id(),
         "guard_ms": guard_ms,
         "frame_stages_ms": frame_stages_ms.iter().map(|(name, ms)| json!({"stage": name, "ms": ms})).collect::<Vec<_>>(),
         "model": refiner.model_id(),
@@ -262,14 +272,20 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
             terrainmesh_refine::backend_name()
         );
         println!(
+            "segment_network_ms {segment_network_ms:8.3}  (one segmenter run on the same input, {}, {} backend)",
+            segmenter.model_id(),
+            terrainmesh_refine::backend_name()
+        );
+        println!(
             "guard_ms   {guard_ms:8.3}  (the refinement guard: both meshes' keypoint fit, anchoring)"
         );
         for (name, ms) in &frame_stages_ms {
             println!("  stage {name:<8} {ms:8.3}  (median over the frame runs)");
         }
         println!(
-            "{frame_key:<10} {frame_ms:8.3}  (whole worker pipeline, 512x512 PNG keyframe, model {}, {} backend, median of {frame_repeats})",
+            "{frame_key:<10} {frame_ms:8.3}  (whole worker pipeline, 512x512 PNG keyframe, model {}, segmenter {}, {} backend, median of {frame_repeats})",
             refiner.model_id(),
+            segmenter.model_id(),
             terrainmesh_refine::backend_name()
         );
     }

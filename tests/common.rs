@@ -15,6 +15,17 @@ pub async fn within<F: std::future::IntoFuture>(what: &str, f: F) -> F::Output {
         .unwrap_or_else(|_| panic!("{what}: timed out after {TIMEOUT:?}"))
 }
 
+/// The `ETag` of a response head from [`http_get`].
+pub fn etag_of(head: &str) -> String {
+    head.lines()
+        .find_map(|l| {
+            l.to_ascii_lowercase()
+                .starts_with("etag:")
+                .then(|| l[5..].trim().to_string())
+        })
+        .expect("etag")
+}
+
 /// Minimal HTTP/1.1 GET with `extra` header lines: (status, head, body).
 pub async fn http_get(
     addr: impl tokio::net::ToSocketAddrs,

@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{http_get, session, wait_for_map, wait_for_workers, within};
+use common::{etag_of, http_get, session, wait_for_map, wait_for_workers, within};
 use std::collections::BTreeSet;
 use std::time::Duration;
 use terrainmesh::drone::{Delivery, Drone, RetryPolicy, keyframe_from_frame};
@@ -19,16 +19,6 @@ use terrainmesh_geometry::Intrinsics;
 use terrainmesh_geometry::keyframe::Keyframe;
 use terrainmesh_geometry::reconstruct::Method;
 use terrainmesh_proto::ErrorCode;
-
-fn etag_of(head: &str) -> String {
-    head.lines()
-        .find_map(|l| {
-            l.to_ascii_lowercase()
-                .starts_with("etag:")
-                .then(|| l[5..].trim().to_string())
-        })
-        .expect("etag")
-}
 
 /// `drones` drones over one small procedural scene, `per_drone` keyframes each.
 fn keyframes(drones: usize, per_drone: usize, map: &str) -> Vec<Keyframe> {
@@ -138,9 +128,10 @@ async fn an_etag_never_matches_after_the_state_was_lost() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_map_too_large_for_one_glb_gets_413_naming_the_tiles_not_404() {
     let kfs = keyframes(1, 2, "big");
-    // A limit between one and two keyframes' GLB (1024 vertices, ~1922 faces each).
+    // A limit between one and two keyframes' GLB (1024 vertices, ~1922 faces each: about
+    // 60 KB with normals, colours and class ids).
     let mut config = init_system(1);
-    config.glb_limit_bytes = 60_000;
+    config.glb_limit_bytes = 90_000;
     let sys = start(config).await;
     wait_for_workers(&sys, 1).await;
     let s = session(&sys).await;

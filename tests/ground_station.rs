@@ -473,6 +473,30 @@ async fn the_viewer_shows_the_map_and_follows_it_live() {
             }
         }
     });
+    // The class colouring: every vertex on screen takes its class colour from the tiles'
+    // `_FEATURE_ID_0` (the default workers run the segmenter, so every tile has classes).
+    writeln!(stdin, "click button[data-color=semantic]").expect("driver stdin");
+    let d = tokio::task::block_in_place(|| {
+        read_until(&mut lines, "the map in class colours", |d| {
+            d["color"] == "semantic"
+                && num(d, "sceneVertices") > 0
+                && num(d, "sceneClassedVertices") == num(d, "sceneVertices")
+        })
+    });
+    assert_eq!(
+        num(&d, "sceneFaces"),
+        faces2,
+        "the same map, recoloured: {d}"
+    );
+    let semantic_shot = shot.with_file_name("viewer-semantic.png");
+    writeln!(stdin, "screenshot {}", semantic_shot.display()).expect("driver stdin");
+    tokio::task::block_in_place(|| {
+        for line in lines.by_ref() {
+            if line.expect("line").contains("\"screenshot\"") {
+                break;
+            }
+        }
+    });
     writeln!(stdin, "quit").expect("driver stdin");
     let status = tokio::task::block_in_place(|| {
         let deadline = std::time::Instant::now() + Duration::from_secs(30);
@@ -492,6 +516,11 @@ async fn the_viewer_shows_the_map_and_follows_it_live() {
         "the driver exits cleanly"
     );
     assert!(std::fs::metadata(&shot).expect("screenshot").len() > 10_000);
-    println!("viewer screenshot: {}", shot.display());
+    assert!(std::fs::metadata(&semantic_shot).expect("screenshot").len() > 10_000);
+    println!(
+        "viewer screenshots: {} {}",
+        shot.display(),
+        semantic_shot.display()
+    );
     within("stop", sys.stop()).await;
 }

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{http_get, wait_for_map, wait_for_workers, within};
+use common::{etag_of, http_get, wait_for_map, wait_for_workers, within};
 use std::collections::BTreeSet;
 use terrainmesh::drone::Drone;
 use terrainmesh::system::{System, SystemConfig};
@@ -136,15 +136,6 @@ async fn check_semantic_map(
             "{f}"
         );
     }
-    let etag_of = |head: &str| {
-        head.lines()
-            .find_map(|l| {
-                l.to_ascii_lowercase()
-                    .starts_with("etag:")
-                    .then(|| l[5..].trim().to_string())
-            })
-            .expect("etag")
-    };
     let (status, head, semantic) = http_get(addr, "/maps/valley/mesh.glb?color=semantic", "").await;
     assert_eq!(status, 200, "{}", String::from_utf8_lossy(&semantic));
     let semantic_etag = etag_of(&head);

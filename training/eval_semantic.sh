@@ -42,6 +42,7 @@ NAMES = ["unknown", "ground", "vegetation", "building", "road"]
 METHODS = [("seg_2d", "2D Seg"), ("init_1024", "Geo Init"), ("refine_1024", "Geo Refine")]
 pooled = {}   # (area, method) -> [inter, union, truth] per class
 lanes = []    # (miou per method, lane)
+by_condition = {}  # (condition, value, method) -> [inter, union, truth] per class
 for p in sorted(out.glob("test-*.json")):
     m = re.match(r"test-(.+)-a(\d+)-p(\d+)-(none|slam|sfm)\.json", p.name)
     if not m:
@@ -56,6 +57,11 @@ for p in sorted(out.glob("test-*.json")):
             for c in range(5):
                 acc[k][c] += px[name][c]
         lane_miou[key] = r[key]["iou"].get("miou")
+        for cond, value in (("altitude m", m.group(2)), ("tilt deg", m.group(3)), ("noise", m.group(4))):
+            acc2 = by_condition.setdefault((cond, value, key), [[0] * 5, [0] * 5, [0] * 5])
+            for k, name in enumerate(("intersection", "union", "truth")):
+                for c in range(5):
+                    acc2[k][c] += px[name][c]
     lanes.append((lane_miou, p.stem[5:]))
 def iou(acc):
     inter, union, truth = acc
@@ -75,6 +81,21 @@ for area in areas + ["all"]:
         v = iou(acc)
         cell = lambda n: f"{v[n]:.3f}" if n in v else "-"
         print(f"| {area} | {label} | {cell('ground')} | {cell('vegetation')} | {cell('building')} | {cell('road')} | {cell('miou')} |")
+print()
+print("All areas pooled, by flight condition (mIoU: 2D Seg / Geo Init / Geo Refine):")
+print()
+print("| condition | value | ground | vegetation | building | road | mIoU 2D Seg | mIoU Geo Init | mIoU Geo Refine |")
+print("|---|---|---|---|---|---|---|---|---|")
+for cond in ("altitude m", "tilt deg", "noise"):
+    values = sorted({v for c, v, _ in by_condition if c == cond}, key=lambda v: (len(v), v))
+    for value in values:
+        rows = {key: iou(by_condition[(cond, value, key)]) for key, _ in METHODS}
+        r = rows["refine_1024"]
+        cell = lambda n: f"{r[n]:.3f}" if n in r else "-"
+        print(f"| {cond} | {value} | {cell('ground')} | {cell('vegetation')} | {cell('building')} | {cell('road')} | "
+              + " | ".join(f"{rows[k]['miou']:.3f}" for k, _ in METHODS) + " |")
+print("(per-class columns: Geo Refine)")
+print()
 for key, label in METHODS:
     vals = [(l[key], name) for l, name in lanes if l.get(key) is not None]
     if vals:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from terrainmesh_train.augment import photometric
 from terrainmesh_train.data import ExportSet
 from terrainmesh_train.losses import (
     WEIGHTS,
@@ -58,22 +59,8 @@ def parse_args():
 
 
 def augment(img, gen):
-    """Photometric augmentation of the RGB channels (in place on a copy): brightness,
-    contrast, per-channel gain (white balance / hue shift), sensor noise, and a 3x3 blur
-    on a quarter of the images. Geometry channels are untouched."""
-    img = img.clone()
-    b = img.shape[0]
-    rgb = img[:, 0:3]
-    u = lambda lo, hi, *shape: lo + (hi - lo) * torch.rand(*shape, generator=gen)
-    mean = rgb.mean(dim=(1, 2, 3), keepdim=True)
-    rgb = (rgb - mean) * u(0.7, 1.3, b, 1, 1, 1) + mean * u(0.7, 1.3, b, 1, 1, 1)
-    rgb = rgb * u(0.9, 1.1, b, 3, 1, 1)
-    rgb = rgb + 0.02 * torch.rand(b, 1, 1, 1, generator=gen) * torch.randn(rgb.shape, generator=gen)
-    blur = torch.rand(b, generator=gen) < 0.25
-    if blur.any():
-        rgb[blur] = torch.nn.functional.avg_pool2d(rgb[blur], 3, 1, 1, count_include_pad=False)
-    img[:, 0:3] = rgb.clamp(0, 1)
-    return img
+    """The refinement trainer's augmentation: `photometric` with a blur on a quarter of the images."""
+    return photometric(img, gen, blur_fraction=0.25)
 
 
 def edges_of(faces):

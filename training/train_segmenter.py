@@ -19,7 +19,7 @@ channels. Autzen (orthophoto) and France (LiDAR colours) keep their real colours
 
 Loss: cross-entropy over pixels with a known class (unknown = 0 is not a target: it is
 the LiDAR's "unclassified", not a class of its own), class weights 1/sqrt(frequency)
-normalised to mean 1, plus the photometric augmentation of `train.py` and random flips and
+normalised to mean 1, plus the photometric augmentation (`terrainmesh_train/augment.py`, without its blur) and random flips and
 quarter turns. Model selection: validation mIoU (PlazaNueva and procedural scene 21,
 recoloured with a fixed seed).
 """
@@ -33,7 +33,9 @@ import numpy as np
 import torch
 from PIL import Image
 
-from terrainmesh_train.segmenter import CLASSES, Segmenter
+from terrainmesh_train.augment import photometric
+from terrainmesh_train.segmenter import CLASSES, Segmenter, load_onnx_weights
+from terrainmesh_train.warm_start import freeze_batchnorm
 
 REAL_COLOUR_AREAS = ("autzen", "france")
 N_CLASSES = 5
@@ -60,6 +62,11 @@ def parse_args():
                    help="numerics fixture folder (make_fixture.sh) to write PyTorch's logits into")
     p.add_argument("--init", default=None,
                    help="start from this checkpoint's weights (e.g. a shorter run's best.pt)")
+    p.add_argument("--init-onnx", default=None,
+                   help="warm start from an exported segmenter (e.g. the shipped one); its "
+                        "BatchNorms are folded, so they stay frozen for the whole run")
+    p.add_argument("--note", default=None,
+                   help="free text for the manifest (e.g. the runs this one continues)")
     p.add_argument("--export-only", action="store_true",
                    help="export RUN/best.pt (with RUN/history.json) without training")
     return p.parse_args()
@@ -113,18 +120,6 @@ def recolour(x, labels, real, gen):
             mean = rgb[:, m].mean(dim=1).clamp_min(1e-3)
             target = 0.12 + 0.7 * torch.rand(3, generator=gen)
             rgb[:, m] = (rgb[:, m] * (target / mean)[:, None]).clamp(0, 1)
-    return x
-
-
-def photometric(x, gen):
-    b = x.shape[0]
-    rgb = x[:, 0:3]
-    u = lambda lo, hi, *shape: lo + (hi - lo) * torch.rand(*shape, generator=gen)
-    mean = rgb.mean(dim=(1, 2, 3), keepdim=True)
-    rgb = (rgb - mean) * u(0.7, 1.3, b, 1, 1, 1) + mean * u(0.7, 1.3, b, 1, 1, 1)
-    rgb = rgb * u(0.9, 1.1, b, 3, 1, 1)
-    rgb = rgb + 0.02 * torch.rand(b, 1, 1, 1, generator=gen) * torch.randn(rgb.shape, generator=gen)
-    x[:, 0:3] = rgb.clamp(0, 1)
     return x
 
 
@@ -184,6 +179,9 @@ def main():
         state.setdefault("channel_mask", net.channel_mask)
         net.load_state_dict(state)
         print(f"weights from {a.init}")
+    if a.init_onnx:
+        copied = load_onnx_weights(net, a.init_onnx)
+        print(f"warm start from {a.init_onnx} ({copied} tensors); BatchNorm frozen")
     opt = torch.optim.Adam(net.parameters(), lr=a.lr, amsgrad=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, a.epochs)
     crit = torch.nn.CrossEntropyLoss(weight=w, ignore_index=0)
@@ -193,12 +191,14 @@ def main():
     t0 = time.time()
     for epoch in range(1, a.epochs + 1):
         net.train()
+        if a.init_onnx:
+            freeze_batchnorm(net)
         perm = torch.randperm(len(train), generator=gen).tolist()
         losses = []
         for s in range(0, len(perm) - a.batch + 1, a.batch):
             idx = perm[s : s + a.batch]
             x, y, real = train.batch(idx)
-            x = photometric(recolour(x, y, real, gen), gen)
+            x = photometric(recolour(x, y, real, gen), gen, blur_fraction=0)
             x, y = flips(x, y, gen)
             loss = crit(logits_at_input(net, x), y)
             opt.zero_grad()
@@ -278,8 +278,9 @@ def export(a, net, run, val, w, history, best):
         "input_contract": "terrainmesh-refine/3",
         "parameters": params,
         "command": "training/.venv/bin/python training/train_segmenter.py " + " ".join(
-            f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if k not in ("no_ship", "rgb_only", "ship", "export_only", "fixture")
+            f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if k not in ("no_ship", "rgb_only", "ship", "export_only", "fixture", "note")
         ) + (" --rgb-only" if a.rgb_only else ""),
+        "note": a.note,
         "class_weights": w.tolist(),
         "selected_epoch": best["epoch"],
         "validation_iou": best["val_iou"],

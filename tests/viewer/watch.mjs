@@ -1,6 +1,6 @@
 // Drives Debian's chromium (headless, WebGL on SwiftShader) through playwright-core for
 // tests/ground_station.rs: opens the viewer URL, prints the page's data attributes as one
-// JSON line every 300 ms, and on stdin takes `screenshot PATH` and `quit`.
+// JSON line every 300 ms, and on stdin takes `click SELECTOR`, `screenshot PATH` and `quit`.
 //
 //   node tests/viewer/watch.mjs URL
 import { createRequire } from 'node:module';
@@ -42,6 +42,9 @@ for await (const line of rl) {
   if (cmd === 'screenshot') {
     await page.screenshot({ path: arg });
     console.log(JSON.stringify({ screenshot: arg }));
+  } else if (cmd === 'click') {
+    await page.click(arg);
+    console.log(JSON.stringify({ clicked: arg }));
   } else if (cmd === 'quit') {
     break;
   }

@@ -85,3 +85,51 @@ class Segmenter(nn.Module):
         y = self.u3(y, f3)
         y = self.u2(y, f2)
         return self.head(y)
+
+
+def load_onnx_weights(net, path):
+    """Copies an exported segmenter's weights (`train_segmenter.py`'s ONNX, e.g. the shipped
+    `services/refine/model/terrainmesh-segment.onnx`) into `net` (same width and depth).
+
+    The exporter folds each Conv + BatchNorm pair into one Conv with a bias; that pair gets
+    the folded weights in its Conv and an identity BatchNorm (scale 1, shift = the folded
+    bias, running mean 0, running variance 1 - eps). The network then computes exactly what
+    the ONNX model computes in eval mode, but only while those BatchNorms stay in eval mode:
+    `warm_start.freeze_batchnorm` keeps them there (their scale and shift still train). Returns the
+    number of tensors copied."""
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(path))
+    init = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    state = net.state_dict()
+    new = {}
+    for name, array in init.items():
+        if name in state:  # tensors the exporter kept under their own names
+            new[name] = torch.from_numpy(array.copy())
+    for node in model.graph.node:
+        if node.op_type != "Conv" or node.input[1] in state:
+            continue
+        # "/l1/body/body.0/body.0.0/Conv" -> "l1.body.0.0"; "/u4/mix/mix.0/Conv" -> "u4.mix.0"
+        scopes = node.name.strip("/").split("/")[:-1]
+        conv = f"{scopes[0]}.{scopes[-1]}"
+        head, index = conv.rsplit(".", 1)
+        bn = f"{head}.{int(index) + 1}"
+        weight = torch.from_numpy(init[node.input[1]].copy())
+        bias = torch.from_numpy(init[node.input[2]].copy())
+        if f"{conv}.weight" not in state or state[f"{conv}.weight"].shape != weight.shape:
+            raise ValueError(f"{path}: {node.name} has no matching {conv}.weight {tuple(weight.shape)}")
+        eps = dict(net.named_modules())[bn].eps
+        new[f"{conv}.weight"] = weight
+        new[f"{bn}.weight"] = torch.ones_like(bias)
+        new[f"{bn}.bias"] = bias
+        new[f"{bn}.running_mean"] = torch.zeros_like(bias)
+        new[f"{bn}.running_var"] = torch.full_like(bias, 1.0 - eps)
+    missing = [k for k in state if k not in new and not k.endswith("num_batches_tracked") and k != "channel_mask"]
+    if missing:
+        raise ValueError(f"{path}: no weights for {missing[:5]} ({len(missing)} tensors)")
+    for k, v in new.items():
+        state[k] = v
+    net.load_state_dict(state)
+    return len(new)
+

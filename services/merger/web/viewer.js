@@ -155,13 +155,19 @@ function selectTiles() {
   frustum.setFromProjectionMatrix(new THREE.Matrix4().multiplyMatrices(camera.projectionMatrix, camera.matrixWorldInverse));
   const shown = new Set();
   select(state.tileset.root, shown);
-  let faces = 0, vertices = 0, nShown = 0;
+  let faces = 0, vertices = 0, nShown = 0, classed = 0;
   for (const [uri, t] of state.tiles) {
     if (!t.object) continue;
     const visible = shown.has(uri);
     t.object.visible = visible;
-    if (visible) { faces += t.faces; vertices += t.vertices; nShown += 1; }
+    if (visible) {
+      faces += t.faces; vertices += t.vertices; nShown += 1;
+      t.object.traverse((o) => { if (o.isMesh && o.geometry.userData.classed) classed += o.geometry.attributes.position.count; });
+    }
   }
+  // Vertices on screen drawn in their class colours (all of them in the semantic colouring
+  // when every keyframe has class scores; tiles without classes keep the image colours).
+  setData('sceneClassedVertices', classed);
   setData('sceneFaces', faces);
   setData('sceneVertices', vertices);
   setData('tilesShown', nShown);
@@ -240,12 +246,19 @@ function rampColor(t) {
   return ramp[ramp.length - 1][1].map((v) => v / 255);
 }
 
+// Class colours (sRGB) by class id: terrainmesh_geometry::classes::COLORS (unknown,
+// ground, vegetation, building, road). Tiles carry each vertex's class as _FEATURE_ID_0
+// (EXT_mesh_features), which three.js's loader names `_feature_id_0`.
+const classColors = [[0, 0, 0], [85, 107, 47], [0, 255, 0], [255, 165, 0], [201, 201, 201]];
+const srgbChannelToLinear = (c) => (c <= 0.04045 ? c / 12.92 : Math.pow((c + 0.055) / 1.055, 2.4));
+const classLinear = classColors.map((c) => c.map((v) => srgbChannelToLinear(v / 255)));
+
 function srgbToLinear(attr) {
   const out = new Float32Array(attr.count * 3);
   for (let i = 0; i < attr.count; i++) {
     for (let k = 0; k < 3; k++) {
       const c = attr.getComponent(i, k);
-      out[i * 3 + k] = c <= 0.04045 ? c / 12.92 : Math.pow((c + 0.055) / 1.055, 2.4);
+      out[i * 3 + k] = srgbChannelToLinear(c);
     }
   }
   return new THREE.BufferAttribute(out, 3);
@@ -253,7 +266,15 @@ function srgbToLinear(attr) {
 
 function applyColor(mesh) {
   const g = mesh.geometry;
-  if (colorMode === 'elevation') {
+  g.userData.classed = false;
+  if (colorMode === 'semantic' && g.attributes._feature_id_0) {
+    const ids = g.attributes._feature_id_0;
+    const colors = new Float32Array(ids.count * 3);
+    for (let i = 0; i < ids.count; i++) colors.set(classLinear[ids.getX(i)] || classLinear[0], i * 3);
+    g.setAttribute('color', new THREE.BufferAttribute(colors, 3));
+    mesh.material.vertexColors = true;
+    g.userData.classed = true;
+  } else if (colorMode === 'elevation') {
     const pos = g.attributes.position;
     const colors = new Float32Array(pos.count * 3);
     const [z0, z1] = state.zRange;

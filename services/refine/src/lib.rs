@@ -209,6 +209,14 @@ impl SessionPool {
     }
 }
 
+/// The bytes of a model file.
+pub(crate) fn read_model_file(path: &Path) -> Result<Vec<u8>, RefineError> {
+    std::fs::read(path).map_err(|source| RefineError::Read {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
 /// A loaded, validated refinement model with its pool of backend sessions.
 #[derive(Debug)]
 pub struct Refiner {
@@ -233,11 +241,7 @@ impl Refiner {
 
     /// A model file.
     pub fn from_file(path: &Path, config: BackendConfig) -> Result<Self, RefineError> {
-        let model = std::fs::read(path).map_err(|source| RefineError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::new(model, config)
+        Self::new(read_model_file(path)?, config)
     }
 
     pub fn contract(&self) -> &ModelContract {

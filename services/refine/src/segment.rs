@@ -15,7 +15,7 @@
 //! order, which must be this build's).
 
 use crate::contract::{ModelHeader, bad, expect_shape};
-use crate::{BackendConfig, RefineError, SessionPool, backend_err};
+use crate::{BackendConfig, RefineError, SessionPool, backend_err, read_model_file};
 use ort::value::Tensor;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -123,11 +123,7 @@ impl Segmenter {
 
     /// A model file.
     pub fn from_file(path: &Path, config: BackendConfig) -> Result<Self, RefineError> {
-        let model = std::fs::read(path).map_err(|source| RefineError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::new(model, config)
+        Self::new(read_model_file(path)?, config)
     }
 
     pub fn contract(&self) -> &SegmentContract {

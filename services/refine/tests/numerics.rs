@@ -22,6 +22,15 @@ fn fixture(name: &str) -> PathBuf {
 /// (written by `training/train_segmenter.py`), and the class scores the workers sample from
 /// them: probabilities that sum to one, and the argmax of tract's logits wherever PyTorch's
 /// top two logits are not within the tolerance of each other.
+/// Max and mean of |got - want| element by element, and the mean |want| (the scale).
+fn abs_differences<'a>(got: impl Iterator<Item = &'a f32>, want: &[f32]) -> (f32, f32, f32) {
+    let diffs: Vec<f32> = got.zip(want).map(|(a, b)| (a - b).abs()).collect();
+    let max = diffs.iter().cloned().fold(0.0, f32::max);
+    let mean = diffs.iter().sum::<f32>() / diffs.len() as f32;
+    let scale = want.iter().map(|v| v.abs()).sum::<f32>() / want.len() as f32;
+    (max, mean, scale)
+}
+
 #[test]
 fn segmenter_matches_pytorch_on_the_fixture() {
     let (ishape, image) = read_npy::<f32>(&fixture("inputs.npy")).expect("inputs");
@@ -38,15 +47,7 @@ fn segmenter_matches_pytorch_on_the_fixture() {
     let (shape, want) = read_npy::<f32>(&fixture("segment_logits_torch.npy")).expect("logits");
     let side = got.side;
     assert_eq!(shape, vec![1, 5, side, side]);
-    let diffs: Vec<f32> = got
-        .data
-        .iter()
-        .zip(&want)
-        .map(|(a, b)| (a - b).abs())
-        .collect();
-    let max = diffs.iter().cloned().fold(0.0, f32::max);
-    let mean = diffs.iter().sum::<f32>() / diffs.len() as f32;
-    let scale = want.iter().map(|v| v.abs()).sum::<f32>() / want.len() as f32;
+    let (max, mean, scale) = abs_differences(got.data.iter(), &want);
     println!(
         "segment logits: max |tract - torch| {max:.2e}, mean {mean:.2e} (mean |logit| {scale:.3})"
     );
@@ -106,15 +107,7 @@ fn tract_matches_pytorch_on_the_fixture() {
     ] {
         let (shape, want) = read_npy::<f32>(&fixture(name)).expect("PyTorch outputs");
         assert_eq!(shape, vec![1, got.len(), 3]);
-        let diffs: Vec<f32> = got
-            .iter()
-            .flatten()
-            .zip(&want)
-            .map(|(a, b)| (a - b).abs())
-            .collect();
-        let max = diffs.iter().cloned().fold(0.0, f32::max);
-        let mean = diffs.iter().sum::<f32>() / diffs.len() as f32;
-        let scale = want.iter().map(|v| v.abs()).sum::<f32>() / want.len() as f32;
+        let (max, mean, scale) = abs_differences(got.iter().flatten(), &want);
         println!(
             "{name}: max |tract - torch| {max:.2e}, mean {mean:.2e} (mean |offset| {scale:.4}; units of the depth scale)"
         );
