@@ -85,15 +85,20 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
     // build's backend, as the default workers run it.
     let kf = terrainmesh::drone::keyframe_from_frame(&frame, k, 1, "bench", "bench")?;
     let refiner = std::sync::Arc::new(crate::evaluate::load_refiner(model)?);
-    let segmenter = std::sync::Arc::new(terrainmesh_refine::Segmenter::default_model(
-        terrainmesh_refine::BackendConfig::default(),
-    )?);
+    let segmenter = std::sync::Arc::new(
+        <terrainmesh_refine::Segmenter as terrainmesh_refine::OnnxModel>::default_model(
+            terrainmesh_refine::BackendConfig::default(),
+        )?,
+    );
     let pipeline = terrainmesh_reconstruct::pipeline::Pipeline::refining(
         terrainmesh_geometry::reconstruct::Method::Init { grid_n: 32 },
         refiner.clone(),
         Some(terrainmesh_geometry::guard::RefineGuard::default()),
     )?
-    .with_segmenter(segmenter.clone());
+    .with_segmentation(
+        segmenter.clone(),
+        terrainmesh_reconstruct::pipeline::Semantics::default(),
+    )?;
     pipeline.run(&kf)?;
     let frame_repeats = repeats.clamp(1, 20);
     // Each run's stage timings too, for the per-stage medians.

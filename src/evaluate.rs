@@ -13,8 +13,8 @@ use terrainmesh_geometry::raster::Raster;
 use terrainmesh_geometry::reconstruct::Method;
 use terrainmesh_geometry::semantics::{IouCounts, nearest_class, one_hot};
 use terrainmesh_geometry::{DepthImage, Image, Intrinsics, TriMesh, classes};
-use terrainmesh_reconstruct::pipeline::Pipeline;
-use terrainmesh_refine::Segmenter;
+use terrainmesh_reconstruct::pipeline::{Pipeline, Semantics};
+use terrainmesh_refine::{OnnxModel, Segmenter};
 
 /// Per-class IoU as JSON: `ground`, `vegetation`, `building`, `road` for the classes the
 /// ground truth has, and `miou` over them.
@@ -206,6 +206,7 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
     let kf = terrainmesh::drone::local_keyframe(k, frame.rgb.clone(), points.clone(), None);
     let mut seg_2d = None;
     let init = |grid_n| MethodSpec::Plain(Method::Init { grid_n });
+    let sem_refine = segmenter.as_ref().is_some_and(|s| s.has_sem_refine());
     for spec in [
         MethodSpec::Plain(Method::SdTri),
         init(24),
@@ -213,11 +214,13 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
         init(45),
         MethodSpec::Refine,
         MethodSpec::RefineRaw,
+        MethodSpec::SemRefine,
     ] {
-        let mut pipeline = spec.pipeline(Some(&refiner))?;
-        if let Some(sg) = &segmenter {
-            pipeline = pipeline.with_segmenter(sg.clone());
+        if spec == MethodSpec::SemRefine && !sem_refine {
+            continue;
         }
+        let pipeline =
+            spec.pipeline_with_segmenter(Some(&refiner), spec.guard(), segmenter.as_ref())?;
         let outp = pipeline.run(&kf)?;
         let (m, raster) = eval_mesh(&k, &outp.mesh, &frame.depth_m, &gts, &s)?;
         let key = spec.json_key();
@@ -235,7 +238,10 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
                 seg_2d = Some(json!({"iou": iou_json(&c), "model": outp.segmenter_id}));
             }
         }
-        if matches!(spec, MethodSpec::Refine | MethodSpec::RefineRaw) {
+        if matches!(
+            spec,
+            MethodSpec::Refine | MethodSpec::RefineRaw | MethodSpec::SemRefine
+        ) {
             v["model"] = json!(refiner.model_id());
             v["method"] = json!(outp.method);
         }
@@ -442,6 +448,10 @@ pub enum MethodSpec {
     Refine,
     /// The same without the guard: the network's own result on every frame.
     RefineRaw,
+    /// `Refine`, then Sem Refine (the segmenter's semantic graph-convolution stage labels
+    /// the refined mesh and moves its vertices once more): what the workers ship with a
+    /// `terrainmesh-segment/2` model. Needs such a segmenter.
+    SemRefine,
 }
 
 impl MethodSpec {
@@ -450,6 +460,7 @@ impl MethodSpec {
             MethodSpec::Plain(m) => m.name(),
             MethodSpec::Refine => format!("refine_{}", grid_n * grid_n),
             MethodSpec::RefineRaw => format!("refine_raw_{}", grid_n * grid_n),
+            MethodSpec::SemRefine => format!("sem_refine_{}", grid_n * grid_n),
         }
     }
 
@@ -459,13 +470,41 @@ impl MethodSpec {
             MethodSpec::Plain(m) => m.name(),
             MethodSpec::Refine => "refine".into(),
             MethodSpec::RefineRaw => "refine_raw".into(),
+            MethodSpec::SemRefine => "sem_refine".into(),
         }
     }
 
-    /// The keypoint guard this method runs with: the calibrated default for `refine`,
-    /// none for `refine_raw` (and for methods without a refine stage).
+    /// The keypoint guard this method runs with: the calibrated default for `refine`
+    /// and `sem_refine`, none for `refine_raw` (and for methods without a refine stage).
     pub fn guard(&self) -> Option<RefineGuard> {
-        (*self == MethodSpec::Refine).then(RefineGuard::default)
+        matches!(self, MethodSpec::Refine | MethodSpec::SemRefine).then(RefineGuard::default)
+    }
+
+    /// How this method's meshes get their class scores from a segmenter: Sem Refine for
+    /// `sem_refine`, else the 2D segmentation sampled at the vertices (Geo Init, Geo Refine).
+    pub fn semantics(&self) -> Semantics {
+        match self {
+            MethodSpec::SemRefine => Semantics::SemRefine,
+            _ => Semantics::Sampled,
+        }
+    }
+
+    /// [`MethodSpec::pipeline_with_guard`] plus the segmenter's stage (none: no class
+    /// scores; `sem_refine` needs one with the Sem Refine stage).
+    pub fn pipeline_with_segmenter(
+        &self,
+        refiner: Option<&std::sync::Arc<terrainmesh_refine::Refiner>>,
+        guard: Option<RefineGuard>,
+        segmenter: Option<&std::sync::Arc<Segmenter>>,
+    ) -> Result<Pipeline> {
+        let p = self.pipeline_with_guard(refiner, guard)?;
+        Ok(match segmenter {
+            Some(s) => p.with_segmentation(s.clone(), self.semantics())?,
+            None if *self == MethodSpec::SemRefine => {
+                bail!("sem_refine needs a segmenter with the Sem Refine stage (--segmenter)")
+            }
+            None => p,
+        })
     }
 
     /// The workers' pipeline for this method.
@@ -484,7 +523,7 @@ impl MethodSpec {
     ) -> Result<Pipeline> {
         Ok(match self {
             MethodSpec::Plain(m) => Pipeline::standard(*m),
-            MethodSpec::Refine | MethodSpec::RefineRaw => {
+            MethodSpec::Refine | MethodSpec::RefineRaw | MethodSpec::SemRefine => {
                 let Some(r) = refiner else {
                     bail!("refine needs a loaded model");
                 };
@@ -500,11 +539,12 @@ impl MethodSpec {
     }
 }
 
-/// Parses `sdtri`, `init`, `init_N` or `refine`.
+/// Parses `sdtri`, `init`, `init_N`, `refine`, `refine_raw` or `sem_refine`.
 pub fn parse_method_spec(name: &str, grid: usize) -> Result<MethodSpec> {
     Ok(match name {
         "refine" => MethodSpec::Refine,
         "refine_raw" => MethodSpec::RefineRaw,
+        "sem_refine" => MethodSpec::SemRefine,
         other => MethodSpec::Plain(parse_method(other, grid)?),
     })
 }
@@ -523,7 +563,7 @@ pub fn worker_method(
     let spec = parse_method_spec(name, 32)?;
     Ok(match spec {
         MethodSpec::Plain(m) => (m, RefineMode::Off, None),
-        MethodSpec::Refine | MethodSpec::RefineRaw => {
+        MethodSpec::Refine | MethodSpec::RefineRaw | MethodSpec::SemRefine => {
             let (bytes, mode) = match model {
                 Some(p) => (
                     std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
@@ -551,10 +591,12 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         .iter()
         .map(|m| parse_method_spec(m, a.grid))
         .collect::<Result<_>>()?;
-    let refiner = if methods
-        .iter()
-        .any(|m| matches!(m, MethodSpec::Refine | MethodSpec::RefineRaw))
-    {
+    let refiner = if methods.iter().any(|m| {
+        matches!(
+            m,
+            MethodSpec::Refine | MethodSpec::RefineRaw | MethodSpec::SemRefine
+        )
+    }) {
         Some(std::sync::Arc::new(load_refiner(a.model.as_deref())?))
     } else {
         None
@@ -563,11 +605,11 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     let pipelines: Vec<Pipeline> = methods
         .iter()
         .map(|m| {
-            let p = m.pipeline_with_guard(refiner.as_ref(), m.guard().map(|g| a.guard.apply(g)))?;
-            Ok(match &segmenter {
-                Some(s) => p.with_segmenter(s.clone()),
-                None => p,
-            })
+            m.pipeline_with_segmenter(
+                refiner.as_ref(),
+                m.guard().map(|g| a.guard.apply(g)),
+                segmenter.as_ref(),
+            )
         })
         .collect::<Result<_>>()?;
     let mut method_iou = vec![IouCounts::default(); methods.len()];
@@ -719,7 +761,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
             v["iou_pixels"] = iou_pixels_json(&method_iou[m]);
             println!("  IoU {}", v["iou"]);
         }
-        if matches!(methods[m], MethodSpec::Refine) {
+        if matches!(methods[m], MethodSpec::Refine | MethodSpec::SemRefine) {
             v["guard_fallbacks"] = json!(fallbacks[m]);
             println!(
                 "  guard kept the initialized mesh on {} of {} frames",

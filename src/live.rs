@@ -229,8 +229,46 @@ pub struct WorkerArgs {
     /// (meshes without classes) or an ONNX file.
     #[arg(long, default_value = "default")]
     pub segmenter: String,
+    /// How the segmenter labels the mesh: `sampled` (its 2D segmentation sampled at the
+    /// vertices: Geo Init / Geo Refine) or `sem-refine` (the semantic graph-convolution
+    /// stage of a `terrainmesh-segment/2` model, which also moves refined vertices).
+    /// Default: the one measured better on the held-out lanes (README, *Semantics*).
+    #[arg(long, value_enum, default_value_t = SemanticsArg::default())]
+    pub semantics: SemanticsArg,
     #[command(flatten)]
     pub backend: BackendArgs,
+}
+
+/// `--semantics`.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SemanticsArg {
+    Sampled,
+    SemRefine,
+}
+
+impl Default for SemanticsArg {
+    fn default() -> Self {
+        Self::from(terrainmesh_reconstruct::pipeline::Semantics::default())
+    }
+}
+
+impl From<terrainmesh_reconstruct::pipeline::Semantics> for SemanticsArg {
+    fn from(s: terrainmesh_reconstruct::pipeline::Semantics) -> Self {
+        use terrainmesh_reconstruct::pipeline::Semantics;
+        match s {
+            Semantics::Sampled => Self::Sampled,
+            Semantics::SemRefine => Self::SemRefine,
+        }
+    }
+}
+
+impl From<SemanticsArg> for terrainmesh_reconstruct::pipeline::Semantics {
+    fn from(s: SemanticsArg) -> Self {
+        match s {
+            SemanticsArg::Sampled => Self::Sampled,
+            SemanticsArg::SemRefine => Self::SemRefine,
+        }
+    }
 }
 
 impl WorkerArgs {
@@ -243,6 +281,7 @@ impl WorkerArgs {
             refine,
             guard,
             segment: segment_mode(&self.segmenter),
+            semantics: self.semantics.into(),
             backend: self.backend.config()?,
         })
     }
@@ -265,6 +304,7 @@ pub struct WorkerSettings {
     pub refine: terrainmesh_reconstruct::RefineMode,
     pub guard: Option<terrainmesh_geometry::guard::RefineGuard>,
     pub segment: terrainmesh_reconstruct::SegmentMode,
+    pub semantics: terrainmesh_reconstruct::pipeline::Semantics,
     pub backend: terrainmesh_refine::BackendConfig,
 }
 
@@ -276,6 +316,7 @@ impl RunArgs {
             refine,
             guard,
             segment,
+            semantics,
             backend,
         } = self.worker.settings()?;
         let listen = match (&self.listen, &self.secure) {
@@ -302,6 +343,7 @@ impl RunArgs {
             refine,
             guard,
             segment,
+            semantics,
             backend,
             ingest: self.limits.config(terrainmesh_ingest::IngestConfig {
                 metrics: metrics.clone(),
@@ -846,6 +888,7 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
                 refine,
                 guard,
                 segment,
+                semantics,
                 backend,
             } = worker.settings()?;
             let config = terrainmesh_reconstruct::ReconstructConfig {
@@ -854,6 +897,7 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
                 refine,
                 guard,
                 segment,
+                semantics,
                 backend,
                 concurrency: *concurrency,
                 metrics,

@@ -26,6 +26,8 @@ pub struct SystemConfig {
     pub guard: Option<terrainmesh_geometry::guard::RefineGuard>,
     /// The 2D segmenter of the vertices' class scores (loaded once, shared).
     pub segment: terrainmesh_reconstruct::SegmentMode,
+    /// How the segmenter labels the workers' meshes (Geo Refine sampling or Sem Refine).
+    pub semantics: terrainmesh_reconstruct::pipeline::Semantics,
     pub backend: terrainmesh_refine::BackendConfig,
     pub ingest: terrainmesh_ingest::IngestConfig,
     /// Maps whose GLB would be larger get 413 from the merger (default: glTF's 4 GiB).
@@ -61,6 +63,7 @@ impl Default for SystemConfig {
             refine: terrainmesh_reconstruct::RefineMode::DefaultModel,
             guard: Some(Default::default()),
             segment: terrainmesh_reconstruct::SegmentMode::DefaultModel,
+            semantics: Default::default(),
             backend: Default::default(),
             ingest: terrainmesh_ingest::IngestConfig {
                 metrics: metrics.clone(),
@@ -207,6 +210,7 @@ impl System {
                 method: config.method,
                 refine: refine.clone(),
                 segment: segment.clone(),
+                semantics: config.semantics,
                 backend: config.backend.clone(),
                 guard: config.guard,
                 concurrency: 1,

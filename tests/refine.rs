@@ -12,7 +12,7 @@ use terrainmesh_dataset::layout::Sequence;
 use terrainmesh_dataset::npy::read_npy;
 use terrainmesh_geometry::metrics::{EvalSettings, GroundTruthSamples, evaluate_mesh};
 use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
-use terrainmesh_refine::{BackendConfig, Refiner};
+use terrainmesh_refine::{BackendConfig, OnnxModel, Refiner};
 
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -240,5 +240,121 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
         .expect("run");
     assert_eq!(out.method, "refine_1024");
     assert_ne!(out.mesh.vertices, init.mesh.vertices);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The segment stage's two ways of labelling a mesh on the same keyframe: sampling the
+/// 2D segmentation (Geo Refine) leaves the refined vertices where they are; Sem Refine
+/// (the committed `terrainmesh-segment/2` model) gives every vertex the stage's class
+/// probabilities and moves the refined mesh by the stage's offsets (checked against the
+/// model run directly on the same tensors), but never the guard's init fallback (the
+/// stage was trained on refined meshes only).
+#[test]
+fn sem_refine_labels_the_refined_mesh_and_applies_its_offsets_but_not_to_a_fallback() {
+    use std::sync::Arc;
+    use terrainmesh_geometry::guard::{Anchoring, RefineGuard};
+    use terrainmesh_geometry::refine_input::build_refine_input;
+    use terrainmesh_geometry::semantics::softmax;
+    use terrainmesh_reconstruct::pipeline::{Pipeline, Semantics};
+    use terrainmesh_refine::Segmenter;
+    let dir = temp_dir("sem-refine");
+    let seq_dir = dir.join("seq");
+    render(&seq_dir, "3", "1", "slam", None);
+    let seq = Sequence::open(&seq_dir, None).expect("sequence");
+    let (k, rgb) = (seq.intrinsics, seq.rgb(0).expect("rgb"));
+    let points = sparse_points(&seq.sparse(0, 1000).expect("sparse"));
+    let kf = local_keyframe(k, rgb.clone(), points.clone(), None);
+    let refiner = Arc::new(Refiner::default_model(BackendConfig::default()).expect("model"));
+    let segmenter =
+        Arc::new(Segmenter::default_model(BackendConfig::default()).expect("segmenter"));
+    assert!(
+        segmenter.has_sem_refine(),
+        "the committed segmenter has the stage"
+    );
+    let m = Method::Init { grid_n: 32 };
+    let run = |guard: RefineGuard, semantics: Semantics| {
+        Pipeline::refining(m, refiner.clone(), Some(guard))
+            .expect("pipeline")
+            .with_segmentation(segmenter.clone(), semantics)
+            .expect("segment stage")
+            .run(&kf)
+            .expect("run")
+    };
+    let guard = |max_ratio: f64, slack_rel: f64| RefineGuard {
+        max_ratio,
+        slack_rel,
+        sigma_factor: 0.0,
+        sigma_excess_max: f64::INFINITY,
+        anchoring: Anchoring {
+            rel: 0.0,
+            ..RefineGuard::default().anchoring
+        },
+        ..RefineGuard::default()
+    };
+    let (accept, reject) = (guard(f64::INFINITY, 0.0), guard(0.0, -1.0));
+    let geo = run(accept, Semantics::Sampled);
+    let sem = run(accept, Semantics::SemRefine);
+    assert_eq!(
+        (geo.method.as_str(), sem.method.as_str()),
+        ("refine_1024", "refine_1024")
+    );
+    assert_eq!(geo.semantics, Some(Semantics::Sampled));
+    assert_eq!(sem.semantics, Some(Semantics::SemRefine));
+    // The model by hand on the same tensors: the network input of the initialized mesh,
+    // the refined mesh's vertices in units of the depth scale.
+    let init = Pipeline::standard(m).run(&kf).expect("init");
+    let input = build_refine_input(&k, &rgb, &init.mesh, &points, None, 256).expect("input");
+    let scale = input.scale_m;
+    let vertices_scaled = geo
+        .mesh
+        .vertices
+        .iter()
+        .flat_map(|v| {
+            [
+                (v.x / scale) as f32,
+                (v.y / scale) as f32,
+                (v.z / scale) as f32,
+            ]
+        })
+        .collect();
+    let direct = segmenter
+        .run_parts(input.size, input.image, vertices_scaled, input.camera)
+        .expect("direct run");
+    let stage = direct.sem_refine.expect("Sem Refine outputs");
+    for ((g, s), o) in geo
+        .mesh
+        .vertices
+        .iter()
+        .zip(&sem.mesh.vertices)
+        .zip(&stage.offsets_scaled)
+    {
+        let want = [g.x, g.y, g.z]
+            .iter()
+            .zip(o)
+            .map(|(c, d)| c + *d as f64 * scale)
+            .collect::<Vec<f64>>();
+        for (got, want) in [s.x, s.y, s.z].iter().zip(&want) {
+            assert!((got - want).abs() <= 1e-9 * scale, "{got} vs {want}");
+        }
+    }
+    let scores = sem.mesh.class_scores.as_ref().expect("sem scores");
+    assert_eq!(scores.len(), sem.mesh.vertices.len());
+    for (p, l) in scores.iter().zip(&stage.vertex_logits) {
+        assert_eq!(*p, softmax(*l));
+        assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-4 && p.iter().all(|&v| v >= 0.0));
+    }
+    assert_ne!(
+        geo.mesh.class_scores.as_ref(),
+        Some(scores),
+        "Sem Refine's scores are the sampled ones"
+    );
+    // The same 2D segmentation underneath both.
+    assert_eq!(geo.class_logits, sem.class_logits);
+    // On the guard's fallback the stage labels but does not move.
+    let geo_fallback = run(reject, Semantics::Sampled);
+    let sem_fallback = run(reject, Semantics::SemRefine);
+    assert_eq!(sem_fallback.method, "init_1024_fallback");
+    assert_eq!(sem_fallback.mesh.vertices, geo_fallback.mesh.vertices);
+    assert!(sem_fallback.mesh.class_scores.is_some());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -55,11 +55,13 @@ def parse_args():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rgb-only", action="store_true",
                    help="the model ignores the geometry channels (ablation: what they bring)")
-    p.add_argument("--ship", default="services/refine/model/terrainmesh-segment.onnx",
-                   help="where the exported model goes")
+    p.add_argument("--ship", default="training/runs/terrainmesh-segment-v1.onnx",
+                   help="where the exported segmenter goes (with segment-manifest.json beside it); "
+                        "the workers' model is made from it by train_sem_refine.py --segmenter-onnx")
     p.add_argument("--no-ship", action="store_true", help="export into RUN only")
-    p.add_argument("--fixture", default="services/refine/tests/fixtures/procedural",
-                   help="numerics fixture folder (make_fixture.sh) to write PyTorch's logits into")
+    p.add_argument("--fixture", default=None,
+                   help="numerics fixture folder to write PyTorch's logits into (only for a model "
+                        "shipped as the workers' own: train_sem_refine.py writes the fixture now)")
     p.add_argument("--init", default=None,
                    help="start from this checkpoint's weights (e.g. a shorter run's best.pt)")
     p.add_argument("--init-onnx", default=None,
@@ -264,8 +266,8 @@ def export(a, net, run, val, w, history, best):
         raise SystemExit("exported model disagrees with PyTorch")
     # The numerics fixture (services/refine/tests/numerics.rs): PyTorch's logits for the
     # fixture keyframe's inputs, which the Rust test compares with tract's.
-    fixture = Path(a.fixture)
-    if (fixture / "inputs.npy").exists() and not a.no_ship:
+    fixture = Path(a.fixture) if a.fixture else None
+    if fixture and (fixture / "inputs.npy").exists() and not a.no_ship:
         with torch.no_grad():
             logits = net(torch.from_numpy(np.load(fixture / "inputs.npy"))).numpy()
         np.save(fixture / "segment_logits_torch.npy", logits.astype(np.float32))

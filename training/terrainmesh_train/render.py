@@ -34,13 +34,10 @@ def _bary(x, y, tx, ty):
     return w0 / safe, w1 / safe, w2 / safe, area
 
 
-def render_depth(verts, faces, camera, h, w, window=8):
-    """Depth images [B, H, W] (metres, 0 where nothing is drawn) and the mask of drawn
-    pixels, differentiable in `verts` [B, V, 3] (camera frame, metres).
-
-    `faces` [F, 3] long; `camera` [B, 4] = [fx/W, fy/H, cx/W, cy/H]; a face covers at
-    most `window` x `window` pixels from its bounding box's first pixel (faces larger
-    than that are drawn partially)."""
+def _visible(verts, faces, camera, h, w, window):
+    """The hard rasterizer's visibility pass (no gradients): for every drawn pixel its
+    flat index, batch, row, column and visible face, plus the screen coordinates of all
+    vertices (with gradients)."""
     b = verts.shape[0]
     f = faces.shape[0]
     px, py, z = _screen(verts, camera, h, w)
@@ -74,14 +71,47 @@ def render_depth(verts, faces, camera, h, w, window=8):
         pb = pixels // (h * w)
         pr = (pixels % (h * w)) // w
         pc = pixels % w
-    # Differentiable re-evaluation at the visible faces.
+    return pixels, pb, pr, pc, face, drawn, px, py, z
+
+
+def _weights(faces, pixels, pb, pr, pc, face, px, py, z, dtype):
+    """Differentiable re-evaluation at the visible faces: the three vertices of each drawn
+    pixel's face, their screen-space barycentrics divided by depth, and 1/z there."""
     vid = faces[face]  # [P, 3]
     fx = px[pb.unsqueeze(1), vid]
     fy = py[pb.unsqueeze(1), vid]
     fz = z[pb.unsqueeze(1), vid].clamp(min=NEAR_M)
-    w0, w1, w2, _ = _bary(pc.to(verts.dtype) + 0.5, pr.to(verts.dtype) + 0.5, fx, fy)
-    inv = w0 / fz[:, 0] + w1 / fz[:, 1] + w2 / fz[:, 2]
+    w0, w1, w2, _ = _bary(pc.to(dtype) + 0.5, pr.to(dtype) + 0.5, fx, fy)
+    q = torch.stack([w0 / fz[:, 0], w1 / fz[:, 1], w2 / fz[:, 2]], dim=1)  # [P, 3]
+    return vid, q, q.sum(1)
+
+
+def render_depth(verts, faces, camera, h, w, window=8):
+    """Depth images [B, H, W] (metres, 0 where nothing is drawn) and the mask of drawn
+    pixels, differentiable in `verts` [B, V, 3] (camera frame, metres).
+
+    `faces` [F, 3] long; `camera` [B, 4] = [fx/W, fy/H, cx/W, cy/H]; a face covers at
+    most `window` x `window` pixels from its bounding box's first pixel (faces larger
+    than that are drawn partially)."""
+    b = verts.shape[0]
+    pixels, pb, pr, pc, face, drawn, px, py, z = _visible(verts, faces, camera, h, w, window)
+    _, _, inv = _weights(faces, pixels, pb, pr, pc, face, px, py, z, verts.dtype)
     d_vis = 1.0 / inv.clamp(min=1e-12)
     out = torch.zeros(b * h * w, device=verts.device, dtype=verts.dtype)
     out = out.index_put((pixels,), d_vis)
     return out.view(b, h, w), drawn.view(b, h, w)
+
+
+def render_attributes(verts, faces, camera, attributes, h, w, window=8):
+    """Per-vertex `attributes` [B, V, C] interpolated perspective-correctly over the
+    visible faces: [B, H, W, C] (0 where nothing is drawn) and the drawn mask; the same
+    visibility as `render_depth`, differentiable in the attributes (and the vertices).
+    The Dice loss renders the class probabilities with it."""
+    b, _, c = attributes.shape
+    pixels, pb, pr, pc, face, drawn, px, py, z = _visible(verts, faces, camera, h, w, window)
+    vid, q, inv = _weights(faces, pixels, pb, pr, pc, face, px, py, z, verts.dtype)
+    a = attributes[pb.unsqueeze(1), vid]  # [P, 3, C]
+    vals = (a * q.unsqueeze(-1)).sum(1) / inv.clamp(min=1e-12).unsqueeze(-1)
+    out = torch.zeros(b * h * w, c, device=verts.device, dtype=attributes.dtype)
+    out = out.index_put((pixels,), vals)
+    return out.view(b, h, w, c), drawn.view(b, h, w)

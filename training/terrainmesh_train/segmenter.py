@@ -88,8 +88,9 @@ class Segmenter(nn.Module):
 
 
 def load_onnx_weights(net, path):
-    """Copies an exported segmenter's weights (`train_segmenter.py`'s ONNX, e.g. the shipped
-    `services/refine/model/terrainmesh-segment.onnx`) into `net` (same width and depth).
+    """Copies an exported segmenter's weights (`train_segmenter.py`'s ONNX, or the segmenter
+    inside a Sem Refine model such as the shipped `services/refine/model/terrainmesh-segment.onnx`)
+    into `net` (same width and depth).
 
     The exporter folds each Conv + BatchNorm pair into one Conv with a bias; that pair gets
     the folded weights in its Conv and an identity BatchNorm (scale 1, shift = the folded
@@ -104,14 +105,22 @@ def load_onnx_weights(net, path):
     init = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
     state = net.state_dict()
     new = {}
+    # A Sem Refine model (contract terrainmesh-segment/2, train_sem_refine.py) holds the
+    # segmenter under `net.segmenter`: its names carry that prefix.
+    prefix = "net.segmenter."
+    unprefixed = lambda name: name[len(prefix):] if name.startswith(prefix) else name  # noqa: E731
     for name, array in init.items():
+        name = unprefixed(name)
         if name in state:  # tensors the exporter kept under their own names
             new[name] = torch.from_numpy(array.copy())
     for node in model.graph.node:
-        if node.op_type != "Conv" or node.input[1] in state:
+        if node.op_type != "Conv" or unprefixed(node.input[1]) in state:
             continue
         # "/l1/body/body.0/body.0.0/Conv" -> "l1.body.0.0"; "/u4/mix/mix.0/Conv" -> "u4.mix.0"
         scopes = node.name.strip("/").split("/")[:-1]
+        # (in a Sem Refine export the scopes start with "net", then possibly "segmenter")
+        while scopes and scopes[0] in ("net", "segmenter"):
+            scopes = scopes[1:]
         conv = f"{scopes[0]}.{scopes[-1]}"
         head, index = conv.rsplit(".", 1)
         bn = f"{head}.{int(index) + 1}"

@@ -11,7 +11,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from terrainmesh_train.data import ExportSet  # noqa: E402
-from terrainmesh_train.render import render_depth  # noqa: E402
+from terrainmesh_train.render import render_attributes, render_depth  # noqa: E402
 
 
 def main():
@@ -25,6 +25,12 @@ def main():
     err = (mine - rust).abs().max().item()
     print(f"max |PyTorch - Rust| rendered depth: {err:.2e} of the depth scale, drawn {drawn.float().mean():.3f}")
     assert err < 1e-5
+    # Attributes are interpolated perspective-correctly: a vertex's own depth z, rendered
+    # as an attribute, is the rendered depth (a property, independent of the depth path's code).
+    attr, drawn_a = render_attributes(verts, ds.faces, cam, verts[..., 2:3], 512, 512, window=24)
+    attr_err = (attr[..., 0] - full).abs().max().item()
+    print(f"max |rendered z attribute - rendered depth|: {attr_err:.2e}")
+    assert torch.equal(drawn_a, drawn) and attr_err < 1e-4
     # Gradient of the mean depth w.r.t. one vertex's z, against a central difference.
     v = verts[:1].double().clone().requires_grad_(True)
     c = cam[:1].double()

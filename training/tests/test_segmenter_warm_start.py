@@ -1,7 +1,9 @@
 """The segmenter's warm start (`terrainmesh_train/segmenter.py: load_onnx_weights`) against
 onnxruntime: a fresh segmenter given an exported segmenter's weights (Conv + BatchNorm
 folded by the exporter) must compute what the ONNX model computes, in eval mode and with
-its BatchNorms frozen in train mode (how `train_segmenter.py --init-onnx` trains).
+its BatchNorms frozen in train mode (how `train_segmenter.py --init-onnx` trains). The
+shipped file is a Sem Refine model (contract terrainmesh-segment/2) holding the segmenter:
+its `logits` output is checked.
 
     training/.venv/bin/python training/tests/test_segmenter_warm_start.py [SEGMENTER.onnx]
 """
@@ -30,7 +32,20 @@ def main():
     torch.manual_seed(0)
     x = torch.rand(2, 7, 256, 256)
     session = ort.InferenceSession(path)
-    want = np.concatenate([session.run(None, {"image": x[i : i + 1].numpy()})[0] for i in range(2)])
+    # A Sem Refine model (terrainmesh-segment/2) also takes a mesh; its `logits` output is
+    # the segmenter's alone, whatever mesh it is given.
+    extra = {}
+    for inp in session.get_inputs():
+        if inp.name != "image":
+            extra[inp.name] = np.full([d for d in inp.shape], 0.5, dtype=np.float32)
+            if inp.name == "vertices":
+                extra[inp.name][..., 2] = 1.0
+
+    def logits(i):
+        out = session.run(["logits"], {"image": x[i : i + 1].numpy(), **extra})
+        return out[0]
+
+    want = np.concatenate([logits(i) for i in range(2)])
     scale = float(np.abs(want).mean())
     with torch.no_grad():
         net.eval()

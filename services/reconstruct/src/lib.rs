@@ -9,7 +9,7 @@
 
 pub mod pipeline;
 
-use pipeline::{Pipeline, PipelineOutput};
+use pipeline::{Pipeline, PipelineOutput, Semantics};
 use std::path::PathBuf;
 use std::sync::Arc;
 use terrainmesh_geometry::guard::RefineGuard;
@@ -17,7 +17,7 @@ use terrainmesh_geometry::keyframe::LocalMesh;
 use terrainmesh_geometry::reconstruct::Method;
 use terrainmesh_proto::codec::{self, MeshResult};
 use terrainmesh_proto::{ErrorCode, keys};
-use terrainmesh_refine::{BackendConfig, Refiner, Segmenter};
+use terrainmesh_refine::{BackendConfig, OnnxModel, Refiner, Segmenter};
 use terrainmesh_runtime::{Metrics, Shutdown};
 use tokio::sync::Semaphore;
 use tracing::{Instrument, info, warn};
@@ -54,40 +54,7 @@ pub type RefineMode = ModelMode<Refiner>;
 /// Which 2D segmenter gives the worker's meshes their class scores.
 pub type SegmentMode = ModelMode<Segmenter>;
 
-/// A model the worker can load.
-pub trait LoadModel: Sized {
-    fn default_model(backend: BackendConfig) -> Result<Self, terrainmesh_refine::RefineError>;
-    fn from_file(
-        path: &std::path::Path,
-        backend: BackendConfig,
-    ) -> Result<Self, terrainmesh_refine::RefineError>;
-}
-
-impl LoadModel for Refiner {
-    fn default_model(backend: BackendConfig) -> Result<Self, terrainmesh_refine::RefineError> {
-        Refiner::default_model(backend)
-    }
-    fn from_file(
-        path: &std::path::Path,
-        backend: BackendConfig,
-    ) -> Result<Self, terrainmesh_refine::RefineError> {
-        Refiner::from_file(path, backend)
-    }
-}
-
-impl LoadModel for Segmenter {
-    fn default_model(backend: BackendConfig) -> Result<Self, terrainmesh_refine::RefineError> {
-        Segmenter::default_model(backend)
-    }
-    fn from_file(
-        path: &std::path::Path,
-        backend: BackendConfig,
-    ) -> Result<Self, terrainmesh_refine::RefineError> {
-        Segmenter::from_file(path, backend)
-    }
-}
-
-impl<M: LoadModel> ModelMode<M> {
+impl<M: OnnxModel> ModelMode<M> {
     /// Loads the model (validating its contract), or `None` for [`ModelMode::Off`].
     pub fn load(&self, backend: &BackendConfig) -> Result<Option<Arc<M>>, ReconstructError> {
         let model = |e: terrainmesh_refine::RefineError| ReconstructError::Model(e.to_string());
@@ -125,6 +92,9 @@ pub struct ReconstructConfig {
     /// The 2D segmenter whose classes every vertex gets (on by default, the committed
     /// one).
     pub segment: SegmentMode,
+    /// How the segmenter labels the mesh (default [`Semantics::default`]); Sem Refine
+    /// needs a segmenter with the stage, checked when the worker starts.
+    pub semantics: Semantics,
     pub backend: BackendConfig,
     /// Keyframes reconstructed at once (each on a blocking thread).
     pub concurrency: usize,
@@ -141,6 +111,7 @@ impl Default for ReconstructConfig {
             refine: RefineMode::DefaultModel,
             guard: Some(RefineGuard::default()),
             segment: SegmentMode::DefaultModel,
+            semantics: Semantics::default(),
             backend: BackendConfig::default(),
             concurrency: 1,
             metrics: Metrics::new(),
@@ -189,7 +160,9 @@ pub async fn run(
         None => Pipeline::standard(config.method),
     };
     let pipeline = Arc::new(match &segmenter {
-        Some(s) => pipeline.with_segmenter(s.clone()),
+        Some(s) => pipeline
+            .with_segmentation(s.clone(), config.semantics)
+            .map_err(|e| ReconstructError::Model(e.to_string()))?,
         None => pipeline,
     });
     let model_id = refiner.as_ref().map(|r| r.model_id().to_string());
@@ -292,6 +265,7 @@ async fn handle(
                 guard,
                 class_logits: _,
                 segmenter_id,
+                semantics: _,
                 timings,
             }) => {
                 if let Some(d) = guard {

@@ -13,7 +13,7 @@ use terrainmesh_geometry::keyframe::{Keyframe, StageTiming};
 use terrainmesh_geometry::raster::{rasterize_depth, sample_bilinear};
 use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
 use terrainmesh_geometry::refine_input::{RefineInput, build_refine_input_in};
-use terrainmesh_geometry::semantics::ClassLogits;
+use terrainmesh_geometry::semantics::{ClassLogits, softmax};
 use terrainmesh_geometry::{Image, TriMesh};
 use terrainmesh_refine::{Refiner, Segmenter};
 
@@ -45,6 +45,8 @@ pub struct FrameContext<'a> {
     pub class_logits: Option<ClassLogits>,
     /// The segmenter's id once the segment stage ran.
     pub segmenter_id: String,
+    /// How the class scores were made, once the segment stage ran.
+    pub semantics: Option<Semantics>,
 }
 
 impl FrameContext<'_> {
@@ -110,6 +112,8 @@ pub struct PipelineOutput {
     pub class_logits: Option<ClassLogits>,
     /// The segmenter's id (empty without one).
     pub segmenter_id: String,
+    /// How the class scores were made (`None` without a segment stage).
+    pub semantics: Option<Semantics>,
     pub timings: Vec<StageTiming>,
 }
 
@@ -211,15 +215,15 @@ impl Stage for Refine {
         };
         // Drawn once: the network's init-depth and disagreement channels and the guard.
         let init_raster = rasterize_depth(&kf.intrinsics, mesh);
-        let input = ctx
-            .network_input(
-                "refine",
-                self.refiner.contract().input_size,
-                Some(&init_raster),
-            )?
-            .clone();
-        let Some(mesh) = ctx.mesh.as_ref() else {
-            return Err(err("needs the initialized mesh".into()));
+        ctx.network_input(
+            "refine",
+            self.refiner.contract().input_size,
+            Some(&init_raster),
+        )?;
+        let (Some(mesh), Some(input)) = (ctx.mesh.as_ref(), ctx.network_input.as_ref()) else {
+            return Err(err(
+                "needs the initialized mesh and the network input".into()
+            ));
         };
         let refined = self
             .refiner
@@ -256,13 +260,27 @@ impl Stage for Refine {
     }
 }
 
+/// How the segment stage gives the mesh its class scores.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Semantics {
+    /// The 2D segmentation sampled at the vertices' projections: the paper's semantic
+    /// initialization (Geo Init on an init mesh, Geo Refine on a refined one).
+    Sampled,
+    /// Sem Refine (a `terrainmesh-segment/2` model): the semantic graph-convolution stage
+    /// gives every vertex its class logits and, on a mesh the refinement shipped (not on
+    /// the guard's init fallback, which the stage was not trained on), moves the vertices
+    /// by its offsets.
+    #[default]
+    SemRefine,
+}
+
 /// Segments the keyframe's image (from the networks' input tensor, made from the
-/// initialized mesh) and gives every vertex of the mesh the class probabilities at its
-/// projection: the paper's semantic initialization, on whatever mesh the earlier stages
-/// shipped (Geo Init on an init mesh, Geo Refine on a refined one).
+/// initialized mesh) and labels whatever mesh the earlier stages shipped (see
+/// [`Semantics`]).
 #[derive(Debug)]
 pub struct Segment {
     pub segmenter: Arc<Segmenter>,
+    pub semantics: Semantics,
 }
 
 impl Stage for Segment {
@@ -280,17 +298,63 @@ impl Stage for Segment {
             .network_input
             .take()
             .ok_or_else(|| err("no network input".into()))?;
-        let logits = self
-            .segmenter
-            .run_image(input.size, input.image)
-            .map_err(|e| err(e.to_string()))?;
         let k = ctx.keyframe.intrinsics;
         let mesh = ctx
             .mesh
             .as_mut()
             .ok_or_else(|| err("needs a mesh".into()))?;
-        mesh.class_scores = Some(logits.vertex_scores(&k, mesh));
-        ctx.class_logits = Some(logits);
+        let sem_refine = self.semantics == Semantics::SemRefine;
+        let vertices_scaled = match self.segmenter.contract().sem_refine_grid_n {
+            Some(n) if mesh.vertices.len() == n * n => mesh
+                .vertices
+                .iter()
+                .flat_map(|v| {
+                    let s = input.scale_m;
+                    [(v.x / s) as f32, (v.y / s) as f32, (v.z / s) as f32]
+                })
+                .collect(),
+            Some(n) if sem_refine => {
+                return Err(err(format!(
+                    "Sem Refine of {} labels {n}x{n} grids, the mesh has {} vertices",
+                    self.segmenter.model_id(),
+                    mesh.vertices.len()
+                )));
+            }
+            // Sampled scores from a Sem Refine model on another mesh (SD-tri): the stage's
+            // outputs are not used, any vertices of the right count do.
+            Some(n) => vec![0.0; n * n * 3],
+            None if sem_refine => {
+                return Err(err(format!(
+                    "segmenter {} has no Sem Refine stage (contract terrainmesh-segment/1)",
+                    self.segmenter.model_id()
+                )));
+            }
+            None => Vec::new(),
+        };
+        let out = self
+            .segmenter
+            .run_parts(input.size, input.image, vertices_scaled, input.camera)
+            .map_err(|e| err(e.to_string()))?;
+        match (sem_refine, out.sem_refine) {
+            (true, Some(sem)) => {
+                if ctx.method.starts_with("refine_") {
+                    let s = input.scale_m;
+                    for (v, o) in mesh.vertices.iter_mut().zip(&sem.offsets_scaled) {
+                        v.x += o[0] as f64 * s;
+                        v.y += o[1] as f64 * s;
+                        v.z += o[2] as f64 * s;
+                    }
+                }
+                mesh.class_scores = Some(sem.vertex_logits.into_iter().map(softmax).collect());
+                ctx.semantics = Some(Semantics::SemRefine);
+            }
+            (true, None) => return Err(err("the model returned no Sem Refine outputs".into())),
+            (false, _) => {
+                mesh.class_scores = Some(out.logits.vertex_scores(&k, mesh));
+                ctx.semantics = Some(Semantics::Sampled);
+            }
+        }
+        ctx.class_logits = Some(out.logits);
         ctx.segmenter_id = self.segmenter.model_id().to_string();
         Ok(())
     }
@@ -387,14 +451,37 @@ impl Pipeline {
     }
 
     /// The same pipeline with a segment stage before the colours: its meshes carry class
-    /// scores.
-    pub fn with_segmenter(mut self, segmenter: Arc<Segmenter>) -> Self {
+    /// scores, made as `semantics` says (Sem Refine needs a model with the stage).
+    pub fn with_segmentation(
+        self,
+        segmenter: Arc<Segmenter>,
+        semantics: Semantics,
+    ) -> Result<Self, StageError> {
+        if semantics == Semantics::SemRefine && !segmenter.has_sem_refine() {
+            return Err(StageError {
+                stage: "segment",
+                reason: format!(
+                    "segmenter {} has no Sem Refine stage (contract terrainmesh-segment/1)",
+                    segmenter.model_id()
+                ),
+            });
+        }
+        Ok(self.with_semantics(segmenter, semantics))
+    }
+
+    fn with_semantics(mut self, segmenter: Arc<Segmenter>, semantics: Semantics) -> Self {
         let at = self
             .stages
             .iter()
             .position(|s| s.name() == "colors")
             .unwrap_or(self.stages.len());
-        self.stages.insert(at, Box::new(Segment { segmenter }));
+        self.stages.insert(
+            at,
+            Box::new(Segment {
+                segmenter,
+                semantics,
+            }),
+        );
         self
     }
 
@@ -411,6 +498,7 @@ impl Pipeline {
             network_input: None,
             class_logits: None,
             segmenter_id: String::new(),
+            semantics: None,
         };
         let mut timings = Vec::with_capacity(self.stages.len());
         for stage in &self.stages {
@@ -434,6 +522,7 @@ impl Pipeline {
             guard: ctx.guard,
             class_logits: ctx.class_logits,
             segmenter_id: ctx.segmenter_id,
+            semantics: ctx.semantics,
             timings,
         })
     }

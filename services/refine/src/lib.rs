@@ -15,7 +15,7 @@ pub use segment::{SegmentContract, Segmenter, read_segment_contract};
 
 use ort::session::Session;
 use ort::session::builder::GraphOptimizationLevel;
-use ort::value::Tensor;
+use ort::value::{Tensor, TensorRef};
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
 use terrainmesh_geometry::raster::rasterize_depth;
@@ -210,11 +210,39 @@ impl SessionPool {
 }
 
 /// The bytes of a model file.
-pub(crate) fn read_model_file(path: &Path) -> Result<Vec<u8>, RefineError> {
+fn read_model_file(path: &Path) -> Result<Vec<u8>, RefineError> {
     std::fs::read(path).map_err(|source| RefineError::Read {
         path: path.to_path_buf(),
         source,
     })
+}
+
+/// A learned model loaded from ONNX bytes with a committed default: the [`Refiner`] and
+/// the [`Segmenter`]. The worker's model settings (`terrainmesh_reconstruct::ModelMode`)
+/// load either through it.
+pub trait OnnxModel: Sized {
+    /// The committed model file, embedded in the build.
+    const DEFAULT_ONNX: &'static [u8];
+
+    /// Checks `model` against the contract and builds a first backend session.
+    fn from_bytes(model: Vec<u8>, config: BackendConfig) -> Result<Self, RefineError>;
+
+    /// The committed model on the given backend.
+    fn default_model(config: BackendConfig) -> Result<Self, RefineError> {
+        Self::from_bytes(Self::DEFAULT_ONNX.to_vec(), config)
+    }
+
+    /// A model file.
+    fn from_file(path: &Path, config: BackendConfig) -> Result<Self, RefineError> {
+        Self::from_bytes(read_model_file(path)?, config)
+    }
+}
+
+impl OnnxModel for Refiner {
+    const DEFAULT_ONNX: &'static [u8] = DEFAULT_MODEL_ONNX;
+    fn from_bytes(model: Vec<u8>, config: BackendConfig) -> Result<Self, RefineError> {
+        Self::new(model, config)
+    }
 }
 
 /// A loaded, validated refinement model with its pool of backend sessions.
@@ -234,16 +262,6 @@ impl Refiner {
         })
     }
 
-    /// The committed model on the given backend.
-    pub fn default_model(config: BackendConfig) -> Result<Self, RefineError> {
-        Self::new(DEFAULT_MODEL_ONNX.to_vec(), config)
-    }
-
-    /// A model file.
-    pub fn from_file(path: &Path, config: BackendConfig) -> Result<Self, RefineError> {
-        Self::new(read_model_file(path)?, config)
-    }
-
     pub fn contract(&self) -> &ModelContract {
         &self.contract
     }
@@ -252,14 +270,10 @@ impl Refiner {
         &self.contract.model_id
     }
 
-    /// Runs the network on prepared inputs.
+    /// Runs the network on prepared inputs, borrowed: the image tensor (1.8 MB at
+    /// 256 x 256) goes to the backend as a view, so the worker keeps it for the segmenter
+    /// without a copy.
     pub fn run(&self, input: &RefineInput) -> Result<RefineOutput, RefineError> {
-        self.run_owned(input.clone())
-    }
-
-    /// [`Refiner::run`] on inputs it may consume: the image tensor (1.8 MB at 256 x 256)
-    /// goes to the backend without a copy.
-    pub fn run_owned(&self, input: RefineInput) -> Result<RefineOutput, RefineError> {
         let c = &self.contract;
         let v = c.vertex_count();
         if input.size != c.input_size {
@@ -284,10 +298,10 @@ impl Refiner {
                 input.image.len()
             )));
         }
-        let image =
-            Tensor::from_array(([1usize, CHANNELS, s, s], input.image)).map_err(backend_err)?;
-        let vertices =
-            Tensor::from_array(([1usize, v, 3], input.vertices_scaled)).map_err(backend_err)?;
+        let image = TensorRef::from_array_view(([1usize, CHANNELS, s, s], &input.image[..]))
+            .map_err(backend_err)?;
+        let vertices = TensorRef::from_array_view(([1usize, v, 3], &input.vertices_scaled[..]))
+            .map_err(backend_err)?;
         let camera =
             Tensor::from_array(([1usize, 4], input.camera.to_vec())).map_err(backend_err)?;
         let mut session = self.pool.take()?;
@@ -367,7 +381,7 @@ impl Refiner {
             sigma_m,
             self.contract.input_size,
         )?;
-        self.refine_prepared(init_mesh, input)
+        self.refine_prepared(init_mesh, &input)
     }
 
     /// Refines `init_mesh` from inputs already built from it
@@ -375,10 +389,10 @@ impl Refiner {
     pub fn refine_prepared(
         &self,
         init_mesh: &TriMesh,
-        input: RefineInput,
+        input: &RefineInput,
     ) -> Result<TriMesh, RefineError> {
         let scale = input.scale_m;
-        let out = self.run_owned(input)?;
+        let out = self.run(input)?;
         let vertices = init_mesh
             .vertices
             .iter()

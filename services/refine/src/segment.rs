@@ -1,31 +1,50 @@
 //! The 2D segmenter (TerrainMesh paper, section V-C: class scores initialized from a 2D
-//! segmentation sampled at the vertices): an ONNX model over the refinement network's own
-//! input tensor, run with the same backends and session pooling as the [`crate::Refiner`].
+//! segmentation sampled at the vertices) and, in the same model, Sem Refine: the paper's
+//! joint geometric-semantic graph-convolution stage that turns the sampled scores into the
+//! mesh's class logits and moves its vertices once more. An ONNX model over the
+//! refinement network's own input tensor, run with the same backends and session pooling
+//! as the [`crate::Refiner`].
 //!
-//! Contract `terrainmesh-segment/1`:
+//! Contract `terrainmesh-segment/1` (a 2D segmenter alone):
 //!
 //! | name | kind | dtype | shape | meaning |
 //! |---|---|---|---|---|
 //! | `image` | input | float32 | `[1, 7, S, S]` | the refinement input tensor (contract named by `terrainmesh.input_contract`, [`terrainmesh_geometry::refine_input`]) |
 //! | `logits` | output | float32 | `[1, 5, S/r, S/r]` | class logits (unknown, ground, vegetation, building, road) on a grid over the whole image, `r` = `terrainmesh.output_stride` |
 //!
+//! Contract `terrainmesh-segment/2` (segmenter + Sem Refine, `training/train_sem_refine.py`)
+//! has the same `image` and `logits` and also:
+//!
+//! | name | kind | dtype | shape | meaning |
+//! |---|---|---|---|---|
+//! | `vertices` | input | float32 | `[1, V, 3]` | the mesh to label (the refined grid, `V` = `grid_n`²), camera frame, in units of the keyframe's depth scale |
+//! | `camera` | input | float32 | `[1, 4]` | `[fx/W, fy/H, cx/W, cy/H]` |
+//! | `vertex_logits` | output | float32 | `[1, V, 5]` | Sem Refine's class logits per vertex |
+//! | `vertex_offsets` | output | float32 | `[1, V, 3]` | Sem Refine's vertex offsets, units of the depth scale |
+//!
 //! Metadata: `terrainmesh.contract`, `terrainmesh.model_id`, `terrainmesh.input_contract`
 //! (= the refinement contract this build makes inputs for), `terrainmesh.input_size`
 //! (`S`), `terrainmesh.output_stride` (`r`), `terrainmesh.classes` (the class names in
-//! order, which must be this build's).
+//! order, which must be this build's); `/2` adds `terrainmesh.grid_n`.
 
 use crate::contract::{ModelHeader, bad, expect_shape};
-use crate::{BackendConfig, RefineError, SessionPool, backend_err, read_model_file};
+use crate::{BackendConfig, RefineError, SessionPool, backend_err};
 use ort::value::Tensor;
 use std::collections::BTreeMap;
-use std::path::Path;
 use terrainmesh_geometry::classes;
 use terrainmesh_geometry::refine_input::{CHANNELS, CONTRACT as INPUT_CONTRACT, RefineInput};
 use terrainmesh_geometry::semantics::ClassLogits;
 
+/// A 2D segmenter alone.
 pub const SEGMENT_CONTRACT: &str = "terrainmesh-segment/1";
+/// A 2D segmenter with the Sem Refine stage.
+pub const SEM_REFINE_CONTRACT: &str = "terrainmesh-segment/2";
 pub const INPUT_IMAGE: &str = "image";
+pub const INPUT_VERTICES: &str = "vertices";
+pub const INPUT_CAMERA: &str = "camera";
 pub const OUTPUT_LOGITS: &str = "logits";
+pub const OUTPUT_VERTEX_LOGITS: &str = "vertex_logits";
+pub const OUTPUT_VERTEX_OFFSETS: &str = "vertex_offsets";
 
 /// The committed segmenter, produced by `training/train_segmenter.py` (see
 /// `services/refine/model/segment-manifest.json`).
@@ -41,13 +60,39 @@ pub struct SegmentContract {
     pub input_size: u32,
     /// Side of the square logit grid.
     pub output_side: usize,
+    /// Grid vertices per side of the Sem Refine stage (contract `/2`); `None` for a 2D
+    /// segmenter alone.
+    pub sem_refine_grid_n: Option<usize>,
     pub metadata: BTreeMap<String, String>,
+}
+
+/// What one run gives.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SegmentOutput {
+    /// The 2D segmentation.
+    pub logits: ClassLogits,
+    /// Sem Refine's per-vertex results, from a contract `/2` model.
+    pub sem_refine: Option<SemRefineOutput>,
+}
+
+/// Sem Refine's results for the mesh the model was given.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SemRefineOutput {
+    /// Class logits per vertex.
+    pub vertex_logits: Vec<[f32; classes::COUNT]>,
+    /// Vertex offsets, camera frame, in units of the keyframe's depth scale.
+    pub offsets_scaled: Vec<[f32; 3]>,
 }
 
 /// Reads and checks a segmenter's contract.
 pub fn read_segment_contract(model: &[u8]) -> Result<SegmentContract, RefineError> {
     let header = ModelHeader::read(model)?;
-    let model_id = header.expect_contract(SEGMENT_CONTRACT)?;
+    let sem_refine = header.get("terrainmesh.contract")? == SEM_REFINE_CONTRACT;
+    let model_id = header.expect_contract(if sem_refine {
+        SEM_REFINE_CONTRACT
+    } else {
+        SEGMENT_CONTRACT
+    })?;
     let input_contract = header.get("terrainmesh.input_contract")?;
     if input_contract != INPUT_CONTRACT {
         return Err(bad(format!(
@@ -80,24 +125,52 @@ pub fn read_segment_contract(model: &[u8]) -> Result<SegmentContract, RefineErro
         INPUT_IMAGE,
         &[1, CHANNELS as i64, s, s],
     )?;
-    if header.inputs.len() != 1 {
-        return Err(bad(format!(
-            "the segmenter takes {} inputs, the contract has 1",
-            header.inputs.len()
-        )));
-    }
     expect_shape(
         &header.outputs,
         "output",
         OUTPUT_LOGITS,
         &[1, classes::COUNT as i64, o, o],
     )?;
+    let sem_refine_grid_n = if sem_refine {
+        let grid_n = number("terrainmesh.grid_n")? as usize;
+        if grid_n < 2 {
+            return Err(bad(format!("grid_n {grid_n} is not usable")));
+        }
+        let v = (grid_n * grid_n) as i64;
+        expect_shape(&header.inputs, "input", INPUT_VERTICES, &[1, v, 3])?;
+        expect_shape(&header.inputs, "input", INPUT_CAMERA, &[1, 4])?;
+        expect_shape(
+            &header.outputs,
+            "output",
+            OUTPUT_VERTEX_LOGITS,
+            &[1, v, classes::COUNT as i64],
+        )?;
+        expect_shape(&header.outputs, "output", OUTPUT_VERTEX_OFFSETS, &[1, v, 3])?;
+        Some(grid_n)
+    } else {
+        None
+    };
+    let want_inputs = if sem_refine { 3 } else { 1 };
+    if header.inputs.len() != want_inputs {
+        return Err(bad(format!(
+            "the segmenter takes {} inputs, the contract has {want_inputs}",
+            header.inputs.len()
+        )));
+    }
     Ok(SegmentContract {
         model_id,
         input_size: size,
         output_side: o as usize,
+        sem_refine_grid_n,
         metadata: header.metadata,
     })
+}
+
+impl crate::OnnxModel for Segmenter {
+    const DEFAULT_ONNX: &'static [u8] = DEFAULT_SEGMENTER_ONNX;
+    fn from_bytes(model: Vec<u8>, config: BackendConfig) -> Result<Self, RefineError> {
+        Self::new(model, config)
+    }
 }
 
 /// A loaded, validated segmenter with its pool of backend sessions.
@@ -116,16 +189,6 @@ impl Segmenter {
         })
     }
 
-    /// The committed segmenter on the given backend.
-    pub fn default_model(config: BackendConfig) -> Result<Self, RefineError> {
-        Self::new(DEFAULT_SEGMENTER_ONNX.to_vec(), config)
-    }
-
-    /// A model file.
-    pub fn from_file(path: &Path, config: BackendConfig) -> Result<Self, RefineError> {
-        Self::new(read_model_file(path)?, config)
-    }
-
     pub fn contract(&self) -> &SegmentContract {
         &self.contract
     }
@@ -134,13 +197,32 @@ impl Segmenter {
         &self.contract.model_id
     }
 
-    /// Class logits of one keyframe from its refinement input tensor.
-    pub fn run(&self, input: &RefineInput) -> Result<ClassLogits, RefineError> {
-        self.run_image(input.size, input.image.clone())
+    /// Whether the model has the Sem Refine stage (contract `/2`).
+    pub fn has_sem_refine(&self) -> bool {
+        self.contract.sem_refine_grid_n.is_some()
     }
 
-    /// [`Segmenter::run`] on the tensor itself (`CHANNELS x size x size`, consumed).
-    pub fn run_image(&self, size: u32, image: Vec<f32>) -> Result<ClassLogits, RefineError> {
+    /// One keyframe from its refinement input tensor; a Sem Refine model labels the
+    /// tensor's own (initialized) mesh.
+    pub fn run(&self, input: &RefineInput) -> Result<SegmentOutput, RefineError> {
+        self.run_parts(
+            input.size,
+            input.image.clone(),
+            input.vertices_scaled.clone(),
+            input.camera,
+        )
+    }
+
+    /// [`Segmenter::run`] on the parts (consumed): the tensor (`CHANNELS x size x
+    /// size`), the mesh to label (`[V, 3]`, camera frame / the depth scale; ignored by a
+    /// 2D segmenter alone) and `[fx/W, fy/H, cx/W, cy/H]`.
+    pub fn run_parts(
+        &self,
+        size: u32,
+        image: Vec<f32>,
+        vertices_scaled: Vec<f32>,
+        camera: [f32; 4],
+    ) -> Result<SegmentOutput, RefineError> {
         let c = &self.contract;
         if size != c.input_size {
             return Err(RefineError::Contract(format!(
@@ -155,18 +237,69 @@ impl Segmenter {
                 image.len()
             )));
         }
+        let v = c.sem_refine_grid_n.map(|n| n * n);
+        if let Some(v) = v
+            && vertices_scaled.len() != v * 3
+        {
+            return Err(RefineError::Contract(format!(
+                "mesh has {} vertices, Sem Refine of {} labels {v}",
+                vertices_scaled.len() / 3,
+                c.model_id
+            )));
+        }
         let tensor = Tensor::from_array(([1usize, CHANNELS, s, s], image)).map_err(backend_err)?;
+        let mesh_inputs = match v {
+            Some(v) => Some((
+                Tensor::from_array(([1usize, v, 3], vertices_scaled)).map_err(backend_err)?,
+                Tensor::from_array(([1usize, 4], camera.to_vec())).map_err(backend_err)?,
+            )),
+            None => None,
+        };
         let mut session = self.pool.take()?;
         let result = (|| {
-            let outputs = session
-                .run(ort::inputs! { INPUT_IMAGE => tensor })
-                .map_err(backend_err)?;
-            let value = outputs
-                .get(OUTPUT_LOGITS)
-                .ok_or_else(|| RefineError::Output(format!("no output `{OUTPUT_LOGITS}`")))?;
-            let (_, data) = value.try_extract_tensor::<f32>().map_err(backend_err)?;
-            ClassLogits::new(c.output_side, data.to_vec())
-                .map_err(|e| RefineError::Output(format!("`{OUTPUT_LOGITS}`: {e}")))
+            let outputs = match mesh_inputs {
+                Some((vertices, camera)) => session.run(ort::inputs! {
+                    INPUT_IMAGE => tensor,
+                    INPUT_VERTICES => vertices,
+                    INPUT_CAMERA => camera,
+                }),
+                None => session.run(ort::inputs! { INPUT_IMAGE => tensor }),
+            }
+            .map_err(backend_err)?;
+            let read = |name: &str, want: usize| -> Result<Vec<f32>, RefineError> {
+                let value = outputs
+                    .get(name)
+                    .ok_or_else(|| RefineError::Output(format!("no output `{name}`")))?;
+                let (shape, data) = value.try_extract_tensor::<f32>().map_err(backend_err)?;
+                if data.len() != want {
+                    return Err(RefineError::Output(format!(
+                        "`{name}` with shape {shape:?}, expected {want} values"
+                    )));
+                }
+                if data.iter().any(|x| !x.is_finite()) {
+                    return Err(RefineError::Output(format!(
+                        "non-finite values in `{name}`"
+                    )));
+                }
+                Ok(data.to_vec())
+            };
+            let side = c.output_side;
+            let logits = ClassLogits::new(side, read(OUTPUT_LOGITS, classes::COUNT * side * side)?)
+                .map_err(|e| RefineError::Output(format!("`{OUTPUT_LOGITS}`: {e}")))?;
+            let sem_refine = match v {
+                Some(v) => Some(SemRefineOutput {
+                    vertex_logits: read(OUTPUT_VERTEX_LOGITS, v * classes::COUNT)?
+                        .chunks_exact(classes::COUNT)
+                        .map(|l| std::array::from_fn(|k| l[k]))
+                        .collect(),
+                    offsets_scaled: read(OUTPUT_VERTEX_OFFSETS, v * 3)?
+                        .chunks_exact(3)
+                        .map(|o| [o[0], o[1], o[2]])
+                        .collect(),
+                }),
+                None => None,
+            };
+            Ok(SegmentOutput { logits, sem_refine })
         })();
         self.pool.put_back(session);
         result

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use terrainmesh_dataset::npy::read_npy;
 use terrainmesh_geometry::refine_input::{CHANNELS, RefineInput};
-use terrainmesh_refine::{BackendConfig, Refiner, Segmenter};
+use terrainmesh_refine::{BackendConfig, OnnxModel, Refiner, Segmenter};
 
 /// Largest allowed |tract - PyTorch| of any offset coordinate, in units of the
 /// keyframe's depth scale (1e-5 of 100 m = 1 mm).
@@ -18,10 +18,6 @@ fn fixture(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// The committed segmenter run by tract against PyTorch's logits for the fixture's inputs
-/// (written by `training/train_segmenter.py`), and the class scores the workers sample from
-/// them: probabilities that sum to one, and the argmax of tract's logits wherever PyTorch's
-/// top two logits are not within the tolerance of each other.
 /// Max and mean of |got - want| element by element, and the mean |want| (the scale).
 fn abs_differences<'a>(got: impl Iterator<Item = &'a f32>, want: &[f32]) -> (f32, f32, f32) {
     let diffs: Vec<f32> = got.zip(want).map(|(a, b)| (a - b).abs()).collect();
@@ -31,6 +27,11 @@ fn abs_differences<'a>(got: impl Iterator<Item = &'a f32>, want: &[f32]) -> (f32
     (max, mean, scale)
 }
 
+/// The committed segmenter + Sem Refine model run by tract against PyTorch's outputs for
+/// the fixture's inputs (written by `training/train_sem_refine.py`): Sem Refine's vertex
+/// logits and offsets on the refined mesh, the 2D logits, and the class scores the
+/// workers sample from them: probabilities that sum to one, and the argmax of tract's
+/// logits wherever PyTorch's top two logits are not within the tolerance of each other.
 #[test]
 fn segmenter_matches_pytorch_on_the_fixture() {
     let (ishape, image) = read_npy::<f32>(&fixture("inputs.npy")).expect("inputs");
@@ -39,11 +40,83 @@ fn segmenter_matches_pytorch_on_the_fixture() {
     assert_eq!(
         segmenter.model_id(),
         want_id.trim(),
-        "the fixture's PyTorch logits belong to another segmenter: rerun training/train_segmenter.py --export-only"
+        "the fixture's PyTorch logits belong to another segmenter: rerun training/train_sem_refine.py --export-only"
     );
-    let got = segmenter
-        .run_image(ishape[2] as u32, image.clone())
+    let (_, camera) = read_npy::<f32>(&fixture("camera.npy")).expect("camera");
+    let (_, init) = read_npy::<f32>(&fixture("vertices.npy")).expect("vertices");
+    let (_, offsets) = read_npy::<f32>(&fixture("offsets_torch.npy")).expect("refine offsets");
+    // Sem Refine labels the refined mesh, as in a worker: the fixture's init vertices
+    // plus PyTorch's refinement offsets (what train_sem_refine.py gave PyTorch).
+    let refined: Vec<f32> = init.iter().zip(&offsets).map(|(a, b)| a + b).collect();
+    let out = segmenter
+        .run_parts(
+            ishape[2] as u32,
+            image.clone(),
+            refined,
+            [camera[0], camera[1], camera[2], camera[3]],
+        )
         .expect("segmentation");
+    let sem = out
+        .sem_refine
+        .as_ref()
+        .expect("the committed segmenter has the Sem Refine stage");
+    for (name, got, tolerance) in [
+        (
+            "sem_vertex_logits_torch.npy",
+            sem.vertex_logits
+                .iter()
+                .flatten()
+                .copied()
+                .collect::<Vec<f32>>(),
+            (1e-3, 1e-4),
+        ),
+        (
+            "sem_vertex_offsets_torch.npy",
+            sem.offsets_scaled.iter().flatten().copied().collect(),
+            (MAX_ABS, MEAN_ABS),
+        ),
+    ] {
+        let (shape, want) = read_npy::<f32>(&fixture(name)).expect("PyTorch outputs");
+        assert_eq!(shape.iter().product::<usize>(), got.len(), "{name}");
+        let (max, mean, scale) = abs_differences(got.iter(), &want);
+        println!(
+            "{name}: max |tract - torch| {max:.2e}, mean {mean:.2e} (mean |value| {scale:.4})"
+        );
+        assert!(
+            max <= tolerance.0 && mean <= tolerance.1,
+            "{name}: max {max}, mean {mean}"
+        );
+        // The offsets may all be zero (the shipped stage keeps the refined geometry:
+        // README, *Semantics*); the logits must not be.
+        assert!(
+            name.contains("offsets") || scale > 0.1,
+            "{name}: all near zero, the test would prove nothing"
+        );
+    }
+    // The stage changes what sampling the 2D logits alone gives (Geo Refine) on some
+    // vertices, else it would be a no-op and this test would prove little.
+    let changed = init
+        .chunks_exact(3)
+        .zip(offsets.chunks_exact(3))
+        .zip(&sem.vertex_logits)
+        .filter(|((p, o), l)| {
+            let (x, y, z) = (p[0] + o[0], p[1] + o[1], (p[2] + o[2]).max(1e-3));
+            let u = camera[0] * x / z + camera[2];
+            let v = camera[1] * y / z + camera[3];
+            let sampled = out.logits.logits_at(u as f64, v as f64);
+            terrainmesh_geometry::semantics::argmax(&sampled)
+                != terrainmesh_geometry::semantics::argmax(l)
+        })
+        .count();
+    println!(
+        "Sem Refine relabels {changed} of {} vertices",
+        sem.vertex_logits.len()
+    );
+    assert!(
+        changed > 0,
+        "Sem Refine labels every vertex as sampling does"
+    );
+    let got = out.logits;
     let (shape, want) = read_npy::<f32>(&fixture("segment_logits_torch.npy")).expect("logits");
     let side = got.side;
     assert_eq!(shape, vec![1, 5, side, side]);
