@@ -277,7 +277,7 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
             terrainmesh_refine::backend_name()
         );
         println!(
-            "segment_network_ms {segment_network_ms:8.3}  (one segmenter run on the same input, {}, {} backend)",
+            "segment_network_ms {segment_network_ms:8.3}  (one run of the segment model on the same input: 2D segmenter + Sem Refine stage, {}, {} backend)",
             segmenter.model_id(),
             terrainmesh_refine::backend_name()
         );
