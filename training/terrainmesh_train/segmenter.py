@@ -74,6 +74,11 @@ class Segmenter(nn.Module):
         self.head = nn.Conv2d(2 * w, classes, 1)
 
     def forward(self, x):
+        return self.features(x)[0]
+
+    def features(self, x):
+        """The logits and the feature maps Sem Refine samples: (logits [B, 5, S/4, S/4],
+        [decoder at stride 4, encoder at strides 8, 16, 32])."""
         if self.rgb_only:
             x = x * self.channel_mask
         f1 = self.l1(x)
@@ -84,7 +89,7 @@ class Segmenter(nn.Module):
         y = self.u4(f5, f4)
         y = self.u3(y, f3)
         y = self.u2(y, f2)
-        return self.head(y)
+        return self.head(y), [y, f3, f4, f5]
 
 
 def load_onnx_weights(net, path):

@@ -39,22 +39,6 @@ def sample_clamped(feat, uv):
     return sample_bilinear(feat, torch.stack([u, v], dim=-1), arithmetic_masks=True)
 
 
-def segmenter_features(seg, x):
-    """The segmenter's forward pass, also returning the feature maps the stage samples:
-    (logits [B, 5, S/4, S/4], [decoder stride 4, encoder strides 8, 16, 32])."""
-    if seg.rgb_only:
-        x = x * seg.channel_mask
-    f1 = seg.l1(x)
-    f2 = seg.l2(f1)
-    f3 = seg.l3(f2)
-    f4 = seg.l4(f3)
-    f5 = seg.l5(f4)
-    y = seg.u4(f5, f4)
-    y = seg.u3(y, f3)
-    y = seg.u2(y, f2)
-    return seg.head(y), [y, f3, f4, f5]
-
-
 def feature_dims(width):
     return 2 * width + 4 * width + 8 * width + 8 * width
 
@@ -96,10 +80,10 @@ class SemRefineNet(nn.Module):
 
     def forward_parts(self, image, vertices, camera, with_grad_segmenter=False):
         if with_grad_segmenter:
-            logits2d, fmaps = segmenter_features(self.segmenter, image)
+            logits2d, fmaps = self.segmenter.features(image)
         else:
             with torch.no_grad():
-                logits2d, fmaps = segmenter_features(self.segmenter, image)
+                logits2d, fmaps = self.segmenter.features(image)
         uv = project(vertices, camera)
         sampled = sample_clamped(logits2d, uv)
         feats = torch.cat([sample_clamped(m, uv) for m in fmaps], dim=-1)
