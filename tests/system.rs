@@ -136,25 +136,16 @@ async fn check_semantic_map(
             "{f}"
         );
     }
-    let (status, head, semantic) = http_get(addr, "/maps/valley/mesh.glb?color=semantic", "").await;
-    assert_eq!(status, 200, "{}", String::from_utf8_lossy(&semantic));
+    const SEMANTIC: &str = "/maps/valley/mesh.glb?color=semantic";
+    let (head, semantic) = get_ok(addr, SEMANTIC).await;
     let semantic_etag = etag_of(&head);
     assert_ne!(semantic_etag, rgb_etag);
-    let (status, _, _) = http_get(
-        addr,
-        "/maps/valley/mesh.glb?color=semantic",
-        &format!("If-None-Match: {semantic_etag}\r\n"),
-    )
-    .await;
-    assert_eq!(status, 304);
+    assert_eq!(
+        status_if_none_match(addr, SEMANTIC, &semantic_etag).await,
+        304
+    );
     // The rgb variant's ETag does not stand for the semantic one.
-    let (status, _, _) = http_get(
-        addr,
-        "/maps/valley/mesh.glb?color=semantic",
-        &format!("If-None-Match: {rgb_etag}\r\n"),
-    )
-    .await;
-    assert_eq!(status, 200);
+    assert_eq!(status_if_none_match(addr, SEMANTIC, rgb_etag).await, 200);
     save_glb("procedural-semantic.glb", &semantic);
     let (doc, bin) = glb_chunks(&semantic);
     let used: Vec<&str> = doc["extensionsUsed"]
@@ -204,8 +195,7 @@ async fn check_semantic_map(
     let fc = &doc["meshes"][0]["primitives"][0]["extensions"]["EXT_mesh_features"]["featureIds"][0];
     assert_eq!(fc["featureCount"].as_u64(), Some(seen.len() as u64));
     assert!(seen.len() >= 2, "one class everywhere: {seen:?}");
-    let (status, _, elevation) = http_get(addr, "/maps/valley/mesh.glb?color=elevation", "").await;
-    assert_eq!(status, 200);
+    let (_, elevation) = get_ok(addr, "/maps/valley/mesh.glb?color=elevation").await;
     save_glb("procedural-elevation.glb", &elevation);
     let mesh = glb_mesh(&elevation);
     let (doc, bin) = glb_chunks(&elevation);
@@ -246,6 +236,20 @@ async fn check_semantic_map(
         (total - mesh_area).abs() < 1e-3 * mesh_area,
         "class areas {total} m², mesh {mesh_area} m²"
     );
+}
+
+/// GET `path`, which must answer 200: its head and body.
+async fn get_ok(addr: std::net::SocketAddr, path: &str) -> (String, Vec<u8>) {
+    let (status, head, body) = http_get(addr, path, "").await;
+    assert_eq!(status, 200, "{path}: {}", String::from_utf8_lossy(&body));
+    (head, body)
+}
+
+/// The status of GET `path` with `If-None-Match: etag`.
+async fn status_if_none_match(addr: std::net::SocketAddr, path: &str, etag: &str) -> u16 {
+    http_get(addr, path, &format!("If-None-Match: {etag}\r\n"))
+        .await
+        .0
 }
 
 async fn drone(sys: &System, id: &str) -> Drone {

@@ -18,8 +18,11 @@
 //!    local mesh is best near the centre of its image and errors grow with depth. A
 //!    vertex first placed by the border of one image moves most of the way to the surface
 //!    a later keyframe sees near its centre, so the map improves as drones fly over it
-//!    again; duplicates refine the map too. Without it, CPD's move is all (the paper) and
-//!    duplicates change nothing.
+//!    again; duplicates refine the map too. The vertex's class scores take the local
+//!    surface's scores at that point (perspective-correct barycentric mix of its face's
+//!    vertices) into the same running mean, so a place seen again gets the views'
+//!    consensus, not only its first observer's classes. Without it, CPD's move is all
+//!    (the paper) and duplicates change nothing.
 //! 3. **Cut.** Local faces whose projection overlaps the (deformed) global projection by
 //!    more than [`OVERLAP_EPS_PX2`] are removed, so the two meshes no longer intersect
 //!    in the image plane.
@@ -764,6 +767,12 @@ impl PaperMerge {
             // Over the image only: a vertex projecting outside it is not fused.
             let buckets = Buckets::holding([0.0, 0.0], size, bucket_size(size), local_tris);
             let mut scratch = Vec::new();
+            // Class scores are fused with the same weights, where the map and this
+            // keyframe both have them.
+            let local_scores =
+                obs.mesh_camera_m.class_scores.as_deref().filter(|c| {
+                    self.scores_complete && c.len() == obs.mesh_camera_m.vertices.len()
+                });
             for &s in &visible {
                 let v = slot_vertex[s as usize] as usize;
                 let c = pose.camera_from_world(&self.vertices[v]);
@@ -772,11 +781,11 @@ impl PaperMerge {
                 }
                 let p = [k.cx + k.fx * c.x / c.z, k.cy + k.fy * c.y / c.z];
                 buckets.near(&[p, p, p], &mut scratch);
-                let Some(z) = scratch.iter().find_map(|&i| {
+                let Some((face, z)) = scratch.iter().find_map(|&i| {
                     let t = local_tris[i as usize];
                     let f = local_faces[i as usize];
                     let z = f.map(|l| local_px[l as usize].map_or(f64::NAN, |q| q[2]));
-                    crate::mesh_check::depth_in_triangle(t, z, p)
+                    crate::mesh_check::depth_in_triangle(t, z, p).map(|d| (i as usize, d))
                 }) else {
                     continue;
                 };
@@ -789,6 +798,19 @@ impl PaperMerge {
                 let step = (target - self.vertices[v]) * (w / total);
                 moved[s as usize] |= self.move_vertex(v, step);
                 self.weight[v] = total as f32;
+                if let Some(scores) = local_scores {
+                    let f = local_faces[face];
+                    let zs = f.map(|l| local_px[l as usize].map_or(f64::NAN, |q| q[2]));
+                    if let Some(b) = perspective_barycentric(local_tris[face], zs, p) {
+                        let share = (w / total) as f32;
+                        let old = self.class_scores[v];
+                        self.class_scores[v] = std::array::from_fn(|c| {
+                            let seen: f64 =
+                                (0..3).map(|j| b[j] * scores[f[j] as usize][c] as f64).sum();
+                            old[c] * (1.0 - share) + seen as f32 * share
+                        });
+                    }
+                }
             }
         }
         moved.iter().filter(|m| **m).count() as u32
@@ -1078,6 +1100,22 @@ impl PaperMerge {
     fn invalidate(&mut self) {
         *self.snapshot.lock().unwrap_or_else(|p| p.into_inner()) = None;
     }
+}
+
+/// Perspective-correct barycentric weights of image point `p` in a projected triangle
+/// with per-vertex depths `z` (the weights of a surface point, not of the image point);
+/// `None` for a degenerate triangle or non-finite depths.
+fn perspective_barycentric(t: [Pixel; 3], z: [f64; 3], p: Pixel) -> Option<[f64; 3]> {
+    let area = cross2(t[0], t[1], t[2]);
+    if area == 0.0 {
+        return None;
+    }
+    let b0 = cross2(t[1], t[2], p) / area;
+    let b1 = cross2(t[2], t[0], p) / area;
+    let b = [b0, b1, 1.0 - b0 - b1];
+    let q: [f64; 3] = std::array::from_fn(|j| b[j].clamp(0.0, 1.0) / z[j]);
+    let sum = q[0] + q[1] + q[2];
+    (sum.is_finite() && sum > 0.0).then(|| q.map(|v| v / sum))
 }
 
 /// The fusion weight of an observation at pixel `(u, v)` and depth `z` (`p`) of an image
@@ -1556,6 +1594,80 @@ mod tests {
         // Without fusion, the duplicates change nothing.
         assert!((paper_after - first_paper).abs() < 0.05 * first_paper);
         assert!(check_topology(&fused.mesh()).is_valid());
+    }
+
+    /// Fusion mixes the class scores of re-observations into a vertex's scores with the
+    /// same weights as its position: a map first seen as ground and then three times as
+    /// vegetation leans to vegetation where the flights overlap, every vertex's scores
+    /// stay a distribution; without fusion the first observer's scores stay.
+    #[test]
+    fn fusion_mixes_the_class_scores_of_re_observations() {
+        let k = Intrinsics::square(256, 256.0);
+        let poses = flight();
+        let fly = |m: &mut PaperMerge, pass: usize, class: u8| {
+            for (i, pose) in poses.iter().enumerate() {
+                let mut local = local_grid(&k, pose, 32, 1.0, (pass * 100 + i) as f64 * 0.7);
+                local.class_scores =
+                    Some(vec![crate::semantics::one_hot(class); local.vertices.len()]);
+                m.add(&Observation {
+                    mesh_camera_m: &local,
+                    world_from_camera: pose,
+                    intrinsics: &k,
+                });
+            }
+        };
+        let (ground, vegetation) = (1u8, 2u8);
+        let mut fused = PaperMerge::new(PaperMergeConfig::default());
+        let mut paper = PaperMerge::new(PaperMergeConfig {
+            fuse: false,
+            ..Default::default()
+        });
+        for m in [&mut fused, &mut paper] {
+            fly(m, 0, ground);
+            for pass in 1..4 {
+                fly(m, pass, vegetation);
+            }
+        }
+        let scores = |m: &PaperMerge| m.mesh().class_scores.expect("scores");
+        for s in scores(&fused) {
+            let sum: f32 = s.iter().sum();
+            assert!(
+                (sum - 1.0).abs() < 1e-4 && s.iter().all(|&v| v >= 0.0),
+                "{s:?}"
+            );
+        }
+        let leaning = |m: &PaperMerge| {
+            let s = scores(m);
+            s.iter()
+                .filter(|p| p[vegetation as usize] > p[ground as usize])
+                .count() as f64
+                / s.len() as f64
+        };
+        // Vertices first placed by pass 0 and seen again: most now lean to vegetation.
+        let mixed = scores(&fused)
+            .iter()
+            .filter(|p| p[ground as usize] > 0.0 && p[vegetation as usize] > 0.0)
+            .count();
+        println!(
+            "fused: {mixed} of {} vertices mix both, {:.2} lean to vegetation; without fusion {:.2}",
+            scores(&fused).len(),
+            leaning(&fused),
+            leaning(&paper)
+        );
+        assert!(mixed > 0, "no vertex mixes the two observations");
+        assert!(
+            leaning(&fused) > 0.5,
+            "only {:.2} of the fused map leans to the three later passes",
+            leaning(&fused)
+        );
+        // Without fusion the first flight's vertices keep ground, unmixed.
+        assert!(
+            scores(&paper)
+                .iter()
+                .all(|p| *p == crate::semantics::one_hot(ground)
+                    || *p == crate::semantics::one_hot(vegetation))
+        );
+        assert!(leaning(&paper) < leaning(&fused));
     }
 
     #[test]
