@@ -253,7 +253,7 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
 fn sem_refine_labels_the_refined_mesh_and_applies_its_offsets_but_not_to_a_fallback() {
     use std::sync::Arc;
     use terrainmesh_geometry::guard::{Anchoring, RefineGuard};
-    use terrainmesh_geometry::refine_input::build_refine_input;
+    use terrainmesh_geometry::refine_input::{build_refine_input, vertices_scaled};
     use terrainmesh_geometry::semantics::softmax;
     use terrainmesh_reconstruct::pipeline::{Pipeline, Semantics};
     use terrainmesh_refine::Segmenter;
@@ -305,20 +305,13 @@ fn sem_refine_labels_the_refined_mesh_and_applies_its_offsets_but_not_to_a_fallb
     let init = Pipeline::standard(m).run(&kf).expect("init");
     let input = build_refine_input(&k, &rgb, &init.mesh, &points, None, 256).expect("input");
     let scale = input.scale_m;
-    let vertices_scaled = geo
-        .mesh
-        .vertices
-        .iter()
-        .flat_map(|v| {
-            [
-                (v.x / scale) as f32,
-                (v.y / scale) as f32,
-                (v.z / scale) as f32,
-            ]
-        })
-        .collect();
     let direct = segmenter
-        .run_parts(input.size, input.image, vertices_scaled, input.camera)
+        .run_parts(
+            input.size,
+            input.image,
+            vertices_scaled(&geo.mesh, scale),
+            input.camera,
+        )
         .expect("direct run");
     let stage = direct.sem_refine.expect("Sem Refine outputs");
     for ((g, s), o) in geo

@@ -74,6 +74,21 @@ pub struct RefineInput {
     pub scale_m: f64,
 }
 
+/// A mesh's vertices as the networks take them: `[V, 3]` row-major, camera frame, in
+/// units of the keyframe's depth scale `scale_m`.
+pub fn vertices_scaled(mesh: &TriMesh, scale_m: f64) -> Vec<f32> {
+    mesh.vertices
+        .iter()
+        .flat_map(|v| {
+            [
+                (v.x / scale_m) as f32,
+                (v.y / scale_m) as f32,
+                (v.z / scale_m) as f32,
+            ]
+        })
+        .collect()
+}
+
 /// The depth scale of a keyframe: the median depth of its sparse points, metres (the
 /// upper median for an even count). Robust to a minority of outliers.
 pub fn depth_scale_m(points: &[SparsePoint]) -> Result<f64, GeometryError> {
@@ -311,17 +326,7 @@ pub fn build_refine_input_in(
     for (dst, i) in residual_plane.iter_mut().zip(&nearest) {
         *dst = residual.get(*i as usize).copied().unwrap_or(0.0);
     }
-    let vertices_scaled = init_mesh
-        .vertices
-        .iter()
-        .flat_map(|v| {
-            [
-                (v.x / scale_m) as f32,
-                (v.y / scale_m) as f32,
-                (v.z / scale_m) as f32,
-            ]
-        })
-        .collect();
+    let vertices_scaled = vertices_scaled(init_mesh, scale_m);
     Ok(RefineInput {
         size,
         image,

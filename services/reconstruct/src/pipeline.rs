@@ -12,7 +12,7 @@ use terrainmesh_geometry::guard::{GuardDecision, RefineGuard};
 use terrainmesh_geometry::keyframe::{Keyframe, StageTiming};
 use terrainmesh_geometry::raster::{rasterize_depth, sample_bilinear};
 use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
-use terrainmesh_geometry::refine_input::{RefineInput, build_refine_input_in};
+use terrainmesh_geometry::refine_input::{RefineInput, build_refine_input_in, vertices_scaled};
 use terrainmesh_geometry::semantics::{ClassLogits, softmax};
 use terrainmesh_geometry::{Image, TriMesh};
 use terrainmesh_refine::{Refiner, Segmenter};
@@ -305,14 +305,7 @@ impl Stage for Segment {
             .ok_or_else(|| err("needs a mesh".into()))?;
         let sem_refine = self.semantics == Semantics::SemRefine;
         let vertices_scaled = match self.segmenter.contract().sem_refine_grid_n {
-            Some(n) if mesh.vertices.len() == n * n => mesh
-                .vertices
-                .iter()
-                .flat_map(|v| {
-                    let s = input.scale_m;
-                    [(v.x / s) as f32, (v.y / s) as f32, (v.z / s) as f32]
-                })
-                .collect(),
+            Some(n) if mesh.vertices.len() == n * n => vertices_scaled(mesh, input.scale_m),
             Some(n) if sem_refine => {
                 return Err(err(format!(
                     "Sem Refine of {} labels {n}x{n} grids, the mesh has {} vertices",
