@@ -308,8 +308,8 @@ fn sem_refine_labels_the_refined_mesh_and_applies_its_offsets_but_not_to_a_fallb
     let direct = segmenter
         .run_parts(
             input.size,
-            input.image,
-            vertices_scaled(&geo.mesh, scale),
+            &input.image,
+            &vertices_scaled(&geo.mesh, scale),
             input.camera,
         )
         .expect("direct run");

@@ -293,7 +293,7 @@ impl Stage for Segment {
             reason,
         };
         ctx.network_input("segment", self.segmenter.contract().input_size, None)?;
-        // The last user of the tensor: it goes to the backend without a copy.
+        // The last user of the tensor (the backend borrows it).
         let input = ctx
             .network_input
             .take()
@@ -326,7 +326,7 @@ impl Stage for Segment {
         };
         let out = self
             .segmenter
-            .run_parts(input.size, input.image, vertices_scaled, input.camera)
+            .run_parts(input.size, &input.image, &vertices_scaled, input.camera)
             .map_err(|e| err(e.to_string()))?;
         match (sem_refine, out.sem_refine) {
             (true, Some(sem)) => {

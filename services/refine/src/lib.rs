@@ -209,6 +209,30 @@ impl SessionPool {
     }
 }
 
+/// The float32 output `name` of a run: exactly `want` finite values, else a
+/// [`RefineError::Output`] naming it (shared by every model of this crate).
+pub(crate) fn read_output(
+    outputs: &ort::session::SessionOutputs<'_>,
+    name: &str,
+    want: usize,
+) -> Result<Vec<f32>, RefineError> {
+    let value = outputs
+        .get(name)
+        .ok_or_else(|| RefineError::Output(format!("no output `{name}`")))?;
+    let (shape, data) = value.try_extract_tensor::<f32>().map_err(backend_err)?;
+    if data.len() != want {
+        return Err(RefineError::Output(format!(
+            "`{name}` with shape {shape:?}, expected {want} values"
+        )));
+    }
+    if data.iter().any(|x| !x.is_finite()) {
+        return Err(RefineError::Output(format!(
+            "non-finite values in `{name}`"
+        )));
+    }
+    Ok(data.to_vec())
+}
+
 /// The bytes of a model file.
 fn read_model_file(path: &Path) -> Result<Vec<u8>, RefineError> {
     std::fs::read(path).map_err(|source| RefineError::Read {
@@ -314,20 +338,7 @@ impl Refiner {
                 })
                 .map_err(backend_err)?;
             let read = |name: &str| -> Result<Vec<[f32; 3]>, RefineError> {
-                let value = outputs
-                    .get(name)
-                    .ok_or_else(|| RefineError::Output(format!("no output `{name}`")))?;
-                let (shape, data) = value.try_extract_tensor::<f32>().map_err(backend_err)?;
-                if data.len() != v * 3 {
-                    return Err(RefineError::Output(format!(
-                        "`{name}` with shape {shape:?}, expected [1, {v}, 3]"
-                    )));
-                }
-                if data.iter().any(|x| !x.is_finite()) {
-                    return Err(RefineError::Output(format!(
-                        "non-finite values in `{name}`"
-                    )));
-                }
+                let data = read_output(&outputs, name, v * 3)?;
                 Ok(data.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect())
             };
             Ok(RefineOutput {

@@ -28,8 +28,8 @@
 //! order, which must be this build's); `/2` adds `terrainmesh.grid_n`.
 
 use crate::contract::{ModelHeader, bad, expect_shape};
-use crate::{BackendConfig, RefineError, SessionPool, backend_err};
-use ort::value::Tensor;
+use crate::{BackendConfig, RefineError, SessionPool, backend_err, read_output};
+use ort::value::{Tensor, TensorRef};
 use std::collections::BTreeMap;
 use terrainmesh_geometry::classes;
 use terrainmesh_geometry::refine_input::{CHANNELS, CONTRACT as INPUT_CONTRACT, RefineInput};
@@ -207,20 +207,21 @@ impl Segmenter {
     pub fn run(&self, input: &RefineInput) -> Result<SegmentOutput, RefineError> {
         self.run_parts(
             input.size,
-            input.image.clone(),
-            input.vertices_scaled.clone(),
+            &input.image,
+            &input.vertices_scaled,
             input.camera,
         )
     }
 
-    /// [`Segmenter::run`] on the parts (consumed): the tensor (`CHANNELS x size x
-    /// size`), the mesh to label (`[V, 3]`, camera frame / the depth scale; ignored by a
-    /// 2D segmenter alone) and `[fx/W, fy/H, cx/W, cy/H]`.
+    /// [`Segmenter::run`] on the parts, borrowed (they go to the backend as views, as
+    /// the refiner's do): the tensor (`CHANNELS x size x size`), the mesh to label
+    /// (`[V, 3]`, camera frame / the depth scale; ignored by a 2D segmenter alone) and
+    /// `[fx/W, fy/H, cx/W, cy/H]`.
     pub fn run_parts(
         &self,
         size: u32,
-        image: Vec<f32>,
-        vertices_scaled: Vec<f32>,
+        image: &[f32],
+        vertices_scaled: &[f32],
         camera: [f32; 4],
     ) -> Result<SegmentOutput, RefineError> {
         let c = &self.contract;
@@ -247,10 +248,12 @@ impl Segmenter {
                 c.model_id
             )));
         }
-        let tensor = Tensor::from_array(([1usize, CHANNELS, s, s], image)).map_err(backend_err)?;
+        let tensor =
+            TensorRef::from_array_view(([1usize, CHANNELS, s, s], image)).map_err(backend_err)?;
         let mesh_inputs = match v {
             Some(v) => Some((
-                Tensor::from_array(([1usize, v, 3], vertices_scaled)).map_err(backend_err)?,
+                TensorRef::from_array_view(([1usize, v, 3], vertices_scaled))
+                    .map_err(backend_err)?,
                 Tensor::from_array(([1usize, 4], camera.to_vec())).map_err(backend_err)?,
             )),
             None => None,
@@ -266,23 +269,7 @@ impl Segmenter {
                 None => session.run(ort::inputs! { INPUT_IMAGE => tensor }),
             }
             .map_err(backend_err)?;
-            let read = |name: &str, want: usize| -> Result<Vec<f32>, RefineError> {
-                let value = outputs
-                    .get(name)
-                    .ok_or_else(|| RefineError::Output(format!("no output `{name}`")))?;
-                let (shape, data) = value.try_extract_tensor::<f32>().map_err(backend_err)?;
-                if data.len() != want {
-                    return Err(RefineError::Output(format!(
-                        "`{name}` with shape {shape:?}, expected {want} values"
-                    )));
-                }
-                if data.iter().any(|x| !x.is_finite()) {
-                    return Err(RefineError::Output(format!(
-                        "non-finite values in `{name}`"
-                    )));
-                }
-                Ok(data.to_vec())
-            };
+            let read = |name: &str, want: usize| read_output(&outputs, name, want);
             let side = c.output_side;
             let logits = ClassLogits::new(side, read(OUTPUT_LOGITS, classes::COUNT * side * side)?)
                 .map_err(|e| RefineError::Output(format!("`{OUTPUT_LOGITS}`: {e}")))?;

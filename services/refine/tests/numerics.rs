@@ -51,8 +51,8 @@ fn segmenter_matches_pytorch_on_the_fixture() {
     let out = segmenter
         .run_parts(
             ishape[2] as u32,
-            image.clone(),
-            refined,
+            &image,
+            &refined,
             [camera[0], camera[1], camera[2], camera[3]],
         )
         .expect("segmentation");
