@@ -66,6 +66,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         merge: false,
         every: 10,
         duplicate_coverage: 0.85,
+        image: Default::default(),
     })?;
     println!("figures in {}", figures.display());
     Ok(())

@@ -174,6 +174,8 @@ pub struct EvalFrameArgs<'a> {
     pub model: Option<&'a Path>,
     /// 2D segmenter: `default`, `none` or a file.
     pub segmenter: &'a str,
+    /// The image ablation (`--image`).
+    pub image: ImageUse,
 }
 
 /// `eval-frame DIR`: SD-tri, Init at 576 / 1024 / 2025 vertices and the learned
@@ -203,7 +205,12 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
     let mut rows = Vec::new();
     let refiner = std::sync::Arc::new(load_refiner(a.model)?);
     let segmenter = load_segmenter(a.segmenter)?;
-    let kf = terrainmesh::drone::local_keyframe(k, frame.rgb.clone(), points.clone(), None);
+    let kf = terrainmesh::drone::local_keyframe(
+        k,
+        a.image.apply(frame.rgb.clone()),
+        points.clone(),
+        None,
+    );
     let mut seg_2d = None;
     let init = |grid_n| MethodSpec::Plain(Method::Init { grid_n });
     let sem_refine = segmenter.as_ref().is_some_and(|s| s.has_sem_refine());
@@ -408,6 +415,40 @@ pub struct EvalArgs {
     /// already covers).
     #[arg(long, default_value_t = 0.85)]
     pub duplicate_coverage: f64,
+    /// Image ablation: `as-is` (the keyframe's photo) or `grey` (every pixel mid grey, so
+    /// the learned stages see only the keypoints and the init mesh: what the image adds is
+    /// the difference).
+    #[arg(long, default_value = "as-is")]
+    pub image: ImageUse,
+}
+
+/// What the evaluated keyframes carry as their image (`--image`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum ImageUse {
+    #[default]
+    AsIs,
+    Grey,
+}
+
+impl ImageUse {
+    /// The image a keyframe sends under this setting: the photo itself, or one of the
+    /// same size with every channel at 128.
+    pub fn apply(self, rgb: Image<u8>) -> Image<u8> {
+        match self {
+            ImageUse::AsIs => rgb,
+            ImageUse::Grey => Image {
+                data: vec![128; rgb.data.len()],
+                ..rgb
+            },
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ImageUse::AsIs => "as-is",
+            ImageUse::Grey => "grey",
+        }
+    }
 }
 
 /// Whether the evaluated keyframes carry their keypoints' sigmas.
@@ -656,7 +697,12 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
             None => None,
         };
         let rgb = seq.rgb(i)?;
-        let kf = terrainmesh::drone::local_keyframe(k, rgb.clone(), points.clone(), sigma);
+        let kf = terrainmesh::drone::local_keyframe(
+            k,
+            a.image.apply(rgb.clone()),
+            points.clone(),
+            sigma,
+        );
         let mut frame_methods = Vec::new();
         for (m, (pipeline, name)) in pipelines.iter().zip(&names).enumerate() {
             let r = pipeline
@@ -790,6 +836,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     out.insert("frames".into(), json!(evaluated));
     out.insert("points".into(), json!(a.points));
     out.insert("sigma".into(), json!(a.sigma == SigmaUse::Given));
+    out.insert("image".into(), json!(a.image.name()));
     out.insert("dataset".into(), json!(a.dataset.display().to_string()));
     out.insert("skipped".into(), json!(skipped));
     out.insert("per_frame".into(), Value::Array(per_frame));

@@ -113,6 +113,9 @@ enum Command {
         /// 2D segmenter of the class scores: `default`, `none` or an ONNX file.
         #[arg(long, default_value = "default")]
         segmenter: String,
+        /// Image ablation: `as-is` or `grey` (every pixel mid grey).
+        #[arg(long, default_value = "as-is")]
+        image: evaluate::ImageUse,
     },
     /// Evaluate methods over a sequence: the paper-style table, JSON and figures.
     Eval(evaluate::EvalArgs),
@@ -213,6 +216,7 @@ fn main() -> Result<()> {
             seed,
             model,
             segmenter,
+            image,
         } => {
             evaluate::eval_frame(&evaluate::EvalFrameArgs {
                 dir: &dir,
@@ -221,6 +225,7 @@ fn main() -> Result<()> {
                 seed,
                 model: model.as_deref(),
                 segmenter: &segmenter,
+                image,
             })?;
         }
         Command::OfflineDemo(args) => demo::run(&args)?,

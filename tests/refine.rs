@@ -351,3 +351,46 @@ fn sem_refine_labels_the_refined_mesh_and_applies_its_offsets_but_not_to_a_fallb
     assert!(sem_fallback.mesh.class_scores.is_some());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The image ablation of `eval --image grey`: only the learned stages read the image, so
+/// SD-tri and init are the same to the bit with a grey image, and the refinement is not
+/// (the committed model reads its RGB channels).
+#[test]
+fn grey_image_ablation_changes_only_the_stages_that_read_the_image() {
+    let dir = temp_dir("refine-grey");
+    let seq = dir.join("seq");
+    render(&seq, "3", "2", "slam", None);
+    let eval = |image: &str| -> serde_json::Value {
+        let json = dir.join(format!("eval-{image}.json"));
+        terrainmesh(&[
+            "eval",
+            "--dataset",
+            seq.to_str().expect("utf-8"),
+            "--methods",
+            "sdtri,init,refine",
+            "--segmenter",
+            "none",
+            "--image",
+            image,
+            "--json",
+            json.to_str().expect("utf-8"),
+        ]);
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("eval json")).expect("json")
+    };
+    let photo = eval("as-is");
+    let grey = eval("grey");
+    assert_eq!(photo["image"], "as-is");
+    assert_eq!(grey["image"], "grey");
+    for key in ["sdtri", "init_1024"] {
+        assert!(photo[key]["l1_m"].is_number(), "{key} missing: {photo}");
+        assert_eq!(photo[key], grey[key], "{key} read the image");
+    }
+    let (a, b) = (&photo["refine_1024"]["l1_m"], &grey["refine_1024"]["l1_m"]);
+    assert!(
+        a.is_number() && b.is_number(),
+        "refine_1024 missing: {photo}"
+    );
+    assert_ne!(a, b, "the refinement ignored the image entirely");
+    // Best effort: a temp folder left behind costs nothing and fails no assertion.
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -12,6 +12,9 @@
 #                                                # other guard settings (eval's --guard-* flags)
 #   POINTS=250 bash training/eval_tables.sh      # the point-count sweep: the same lanes
 #                                                # with 250 or 4000 points (`sweep-*` flights)
+#   IMAGE=grey EVAL_OUT=dir bash training/eval_tables.sh  # the image ablation: every image
+#                                                # mid grey (eval --image grey); compare with
+#                                                # training/ablation_table.py AS_IS_DIR GREY_DIR
 #
 # Writes one JSON per flight under $OUT and prints a markdown table (l2 = depth L1 in m,
 # l3 = Chamfer in m^2, gain = 1 - refine / init) plus the summary the issue asks for.
@@ -20,12 +23,13 @@ cd "$(dirname "$0")/.."
 DATA=${TRAINING_DATA:-training/data}
 SIGMA=${SIGMA:-none}
 POINTS=${POINTS:-1000}
+IMAGE=${IMAGE:-as-is}
 # 1000 points: the test lanes; 250 or 4000: the same lanes rendered with those counts.
 if [ "$POINTS" = 1000 ]; then LANES=test; SUFFIX=""; else LANES=sweep; SUFFIX="-p$POINTS"; fi
 OUT=${EVAL_OUT:-training/runs/eval-sigma-$SIGMA$SUFFIX}
 TM=target/release/terrainmesh
-if [ -n "${GUARD_ARGS:-}${MODEL:-}" ] && [ -z "${EVAL_OUT:-}" ]; then
-  echo "MODEL or GUARD_ARGS need their own EVAL_OUT (the default folder caches the shipped setting's results)" >&2
+if { [ -n "${GUARD_ARGS:-}${MODEL:-}" ] || [ "$IMAGE" != as-is ]; } && [ -z "${EVAL_OUT:-}" ]; then
+  echo "MODEL, GUARD_ARGS or IMAGE need their own EVAL_OUT (the default folder caches the shipped setting's results)" >&2
   exit 2
 fi
 mkdir -p "$OUT"
@@ -36,11 +40,12 @@ run_one() {
   local seq=$1 json="$OUT/test-${name#*-}.json" model=() guard=()
   [ -n "${MODEL:-}" ] && model=(--model "$MODEL")
   [ -n "${GUARD_ARGS:-}" ] && read -r -a guard <<< "$GUARD_ARGS"
-  [ -f "$json" ] || "$TM" eval --dataset "$seq" --methods init,refine,refine_raw --points "$POINTS" \
-    --sigma "$SIGMA" "${model[@]}" "${guard[@]}" --json "$json" > /dev/null 2>&1 || echo "failed: $seq" >&2
+  [ -f "$json" ] || "$TM" eval --dataset "$seq" --methods sdtri,init,refine,refine_raw --points "$POINTS" \
+    --sigma "$SIGMA" --image "$IMAGE" --segmenter none "${model[@]}" "${guard[@]}" --json "$json" \
+    > /dev/null 2>&1 || echo "failed: $seq" >&2
 }
 export -f run_one
-export OUT SIGMA TM MODEL GUARD_ARGS POINTS
+export OUT SIGMA TM MODEL GUARD_ARGS POINTS IMAGE
 # Two flights at a time (one per core; each evaluation is single-threaded).
 xargs -P 2 -I{} bash -c 'run_one "$1"' _ {} < "$OUT/flights.txt"
 python3 - "$OUT" <<'PY'
@@ -56,15 +61,18 @@ for p in sorted(out.glob("test-*.json")):
 rows.sort(key=lambda x: (x[0], x[3], x[1], x[2]))
 g = lambda a, b: 100 * (1 - b / a) if a > 0 else 0.0
 print(f"sigma: {out.name}")
-print("| area | alt m | tilt | noise | frames | init l2 | refine l2 | gain l2 | init l3 | refine l3 | gain l3 | guard fallbacks | anchored vertices | raw gain l2 | raw gain l3 |")
-print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+print("| area | alt m | tilt | noise | frames | SD-tri l2 | init l2 | refine l2 | gain l2 | vs SD-tri l2 | init l3 | refine l3 | gain l3 | guard fallbacks | anchored vertices | raw gain l2 | raw gain l3 |")
+print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 # Per method (refine = the shipped pipeline, refine_raw = the network alone): noisy l2 and
 # l3 gains, noiseless l2 gains, rows worse than init.
 stats = {key: ([], [], [], []) for key in ("refine_1024", "refine_raw_1024")}
+vs_sd = {True: [], False: []}  # refine's l2 gain over SD-tri, noiseless / noisy rows
 for area, alt, tilt, noise, r in rows:
     i, f, w = r["init_1024"], r["refine_1024"], r["refine_raw_1024"]
+    sd = r.get("sdtri", {}).get("l1_m", float("nan"))
     anchored = [fr["refine_1024"].get("guard", {}).get("anchored_vertices", 0) for fr in r["per_frame"]]
-    print(f"| {area} | {alt} | {tilt} | {noise} | {r['frames']} | {i['l1_m']:.3f} | {f['l1_m']:.3f} | {g(i['l1_m'], f['l1_m']):+.1f} % | "
+    vs_sd[noise == "none"].append((g(sd, f["l1_m"]), f"{area} {alt} m {tilt} deg {noise}"))
+    print(f"| {area} | {alt} | {tilt} | {noise} | {r['frames']} | {sd:.3f} | {i['l1_m']:.3f} | {f['l1_m']:.3f} | {g(i['l1_m'], f['l1_m']):+.1f} % | {g(sd, f['l1_m']):+.1f} % | "
           f"{i['chamfer_m2']:.3f} | {f['chamfer_m2']:.3f} | {g(i['chamfer_m2'], f['chamfer_m2']):+.1f} % | {f.get('guard_fallbacks', 0)}/{r['frames']} | "
           f"{sum(anchored) / max(len(anchored), 1):.0f} | {g(i['l1_m'], w['l1_m']):+.1f} % | {g(i['chamfer_m2'], w['chamfer_m2']):+.1f} % |")
     label = f"{area} {alt} m {tilt} deg {noise}"
@@ -89,6 +97,11 @@ for key, name in (("refine_1024", "refine (guarded, shipped)"), ("refine_raw_102
         print(f"{name}, noiseless rows ({len(clean2)}): mean gain l2 {mean(clean2):+.1f} % (worst {min(clean2)[0]:+.1f} %, {min(clean2)[1]}); "
               f"within 5 % of init: {sum(1 for x, _ in clean2 if x >= -5)}/{len(clean2)}")
     print(f"{name}: rows worse than init in l2: {len(lose)}/{len(rows)}" + ("" if not lose else ": " + "; ".join(lose)))
+for clean, name in ((True, "noiseless"), (False, "noisy")):
+    v = vs_sd[clean]
+    if v:
+        print(f"refine vs SD-tri, {name} rows ({len(v)}): mean gain l2 {mean(v):+.1f} % (worst {min(v)[0]:+.1f} %, {min(v)[1]}); "
+              f"rows worse than SD-tri: {sum(1 for x, _ in v if x < 0)}")
 PY
 # The committed figure only for the committed model in the default place; another model's
 # or folder's figure goes beside its JSON.

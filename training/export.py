@@ -161,6 +161,9 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--run", default="training/runs/default")
     p.add_argument("--checkpoint", default="best.pt")
+    p.add_argument("--model-version", default="v3",
+                   help="the version in the model id (v3: contract terrainmesh-refine/3's first "
+                        "weights; v4: the fine-tune on real texture)")
     p.add_argument("--out", default="services/refine/model/terrainmesh-refine.onnx")
     p.add_argument("--fixture", default="services/refine/tests/fixtures/procedural",
                    help="export folder (from make_fixture.sh) to write PyTorch outputs into")
@@ -190,9 +193,11 @@ def main():
     export_graph(net, (img, verts, cam), out)
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d")
     epoch = ck["state"]["epoch"]
-    best = min(ck["state"]["history"], key=lambda h: h["val_depth"])
+    # The exported checkpoint's own epoch (best.pt is saved at the best validation epoch;
+    # a run selected by another measure exports that epoch's checkpoint).
+    best = ck["state"]["history"][epoch - 1]
     size_tag = "" if s == 256 else f"-s{s}"
-    model_id = f"terrainmesh-refine-v3-w{args['width']}{size_tag}-e{best['epoch']}-{stamp}"
+    model_id = f"terrainmesh-refine-{a.model_version}-w{args['width']}{size_tag}-e{best['epoch']}-{stamp}"
     m = onnx.load(str(out))
     props = {
         "terrainmesh.contract": CONTRACT,

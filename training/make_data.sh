@@ -32,6 +32,9 @@ TEST_FRAMES=${TEST_FRAMES:-6}
 # flights stay under $OUT/flights); an export of another size than INPUT_SIZE is redone.
 INPUT_SIZE=${INPUT_SIZE:-256}
 EXPORTS=${TRAINING_EXPORTS:-$OUT}
+# TEST_FLIGHTS=0 renders only what training needs (train/ and val/); the test and harm
+# lanes can follow in a second run while the training runs.
+TEST_FLIGHTS=${TEST_FLIGHTS:-1}
 TM=target/release/terrainmesh
 cargo build --release --bin terrainmesh
 
@@ -84,6 +87,7 @@ train_area() {
 # Test flights: lanes at 35, 70, 100, 150 m, nadir and 15 degrees, noise none/slam/sfm,
 # 1000 points, focal 512; and the same lanes with 250 and 4000 points (`sweep-*`).
 test_area() {
+  [ "$TEST_FLIGHTS" = 1 ] || return 0
   local name=$1 region=$2 seed=$3; shift 3
   local alt pitch noise
   for alt in 35 70 100 150; do
@@ -107,6 +111,7 @@ test_area() {
 # degrees, 1000 points, over the training region. The random-pose noiseless training
 # flights average over 25-200 m, so a loss at 35 m hides in their flight mean.
 harm_area() {
+  [ "$TEST_FLIGHTS" = 1 ] || return 0
   local name=$1 region=$2 seed=$3; shift 3
   local alt pitch
   for alt in 35 70; do
@@ -148,4 +153,64 @@ for s in 11 12 13 14; do
 done
 train_area val procedural-21 0,0,1,1 7100 --scene-seed 21
 test_area procedural-3 0,0,1,1 7300 --scene-seed 3
+
+# EXTRA_TRAINING=1: the real-texture and camera-variety additions below, exported to
+# $EXPORTS/train-extra (train.py --extra-train). The committed model v3 trained on train/
+# alone, so the default run still reproduces it.
+if [ "${EXTRA_TRAINING:-0}" = 1 ]; then
+# Camera variety real surveys have: oblique views (tilt 25-45 degrees) and fields of
+# view from 45 to 90 degrees (focal 618 and 256 px on 512 px images, beside 400), over
+# the same training regions: one flight per noise model and area.
+OBLIQUE_FOCALS=(618 256 400)
+oblique_area() {
+  local name=$1 region=$2 seed=$3; shift 3
+  local noise j=0
+  for noise in none slam sfm; do
+    local focal=${OBLIQUE_FOCALS[$((j % 3))]} c1=${COUNTS[$((j + 1))]}
+    local f="oblique-$name-$noise"
+    render "$f" "$@" --region "$region" --random-poses --altitude-range-m 25,150 \
+      --pitch-range-deg 25,45 --frames "$((FRAMES / 2))" --noise "$noise" \
+      --focal "$focal" --points "$c1" --seed "$((seed + j))"
+    export_split train-extra "$f" "$c1"
+    j=$((j + 1))
+  done
+}
+[ -f "$DATA/autzen/autzen_trim.laz" ] && oblique_area autzen 0.48,0,1,1 1300 "${AUTZEN[@]}"
+[ -f "$DATA/lidar-fr/las_with_several_extra_byte_bloc.laz" ] && oblique_area france 0,0,0.45,1 2300 "${FRANCE[@]}"
+[ -f "$DATA/delft/ahn3_cropped_1.laz" ] && oblique_area delft 0,0,0.45,1 3300 "${DELFT[@]}"
+[ -f "$DATA/sevilla/catedral.laz" ] && oblique_area sevilla 0,0,1,0.45 4300 "${SEVILLA[@]}"
+oblique_area procedural-12 0,0,1,1 5300 --scene-seed 12
+
+# Brighton (Minnesota): the photogrammetric RGB cloud of a real drone flight, rendered
+# with its real colours at the altitudes its photos were taken from (the cloud is 106 x
+# 98 m). Camera centres in the north-east quarter only: the south-west photos
+# (DJI_0027-0031) are the real-photo validation of brighton_photos.py.
+BRIGHTON=(--las "$DATA/brighton/model.laz")
+if have "$DATA/brighton/model.laz"; then
+  j=0
+  for noise in none slam sfm; do
+    f="brighton-$noise"
+    render "$f" "${BRIGHTON[@]}" --region 0.5,0.5,1,1 --random-poses --altitude-range-m 20,60 \
+      --pitch-range-deg 0,45 --frames "$FRAMES" --noise "$noise" --focal "${FOCALS[$j]}" \
+      --points 1000 --seed "$((8000 + j))"
+    export_split train-extra "$f" 1000
+    j=$((j + 1))
+  done
+  # Real photo -> depth pairs (poses refined against the cloud); the north-east photos
+  # train, the south-west ones validate (eval only, see training/README.md).
+  if [ ! -f "$OUT/brighton-photos/report.json" ]; then
+    training/.venv/bin/python training/brighton_photos.py --out "$OUT/brighton-photos"
+  fi
+  for noise in none real; do
+    meta="$EXPORTS/train-extra/brighton-photos-$noise/meta.json"
+    if [ ! -f "$meta" ] || ! grep -q "\"input_size\": $INPUT_SIZE," "$meta"; then
+      rm -rf "$EXPORTS/train-extra/brighton-photos-$noise"
+      "$TM" dataset export-training --dataset "$OUT/brighton-photos/train-$noise" \
+        --out "$EXPORTS/train-extra/brighton-photos-$noise" --points 1000 --sigma none \
+        --input-size "$INPUT_SIZE" > /dev/null
+      echo "exported train-extra/brighton-photos-$noise"
+    fi
+  done
+fi
+fi
 echo "training data ready under $OUT"

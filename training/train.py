@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from terrainmesh_train.augment import photometric
-from terrainmesh_train.data import ExportSet
+from terrainmesh_train.augment import photometric, photometric_real
+from terrainmesh_train.data import ExportSet, export_dirs
 from terrainmesh_train.losses import (
     WEIGHTS,
     chamfer,
@@ -53,14 +53,63 @@ def parse_args():
     p.add_argument("--init-onnx", default=None,
                    help="warm start a new run from this ONNX model's weights (same layout; new "
                         "input channels start at zero); its BatchNorms stay frozen")
+    p.add_argument("--augment", choices=["v1", "real"], default="v1",
+                   help="photometric augmentation: v1 (the committed v3 model's) or real "
+                        "(augment.photometric_real: also gamma, white balance, haze, shadows, vignetting)")
+    p.add_argument("--extra-train", nargs="*", default=[],
+                   help="more training export folders, e.g. training/data/train-extra (make_data.sh "
+                        "EXTRA_TRAINING=1: oblique flights, the Brighton cloud and photos); the "
+                        "committed v3 model trained on DATA/train alone")
+    p.add_argument("--recolour", action="store_true",
+                   help="give each class of every class-textured sample (procedural, Delft, Sevilla) "
+                        "a random mean colour at every draw (train_segmenter.recolour), so colour "
+                        "never gives the class, and with it the height, away")
     p.add_argument("--squared-scale", type=float, default=10.0,
                    help="multiplier of the squared loss terms (Chamfer, edge) in relative units")
     return p.parse_args()
 
 
-def augment(img, gen):
-    """The refinement trainer's augmentation: `photometric` with a blur on a quarter of the images."""
+def augment(img, gen, kind="v1"):
+    """The refinement trainer's augmentation: `photometric` with a blur on a quarter of the
+    images (`v1`), or `photometric_real` (`real`)."""
+    if kind == "real":
+        return photometric_real(img, gen)
     return photometric(img, gen, blur_fraction=0.25)
+
+
+# Areas whose colours are real (photos, LiDAR colours, an orthophoto); every other area
+# is textured from its classes.
+REAL_COLOUR_AREAS = ("autzen", "france", "brighton")
+
+
+def class_labels(root, n_samples):
+    """Per sample of the ExportSet of `root` (a folder or a list; same order): its class ids at the input
+    resolution (zeros where the flight has no `Semantics_5/`) and whether its colours are
+    real."""
+    from PIL import Image
+
+    labels, real = [], []
+    for d in export_dirs(root):
+        meta = json.loads((d / "meta.json").read_text())
+        flight = Path(meta["source"])
+        size = meta["input_size"]
+        step = meta["image_width"] // size
+        is_real = any(a in d.name for a in REAL_COLOUR_AREAS)
+        cache = {}
+        for smp in meta["samples"]:
+            f = smp["frame"]
+            if f not in cache:
+                path = flight / "Semantics_5" / f"{f}.png"
+                if path.is_file():
+                    lab = np.array(Image.open(path)).astype(np.int64)
+                    cache[f] = lab[step // 2 :: step, step // 2 :: step][:size, :size]
+                else:
+                    cache[f] = np.zeros((size, size), np.int64)
+            labels.append(cache[f])
+            real.append(is_real)
+    if len(labels) != n_samples:
+        raise ValueError(f"{root}: {len(labels)} label images for {n_samples} samples")
+    return torch.from_numpy(np.stack(labels)), torch.tensor(real)
 
 
 def edges_of(faces):
@@ -157,7 +206,8 @@ def main():
     run = Path(a.run)
     run.mkdir(parents=True, exist_ok=True)
     data = Path(a.data)
-    train = ExportSet(data / "train", a.loss_size)
+    train_roots = [data / "train"] + [Path(d) for d in a.extra_train]
+    train = ExportSet(train_roots, a.loss_size)
     val = ExportSet(data / "val", a.loss_size)
     dev = torch.device(a.device)
     faces = train.faces.to(dev)
@@ -165,6 +215,11 @@ def main():
     nbrs = neighbour_table(train.faces, nv).to(dev)
     edges = edges_of(faces)
     print(f"train: {len(train)} samples from {train.sources}")
+    if a.recolour:
+        from train_segmenter import recolour
+
+        train_labels, train_real = class_labels(train_roots, len(train))
+        print(f"recolouring {int((~train_real).sum())} class-textured training samples")
     print(f"val: {len(val)} samples from {val.sources}")
     model = RefineNet(nbrs, width=a.width, hidden=a.hidden, stages=a.stages)
     warm = None
@@ -204,8 +259,11 @@ def main():
         sums = {"loss": 0.0, "depth": 0.0, "chamfer": 0.0}
         nb = 0
         for s in range(0, len(order) - a.batch + 1, a.batch):
-            img, verts, cam, depth = train.batch(order[s : s + a.batch])
-            img = augment(img, gen)
+            batch_idx = order[s : s + a.batch]
+            img, verts, cam, depth = train.batch(batch_idx)
+            if a.recolour:
+                img = recolour(img, train_labels[batch_idx], train_real[batch_idx], gen)
+            img = augment(img, gen, a.augment)
             img, verts, cam, depth = (t.to(dev) for t in (img, verts, cam, depth))
             out = model(img, verts, cam)
             loss, parts = losses(out, verts, faces, nbrs, edges, cam, depth, a.samples, gen, a.squared_scale)

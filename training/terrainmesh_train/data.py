@@ -28,11 +28,19 @@ def downsample_depth(depth_cm, factor):
     return np.where(valid, stack.mean(axis=0), 0.0).astype(np.float32)
 
 
+def export_dirs(roots):
+    """The export folders under `roots` (one folder or a list), in the order ExportSet
+    loads them: each root's folders sorted by name, roots in the order given."""
+    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
+    return [d for r in roots for d in sorted(p.parent for p in Path(r).glob("*/meta.json"))]
+
+
 class ExportSet:
-    """All samples of the export folders under `root` (e.g. training/data/train)."""
+    """All samples of the export folders under `root` (e.g. training/data/train, or a list
+    of such folders)."""
 
     def __init__(self, root, loss_size):
-        dirs = sorted(p.parent for p in Path(root).glob("*/meta.json"))
+        dirs = export_dirs(root)
         if not dirs:
             raise FileNotFoundError(f"no exports under {root}: run training/make_data.sh")
         self.sources = []
