@@ -205,12 +205,7 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
     let mut rows = Vec::new();
     let refiner = std::sync::Arc::new(load_refiner(a.model)?);
     let segmenter = load_segmenter(a.segmenter)?;
-    let kf = terrainmesh::drone::local_keyframe(
-        k,
-        a.image.apply(frame.rgb.clone()),
-        points.clone(),
-        None,
-    );
+    let kf = terrainmesh::drone::local_keyframe(k, a.image.apply(&frame.rgb), points.clone(), None);
     let mut seg_2d = None;
     let init = |grid_n| MethodSpec::Plain(Method::Init { grid_n });
     let sem_refine = segmenter.as_ref().is_some_and(|s| s.has_sem_refine());
@@ -433,12 +428,12 @@ pub enum ImageUse {
 impl ImageUse {
     /// The image a keyframe sends under this setting: the photo itself, or one of the
     /// same size with every channel at 128.
-    pub fn apply(self, rgb: Image<u8>) -> Image<u8> {
+    pub fn apply(self, rgb: &Image<u8>) -> Image<u8> {
         match self {
-            ImageUse::AsIs => rgb,
+            ImageUse::AsIs => rgb.clone(),
             ImageUse::Grey => Image {
                 data: vec![128; rgb.data.len()],
-                ..rgb
+                ..*rgb
             },
         }
     }
@@ -697,12 +692,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
             None => None,
         };
         let rgb = seq.rgb(i)?;
-        let kf = terrainmesh::drone::local_keyframe(
-            k,
-            a.image.apply(rgb.clone()),
-            points.clone(),
-            sigma,
-        );
+        let kf = terrainmesh::drone::local_keyframe(k, a.image.apply(&rgb), points.clone(), sigma);
         let mut frame_methods = Vec::new();
         for (m, (pipeline, name)) in pipelines.iter().zip(&names).enumerate() {
             let r = pipeline

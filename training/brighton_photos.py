@@ -227,7 +227,6 @@ def main():
     f35 = float(rows[0]["focal35_mm"])
     f_full = f35 / 36.0 * FULL_W
     k = np.array([f_full * WORK_SCALE, f_full * WORK_SCALE, w / 2, h / 2])
-    dist = np.zeros(5)
     photos = {}
     for row in rows:
         name = Path(row["image"]).stem
@@ -237,12 +236,10 @@ def main():
         r0, t0 = prior_pose(row, origin)
         photos[name] = dict(row=row, full=full, prior=(r0, t0), pose=(r0, t0))
 
-    def refine_all(k, dist, rounds):
+    def refine_all(k, rounds):
         corr = {}
         for name, p in photos.items():
             small = cv2.resize(p["full"], (w, h), interpolation=cv2.INTER_AREA)
-            if np.any(dist):
-                small = cv2.undistort(small, cv_k(k), dist)
             gray = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
             kps, desc = sift().detectAndCompute(gray, None)
             # The prior's yaw and the same turned by 180 degrees (the photos of the two
@@ -277,7 +274,7 @@ def main():
         return corr
 
     log("round 1: prior intrinsics (EXIF 35 mm focal), no distortion")
-    corr = refine_all(k, dist, 3)
+    corr = refine_all(k, 3)
     # Joint calibration from the inliers, distorted pixel coordinates of the raw photos.
     obj = [corr[n][1].astype(np.float32) for n in photos]
     img = [corr[n][0].astype(np.float32) for n in photos]
@@ -291,7 +288,6 @@ def main():
     k_und = np.array([k_cal[0], k_cal[0], w / 2, h / 2])
 
     # Round 2 on undistorted photos: cv2.undistort maps the calibrated camera to k_und.
-    corr2 = {}
     for name, p in photos.items():
         small = cv2.resize(p["full"], (w, h), interpolation=cv2.INTER_AREA)
         und = cv2.undistort(small, kcv, dist_cal, None, cv_k(k_und))

@@ -18,14 +18,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import onnx
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from terrainmesh_train.data import ExportSet  # noqa: E402
 from terrainmesh_train.losses import depth_l1  # noqa: E402
 from terrainmesh_train.model import RefineNet  # noqa: E402
-from terrainmesh_train.warm_start import freeze_batchnorm, load_onnx_weights, named_initializers  # noqa: E402
+from terrainmesh_train.warm_start import freeze_batchnorm, refine_net_from_onnx  # noqa: E402
 
 GROUPS = {"rgb": [0, 1, 2], "init_depth": [3], "edt": [4], "sigma": [5], "disagreement": [6]}
 
@@ -43,17 +42,7 @@ def load(path):
         else:
             net.eval()
         return net, {"terrainmesh.model_id": f"{path} (epoch {ck['state']['epoch']})"}
-    m = onnx.load(path)
-    init = named_initializers(m)
-    meta = {p.key: p.value for p in m.metadata_props}
-    width = int(meta["terrainmesh.backbone"].split("width ")[1].split(",")[0])
-    stages = int(meta["terrainmesh.stages"])
-    nbrs = torch.from_numpy(init["neighbours"].astype(np.int64))
-    net = RefineNet(nbrs, width=width, hidden=32, stages=stages)
-    load_onnx_weights(net, path)
-    net.train()
-    freeze_batchnorm(net)
-    return net, meta
+    return refine_net_from_onnx(path)
 
 
 def main():

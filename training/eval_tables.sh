@@ -71,11 +71,11 @@ for area, alt, tilt, noise, r in rows:
     i, f, w = r["init_1024"], r["refine_1024"], r["refine_raw_1024"]
     sd = r.get("sdtri", {}).get("l1_m", float("nan"))
     anchored = [fr["refine_1024"].get("guard", {}).get("anchored_vertices", 0) for fr in r["per_frame"]]
-    vs_sd[noise == "none"].append((g(sd, f["l1_m"]), f"{area} {alt} m {tilt} deg {noise}"))
     print(f"| {area} | {alt} | {tilt} | {noise} | {r['frames']} | {sd:.3f} | {i['l1_m']:.3f} | {f['l1_m']:.3f} | {g(i['l1_m'], f['l1_m']):+.1f} % | {g(sd, f['l1_m']):+.1f} % | "
           f"{i['chamfer_m2']:.3f} | {f['chamfer_m2']:.3f} | {g(i['chamfer_m2'], f['chamfer_m2']):+.1f} % | {f.get('guard_fallbacks', 0)}/{r['frames']} | "
           f"{sum(anchored) / max(len(anchored), 1):.0f} | {g(i['l1_m'], w['l1_m']):+.1f} % | {g(i['chamfer_m2'], w['chamfer_m2']):+.1f} % |")
     label = f"{area} {alt} m {tilt} deg {noise}"
+    vs_sd[noise == "none"].append((g(sd, f["l1_m"]), label))
     for key, (noisy2, noisy3, clean2, lose) in stats.items():
         m = r[key]
         g2, g3 = g(i["l1_m"], m["l1_m"]), g(i["chamfer_m2"], m["chamfer_m2"])

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from terrainmesh_train.augment import photometric, photometric_real
-from terrainmesh_train.data import ExportSet, export_dirs
+from terrainmesh_train.data import ExportSet, class_labels
 from terrainmesh_train.losses import (
     WEIGHTS,
     chamfer,
@@ -75,41 +75,6 @@ def augment(img, gen, kind="v1"):
     if kind == "real":
         return photometric_real(img, gen)
     return photometric(img, gen, blur_fraction=0.25)
-
-
-# Areas whose colours are real (photos, LiDAR colours, an orthophoto); every other area
-# is textured from its classes.
-REAL_COLOUR_AREAS = ("autzen", "france", "brighton")
-
-
-def class_labels(root, n_samples):
-    """Per sample of the ExportSet of `root` (a folder or a list; same order): its class ids at the input
-    resolution (zeros where the flight has no `Semantics_5/`) and whether its colours are
-    real."""
-    from PIL import Image
-
-    labels, real = [], []
-    for d in export_dirs(root):
-        meta = json.loads((d / "meta.json").read_text())
-        flight = Path(meta["source"])
-        size = meta["input_size"]
-        step = meta["image_width"] // size
-        is_real = any(a in d.name for a in REAL_COLOUR_AREAS)
-        cache = {}
-        for smp in meta["samples"]:
-            f = smp["frame"]
-            if f not in cache:
-                path = flight / "Semantics_5" / f"{f}.png"
-                if path.is_file():
-                    lab = np.array(Image.open(path)).astype(np.int64)
-                    cache[f] = lab[step // 2 :: step, step // 2 :: step][:size, :size]
-                else:
-                    cache[f] = np.zeros((size, size), np.int64)
-            labels.append(cache[f])
-            real.append(is_real)
-    if len(labels) != n_samples:
-        raise ValueError(f"{root}: {len(labels)} label images for {n_samples} samples")
-    return torch.from_numpy(np.stack(labels)), torch.tensor(real)
 
 
 def edges_of(faces):

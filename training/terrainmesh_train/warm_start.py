@@ -12,6 +12,7 @@ computes exactly what the old model did (checked against onnxruntime in
 `tests/test_warm_start.py`) and learns to use the new channels from there.
 """
 
+import numpy as np
 import onnx
 import torch
 from onnx import numpy_helper
@@ -126,3 +127,22 @@ def freeze_batchnorm(net):
     for m in net.modules():
         if isinstance(m, nn.BatchNorm2d):
             m.eval()
+
+
+def refine_net_from_onnx(path):
+    """A RefineNet with an exported refinement model's layout (width and stages from its
+    metadata, neighbours from its initializers) and weights; BatchNorm frozen (identity
+    after the exporter's folding), so train mode computes what the export does. Returns
+    (net, metadata)."""
+    from .model import RefineNet
+
+    m = onnx.load(str(path))
+    meta = {p.key: p.value for p in m.metadata_props}
+    width = int(meta["terrainmesh.backbone"].split("width ")[1].split(",")[0])
+    stages = int(meta["terrainmesh.stages"])
+    nbrs = torch.from_numpy(named_initializers(m)["neighbours"].astype(np.int64))
+    net = RefineNet(nbrs, width=width, hidden=32, stages=stages)
+    load_onnx_weights(net, path)
+    net.train()
+    freeze_batchnorm(net)
+    return net, meta
