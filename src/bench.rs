@@ -91,7 +91,7 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
         )?,
     );
     let pipeline = terrainmesh_reconstruct::pipeline::Pipeline::refining(
-        terrainmesh_geometry::reconstruct::Method::Init { grid_n: 32 },
+        refiner.contract().init_method(),
         refiner.clone(),
         Some(terrainmesh_geometry::guard::RefineGuard::default()),
     )?

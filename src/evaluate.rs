@@ -121,7 +121,7 @@ pub fn metrics_json(m: &FrameMetrics) -> Value {
 /// One row of the paper-style table.
 pub fn table_row(name: &str, m: &FrameMetrics) -> String {
     format!(
-        "{name:<12} {:>8.3} {:>8.3} {:>8.4} {:>8.3} {:>10.3} {:>8.3} {:>8.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3}",
+        "{name:<14} {:>8.3} {:>8.3} {:>8.4} {:>8.3} {:>10.3} {:>8.3} {:>8.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3}",
         m.l1_m,
         m.rmse_m,
         m.abs_rel,
@@ -138,7 +138,7 @@ pub fn table_row(name: &str, m: &FrameMetrics) -> String {
 
 pub fn table_header() -> String {
     format!(
-        "{:<12} {:>8} {:>8} {:>8} {:>8} {:>10} {:>8} {:>8} {:>7} {:>7} {:>7} {:>7}",
+        "{:<14} {:>8} {:>8} {:>8} {:>8} {:>10} {:>8} {:>8} {:>7} {:>7} {:>7} {:>7}",
         "method",
         "l2/AbsD",
         "RMSE",
@@ -214,6 +214,7 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
         init(24),
         init(32),
         init(45),
+        MethodSpec::Plain(Method::InitTri { grid_n: 32 }),
         MethodSpec::Refine,
         MethodSpec::RefineRaw,
         MethodSpec::SemRefine,
@@ -358,8 +359,10 @@ pub struct EvalArgs {
     /// Sequence folder in the TerrainMesh layout.
     #[arg(long)]
     pub dataset: std::path::PathBuf,
-    /// Methods: `sdtri`, `init` (grid from `--grid`), `init_N` (N vertices) or `refine`
-    /// (init on the model's grid, then the learned refinement).
+    /// Methods: `sdtri`, `init` (grid from `--grid`), `init_N` (N vertices), `init_tri` /
+    /// `init_tri_N` (the same with the SD-tri prior), `refine` (the init the model was
+    /// trained on, on its grid, then the learned refinement and the guard), `refine_raw`
+    /// (without the guard) or `sem_refine`.
     #[arg(long, value_delimiter = ',', default_value = "sdtri,init")]
     pub methods: Vec<String>,
     /// Refinement model for `refine` (default: the committed model).
@@ -453,24 +456,38 @@ pub enum SigmaUse {
     Given,
 }
 
-/// Parses a method name.
+/// Parses a method name: `sdtri`, `init`, `init_N`, `init_tri` or `init_tri_N` (N vertices,
+/// a square; `--grid` per side without N).
 pub fn parse_method(name: &str, grid: usize) -> Result<Method> {
+    let side = |count: &str| -> Result<usize> {
+        let v: usize = count
+            .parse()
+            .with_context(|| format!("`{name}`: `{count}` is not a vertex count"))?;
+        let n = (v as f64).sqrt().round() as usize;
+        if n * n != v {
+            bail!("{name}: the vertex count must be a square (576, 1024, 2025)");
+        }
+        Ok(n)
+    };
     Ok(match name {
         "sdtri" => Method::SdTri,
         "init" => Method::Init { grid_n: grid },
-        other => match other
-            .strip_prefix("init_")
-            .and_then(|n| n.parse::<usize>().ok())
-        {
-            Some(v) => {
-                let n = (v as f64).sqrt().round() as usize;
-                if n * n != v {
-                    bail!("init_{v}: the vertex count must be a square (576, 1024, 2025)");
+        "init_tri" => Method::InitTri { grid_n: grid },
+        other => {
+            if let Some(count) = other.strip_prefix("init_tri_") {
+                Method::InitTri {
+                    grid_n: side(count)?,
                 }
-                Method::Init { grid_n: n }
+            } else if let Some(count) = other.strip_prefix("init_") {
+                Method::Init {
+                    grid_n: side(count)?,
+                }
+            } else {
+                bail!(
+                    "unknown method `{other}` (expected sdtri, init, init_N, init_tri or init_tri_N)"
+                )
             }
-            None => bail!("unknown method `{other}` (expected sdtri, init or init_N)"),
-        },
+        }
     })
 }
 
@@ -563,19 +580,14 @@ impl MethodSpec {
                 let Some(r) = refiner else {
                     bail!("refine needs a loaded model");
                 };
-                Pipeline::refining(
-                    Method::Init {
-                        grid_n: r.contract().grid_n,
-                    },
-                    r.clone(),
-                    guard,
-                )?
+                Pipeline::refining(r.contract().init_method(), r.clone(), guard)?
             }
         })
     }
 }
 
-/// Parses `sdtri`, `init`, `init_N`, `refine`, `refine_raw` or `sem_refine`.
+/// Parses `sdtri`, `init`, `init_N`, `init_tri`, `init_tri_N`, `refine`, `refine_raw` or
+/// `sem_refine`.
 pub fn parse_method_spec(name: &str, grid: usize) -> Result<MethodSpec> {
     Ok(match name {
         "refine" => MethodSpec::Refine,
@@ -610,8 +622,8 @@ pub fn worker_method(
                     RefineMode::DefaultModel,
                 ),
             };
-            let n = terrainmesh_refine::read_contract(&bytes)?.grid_n;
-            (Method::Init { grid_n: n }, mode, spec.guard())
+            let init = terrainmesh_refine::read_contract(&bytes)?.init_method();
+            (init, mode, spec.guard())
         }
     })
 }

@@ -10,6 +10,7 @@ use terrainmesh_dataset::layout::Sequence;
 use terrainmesh_dataset::npy::write_npy;
 use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
 use terrainmesh_geometry::refine_input::{CHANNELS, CONTRACT, build_refine_input};
+use terrainmesh_refine::ModelInit;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct ExportArgs {
@@ -33,6 +34,33 @@ pub struct ExportArgs {
     /// (even frames with, odd frames without: one model for both kinds of drone).
     #[arg(long, default_value = "alternate")]
     pub sigma: SigmaExport,
+    /// The initialization the samples' meshes come from, and so the one a model trained
+    /// on them refines (its `terrainmesh.init`): `paper` (the closed form) or
+    /// `triangulation` (the closed form with the SD-tri prior, method `init_tri`).
+    #[arg(long, default_value = "paper")]
+    pub init: InitExport,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum InitExport {
+    Paper,
+    Triangulation,
+}
+
+impl InitExport {
+    fn model_init(self) -> ModelInit {
+        match self {
+            InitExport::Paper => ModelInit::Paper,
+            InitExport::Triangulation => ModelInit::Triangulation,
+        }
+    }
+
+    fn method(self, grid_n: usize) -> Method {
+        match self.model_init() {
+            ModelInit::Paper => Method::Init { grid_n },
+            ModelInit::Triangulation => Method::InitTri { grid_n },
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -55,7 +83,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
     }
     let k = seq.intrinsics;
     let rec = Reconstructor::new();
-    let method = Method::Init { grid_n: a.grid };
+    let method = a.init.method(a.grid);
     let faces: Vec<i32> = rec
         .solver(a.grid, &k)?
         .grid()
@@ -125,6 +153,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
     let meta = json!({
         "contract": CONTRACT,
         "grid_n": a.grid,
+        "init": a.init.model_init().name(),
         "input_size": a.input_size,
         "image_width": k.width,
         "image_height": k.height,

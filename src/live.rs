@@ -217,9 +217,10 @@ impl MergeArgs {
 /// What the reconstruction workers run.
 #[derive(clap::Args, Debug, Clone)]
 pub struct WorkerArgs {
-    /// Mesh method: `refine` (init on the model's grid, then the learned refinement,
-    /// checked by the keypoint guard), `refine_raw` (the same without the guard),
-    /// `init` (32 x 32 grid), `init_N` or `sdtri`.
+    /// Mesh method: `refine` (the init the model was trained on, on its grid, then the
+    /// learned refinement, checked by the keypoint guard), `refine_raw` (the same without
+    /// the guard), `init` (32 x 32 grid), `init_N`, `init_tri` / `init_tri_N` (the same
+    /// with the SD-tri prior) or `sdtri`.
     #[arg(long, default_value = "refine")]
     pub method: String,
     /// Refinement model for `refine` (default: the committed model).

@@ -95,7 +95,7 @@ enum Command {
     /// Offline: render a procedural flight, reconstruct and evaluate every keyframe, write
     /// figures (needs no external data).
     OfflineDemo(demo::DemoArgs),
-    /// Evaluate SD-tri, Init (576/1024/2025 vertices) and Refine on one frame folder
+    /// Evaluate SD-tri, Init (576/1024/2025 vertices), Init-tri (1024) and Refine on one frame folder
     /// (RGB.png, GT_Depth.png, SparseDepth.png[, GT_Semantics.png]).
     EvalFrame {
         dir: PathBuf,

@@ -11,7 +11,7 @@ use terrainmesh_dataset::io::sparse_points;
 use terrainmesh_dataset::layout::Sequence;
 use terrainmesh_dataset::npy::read_npy;
 use terrainmesh_geometry::metrics::{EvalSettings, GroundTruthSamples, evaluate_mesh};
-use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
+use terrainmesh_geometry::reconstruct::Reconstructor;
 use terrainmesh_refine::{BackendConfig, OnnxModel, Refiner};
 
 fn fixture(name: &str) -> PathBuf {
@@ -85,7 +85,7 @@ fn refinement_improves_on_init_on_an_unseen_procedural_scene() {
         let points = sparse_points(&seq.sparse(i, 1000).expect("sparse"));
         let gts = GroundTruthSamples::new(&k, &gt, &s).expect("samples");
         let init = rec
-            .run(Method::Init { grid_n: 32 }, &k, &points)
+            .run(refiner.contract().init_method(), &k, &points)
             .expect("init");
         let refined = refiner
             .refine_mesh(&k, &rgb, &init, &points, None)
@@ -132,8 +132,8 @@ fn refinement_is_scale_equivariant_end_to_end() {
     render(&seq_dir, "5", "2", "sfm", Some("300"));
     let seq = Sequence::open(&seq_dir, None).expect("sequence");
     let refiner = Arc::new(Refiner::default_model(BackendConfig::default()).expect("model"));
-    let pipeline =
-        Pipeline::refining(Method::Init { grid_n: 32 }, refiner, None).expect("pipeline");
+    let init_method = refiner.contract().init_method();
+    let pipeline = Pipeline::refining(init_method, refiner, None).expect("pipeline");
     for i in 0..seq.frames.len() {
         let (points, sigma) = seq.keypoints(i, 1000, true).expect("keypoints");
         let keyframe = |factor: f64, with_sigma: bool| {
@@ -168,7 +168,7 @@ fn refinement_is_scale_equivariant_end_to_end() {
                 );
                 assert!(worst < 1e-4, "refinement is not scale-equivariant: {worst}");
             }
-            let init = Pipeline::standard(Method::Init { grid_n: 32 })
+            let init = Pipeline::standard(init_method)
                 .run(&keyframe(1.0, with_sigma))
                 .expect("init");
             for (a, b) in base.mesh.vertices.iter().zip(&init.mesh.vertices) {
@@ -202,7 +202,7 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
         None,
     );
     let refiner = Arc::new(Refiner::default_model(BackendConfig::default()).expect("model"));
-    let m = Method::Init { grid_n: 32 };
+    let m = refiner.contract().init_method();
     let init = Pipeline::standard(m).run(&kf).expect("init");
     let reject = RefineGuard {
         max_ratio: 0.0,
@@ -219,7 +219,7 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
         .expect("pipeline")
         .run(&kf)
         .expect("run");
-    assert_eq!(out.method, "init_1024_fallback");
+    assert_eq!(out.method, format!("{}_fallback", m.name()));
     assert_eq!(out.mesh.vertices, init.mesh.vertices);
     let d = out.guard.expect("decision");
     assert!(!d.accepted && d.init.median_rel > 0.0 && d.refined.median_rel > 0.0);
@@ -271,7 +271,7 @@ fn sem_refine_labels_the_refined_mesh_and_applies_its_offsets_but_not_to_a_fallb
         segmenter.has_sem_refine(),
         "the committed segmenter has the stage"
     );
-    let m = Method::Init { grid_n: 32 };
+    let m = refiner.contract().init_method();
     let run = |guard: RefineGuard, semantics: Semantics| {
         Pipeline::refining(m, refiner.clone(), Some(guard))
             .expect("pipeline")
@@ -346,7 +346,7 @@ fn sem_refine_labels_the_refined_mesh_and_applies_its_offsets_but_not_to_a_fallb
     // On the guard's fallback the stage labels but does not move.
     let geo_fallback = run(reject, Semantics::Sampled);
     let sem_fallback = run(reject, Semantics::SemRefine);
-    assert_eq!(sem_fallback.method, "init_1024_fallback");
+    assert_eq!(sem_fallback.method, format!("{}_fallback", m.name()));
     assert_eq!(sem_fallback.mesh.vertices, geo_fallback.mesh.vertices);
     assert!(sem_fallback.mesh.class_scores.is_some());
     let _ = std::fs::remove_dir_all(&dir);

@@ -360,14 +360,12 @@ async fn two_drones_two_workers_one_map_and_one_worker_gives_the_same_bytes() {
         .expect("committed model");
     // The keypoint guard may keep the initialized mesh of a frame; it says so in the
     // method and counts it in /metrics.
+    let fallback = format!("{}_fallback", model.init_method().name());
     let mut fallbacks = 0;
     for f in frames {
         let method = f["method"].as_str().expect("method");
-        assert!(
-            method == "refine_1024" || method == "init_1024_fallback",
-            "{f}"
-        );
-        fallbacks += (method == "init_1024_fallback") as u64;
+        assert!(method == "refine_1024" || method == fallback, "{f}");
+        fallbacks += (method == fallback) as u64;
         assert_eq!(f["model_id"].as_str(), Some(model.model_id.as_str()), "{f}");
     }
     assert!(

@@ -2,8 +2,10 @@
 # The held-out evaluation of the refinement: every test flight rendered by make_data.sh
 # (areas never trained on: procedural scene 3 and the test strips of Autzen, France,
 # Delft and Sevilla; altitudes 35/70/100/150 m; nadir and 15 degrees tilt; noise none,
-# SLAM and SfM-like; 1000 points) through the workers' pipeline: init, refine (with the
-# keypoint guard, what the workers ship) and refine_raw (the network alone).
+# SLAM and SfM-like; 1000 points) through the workers' pipeline: SD-tri, init (the
+# paper's closed form), init_tri (the same with the SD-tri prior: what the committed model
+# refines), refine (with the keypoint guard, what the workers ship) and refine_raw (the
+# network alone). Gains are over the paper's init unless a line says otherwise.
 #
 #   bash training/eval_tables.sh                 # keyframes without sigmas
 #   SIGMA=given bash training/eval_tables.sh     # keyframes with their reported sigmas
@@ -40,7 +42,7 @@ run_one() {
   local seq=$1 json="$OUT/test-${name#*-}.json" model=() guard=()
   [ -n "${MODEL:-}" ] && model=(--model "$MODEL")
   [ -n "${GUARD_ARGS:-}" ] && read -r -a guard <<< "$GUARD_ARGS"
-  [ -f "$json" ] || "$TM" eval --dataset "$seq" --methods sdtri,init,refine,refine_raw --points "$POINTS" \
+  [ -f "$json" ] || "$TM" eval --dataset "$seq" --methods sdtri,init,init_tri,refine,refine_raw --points "$POINTS" \
     --sigma "$SIGMA" --image "$IMAGE" --segmenter none "${model[@]}" "${guard[@]}" --json "$json" \
     > /dev/null 2>&1 || echo "failed: $seq" >&2
 }
@@ -67,6 +69,10 @@ print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 # l3 gains, noiseless l2 gains, rows worse than init.
 stats = {key: ([], [], [], []) for key in ("refine_1024", "refine_raw_1024")}
 vs_sd = {True: [], False: []}  # refine's l2 gain over SD-tri, noiseless / noisy rows
+# init_tri's l2 gain over the paper's init, and refine's over init_tri (the init the
+# committed model refines), noiseless / noisy rows; absent from JSONs made before init_tri.
+tri_vs_init = {True: [], False: []}
+vs_tri = {True: [], False: []}
 for area, alt, tilt, noise, r in rows:
     i, f, w = r["init_1024"], r["refine_1024"], r["refine_raw_1024"]
     sd = r.get("sdtri", {}).get("l1_m", float("nan"))
@@ -76,6 +82,10 @@ for area, alt, tilt, noise, r in rows:
           f"{sum(anchored) / max(len(anchored), 1):.0f} | {g(i['l1_m'], w['l1_m']):+.1f} % | {g(i['chamfer_m2'], w['chamfer_m2']):+.1f} % |")
     label = f"{area} {alt} m {tilt} deg {noise}"
     vs_sd[noise == "none"].append((g(sd, f["l1_m"]), label))
+    if "init_tri_1024" in r:
+        t = r["init_tri_1024"]["l1_m"]
+        tri_vs_init[noise == "none"].append((g(i["l1_m"], t), label))
+        vs_tri[noise == "none"].append((g(t, f["l1_m"]), label))
     for key, (noisy2, noisy3, clean2, lose) in stats.items():
         m = r[key]
         g2, g3 = g(i["l1_m"], m["l1_m"]), g(i["chamfer_m2"], m["chamfer_m2"])
@@ -102,6 +112,12 @@ for clean, name in ((True, "noiseless"), (False, "noisy")):
     if v:
         print(f"refine vs SD-tri, {name} rows ({len(v)}): mean gain l2 {mean(v):+.1f} % (worst {min(v)[0]:+.1f} %, {min(v)[1]}); "
               f"rows worse than SD-tri: {sum(1 for x, _ in v if x < 0)}")
+for table, what in ((tri_vs_init, "init_tri vs init (paper)"), (vs_tri, "refine vs init_tri")):
+    for clean, name in ((True, "noiseless"), (False, "noisy")):
+        v = table[clean]
+        if v:
+            print(f"{what}, {name} rows ({len(v)}): mean gain l2 {mean(v):+.1f} % (worst {min(v)[0]:+.1f} %, {min(v)[1]}); "
+                  f"rows worse: {sum(1 for x, _ in v if x < 0)}")
 PY
 # The committed figure only for the committed model in the default place; another model's
 # or folder's figure goes beside its JSON.

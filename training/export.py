@@ -85,6 +85,22 @@ def ort_vs_torch(path, reference, batches):
     return worst
 
 
+def machine():
+    """The machine this export ran on, in words (the training ran on it too, unless the
+    manifest's command says otherwise)."""
+    import os
+    import platform
+    name = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{os.cpu_count()}-core {name}, CPU only"
+
+
 def fixture_inputs(fixture):
     return tuple(torch.from_numpy(np.load(fixture / f)) for f in ("inputs.npy", "vertices.npy", "camera.npy"))
 
@@ -117,6 +133,19 @@ def reexport(a):
     print(f"read-back PyTorch vs the fixture's stored outputs: max {drift:.2e}")
     if drift > 1e-6 or (fixture / "model_id.txt").read_text().strip() != meta["terrainmesh.model_id"]:
         raise SystemExit(f"{fixture} does not belong to {src}: re-export from the checkpoint instead")
+    old_id = meta["terrainmesh.model_id"]
+    retagged = a.init is not None and a.init != meta.get("terrainmesh.init", "paper")
+    if retagged:
+        if a.model_version is None:
+            raise SystemExit("--init on --from-onnx changes what the model does: give it a new --model-version")
+        # terrainmesh-refine-<version>-w.. -e.. -<date>: the version moves, the rest is the weights'.
+        prefix = "terrainmesh-refine-"
+        rest = old_id[len(prefix):].split("-", 1)
+        if not old_id.startswith(prefix) or len(rest) != 2:
+            raise SystemExit(f"model id {old_id}: not terrainmesh-refine-<version>-...")
+        meta["terrainmesh.init"] = a.init
+        meta["terrainmesh.model_id"] = f"{prefix}{a.model_version}-{rest[1]}"
+    model_id = meta["terrainmesh.model_id"]
     old_worst = ort_vs_torch(src, reference, [example])
     out = Path(a.out)
     tmp = out.with_suffix(".tmp.onnx")
@@ -143,6 +172,17 @@ def reexport(a):
     tmp.replace(out)
     manifest_path = out.parent / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
+    if retagged:
+        # Same weights, another init: the fixture's outputs stay valid (the network is the
+        # same function), so only its model id moves with the model's.
+        (fixture / "model_id.txt").write_text(model_id + "\n")
+        manifest.setdefault("retagged_from", old_id)
+        manifest.update({
+            "model_id": model_id,
+            "init": meta["terrainmesh.init"],
+            "init_note": f"the weights of {old_id} (trained on the paper's init), refining the "
+                         f"{meta['terrainmesh.init']} init: training/README.md",
+        })
     manifest.update({
         "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
         "bytes": out.stat().st_size,
@@ -154,16 +194,21 @@ def reexport(a):
     # the file the checkpoint's export wrote, kept through any number of re-exports
     manifest.setdefault("checkpoint_export_sha256", src_sha)
     manifest_path.write_text(json.dumps(manifest, indent=1) + "\n")
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB), model id {meta['terrainmesh.model_id']} (re-exported)")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB), model id {model_id} (re-exported"
+          + (f" from {old_id} with the {a.init} init)" if retagged else ")"))
 
 
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--run", default="training/runs/default")
     p.add_argument("--checkpoint", default="best.pt")
-    p.add_argument("--model-version", default="v3",
-                   help="the version in the model id (v3: contract terrainmesh-refine/3's first "
-                        "weights; v4: the fine-tune on real texture)")
+    p.add_argument("--model-version", default=None,
+                   help="the version in the model id (default v3: contract terrainmesh-refine/3's "
+                        "first weights; v3tri: v3's weights refining the triangulation init)")
+    p.add_argument("--init", choices=("paper", "triangulation"), default=None,
+                   help="with --from-onnx: the initialization the re-exported model refines "
+                        "(metadata terrainmesh.init; a change needs a new --model-version). "
+                        "A checkpoint's export takes its training data's init")
     p.add_argument("--out", default="services/refine/model/terrainmesh-refine.onnx")
     p.add_argument("--fixture", default="services/refine/tests/fixtures/procedural",
                    help="export folder (from make_fixture.sh) to write PyTorch outputs into")
@@ -177,6 +222,8 @@ def main():
         a.command = a.command or f"training/export.py --from-onnx {a.from_onnx}"
         return reexport(a)
     a.command = a.command or "bash training/train.sh"
+    if a.init is not None:
+        raise SystemExit("--init is for --from-onnx: a checkpoint's export takes its training data's init")
     run = Path(a.run)
     ck = torch.load(run / a.checkpoint, weights_only=False)
     args = ck["args"]
@@ -197,13 +244,14 @@ def main():
     # a run selected by another measure exports that epoch's checkpoint).
     best = ck["state"]["history"][epoch - 1]
     size_tag = "" if s == 256 else f"-s{s}"
-    model_id = f"terrainmesh-refine-{a.model_version}-w{args['width']}{size_tag}-e{best['epoch']}-{stamp}"
+    model_id = f"terrainmesh-refine-{a.model_version or 'v3'}-w{args['width']}{size_tag}-e{best['epoch']}-{stamp}"
     m = onnx.load(str(out))
     props = {
         "terrainmesh.contract": CONTRACT,
         "terrainmesh.model_id": model_id,
         "terrainmesh.grid_n": str(n),
         "terrainmesh.input_size": str(s),
+        "terrainmesh.init": meta.get("init", "paper"),
         "terrainmesh.stages": str(args["stages"]),
         "terrainmesh.backbone": f"ResNet-18 layout, width {args['width']}, "
         + (f"warm-started from {ck['warm_start']}" if ck.get("warm_start") else "trained from scratch"),
@@ -249,6 +297,7 @@ def main():
         "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
         "bytes": out.stat().st_size,
         "contract": CONTRACT,
+        "init": meta.get("init", "paper"),
         "command": a.command,
         "train_args": args,
         "seed": args["seed"],
@@ -256,7 +305,7 @@ def main():
         "epochs_trained": epoch,
         "selected_epoch": best["epoch"],
         "training_minutes": round(ck["state"]["elapsed_s"] / 60, 1),
-        "machine": "2-core Intel Xeon dev machine, CPU only",
+        "machine": machine(),
         "torch": torch.__version__,
         "data": {
             "train": ck["train_sources"],

@@ -32,6 +32,18 @@ TEST_FRAMES=${TEST_FRAMES:-6}
 # flights stay under $OUT/flights); an export of another size than INPUT_SIZE is redone.
 INPUT_SIZE=${INPUT_SIZE:-256}
 EXPORTS=${TRAINING_EXPORTS:-$OUT}
+# The initialization the exported meshes come from (export-training --init): `paper` (the
+# committed v3 model's) or `triangulation` (init_tri, the v5 model's), each in its own
+# folder: INIT=triangulation TRAINING_EXPORTS=training/data-tri. An export made with
+# another init than INIT is redone.
+INIT=${INIT:-paper}
+current_export() {
+  # The export at $1 exists with this input size and init (exports without an init key
+  # were made with the paper's).
+  local meta=$1/meta.json
+  [ -f "$meta" ] && grep -q "\"input_size\": $INPUT_SIZE," "$meta" || return 1
+  if grep -q '"init":' "$meta"; then grep -q "\"init\": \"$INIT\"" "$meta"; else [ "$INIT" = paper ]; fi
+}
 # TEST_FLIGHTS=0 renders only what training needs (train/ and val/); the test and harm
 # lanes can follow in a second run while the training runs.
 TEST_FLIGHTS=${TEST_FLIGHTS:-1}
@@ -53,12 +65,11 @@ render() {
 }
 export_split() {
   local split=$1 name=$2 points=$3
-  local meta="$EXPORTS/$split/$name/meta.json"
-  # An export of another input size is made again.
-  if [ ! -f "$meta" ] || ! grep -q "\"input_size\": $INPUT_SIZE," "$meta"; then
+  # An export of another input size or init is made again.
+  if ! current_export "$EXPORTS/$split/$name"; then
     rm -rf "$EXPORTS/$split/$name"
     "$TM" dataset export-training --dataset "$OUT/flights/$name" --out "$EXPORTS/$split/$name" \
-      --points "$points" --sigma alternate --input-size "$INPUT_SIZE" > /dev/null
+      --points "$points" --sigma alternate --input-size "$INPUT_SIZE" --init "$INIT" > /dev/null
     echo "exported $split/$name"
   fi
 }
@@ -202,12 +213,11 @@ if have "$DATA/brighton/model.laz"; then
     training/.venv/bin/python training/brighton_photos.py --out "$OUT/brighton-photos"
   fi
   for noise in none real; do
-    meta="$EXPORTS/train-extra/brighton-photos-$noise/meta.json"
-    if [ ! -f "$meta" ] || ! grep -q "\"input_size\": $INPUT_SIZE," "$meta"; then
+    if ! current_export "$EXPORTS/train-extra/brighton-photos-$noise"; then
       rm -rf "$EXPORTS/train-extra/brighton-photos-$noise"
       "$TM" dataset export-training --dataset "$OUT/brighton-photos/train-$noise" \
         --out "$EXPORTS/train-extra/brighton-photos-$noise" --points 1000 --sigma none \
-        --input-size "$INPUT_SIZE" > /dev/null
+        --input-size "$INPUT_SIZE" --init "$INIT" > /dev/null
       echo "exported train-extra/brighton-photos-$noise"
     fi
   done

@@ -357,9 +357,13 @@ def export(a, net, run, val, history, refiner):
         fx = [torch.from_numpy(np.load(fixture / f)) for f in ("inputs.npy", "vertices.npy", "camera.npy")]
         with torch.no_grad():
             # The stage's vertex input: the refinement network's output on the fixture,
-            # as in a worker (the fixture's init vertices plus PyTorch's offsets).
-            refined = fx[1] + torch.from_numpy(np.load(fixture / "offsets_torch.npy"))
+            # as in a worker (the fixture's init vertices plus PyTorch's offsets), kept
+            # beside the outputs so the Rust test gives tract the same input even after
+            # another refinement model rewrites offsets_torch.npy.
+            offsets = np.load(fixture / "offsets_torch.npy")
+            refined = fx[1] + torch.from_numpy(offsets)
             logits2d, vlogits, offs = net(fx[0], refined, fx[2])
+        np.save(fixture / "sem_input_offsets_torch.npy", offsets)
         np.save(fixture / "segment_logits_torch.npy", logits2d.numpy().astype(np.float32))
         np.save(fixture / "sem_vertex_logits_torch.npy", vlogits.numpy().astype(np.float32))
         np.save(fixture / "sem_vertex_offsets_torch.npy", offs.numpy().astype(np.float32))

@@ -30,9 +30,17 @@ def downsample_depth(depth_cm, factor):
 
 def export_dirs(roots):
     """The export folders under `roots` (one folder or a list), in the order ExportSet
-    loads them: each root's folders sorted by name, roots in the order given."""
+    loads them: each root's folders sorted by name, roots in the order given. A root that
+    is itself an export (it holds meta.json) is taken as it is; a root with no export in
+    it is an error, never skipped."""
     roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
-    return [d for r in roots for d in sorted(p.parent for p in Path(r).glob("*/meta.json"))]
+    out = []
+    for r in map(Path, roots):
+        found = [r] if (r / "meta.json").is_file() else sorted(p.parent for p in r.glob("*/meta.json"))
+        if not found:
+            raise FileNotFoundError(f"no exports in or under {r}: run training/make_data.sh")
+        out += found
+    return out
 
 
 class ExportSet:
@@ -50,7 +58,9 @@ class ExportSet:
             meta = json.loads((d / "meta.json").read_text())
             if self.meta is None:
                 self.meta = meta
-            for key in ("contract", "grid_n", "input_size", "image_width", "image_height"):
+            # Exports older than the `init` key were all made with the paper's init.
+            meta.setdefault("init", "paper")
+            for key in ("contract", "grid_n", "init", "input_size", "image_width", "image_height"):
                 if meta[key] != self.meta[key]:
                     raise ValueError(f"{d}: {key} {meta[key]} differs from {self.meta[key]}")
             inputs.append(np.load(d / "inputs.npy", mmap_mode="r"))

@@ -147,6 +147,8 @@ pub struct InitSolver {
     ltl_values: Vec<f64>,
     /// Per face, the value slots of its 3x3 block, `[p][q]` for row = max, col = min.
     face_slots: Vec<[[usize; 3]; 3]>,
+    /// Per vertex, the value slot of its diagonal entry.
+    diagonal_slots: Vec<usize>,
     symbolic: Arc<SymbolicCholesky<usize>>,
     rays: Vec<Vector3<f64>>,
     /// Buffers reused across solves (a solver shared between threads allocates its own
@@ -250,6 +252,18 @@ impl InitSolver {
         )
         .map_err(|e| GeometryError::Solver(format!("{e:?}")))?;
         let rays = grid.rays(&intrinsics);
+        // Every grid vertex is a corner of some face, so each gets its diagonal slot.
+        let mut diagonal_slots = vec![usize::MAX; nv];
+        for (face, slots) in grid.faces.iter().zip(&face_slots) {
+            for a in 0..3 {
+                diagonal_slots[face[a] as usize] = slots[a][a];
+            }
+        }
+        if diagonal_slots.contains(&usize::MAX) {
+            return Err(GeometryError::Solver(
+                "a grid vertex belongs to no face".into(),
+            ));
+        }
         Ok(Self {
             grid,
             intrinsics,
@@ -257,6 +271,7 @@ impl InitSolver {
             pattern,
             ltl_values,
             face_slots,
+            diagonal_slots,
             symbolic: Arc::new(symbolic),
             rays,
             workspace: Arc::new(Mutex::new(None)),
@@ -318,7 +333,55 @@ impl InitSolver {
         points: &[SparsePoint],
         weights: Option<&[f64]>,
     ) -> Result<InitResult, GeometryError> {
+        self.solve_with_prior(points, weights, None)
+    }
+
+    /// [`InitSolver::solve_weighted`] with a per-vertex prior on the inverse depth: the
+    /// system gains a row `sqrt(prior_weight) (lambda_i - prior_i)` for every vertex
+    /// whose prior is `Some` (1/m), on the same sparsity pattern. A prior weight far above
+    /// one pins those vertices and the Laplacian carries them on smoothly to the vertices
+    /// without a prior. Errors when the prior has not one entry per vertex, or an entry
+    /// or the weight is not finite and > 0.
+    pub fn solve_anchored(
+        &self,
+        points: &[SparsePoint],
+        weights: Option<&[f64]>,
+        prior_inverse_depth_per_m: &[Option<f64>],
+        prior_weight: f64,
+    ) -> Result<InitResult, GeometryError> {
+        self.solve_with_prior(
+            points,
+            weights,
+            Some((prior_inverse_depth_per_m, prior_weight)),
+        )
+    }
+
+    fn solve_with_prior(
+        &self,
+        points: &[SparsePoint],
+        weights: Option<&[f64]>,
+        prior: Option<(&[Option<f64>], f64)>,
+    ) -> Result<InitResult, GeometryError> {
         Self::validate_points(&self.intrinsics, points)?;
+        if let Some((values, weight)) = prior {
+            if values.len() != self.grid.vertex_count() {
+                return Err(GeometryError::Mismatch(
+                    "vertex prior",
+                    format!(
+                        "{} priors for {} vertices",
+                        values.len(),
+                        self.grid.vertex_count()
+                    ),
+                ));
+            }
+            let bad = |x: f64| !(x.is_finite() && x > 0.0);
+            if bad(weight) || values.iter().flatten().any(|x| bad(*x)) {
+                return Err(GeometryError::Mismatch(
+                    "vertex prior",
+                    format!("weight {weight}: the weight and every prior must be finite and > 0"),
+                ));
+            }
+        }
         if let Some(w) = weights
             && (w.len() != points.len() || w.iter().any(|x| !(x.is_finite() && *x > 0.0)))
         {
@@ -350,6 +413,16 @@ impl InitSolver {
                     if loc.vertices[a] >= loc.vertices[b] {
                         values[slots[a][b]] += row_weight * loc.weights[a] * loc.weights[b];
                     }
+                }
+            }
+        }
+        if let Some((priors, prior_weight)) = prior {
+            for (vertex, prior_rho) in priors.iter().enumerate() {
+                if let Some(rho) = prior_rho {
+                    values[self.diagonal_slots[vertex]] += prior_weight;
+                    rhs[(vertex, 0)] += prior_weight * rho;
+                    min_rho = min_rho.min(*rho);
+                    max_rho = max_rho.max(*rho);
                 }
             }
         }
@@ -507,6 +580,48 @@ mod tests {
         assert!(solver.solve_weighted(&pts, Some(&ones[1..])).is_err());
     }
 
+    /// The stacked system `[B; sqrt(w) L_n] lambda = [rho; 0]` as dense matrices, with
+    /// barycentric weights found independently (the 2x2 solve in the containing triangle,
+    /// by brute-force search over all faces).
+    fn dense_stacked(grid: &GridMesh, pts: &[SparsePoint]) -> (DMatrix<f64>, DVector<f64>) {
+        let (count, nv) = (pts.len(), grid.vertex_count());
+        let scale = 0.5 * count as f64 / nv as f64;
+        let mut a = DMatrix::<f64>::zeros(count + nv, nv);
+        let mut b = DVector::<f64>::zeros(count + nv);
+        for (r, p) in pts.iter().enumerate() {
+            let mut found = false;
+            for f in &grid.faces {
+                let [p0, p1, p2] = f.map(|i| grid.pixels[i as usize]);
+                let det = (p1[0] - p0[0]) * (p2[1] - p0[1]) - (p2[0] - p0[0]) * (p1[1] - p0[1]);
+                let l1 = ((p.u - p0[0]) * (p2[1] - p0[1]) - (p2[0] - p0[0]) * (p.v - p0[1])) / det;
+                let l2 = ((p1[0] - p0[0]) * (p.v - p0[1]) - (p.u - p0[0]) * (p1[1] - p0[1])) / det;
+                let l0 = 1.0 - l1 - l2;
+                if l0 >= -1e-12 && l1 >= -1e-12 && l2 >= -1e-12 {
+                    a[(r, f[0] as usize)] = l0;
+                    a[(r, f[1] as usize)] = l1;
+                    a[(r, f[2] as usize)] = l2;
+                    found = true;
+                    break;
+                }
+            }
+            assert!(found);
+            b[r] = 1.0 / p.depth_m;
+        }
+        for (i, row) in grid.laplacian_rows().iter().enumerate() {
+            for &(j, v) in row {
+                a[(count + i, j)] = scale * v;
+            }
+        }
+        (a, b)
+    }
+
+    fn assert_close(got: &[f64], reference: &DVector<f64>, what: &str) {
+        for (i, g) in got.iter().enumerate() {
+            let rel = (g - reference[i]).abs() / reference[i].abs();
+            assert!(rel < 1e-8, "{what} vertex {i}: {g} vs {}", reference[i]);
+        }
+    }
+
     /// Independent reference: a dense least-squares solve of the stacked system
     /// `[B; sqrt(w) L_n] lambda = [rho; 0]` by SVD.
     #[test]
@@ -517,49 +632,87 @@ mod tests {
             let solver = InitSolver::new(grid.clone(), k).expect("solver");
             let pts = random_points(&k, count, n as u64);
             let got = solver.solve(&pts).expect("solve");
+            let (a, b) = dense_stacked(&grid, &pts);
+            let reference = a.svd(true, true).solve(&b, 1e-14).expect("svd solve");
+            assert_close(&got.inverse_depth_per_m, &reference, &format!("n {n}"));
+        }
+    }
+
+    /// The vertex prior is one more row per anchored vertex, `sqrt(mu) (lambda_i -
+    /// prior_i)`: the same dense reference with those rows appended. No prior at all is
+    /// the plain solve, to the bit; a huge prior weight pins the anchored vertices.
+    #[test]
+    fn anchored_solve_matches_dense_stacked_least_squares() {
+        let k = Intrinsics::square(64, 64.0);
+        // Enough points that nothing is clamped (the dense reference does not clamp).
+        for (n, count, mu) in [(6usize, 40usize, 1.0), (9, 120, 0.3), (5, 200, 7.0)] {
+            let grid = GridMesh::new(n, 64, 64).expect("grid");
+            let solver = InitSolver::new(grid.clone(), k).expect("solver");
+            let pts = random_points(&k, count, 100 + n as u64);
             let nv = n * n;
-            let scale = 0.5 * count as f64 / nv as f64;
-            let mut a = DMatrix::<f64>::zeros(count + nv, nv);
-            let mut b = DVector::<f64>::zeros(count + nv);
-            for (r, p) in pts.iter().enumerate() {
-                // Barycentric weights computed independently: solve the 2x2 system in the
-                // containing triangle by brute-force search over all faces.
-                let mut found = false;
-                for f in &grid.faces {
-                    let [p0, p1, p2] = f.map(|i| grid.pixels[i as usize]);
-                    let det = (p1[0] - p0[0]) * (p2[1] - p0[1]) - (p2[0] - p0[0]) * (p1[1] - p0[1]);
-                    let l1 =
-                        ((p.u - p0[0]) * (p2[1] - p0[1]) - (p2[0] - p0[0]) * (p.v - p0[1])) / det;
-                    let l2 =
-                        ((p1[0] - p0[0]) * (p.v - p0[1]) - (p.u - p0[0]) * (p1[1] - p0[1])) / det;
-                    let l0 = 1.0 - l1 - l2;
-                    if l0 >= -1e-12 && l1 >= -1e-12 && l2 >= -1e-12 {
-                        a[(r, f[0] as usize)] = l0;
-                        a[(r, f[1] as usize)] = l1;
-                        a[(r, f[2] as usize)] = l2;
-                        found = true;
-                        break;
-                    }
-                }
-                assert!(found);
-                b[r] = 1.0 / p.depth_m;
-            }
-            for (i, row) in grid.laplacian_rows().iter().enumerate() {
-                for &(j, v) in row {
-                    a[(count + i, j)] = scale * v;
-                }
+            // Every third vertex anchored, to inverse depths of 1/20 .. 1/60 m.
+            let prior: Vec<Option<f64>> = (0..nv)
+                .map(|i| (i % 3 == 0).then(|| 1.0 / (20.0 + (i * 7 % 41) as f64)))
+                .collect();
+            let got = solver
+                .solve_anchored(&pts, None, &prior, mu)
+                .expect("solve");
+            assert_eq!(got.clamped, 0);
+            let (a, b) = dense_stacked(&grid, &pts);
+            let anchored: Vec<(usize, f64)> = prior
+                .iter()
+                .enumerate()
+                .filter_map(|(i, p)| p.map(|rho| (i, rho)))
+                .collect();
+            let rows = a.nrows();
+            let mut a = a.resize_vertically(rows + anchored.len(), 0.0);
+            let mut b = b.resize_vertically(rows + anchored.len(), 0.0);
+            for (r, (i, rho)) in anchored.iter().enumerate() {
+                a[(rows + r, *i)] = mu.sqrt();
+                b[rows + r] = mu.sqrt() * rho;
             }
             let reference = a.svd(true, true).solve(&b, 1e-14).expect("svd solve");
-            for i in 0..nv {
-                let rel = (got.inverse_depth_per_m[i] - reference[i]).abs() / reference[i].abs();
-                assert!(
-                    rel < 1e-8,
-                    "n {n} vertex {i}: {} vs {}",
-                    got.inverse_depth_per_m[i],
-                    reference[i]
-                );
+            assert_close(
+                &got.inverse_depth_per_m,
+                &reference,
+                &format!("n {n} mu {mu}"),
+            );
+            let none = solver
+                .solve_anchored(&pts, None, &vec![None; nv], mu)
+                .expect("solve");
+            let plain = solver.solve(&pts).expect("solve");
+            assert_eq!(none.inverse_depth_per_m, plain.inverse_depth_per_m);
+            let pinned = solver
+                .solve_anchored(&pts, None, &prior, 1e9)
+                .expect("solve");
+            for (i, rho) in &anchored {
+                let rel = (pinned.inverse_depth_per_m[*i] - rho).abs() / rho;
+                assert!(rel < 1e-6, "vertex {i} not pinned: {rel}");
             }
         }
+    }
+
+    #[test]
+    fn anchored_solve_rejects_a_bad_prior() {
+        let k = Intrinsics::square(64, 64.0);
+        let solver = InitSolver::new(GridMesh::new(4, 64, 64).expect("grid"), k).expect("solver");
+        let pts = random_points(&k, 30, 5);
+        let good = vec![Some(0.05); 16];
+        assert!(solver.solve_anchored(&pts, None, &good, 1.0).is_ok());
+        let err = |prior: &[Option<f64>], mu: f64| {
+            solver
+                .solve_anchored(&pts, None, prior, mu)
+                .expect_err("must fail")
+                .to_string()
+        };
+        assert!(err(&good[1..], 1.0).contains("15 priors for 16 vertices"));
+        assert!(err(&good, 0.0).contains("weight 0"));
+        assert!(err(&good, f64::NAN).contains("weight NaN"));
+        let mut bad = good.clone();
+        bad[3] = Some(-0.1);
+        assert!(err(&bad, 1.0).contains("must be finite and > 0"));
+        bad[3] = Some(f64::INFINITY);
+        assert!(err(&bad, 1.0).contains("must be finite and > 0"));
     }
 
     #[test]

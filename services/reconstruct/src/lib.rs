@@ -82,7 +82,9 @@ impl<M: OnnxModel> ModelMode<M> {
 pub struct ReconstructConfig {
     /// Stable id (default: the zenoh session id).
     pub worker_id: Option<String>,
-    /// Mesh method of the pipeline's init stage.
+    /// Mesh method of the pipeline's init stage when no model refines. A refining
+    /// worker runs the initialization its model was trained on (the model's
+    /// `terrainmesh.init`, [`terrainmesh_refine::ModelContract::init_method`]).
     pub method: Method,
     /// Learned refinement after the init stage (on by default, with the committed model).
     pub refine: RefineMode,
@@ -154,10 +156,13 @@ pub async fn run(
             .await
             .map_err(|e| ReconstructError::Model(format!("loading thread: {e}")))?
             .map_err(|e: ReconstructError| e)?;
+    let init_method = refiner
+        .as_ref()
+        .map_or(config.method, |r| r.contract().init_method());
     let pipeline = match &refiner {
-        Some(r) => Pipeline::refining(config.method, r.clone(), config.guard)
+        Some(r) => Pipeline::refining(init_method, r.clone(), config.guard)
             .map_err(|e| ReconstructError::Model(e.to_string()))?,
-        None => Pipeline::standard(config.method),
+        None => Pipeline::standard(init_method),
     };
     let pipeline = Arc::new(match &segmenter {
         Some(s) => pipeline
@@ -179,7 +184,7 @@ pub async fn run(
     config
         .started
         .store(true, std::sync::atomic::Ordering::SeqCst);
-    info!(worker = %worker_id, method = %config.method.name(), model = model_id.as_deref().unwrap_or("none"), segmenter = segmenter_id.as_deref().unwrap_or("none"), "reconstruction worker ready");
+    info!(worker = %worker_id, method = %init_method.name(), model = model_id.as_deref().unwrap_or("none"), segmenter = segmenter_id.as_deref().unwrap_or("none"), "reconstruction worker ready");
     let permits = Arc::new(Semaphore::new(config.concurrency.max(1)));
     let mut running = tokio::task::JoinSet::new();
     loop {

@@ -102,7 +102,8 @@ impl FrameContext<'_> {
 pub struct PipelineOutput {
     pub mesh: TriMesh,
     pub grid_n: u32,
-    /// `init_N`, `sdtri`, `refine_N`, or `init_N_fallback` when the guard rejected the
+    /// `init_N`, `init_tri_N`, `sdtri`, `refine_N`, or `init_N_fallback` /
+    /// `init_tri_N_fallback` when the guard rejected the
     /// refinement and kept the initialized mesh.
     pub method: String,
     pub model_id: String,
@@ -170,10 +171,7 @@ impl Stage for Initialize {
                 kf.sigma_m.as_deref(),
             )
             .map_err(err)?;
-        ctx.grid_n = match self.method {
-            Method::SdTri => 0,
-            Method::Init { grid_n } => grid_n as u32,
-        };
+        ctx.grid_n = self.method.grid_n().map_or(0, |n| n as u32);
         ctx.method = self.method.name();
         ctx.mesh = Some(mesh);
         Ok(())
@@ -252,7 +250,8 @@ impl Stage for Refine {
                 refined_median_rel = decision.refined.median_rel,
                 "refinement contradicts the keypoints: keeping the initialized mesh"
             );
-            ctx.method = format!("init_{}_fallback", n * n);
+            // The init stage's name (`init_N` or `init_tri_N`): that is the mesh shipped.
+            ctx.method = format!("{}_fallback", ctx.method);
         }
         ctx.guard = Some(decision);
         ctx.mesh = Some(shipped);
@@ -418,14 +417,14 @@ impl Pipeline {
         refiner: Arc<Refiner>,
         guard: Option<RefineGuard>,
     ) -> Result<Self, StageError> {
-        let n = refiner.contract().grid_n;
-        if method != (Method::Init { grid_n: n }) {
+        let wanted = refiner.contract().init_method();
+        if method != wanted {
             return Err(StageError {
                 stage: "refine",
                 reason: format!(
-                    "model {} refines init_{} meshes, not {}",
+                    "model {} refines {} meshes, not {}",
                     refiner.model_id(),
-                    n * n,
+                    wanted.name(),
                     method.name()
                 ),
             });

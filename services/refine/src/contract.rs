@@ -18,12 +18,15 @@
 //!
 //! Metadata (`metadata_props`): `terrainmesh.contract` = [`CONTRACT`],
 //! `terrainmesh.model_id`, `terrainmesh.grid_n` (`n`), `terrainmesh.input_size` (`S`),
+//! optionally `terrainmesh.init` (the initialization the model was trained on and refines:
+//! `paper`, the default when absent, or `triangulation`; [`ModelContract::init_method`]),
 //! plus descriptive keys (`terrainmesh.normalization`, `terrainmesh.stages`,
 //! `terrainmesh.backbone`, `terrainmesh.trained_on`).
 
 use crate::RefineError;
 use prost::Message;
 use std::collections::BTreeMap;
+use terrainmesh_geometry::reconstruct::Method;
 use terrainmesh_geometry::refine_input::{CHANNELS, CONTRACT};
 
 pub const INPUT_IMAGE: &str = "image";
@@ -104,11 +107,51 @@ pub struct ModelContract {
     pub grid_n: usize,
     /// Side of the square network input.
     pub input_size: u32,
+    /// The initialization whose meshes the model refines.
+    pub init: ModelInit,
     /// Every `metadata_props` entry.
     pub metadata: BTreeMap<String, String>,
 }
 
+/// The initialization a model was trained on (metadata `terrainmesh.init`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModelInit {
+    /// The paper's closed form ([`Method::Init`]).
+    Paper,
+    /// The closed form with the SD-tri prior ([`Method::InitTri`]).
+    Triangulation,
+}
+
+impl ModelInit {
+    /// The metadata value.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelInit::Paper => "paper",
+            ModelInit::Triangulation => "triangulation",
+        }
+    }
+
+    fn parse(value: &str) -> Result<Self, RefineError> {
+        match value {
+            "paper" => Ok(ModelInit::Paper),
+            "triangulation" => Ok(ModelInit::Triangulation),
+            other => Err(bad(format!(
+                "terrainmesh.init `{other}`: expected `paper` or `triangulation`"
+            ))),
+        }
+    }
+}
+
 impl ModelContract {
+    /// The init stage whose meshes this model refines.
+    pub fn init_method(&self) -> Method {
+        let grid_n = self.grid_n;
+        match self.init {
+            ModelInit::Paper => Method::Init { grid_n },
+            ModelInit::Triangulation => Method::InitTri { grid_n },
+        }
+    }
+
     pub fn vertex_count(&self) -> usize {
         self.grid_n * self.grid_n
     }
@@ -240,10 +283,15 @@ pub fn read_contract(model: &[u8]) -> Result<ModelContract, RefineError> {
     }
     expect_shape(outputs, "output", OUTPUT_OFFSETS, &[1, v, 3])?;
     expect_shape(outputs, "output", OUTPUT_OFFSETS_STAGE1, &[1, v, 3])?;
+    let init = match header.metadata.get("terrainmesh.init") {
+        Some(value) => ModelInit::parse(value)?,
+        None => ModelInit::Paper,
+    };
     Ok(ModelContract {
         model_id,
         grid_n,
         input_size,
+        init,
         metadata: header.metadata,
     })
 }
@@ -312,6 +360,27 @@ pub(crate) mod tests {
             (c.grid_n, c.input_size, c.model_id.as_str()),
             (4, 64, "test-model")
         );
+        assert_eq!(c.init_method(), Method::Init { grid_n: 4 });
+    }
+
+    #[test]
+    fn reads_the_initialization_a_model_refines() {
+        let with = |value: &str| {
+            let mut meta = GOOD.to_vec();
+            meta.push(("terrainmesh.init", value));
+            read_contract(&fake_model(&meta, &[1, 16, 3]))
+        };
+        let tri = with("triangulation").expect("contract");
+        assert_eq!(tri.init, ModelInit::Triangulation);
+        assert_eq!(tri.init_method(), Method::InitTri { grid_n: 4 });
+        assert_eq!(
+            with("paper").expect("contract").init_method(),
+            Method::Init { grid_n: 4 }
+        );
+        let err = with("lidar")
+            .expect_err("an unknown init must fail")
+            .to_string();
+        assert!(err.contains("terrainmesh.init `lidar`"), "{err}");
     }
 
     #[test]

@@ -10,7 +10,7 @@
 pub mod contract;
 pub mod segment;
 
-pub use contract::{ModelContract, read_contract};
+pub use contract::{ModelContract, ModelInit, read_contract};
 pub use segment::{SegmentContract, Segmenter, read_segment_contract};
 
 use ort::session::Session;

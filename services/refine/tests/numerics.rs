@@ -44,9 +44,11 @@ fn segmenter_matches_pytorch_on_the_fixture() {
     );
     let (_, camera) = read_npy::<f32>(&fixture("camera.npy")).expect("camera");
     let (_, init) = read_npy::<f32>(&fixture("vertices.npy")).expect("vertices");
-    let (_, offsets) = read_npy::<f32>(&fixture("offsets_torch.npy")).expect("refine offsets");
+    let (_, offsets) =
+        read_npy::<f32>(&fixture("sem_input_offsets_torch.npy")).expect("refine offsets");
     // Sem Refine labels the refined mesh, as in a worker: the fixture's init vertices
-    // plus PyTorch's refinement offsets (what train_sem_refine.py gave PyTorch).
+    // plus the refinement offsets train_sem_refine.py gave PyTorch (the refinement model
+    // of its time; a later one rewrites offsets_torch.npy, not these).
     let refined: Vec<f32> = init.iter().zip(&offsets).map(|(a, b)| a + b).collect();
     let out = segmenter
         .run_parts(
