@@ -56,10 +56,7 @@ impl InitExport {
     }
 
     fn method(self, grid_n: usize) -> Method {
-        match self.model_init() {
-            ModelInit::Paper => Method::Init { grid_n },
-            ModelInit::Triangulation => Method::InitTri { grid_n },
-        }
+        self.model_init().method(grid_n)
     }
 }
 

@@ -67,6 +67,76 @@ fn exported_tensors_reproduce_the_numerics_fixture() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `export-training --init triangulation` makes the meshes a triangulation model refines:
+/// its vertices are `init_tri`'s (the library's, with the frame's sigmas, as the export
+/// alternates them), its meta.json says so, and they differ from the paper init's export.
+#[test]
+fn training_exports_carry_the_init_they_were_made_with() {
+    use terrainmesh_geometry::reconstruct::Method;
+    let dir = temp_dir("export-init");
+    let seq_dir = dir.join("seq");
+    render(&seq_dir, "7", "1", "slam", Some("300"));
+    let export = |init: &str| {
+        let out = dir.join(format!("export-{init}"));
+        terrainmesh(&[
+            "dataset",
+            "export-training",
+            "--dataset",
+            seq_dir.to_str().expect("utf-8"),
+            "--out",
+            out.to_str().expect("utf-8"),
+            "--points",
+            "1000",
+            "--init",
+            init,
+        ]);
+        let meta: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join("meta.json")).expect("meta.json"),
+        )
+        .expect("json");
+        assert_eq!(meta["init"].as_str(), Some(init));
+        let (_, vertices) = read_npy::<f32>(&out.join("vertices.npy")).expect("vertices");
+        let (_, scale) = read_npy::<f32>(&out.join("scale_m.npy")).expect("scale");
+        (vertices, scale[0])
+    };
+    let (tri, scale) = export("triangulation");
+    let (paper, _) = export("paper");
+    let seq = Sequence::open(&seq_dir, None).expect("sequence");
+    // Frame 0 is even: the alternating export gives it its sigmas.
+    let (points, sigma) = seq.keypoints(0, 1000, true).expect("keypoints");
+    let mesh = Reconstructor::new()
+        .run_with_sigma(
+            Method::InitTri { grid_n: 32 },
+            &seq.intrinsics,
+            &points,
+            sigma.as_deref(),
+        )
+        .expect("init_tri");
+    let want: Vec<f32> = mesh
+        .vertices
+        .iter()
+        .flat_map(|v| {
+            v.iter()
+                .map(|c| (c / scale as f64) as f32)
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    assert_eq!(tri.len(), want.len());
+    let worst = tri
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(worst <= 1e-6, "init_tri export off by {worst}");
+    let moved = tri
+        .iter()
+        .zip(&paper)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(moved > 1e-3, "the two inits exported the same mesh");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn refinement_improves_on_init_on_an_unseen_procedural_scene() {
     // Scene 3 is the procedural test scene: the model never trained on it.

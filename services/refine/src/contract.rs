@@ -123,6 +123,14 @@ pub enum ModelInit {
 }
 
 impl ModelInit {
+    /// The init stage of this kind on an `n x n` grid.
+    pub fn method(self, grid_n: usize) -> Method {
+        match self {
+            ModelInit::Paper => Method::Init { grid_n },
+            ModelInit::Triangulation => Method::InitTri { grid_n },
+        }
+    }
+
     /// The metadata value.
     pub fn name(self) -> &'static str {
         match self {
@@ -145,11 +153,7 @@ impl ModelInit {
 impl ModelContract {
     /// The init stage whose meshes this model refines.
     pub fn init_method(&self) -> Method {
-        let grid_n = self.grid_n;
-        match self.init {
-            ModelInit::Paper => Method::Init { grid_n },
-            ModelInit::Triangulation => Method::InitTri { grid_n },
-        }
+        self.init.method(self.grid_n)
     }
 
     pub fn vertex_count(&self) -> usize {
