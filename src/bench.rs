@@ -91,10 +91,9 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
         )?,
     );
     let pipeline = terrainmesh_reconstruct::pipeline::Pipeline::refining(
-        refiner.contract().init_method(),
         refiner.clone(),
         Some(terrainmesh_geometry::guard::RefineGuard::default()),
-    )?
+    )
     .with_segmentation(
         segmenter.clone(),
         terrainmesh_reconstruct::pipeline::Semantics::default(),

@@ -580,7 +580,7 @@ impl MethodSpec {
                 let Some(r) = refiner else {
                     bail!("refine needs a loaded model");
                 };
-                Pipeline::refining(r.contract().init_method(), r.clone(), guard)?
+                Pipeline::refining(r.clone(), guard)
             }
         })
     }

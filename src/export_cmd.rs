@@ -8,7 +8,7 @@ use serde_json::json;
 use std::path::PathBuf;
 use terrainmesh_dataset::layout::Sequence;
 use terrainmesh_dataset::npy::write_npy;
-use terrainmesh_geometry::reconstruct::{Method, Reconstructor};
+use terrainmesh_geometry::reconstruct::Reconstructor;
 use terrainmesh_geometry::refine_input::{CHANNELS, CONTRACT, build_refine_input};
 use terrainmesh_refine::ModelInit;
 
@@ -54,10 +54,6 @@ impl InitExport {
             InitExport::Triangulation => ModelInit::Triangulation,
         }
     }
-
-    fn method(self, grid_n: usize) -> Method {
-        self.model_init().method(grid_n)
-    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -80,7 +76,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
     }
     let k = seq.intrinsics;
     let rec = Reconstructor::new();
-    let method = a.init.method(a.grid);
+    let method = a.init.model_init().method(a.grid);
     let faces: Vec<i32> = rec
         .solver(a.grid, &k)?
         .grid()

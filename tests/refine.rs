@@ -33,6 +33,23 @@ fn render(out: &Path, seed: &str, frames: &str, noise: &str, scene_size_m: Optio
     terrainmesh(&args);
 }
 
+/// `terrainmesh dataset export-training` of the sequence at `seq` into `out` (1000
+/// points), plus `extra` arguments.
+fn export_training(seq: &Path, out: &Path, extra: &[&str]) {
+    let mut args = vec![
+        "dataset",
+        "export-training",
+        "--dataset",
+        seq.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+        "--points",
+        "1000",
+    ];
+    args.extend_from_slice(extra);
+    terrainmesh(&args);
+}
+
 #[test]
 fn exported_tensors_reproduce_the_numerics_fixture() {
     // The exact commands of services/refine/tests/fixtures/make_fixture.sh.
@@ -40,16 +57,7 @@ fn exported_tensors_reproduce_the_numerics_fixture() {
     let seq = dir.join("seq");
     let export = dir.join("export");
     render(&seq, "7", "1", "slam", Some("300"));
-    terrainmesh(&[
-        "dataset",
-        "export-training",
-        "--dataset",
-        seq.to_str().expect("utf-8"),
-        "--out",
-        export.to_str().expect("utf-8"),
-        "--points",
-        "1000",
-    ]);
+    export_training(&seq, &export, &[]);
     for name in ["inputs.npy", "vertices.npy", "camera.npy"] {
         let (s1, a) = read_npy::<f32>(&export.join(name)).expect("export");
         let (s2, b) = read_npy::<f32>(&fixture(name)).expect("fixture");
@@ -78,18 +86,7 @@ fn training_exports_carry_the_init_they_were_made_with() {
     render(&seq_dir, "7", "1", "slam", Some("300"));
     let export = |init: &str| {
         let out = dir.join(format!("export-{init}"));
-        terrainmesh(&[
-            "dataset",
-            "export-training",
-            "--dataset",
-            seq_dir.to_str().expect("utf-8"),
-            "--out",
-            out.to_str().expect("utf-8"),
-            "--points",
-            "1000",
-            "--init",
-            init,
-        ]);
+        export_training(&seq_dir, &out, &["--init", init]);
         let meta: serde_json::Value = serde_json::from_str(
             &std::fs::read_to_string(out.join("meta.json")).expect("meta.json"),
         )
@@ -203,7 +200,7 @@ fn refinement_is_scale_equivariant_end_to_end() {
     let seq = Sequence::open(&seq_dir, None).expect("sequence");
     let refiner = Arc::new(Refiner::default_model(BackendConfig::default()).expect("model"));
     let init_method = refiner.contract().init_method();
-    let pipeline = Pipeline::refining(init_method, refiner, None).expect("pipeline");
+    let pipeline = Pipeline::refining(refiner, None);
     for i in 0..seq.frames.len() {
         let (points, sigma) = seq.keypoints(i, 1000, true).expect("keypoints");
         let keyframe = |factor: f64, with_sigma: bool| {
@@ -285,8 +282,7 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
         },
         ..RefineGuard::default()
     };
-    let out = Pipeline::refining(m, refiner.clone(), Some(reject))
-        .expect("pipeline")
+    let out = Pipeline::refining(refiner.clone(), Some(reject))
         .run(&kf)
         .expect("run");
     assert_eq!(out.method, format!("{}_fallback", m.name()));
@@ -304,8 +300,7 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
         },
         ..RefineGuard::default()
     };
-    let out = Pipeline::refining(m, refiner, Some(accept))
-        .expect("pipeline")
+    let out = Pipeline::refining(refiner, Some(accept))
         .run(&kf)
         .expect("run");
     assert_eq!(out.method, "refine_1024");
@@ -343,8 +338,7 @@ fn sem_refine_labels_the_refined_mesh_and_applies_its_offsets_but_not_to_a_fallb
     );
     let m = refiner.contract().init_method();
     let run = |guard: RefineGuard, semantics: Semantics| {
-        Pipeline::refining(m, refiner.clone(), Some(guard))
-            .expect("pipeline")
+        Pipeline::refining(refiner.clone(), Some(guard))
             .with_segmentation(segmenter.clone(), semantics)
             .expect("segment stage")
             .run(&kf)

@@ -19,6 +19,8 @@ import argparse
 import datetime
 import hashlib
 import json
+import os
+import platform
 import shutil
 import sys
 from pathlib import Path
@@ -88,8 +90,6 @@ def ort_vs_torch(path, reference, batches):
 def machine():
     """The machine this export ran on, in words (the training ran on it too, unless the
     manifest's command says otherwise)."""
-    import os
-    import platform
     name = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

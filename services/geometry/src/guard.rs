@@ -223,8 +223,9 @@ pub fn anchor_vertices(
 
 /// How well an init fits keypoints it did not see: every 5th keypoint is held out, the
 /// paper's `grid_n` x `grid_n` init ([`Method::Init`], whichever init the pipeline runs:
-/// this is the calibrated probe of how exact the keypoints are) is solved from the others (with their sigmas when given; by
-/// `reconstructor`, so the worker's solver cache serves it), and
+/// this is the calibrated probe of how exact the keypoints are) is solved from the others
+/// (with their sigmas when given; by `reconstructor`, so the worker's solver cache serves
+/// it), and
 /// the median relative depth residual of the held-out keypoints is returned. Exact
 /// keypoints on a surface the init can represent give about the in-sample residual;
 /// noisy ones give about the noise, however few there are. `INFINITY` when there are

@@ -106,29 +106,22 @@ impl Reconstructor {
     ) -> Result<TriMesh, GeometryError> {
         match method {
             Method::SdTri => sdtri_mesh(k, points),
-            Method::Init { grid_n } => {
+            Method::Init { grid_n } | Method::InitTri { grid_n } => {
                 let solver = self.solver(grid_n, k)?;
                 let weights = sigma_m
                     .map(|s| inverse_depth_weights(points, s))
                     .transpose()?;
-                let r = solver.solve_weighted(points, weights.as_deref())?;
-                Ok(TriMesh::new(
-                    r.vertices_camera_m,
-                    solver.grid().faces.clone(),
-                ))
-            }
-            Method::InitTri { grid_n } => {
-                let solver = self.solver(grid_n, k)?;
-                let weights = sigma_m
-                    .map(|s| inverse_depth_weights(points, s))
-                    .transpose()?;
-                let prior = triangulation_prior(k, solver.grid(), points)?;
-                let r = solver.solve_anchored(
-                    points,
-                    weights.as_deref(),
-                    &prior,
-                    TRIANGULATION_PRIOR_WEIGHT,
-                )?;
+                let r = if matches!(method, Method::InitTri { .. }) {
+                    let prior = triangulation_prior(k, solver.grid(), points)?;
+                    solver.solve_anchored(
+                        points,
+                        weights.as_deref(),
+                        &prior,
+                        TRIANGULATION_PRIOR_WEIGHT,
+                    )?
+                } else {
+                    solver.solve_weighted(points, weights.as_deref())?
+                };
                 Ok(TriMesh::new(
                     r.vertices_camera_m,
                     solver.grid().faces.clone(),

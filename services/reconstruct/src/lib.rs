@@ -160,9 +160,8 @@ pub async fn run(
         .as_ref()
         .map_or(config.method, |r| r.contract().init_method());
     let pipeline = match &refiner {
-        Some(r) => Pipeline::refining(init_method, r.clone(), config.guard)
-            .map_err(|e| ReconstructError::Model(e.to_string()))?,
-        None => Pipeline::standard(init_method),
+        Some(r) => Pipeline::refining(r.clone(), config.guard),
+        None => Pipeline::standard(config.method),
     };
     let pipeline = Arc::new(match &segmenter {
         Some(s) => pipeline

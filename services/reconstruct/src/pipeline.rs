@@ -410,25 +410,11 @@ impl Pipeline {
         }
     }
 
-    /// Decode, initialize with `method`, refine with `refiner` (checked by `guard` when
-    /// given), sample colours. Fails when the model cannot refine `method`'s meshes.
-    pub fn refining(
-        method: Method,
-        refiner: Arc<Refiner>,
-        guard: Option<RefineGuard>,
-    ) -> Result<Self, StageError> {
-        let wanted = refiner.contract().init_method();
-        if method != wanted {
-            return Err(StageError {
-                stage: "refine",
-                reason: format!(
-                    "model {} refines {} meshes, not {}",
-                    refiner.model_id(),
-                    wanted.name(),
-                    method.name()
-                ),
-            });
-        }
+    /// Decode, initialize with the init `refiner` was trained on (its contract's
+    /// [`init_method`](terrainmesh_refine::ModelContract::init_method)), refine (checked by
+    /// `guard` when given), sample colours.
+    pub fn refining(refiner: Arc<Refiner>, guard: Option<RefineGuard>) -> Self {
+        let method = refiner.contract().init_method();
         let reconstructor = Arc::new(Reconstructor::new());
         let mut p = Self::standard_with(method, reconstructor.clone());
         p.stages.insert(
@@ -439,7 +425,7 @@ impl Pipeline {
                 reconstructor,
             }),
         );
-        Ok(p)
+        p
     }
 
     /// The same pipeline with a segment stage before the colours: its meshes carry class
