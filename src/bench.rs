@@ -147,6 +147,21 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
             None,
         ));
     });
+    // Its last rule alone: the keypoint correction (cross-validated strength) of the
+    // refined mesh.
+    let solver = reconstructor.solver(refiner.contract().grid_n, &k)?;
+    let correction_ms = median_ms(repeats, || {
+        std::hint::black_box(
+            terrainmesh_geometry::keypoint_correction::correct_to_keypoints(
+                &solver,
+                &k,
+                &refined,
+                &points,
+                &guard.correction,
+            )
+            .ok(),
+        );
+    });
     // Non-rigid CPD on the fixture's point sets (tests/fixtures/cpd: the same sets pycpd
     // registered; its script prints pycpd's time on them).
     let fixture: serde_json::Value =
@@ -227,6 +242,7 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
         "segment_network_ms": segment_network_ms,
         "segmenter": segmenter.model_id(),
         "guard_ms": guard_ms,
+        "correction_ms": correction_ms,
         "frame_stages_ms": frame_stages_ms.iter().map(|(name, ms)| json!({"stage": name, "ms": ms})).collect::<Vec<_>>(),
         "model": refiner.model_id(),
         "backend": terrainmesh_refine::backend_name(),
@@ -281,7 +297,10 @@ pub fn run(json_out: bool, repeats: usize, model: Option<&std::path::Path>) -> R
             terrainmesh_refine::backend_name()
         );
         println!(
-            "guard_ms   {guard_ms:8.3}  (the refinement guard: both meshes' keypoint fit, anchoring)"
+            "guard_ms   {guard_ms:8.3}  (the refinement guard: both meshes' keypoint fit, anchoring, despiking, keypoint correction)"
+        );
+        println!(
+            "correction_ms {correction_ms:5.3}  (of it, the keypoint correction: candidates scored on held-out folds, then applied)"
         );
         for (name, ms) in &frame_stages_ms {
             println!("  stage {name:<8} {ms:8.3}  (median over the frame runs)");

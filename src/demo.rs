@@ -67,6 +67,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         every: 10,
         duplicate_coverage: 0.85,
         image: Default::default(),
+        ceiling: false,
     })?;
     println!("figures in {}", figures.display());
     Ok(())

@@ -6,6 +6,7 @@ use std::path::Path;
 use terrainmesh_dataset::io::sparse_points;
 use terrainmesh_dataset::layout::{Sequence, SingleFrame};
 use terrainmesh_geometry::guard::RefineGuard;
+use terrainmesh_geometry::keypoint_correction::{KeypointCorrection, MAX_CANDIDATES};
 use terrainmesh_geometry::metrics::{
     EvalSettings, FrameMetrics, GroundTruthSamples, evaluate_mesh,
 };
@@ -176,6 +177,8 @@ pub struct EvalFrameArgs<'a> {
     pub segmenter: &'a str,
     /// The image ablation (`--image`).
     pub image: ImageUse,
+    /// Guard settings other than the shipped ones (`--guard-*`).
+    pub guard: &'a GuardOverrides,
 }
 
 /// `eval-frame DIR`: SD-tri, Init at 576 / 1024 / 2025 vertices and the learned
@@ -222,8 +225,8 @@ pub fn eval_frame(a: &EvalFrameArgs) -> Result<Value> {
         if spec == MethodSpec::SemRefine && !sem_refine {
             continue;
         }
-        let pipeline =
-            spec.pipeline_with_segmenter(Some(&refiner), spec.guard(), segmenter.as_ref())?;
+        let guard = spec.guard().map(|g| a.guard.apply(g));
+        let pipeline = spec.pipeline_with_segmenter(Some(&refiner), guard, segmenter.as_ref())?;
         let outp = pipeline.run(&kf)?;
         let (m, raster) = eval_mesh(&k, &outp.mesh, &frame.depth_m, &gts, &s)?;
         let key = spec.json_key();
@@ -330,6 +333,40 @@ pub struct GuardOverrides {
     /// times its initialized projected area to its neighbours' mean (`inf` off).
     #[arg(long)]
     pub guard_despike_max_stretch: Option<f64>,
+    /// Calibration only: the keypoint correction's candidate prior weights, up to four
+    /// comma-separated (`off` turns the correction off).
+    #[arg(long, value_parser = parse_correction_weights)]
+    pub guard_correct_weights: Option<[f64; MAX_CANDIDATES]>,
+    /// Calibration only: how many of the five cross-validation folds score each
+    /// candidate (1 to 5).
+    #[arg(long, value_parser = parse_correction_folds)]
+    pub guard_correct_folds: Option<usize>,
+}
+
+fn parse_correction_folds(s: &str) -> Result<usize, String> {
+    use terrainmesh_geometry::keypoint_correction::FOLDS;
+    match s.parse::<usize>() {
+        Ok(n) if (1..=FOLDS).contains(&n) => Ok(n),
+        _ => Err(format!("1 to {FOLDS} folds, got {s:?}")),
+    }
+}
+
+fn parse_correction_weights(s: &str) -> Result<[f64; MAX_CANDIDATES], String> {
+    let mut weights = KeypointCorrection::OFF.prior_weights;
+    if s == "off" {
+        return Ok(weights);
+    }
+    let given: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>().map_err(|e| format!("{x:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    if given.len() > MAX_CANDIDATES || given.iter().any(|w| !(w.is_finite() && *w > 0.0)) {
+        return Err(format!(
+            "1 to {MAX_CANDIDATES} finite positive weights, or off; got {s:?}"
+        ));
+    }
+    weights[..given.len()].copy_from_slice(&given);
+    Ok(weights)
 }
 
 impl GuardOverrides {
@@ -349,6 +386,9 @@ impl GuardOverrides {
         g.despiking.max_stretch = self
             .guard_despike_max_stretch
             .unwrap_or(g.despiking.max_stretch);
+        let c = &mut g.correction;
+        c.prior_weights = self.guard_correct_weights.unwrap_or(c.prior_weights);
+        c.scored_folds = self.guard_correct_folds.unwrap_or(c.scored_folds);
         g
     }
 }
@@ -418,6 +458,46 @@ pub struct EvalArgs {
     /// the difference).
     #[arg(long, default_value = "as-is")]
     pub image: ImageUse,
+    /// Also evaluate `grid_ceiling_N`: the `--grid` mesh fitted to the ground-truth depth
+    /// itself ([`grid_ceiling_mesh`]), what no method that ships that grid can beat by
+    /// much (a diagnostic: it reads the truth).
+    #[arg(long)]
+    pub ceiling: bool,
+}
+
+/// Ground-truth pixels sampled for [`grid_ceiling_mesh`]: every this many in each
+/// direction.
+pub const CEILING_STRIDE_PX: u32 = 4;
+
+/// Laplacian weight of [`grid_ceiling_mesh`]'s solve: a twentieth of the init's, since
+/// the dense truth needs no smoothing, only a tie-break for vertices it does not reach.
+pub const CEILING_LAPLACIAN_WEIGHT: f64 = 0.025;
+
+/// The `grid_n` grid mesh fitted to the ground-truth depth: the init's least squares in
+/// inverse depth over every [`CEILING_STRIDE_PX`]-th valid pixel, with a weak Laplacian.
+/// The ceiling of a grid mesh's accuracy at this resolution, for telling what a method
+/// loses to the grid from what it loses to its inputs.
+pub fn grid_ceiling_mesh(k: &Intrinsics, gt: &DepthImage, grid_n: usize) -> Result<TriMesh> {
+    let grid = terrainmesh_geometry::GridMesh::new(grid_n, k.width, k.height)?;
+    let solver = terrainmesh_geometry::InitSolver::with_weight(grid, *k, CEILING_LAPLACIAN_WEIGHT)?;
+    let mut points = Vec::new();
+    for row in (0..gt.height).step_by(CEILING_STRIDE_PX as usize) {
+        for col in (0..gt.width).step_by(CEILING_STRIDE_PX as usize) {
+            let d = f64::from(gt.pixel(row, col)[0]);
+            if d.is_finite() && d > 0.0 {
+                points.push(terrainmesh_geometry::SparsePoint {
+                    u: f64::from(col) + 0.5,
+                    v: f64::from(row) + 0.5,
+                    depth_m: d,
+                });
+            }
+        }
+    }
+    let r = solver.solve(&points)?;
+    Ok(TriMesh::new(
+        r.vertices_camera_m,
+        solver.grid().faces.clone(),
+    ))
 }
 
 /// What the evaluated keyframes carry as their image (`--image`).
@@ -678,6 +758,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     let mut skipped = Vec::new();
     let mut figure_rows = Vec::new();
     let mut per_frame = Vec::new();
+    let mut ceiling = Vec::new();
     if let Some(dir) = &a.figures {
         std::fs::create_dir_all(dir)?;
     }
@@ -760,11 +841,21 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
                     "accepted": g.accepted,
                     "anchored_vertices": g.anchored_vertices,
                     "despiked_vertices": g.despiked_vertices,
+                    "correction": g.correction_reason(),
+                    "correction_prior_weight": g.correction.prior_weight,
+                    "correction_before_rel": g.correction.before_rel,
+                    "correction_held_out_after_rel": g.correction.held_out_after_rel,
                 });
             }
             frame_json.insert(names[m].clone(), v);
             per_method[m].push(metrics);
             rasters.push(raster);
+        }
+        if a.ceiling {
+            let mesh = grid_ceiling_mesh(&k, &gt, a.grid)?;
+            let (metrics, _) = eval_mesh(&k, &mesh, &gt, &gts, &s)?;
+            frame_json.insert(ceiling_name(a.grid), metrics_json(&metrics));
+            ceiling.push(metrics);
         }
         per_frame.push(Value::Object(frame_json));
         if a.figures.is_some() && figure_rows.len() < a.figure_frames {
@@ -819,6 +910,11 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         }
         out.insert(name.clone(), v);
     }
+    if a.ceiling {
+        let mean = FrameMetrics::mean(&ceiling);
+        println!("{}", table_row(&ceiling_name(a.grid), &mean));
+        out.insert(ceiling_name(a.grid), metrics_json(&mean));
+    }
     if let Some(r) = &refiner {
         out.insert("model".into(), json!(r.model_id()));
     }
@@ -856,6 +952,10 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
         eprintln!("figure: {}", path.display());
     }
     Ok(result)
+}
+
+fn ceiling_name(grid_n: usize) -> String {
+    format!("grid_ceiling_{}", grid_n * grid_n)
 }
 
 /// The refinement model: a file or the committed one (pure-Rust backend by default).

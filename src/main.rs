@@ -116,6 +116,8 @@ enum Command {
         /// Image ablation: `as-is` or `grey` (every pixel mid grey).
         #[arg(long, default_value = "as-is")]
         image: evaluate::ImageUse,
+        #[command(flatten)]
+        guard: evaluate::GuardOverrides,
     },
     /// Evaluate methods over a sequence: the paper-style table, JSON and figures.
     Eval(evaluate::EvalArgs),
@@ -217,6 +219,7 @@ fn main() -> Result<()> {
             model,
             segmenter,
             image,
+            guard,
         } => {
             evaluate::eval_frame(&evaluate::EvalFrameArgs {
                 dir: &dir,
@@ -226,6 +229,7 @@ fn main() -> Result<()> {
                 model: model.as_deref(),
                 segmenter: &segmenter,
                 image,
+                guard: &guard,
             })?;
         }
         Command::OfflineDemo(args) => demo::run(&args)?,

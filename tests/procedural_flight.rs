@@ -62,6 +62,7 @@ fn render_then_evaluate_a_procedural_flight() {
         figures.to_str().expect("path"),
         "--figure-frames",
         "2",
+        "--ceiling",
     ]);
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json_path).expect("json")).expect("parse");
@@ -78,6 +79,15 @@ fn render_then_evaluate_a_procedural_flight() {
         v["sdtri"]["coverage"].as_f64().unwrap_or(1.0)
             <= v["init_1024"]["coverage"].as_f64().unwrap_or(0.0)
     );
+    // The grid fitted to the truth itself beats both fits to 1000 points.
+    let ceiling = v["grid_ceiling_1024"]["l1_m"].as_f64().expect("ceiling l1");
+    for m in ["sdtri", "init_1024"] {
+        let l1 = v[m]["l1_m"].as_f64().expect("l1");
+        assert!(
+            ceiling > 0.0 && ceiling < l1,
+            "grid ceiling {ceiling} against {m} {l1}"
+        );
+    }
     assert!(figures.join("fig8_1000pts.png").is_file());
     let _ = std::fs::remove_dir_all(&dir);
 }

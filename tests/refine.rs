@@ -308,6 +308,64 @@ fn guard_falls_back_to_the_initialized_mesh_and_says_so() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The keypoint correction's wiring in the workers' pipeline: it runs last in the guard,
+/// on the mesh anchoring and despiking made, with a candidate strength of the shipped
+/// rule; it scales vertices along their camera rays (every vertex keeps its pixel) and
+/// brings the mesh nearer the keypoints. Exact keypoints, so the network's residual at
+/// them is its own smooth error.
+#[test]
+fn keypoint_correction_moves_vertices_along_their_rays_towards_the_keypoints() {
+    use std::sync::Arc;
+    use terrainmesh_geometry::guard::{RefineGuard, keypoint_fit};
+    use terrainmesh_geometry::keypoint_correction::KeypointCorrection;
+    use terrainmesh_reconstruct::pipeline::Pipeline;
+    let dir = temp_dir("refine-correction");
+    let seq_dir = dir.join("seq");
+    render(&seq_dir, "9", "3", "none", Some("300"));
+    let seq = Sequence::open(&seq_dir, None).expect("sequence");
+    let k = seq.intrinsics;
+    let refiner = Arc::new(Refiner::default_model(BackendConfig::default()).expect("model"));
+    let on = RefineGuard::default();
+    let off = RefineGuard {
+        correction: KeypointCorrection::OFF,
+        ..on
+    };
+    let (with, without) = (
+        Pipeline::refining(refiner.clone(), Some(on)),
+        Pipeline::refining(refiner, Some(off)),
+    );
+    for i in 0..seq.frames.len() {
+        let points = sparse_points(&seq.sparse(i, 1000).expect("sparse"));
+        let kf = local_keyframe(k, seq.rgb(i).expect("rgb"), points.clone(), None);
+        let corrected = with.run(&kf).expect("run");
+        let plain = without.run(&kf).expect("run");
+        let d = corrected.guard.expect("decision");
+        assert_eq!(
+            plain.guard.expect("decision").correction_reason(),
+            "not_run"
+        );
+        assert_eq!(d.correction_reason(), "applied", "{d:?}");
+        let mu = d.correction.prior_weight.expect("applied");
+        assert!(on.correction.prior_weights.contains(&mu));
+        assert_eq!(corrected.mesh.faces, plain.mesh.faces);
+        for (a, b) in corrected.mesh.vertices.iter().zip(&plain.mesh.vertices) {
+            let (pa, pb) = (
+                k.project(a).expect("in front"),
+                k.project(b).expect("in front"),
+            );
+            assert!((pa.0 - pb.0).abs() < 1e-6 && (pa.1 - pb.1).abs() < 1e-6);
+        }
+        assert_ne!(corrected.mesh.vertices, plain.mesh.vertices);
+        let (fit_with, fit_without) = (
+            keypoint_fit(&k, &corrected.mesh, &points).median_rel,
+            keypoint_fit(&k, &plain.mesh, &points).median_rel,
+        );
+        println!("frame {i}: prior weight {mu}, keypoint fit {fit_without:.2e} -> {fit_with:.2e}");
+        assert!(fit_with < fit_without);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// The segment stage's two ways of labelling a mesh on the same keyframe: sampling the
 /// 2D segmentation (Geo Refine) leaves the refined vertices where they are; Sem Refine
 /// (the committed `terrainmesh-segment/2` model) gives every vertex the stage's class

@@ -11,6 +11,7 @@
 //! Everything is relative (residual / depth, projected area / initialized area), so the
 //! decisions do not depend on the altitude.
 
+use crate::keypoint_correction::{CorrectionOutcome, KeypointCorrection, correct_to_keypoints};
 use crate::mesh_check::cross2;
 use crate::raster::depths_at_pixels;
 use crate::reconstruct::{Method, Reconstructor};
@@ -387,6 +388,9 @@ pub struct RefineGuard {
     /// Then the spikes (vertices dragged far across the image) go to their neighbours'
     /// mean ([`despike_vertices`]).
     pub despiking: Despiking,
+    /// Last, the mesh is corrected towards the keypoints where held-out keypoints say
+    /// that pays ([`correct_to_keypoints`]).
+    pub correction: KeypointCorrection,
 }
 
 impl Default for RefineGuard {
@@ -414,12 +418,17 @@ impl Default for RefineGuard {
                 fill_rel: 0.0005,
             },
             despiking: Despiking { max_stretch: 2.0 },
+            correction: KeypointCorrection {
+                prior_weights: [0.03, 0.3, 3.0, f64::NAN],
+                outlier_scale: 3.0,
+                scored_folds: 2,
+            },
         }
     }
 }
 
 /// What the guard decided for one keyframe.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct GuardDecision {
     pub init: KeypointFit,
     pub refined: KeypointFit,
@@ -430,6 +439,22 @@ pub struct GuardDecision {
     pub anchored_vertices: usize,
     /// Vertices moved by despiking, after anchoring.
     pub despiked_vertices: usize,
+    /// The keypoint correction, after despiking.
+    pub correction: CorrectionOutcome,
+    /// Why the correction could not run (its solver failed), when it could not.
+    pub correction_error: Option<String>,
+}
+
+impl GuardDecision {
+    /// What the keypoint correction did, as the worker's metric labels it: `applied`,
+    /// `not_run` (off, or too few keypoints on the mesh) or `solver_error`.
+    pub fn correction_reason(&self) -> &'static str {
+        match (&self.correction_error, self.correction.prior_weight) {
+            (Some(_), _) => "solver_error",
+            (None, Some(_)) => "applied",
+            (None, None) => "not_run",
+        }
+    }
 }
 
 impl RefineGuard {
@@ -447,8 +472,8 @@ impl RefineGuard {
     }
 
     /// The whole guard as a worker runs it: the decision, and the mesh to ship (the
-    /// initialized one when rejected, else the refined one with anchoring and despiking
-    /// applied).
+    /// initialized one when rejected, else the refined one with anchoring, despiking and
+    /// the keypoint correction applied).
     /// `init_raster` is [`rasterize_depth`](crate::raster::rasterize_depth) of
     /// `init_mesh` (the worker draws it once for the network's input and the guard); the
     /// refined mesh is drawn at the keypoints' pixels once here, for both its fit and the
@@ -493,6 +518,20 @@ impl RefineGuard {
         );
         d.anchored_vertices = anchored;
         d.despiked_vertices = despike_vertices(k, init_mesh, &mut mesh, &self.despiking);
+        if !self.correction.is_off() {
+            let side = (init_mesh.vertices.len() as f64).sqrt().round() as usize;
+            let corrected = reconstructor.solver(side, k).and_then(|solver| {
+                correct_to_keypoints(&solver, k, &mesh, points, &self.correction)
+            });
+            match corrected {
+                Ok((corrected, outcome)) => {
+                    mesh = corrected;
+                    d.correction = outcome;
+                }
+                // The mesh stays as despiking left it; the worker counts the failure.
+                Err(e) => d.correction_error = Some(e.to_string()),
+            }
+        }
         (d, mesh)
     }
 
@@ -525,6 +564,8 @@ impl RefineGuard {
             accepted: (by_init || by_sigma) && !beyond_sigma,
             anchored_vertices: 0,
             despiked_vertices: 0,
+            correction: CorrectionOutcome::default(),
+            correction_error: None,
         }
     }
 }

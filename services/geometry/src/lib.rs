@@ -23,6 +23,7 @@ pub mod guard;
 pub mod image;
 pub mod init;
 pub mod keyframe;
+pub mod keypoint_correction;
 pub mod merge;
 pub mod mesh;
 pub mod mesh_check;

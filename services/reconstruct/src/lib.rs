@@ -286,6 +286,17 @@ async fn handle(
                     metrics
                         .refine_despiked_vertices
                         .inc_by(d.despiked_vertices as u64);
+                    if let Some(e) = &d.correction_error {
+                        tracing::warn!(error = %e, "keypoint correction failed: the refined mesh ships uncorrected");
+                    }
+                    if d.accepted {
+                        metrics
+                            .refine_corrections
+                            .get_or_create(&terrainmesh_runtime::metrics::ReasonLabel {
+                                reason: d.correction_reason().into(),
+                            })
+                            .inc();
+                    }
                 }
                 metrics
                     .reconstruction_seconds

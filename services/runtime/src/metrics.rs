@@ -54,6 +54,10 @@ pub struct Metrics {
     /// Vertices the guard's despiking moved to their neighbours' mean (the refinement
     /// dragged them far across the image), summed over keyframes.
     pub refine_despiked_vertices: Counter,
+    /// The guard's keypoint correction per refined keyframe (reason label): `applied`,
+    /// `not_run` (too few keypoints on the mesh) or `solver_error` (the mesh shipped
+    /// uncorrected).
+    pub refine_corrections: Family<ReasonLabel, Counter>,
     /// Mesh results received by the merger but not yet applied (waiting for a gap).
     pub merge_pending: Gauge,
     /// Map versions.
@@ -101,6 +105,7 @@ impl Metrics {
             refine_outcomes: Family::default(),
             refine_anchored_vertices: Counter::default(),
             refine_despiked_vertices: Counter::default(),
+            refine_corrections: Family::default(),
             merge_pending: Gauge::default(),
             map_version: Family::default(),
             merge_ignored: Family::default(),
@@ -170,6 +175,11 @@ impl Metrics {
             "refine_despiked_vertices",
             "Refined vertices moved to their neighbours' mean because the refinement dragged them far across the image",
             m.refine_despiked_vertices.clone(),
+        );
+        r.register(
+            "refine_corrections",
+            "Refined keyframes by what the keypoint correction did: applied, not_run or solver_error (reason label)",
+            m.refine_corrections.clone(),
         );
         r.register(
             "merge_pending",
