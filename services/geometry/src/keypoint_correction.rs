@@ -8,8 +8,9 @@
 //! vertex that pulls the field back to "no correction" away from the keypoints), and every
 //! vertex is scaled along its camera ray by `1 / f_i` (its depth becomes `depth / f_i`, its
 //! pixel stays). The strength `mu` is chosen per keyframe by cross-validation on the
-//! keypoints themselves: five folds, each fitted on four fifths and scored on the fifth;
-//! the candidate with the smallest median held-out residual is applied. With exact
+//! keypoints themselves: of five folds, the first [`KeypointCorrection::scored_folds`]
+//! are each held out of a fit on the other four fifths and scored; the candidate with
+//! the smallest median held-out residual is applied. With exact
 //! keypoints the residuals are the network's smooth errors and a strong correction
 //! removes them; with noisy keypoints the held-out keypoints do not share the noise, so
 //! the weakest candidate wins and passes only a small part of it (a vertex with one
@@ -28,7 +29,8 @@ use crate::{GeometryError, InitSolver, Intrinsics, SparsePoint, TriMesh};
 /// Most candidate strengths a rule can have.
 pub const MAX_CANDIDATES: usize = 4;
 
-/// Number of cross-validation folds (keypoint `i` is in fold `i % FOLDS`).
+/// Number of cross-validation folds (the `i`-th keypoint the mesh draws is in fold
+/// `i % FOLDS`).
 pub const FOLDS: usize = 5;
 
 /// How the correction is chosen (see the module documentation).
