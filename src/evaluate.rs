@@ -477,9 +477,11 @@ pub const CEILING_LAPLACIAN_WEIGHT: f64 = 0.025;
 /// inverse depth over every [`CEILING_STRIDE_PX`]-th valid pixel, with a weak Laplacian.
 /// The ceiling of a grid mesh's accuracy at this resolution, for telling what a method
 /// loses to the grid from what it loses to its inputs.
-pub fn grid_ceiling_mesh(k: &Intrinsics, gt: &DepthImage, grid_n: usize) -> Result<TriMesh> {
-    let grid = terrainmesh_geometry::GridMesh::new(grid_n, k.width, k.height)?;
-    let solver = terrainmesh_geometry::InitSolver::with_weight(grid, *k, CEILING_LAPLACIAN_WEIGHT)?;
+/// `solver` is [`grid_ceiling_solver`]'s (built once per camera).
+pub fn grid_ceiling_mesh(
+    solver: &terrainmesh_geometry::InitSolver,
+    gt: &DepthImage,
+) -> Result<TriMesh> {
     let mut points = Vec::new();
     for row in (0..gt.height).step_by(CEILING_STRIDE_PX as usize) {
         for col in (0..gt.width).step_by(CEILING_STRIDE_PX as usize) {
@@ -498,6 +500,20 @@ pub fn grid_ceiling_mesh(k: &Intrinsics, gt: &DepthImage, grid_n: usize) -> Resu
         r.vertices_camera_m,
         solver.grid().faces.clone(),
     ))
+}
+
+/// The solver of [`grid_ceiling_mesh`]: the `grid_n` grid seen by `k`, with
+/// [`CEILING_LAPLACIAN_WEIGHT`].
+pub fn grid_ceiling_solver(
+    k: &Intrinsics,
+    grid_n: usize,
+) -> Result<terrainmesh_geometry::InitSolver> {
+    let grid = terrainmesh_geometry::GridMesh::new(grid_n, k.width, k.height)?;
+    Ok(terrainmesh_geometry::InitSolver::with_weight(
+        grid,
+        *k,
+        CEILING_LAPLACIAN_WEIGHT,
+    )?)
 }
 
 /// What the evaluated keyframes carry as their image (`--image`).
@@ -759,6 +775,10 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     let mut figure_rows = Vec::new();
     let mut per_frame = Vec::new();
     let mut ceiling = Vec::new();
+    let ceiling_solver = a
+        .ceiling
+        .then(|| grid_ceiling_solver(&k, a.grid))
+        .transpose()?;
     if let Some(dir) = &a.figures {
         std::fs::create_dir_all(dir)?;
     }
@@ -851,8 +871,8 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
             per_method[m].push(metrics);
             rasters.push(raster);
         }
-        if a.ceiling {
-            let mesh = grid_ceiling_mesh(&k, &gt, a.grid)?;
+        if let Some(solver) = &ceiling_solver {
+            let mesh = grid_ceiling_mesh(solver, &gt)?;
             let (metrics, _) = eval_mesh(&k, &mesh, &gt, &gts, &s)?;
             frame_json.insert(ceiling_name(a.grid), metrics_json(&metrics));
             ceiling.push(metrics);

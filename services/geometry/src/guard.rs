@@ -497,15 +497,15 @@ impl RefineGuard {
         if !d.accepted {
             return (d, init_mesh.clone());
         }
+        // The grid's side, for the solver of the held-out init and of the correction.
+        let side = (init_mesh.vertices.len() as f64).sqrt().round() as usize;
         let mut rule = self.anchoring;
         if rule.worse_rel > 0.0
             && rule.worse_gate_held_out
             && init.median_rel <= rule.worse_gate_rel
+            && held_out_median_rel(reconstructor, k, side, points, sigma_m) > rule.worse_gate_rel
         {
-            let side = (init_mesh.vertices.len() as f64).sqrt().round() as usize;
-            if held_out_median_rel(reconstructor, k, side, points, sigma_m) > rule.worse_gate_rel {
-                rule.worse_rel = 0.0;
-            }
+            rule.worse_rel = 0.0;
         }
         let (mut mesh, anchored) = anchor_vertices(
             k,
@@ -519,7 +519,6 @@ impl RefineGuard {
         d.anchored_vertices = anchored;
         d.despiked_vertices = despike_vertices(k, init_mesh, &mut mesh, &self.despiking);
         if !self.correction.is_off() {
-            let side = (init_mesh.vertices.len() as f64).sqrt().round() as usize;
             let corrected = reconstructor.solver(side, k).and_then(|solver| {
                 correct_to_keypoints(&solver, k, &mesh, points, &self.correction)
             });

@@ -106,13 +106,15 @@ pub fn correct_to_keypoints(
     if rule.is_off() || mesh.vertices.len() != solver.grid().vertex_count() {
         return Ok(unchanged());
     }
-    let ratios = ratios_at_keypoints(k, mesh, points, rule.outlier_scale);
+    let (ratios, before_rel) = ratios_at_keypoints(k, mesh, points, rule.outlier_scale);
     if ratios.len() < 10 * FOLDS {
         return Ok(unchanged());
     }
+    // Every solve pulls every vertex to "no correction".
+    let prior = vec![Some(1.0); solver.grid().vertex_count()];
     let mut best: Option<(f64, f64)> = None;
     for mu in rule.candidates() {
-        let held_out = held_out_median_rel(solver, &ratios, mu, rule.scored_folds)?;
+        let held_out = held_out_median_rel(solver, &ratios, &prior, mu, rule.scored_folds)?;
         if best.is_none_or(|(_, b)| held_out < b) {
             best = Some((mu, held_out));
         }
@@ -120,7 +122,7 @@ pub fn correct_to_keypoints(
     let Some((mu, after)) = best else {
         return Ok(unchanged());
     };
-    let field = ratio_field(solver, ratios.iter(), mu)?;
+    let field = ratio_field(solver, ratios.iter(), &prior, mu)?;
     let vertices = mesh
         .vertices
         .iter()
@@ -131,20 +133,20 @@ pub fn correct_to_keypoints(
         TriMesh::new(vertices, mesh.faces.clone()),
         CorrectionOutcome {
             prior_weight: Some(mu),
-            before_rel: median(ratios.iter().map(|r| (r.ratio - 1.0).abs()).collect()),
+            before_rel,
             held_out_after_rel: after,
         },
     ))
 }
 
 /// The ratios `mesh depth / keypoint depth` of the keypoints the mesh draws, with their
-/// Cauchy weights.
+/// Cauchy weights, and the median `|s - 1|` the weights are scaled by (0 when none).
 fn ratios_at_keypoints(
     k: &Intrinsics,
     mesh: &TriMesh,
     points: &[SparsePoint],
     outlier_scale: f64,
-) -> Vec<Ratio> {
+) -> (Vec<Ratio>, f64) {
     let points_px: Vec<(f64, f64)> = points.iter().map(|p| (p.u, p.v)).collect();
     let mut ratios: Vec<Ratio> = depths_at_pixels(k, &mesh.vertices, &mesh.faces, &points_px)
         .into_iter()
@@ -159,22 +161,20 @@ fn ratios_at_keypoints(
             _ => None,
         })
         .collect();
-    if ratios.is_empty() {
-        return ratios;
-    }
-    let scale =
-        (outlier_scale * median(ratios.iter().map(|r| (r.ratio - 1.0).abs()).collect())).max(1e-6);
+    let median_rel = median(ratios.iter().map(|r| (r.ratio - 1.0).abs()).collect());
+    let scale = (outlier_scale * median_rel).max(1e-6);
     for r in &mut ratios {
         r.weight = 1.0 / (1.0 + ((r.ratio - 1.0) / scale).powi(2));
     }
-    ratios
+    (ratios, median_rel)
 }
 
 /// The smoothed ratio per grid vertex: the initialization's least squares with each
-/// ratio as the "inverse depth" of a pseudo point and a prior of 1 at every vertex.
+/// ratio as the "inverse depth" of a pseudo point and `prior` (1 at every vertex).
 fn ratio_field<'a>(
     solver: &InitSolver,
     ratios: impl Iterator<Item = &'a Ratio>,
+    prior: &[Option<f64>],
     prior_weight: f64,
 ) -> Result<Vec<f64>, GeometryError> {
     let (points, weights): (Vec<SparsePoint>, Vec<f64>) = ratios
@@ -189,9 +189,8 @@ fn ratio_field<'a>(
             )
         })
         .unzip();
-    let prior = vec![Some(1.0); solver.grid().vertex_count()];
     Ok(solver
-        .solve_anchored(&points, Some(&weights), &prior, prior_weight)?
+        .solve_anchored(&points, Some(&weights), prior, prior_weight)?
         .inverse_depth_per_m)
 }
 
@@ -200,6 +199,7 @@ fn ratio_field<'a>(
 fn held_out_median_rel(
     solver: &InitSolver,
     ratios: &[Ratio],
+    prior: &[Option<f64>],
     prior_weight: f64,
     scored_folds: usize,
 ) -> Result<f64, GeometryError> {
@@ -212,6 +212,7 @@ fn held_out_median_rel(
                 .enumerate()
                 .filter(|(i, _)| i % FOLDS != fold)
                 .map(|(_, r)| r),
+            prior,
             prior_weight,
         )?;
         for r in ratios.iter().skip(fold).step_by(FOLDS) {
