@@ -26,6 +26,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     render(&RenderArgs {
         las: Vec::new(),
         ortho: None,
+        classes: terrainmesh_dataset::derived_classes::ClassSource::File,
+        class_rules_json: None,
         scene: "procedural".into(),
         scene_size_m: 300.0,
         out: seq.clone(),

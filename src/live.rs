@@ -9,6 +9,7 @@ use terrainmesh::drone::{
     Delivery, Drone, RetryPolicy, keyframe_from_frame, keyframe_from_sequence,
 };
 use terrainmesh::system::{System, SystemConfig};
+use terrainmesh_dataset::derived_classes::ClassLabels;
 use terrainmesh_dataset::flight::FlightPlan;
 use terrainmesh_dataset::generate::{
     RenderSettings, SurfaceSource, build_surface, flight_poses, render_frame,
@@ -601,6 +602,7 @@ pub async fn demo(a: &DemoArgs) -> Result<()> {
             ortho: a.ortho.clone(),
             unit_m: None,
             cell_m: None,
+            classes: ClassLabels::file(),
         },
         None => SurfaceSource::Procedural(SceneParams {
             size_m: 300.0,

@@ -194,6 +194,9 @@ enum DatasetCommand {
     Render(Box<render_cmd::RenderArgs>),
     /// Export the refinement network's inputs and ground truth as .npy for the trainer.
     ExportTraining(export_cmd::ExportArgs),
+    /// Derive classes for a classified cloud by the rules `render --classes` uses and
+    /// report how they agree with the file's (confusion, IoU per class).
+    CheckClasses(render_cmd::CheckClassesArgs),
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -258,6 +261,9 @@ fn main() -> Result<()> {
         Command::Dataset {
             command: DatasetCommand::ExportTraining(args),
         } => export_cmd::run(&args)?,
+        Command::Dataset {
+            command: DatasetCommand::CheckClasses(args),
+        } => render_cmd::check_classes(&args)?,
         Command::Fuzz {
             target,
             executions,

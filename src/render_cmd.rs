@@ -3,10 +3,15 @@
 use crate::progress;
 use anyhow::{Context, Result, bail};
 use std::path::PathBuf;
+use terrainmesh_dataset::derived_classes::{
+    ClassLabels, ClassRules, ClassSource, agreement, derive_classes,
+};
 use terrainmesh_dataset::flight::{FlightPlan, PoseRanges};
 use terrainmesh_dataset::generate::{
     RenderSettings, SurfaceSource, build_surface, render_sequence,
 };
+use terrainmesh_dataset::lidar::{read_point_clouds, terrainmesh_class};
+use terrainmesh_dataset::npy::write_npy;
 use terrainmesh_dataset::procedural::SceneParams;
 use terrainmesh_dataset::sparse::NoiseModel;
 use terrainmesh_geometry::Intrinsics;
@@ -21,6 +26,15 @@ pub struct RenderArgs {
     /// Orthophoto draped over the LiDAR surface (world file beside it).
     #[arg(long)]
     pub ortho: Option<PathBuf>,
+    /// The points' classes: `file` (as they are), `fill` (derived where the file leaves
+    /// points never classified or unclassified, ASPRS 0 and 1), `derive` (derived for every
+    /// point). The rules: `terrainmesh_dataset::derived_classes`.
+    #[arg(long, default_value = "file")]
+    pub classes: ClassSource,
+    /// Thresholds of the class rules other than the defaults, as JSON (fields of
+    /// `ClassRules`, e.g. `{"roads": false}`).
+    #[arg(long)]
+    pub class_rules_json: Option<String>,
     /// Built-in scene when no `--las` is given.
     #[arg(long, default_value = "procedural")]
     pub scene: String,
@@ -92,6 +106,13 @@ impl RenderArgs {
                 ortho: self.ortho.clone(),
                 unit_m: self.unit_m,
                 cell_m: self.cell_m,
+                classes: ClassLabels {
+                    source: self.classes,
+                    rules: match &self.class_rules_json {
+                        Some(text) => serde_json::from_str(text).context("--class-rules-json")?,
+                        None => ClassRules::default(),
+                    },
+                },
             },
             true => {
                 if self.scene != "procedural" {
@@ -192,12 +213,17 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     let names: Vec<String> = a.las.iter().map(|p| p.display().to_string()).collect();
     let desc = match a.las.is_empty() {
         false => format!(
-            "las {}{}",
+            "las {}{}{}",
             names.join(" + "),
             a.ortho
                 .as_ref()
                 .map(|o| format!(" + ortho {}", o.display()))
-                .unwrap_or_default()
+                .unwrap_or_default(),
+            match a.classes {
+                ClassSource::File => "",
+                ClassSource::FillUnclassified => " + classes derived where unclassified",
+                ClassSource::DeriveAll => " + classes derived",
+            }
         ),
         true => format!(
             "procedural seed {} size {} m",
@@ -216,5 +242,96 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         100.0 * summary.mean_valid_fraction,
         t.elapsed().as_secs_f64()
     );
+    Ok(())
+}
+
+/// `terrainmesh dataset check-classes`: the derived classes against a classified cloud's.
+#[derive(clap::Args, Debug, Clone)]
+pub struct CheckClassesArgs {
+    /// LAS/LAZ tiles (comma-separated, one CRS); classified ones for the agreement.
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub las: Vec<PathBuf>,
+    /// Metres per LAS unit (default: from the file's WKT).
+    #[arg(long)]
+    pub unit_m: Option<f64>,
+    /// Compare inside `x0,y0,x1,y1` (fractions of the cloud's extent) only.
+    #[arg(long, value_delimiter = ',', default_value = "0,0,1,1")]
+    pub region: Vec<f64>,
+    /// Also write the agreement (confusion, IoU) as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Thresholds other than the defaults, as JSON (fields of `ClassRules`, e.g.
+    /// `{"green_min": 0.1}`), for sweeping them.
+    #[arg(long)]
+    pub rules_json: Option<String>,
+    /// Also write the TerrainMesh class (0-4, u16) of every point read as .npy, in the
+    /// files' order (points of the noise and overlap classes and withheld points are not
+    /// read), with the classes `--classes` gives.
+    #[arg(long)]
+    pub out_npy: Option<PathBuf>,
+    /// The classes written to `--out-npy`: `fill` or `derive` (as `render --classes`).
+    #[arg(long, default_value = "fill")]
+    pub classes: ClassSource,
+}
+
+pub fn check_classes(a: &CheckClassesArgs) -> Result<()> {
+    let r = &a.region;
+    if r.len() != 4 || !(r[0] < r[2] && r[1] < r[3]) || r.iter().any(|v| !(0.0..=1.0).contains(v)) {
+        bail!("--region needs x0,y0,x1,y1 with 0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1, got {r:?}");
+    }
+    let cloud = read_point_clouds(&a.las, a.unit_m).context("reading the cloud")?;
+    let rules: ClassRules = match &a.rules_json {
+        Some(text) => serde_json::from_str(text).context("--rules-json")?,
+        None => ClassRules::default(),
+    };
+    let found =
+        agreement(&cloud, &rules, [r[0], r[1], r[2], r[3]]).context("deriving the classes")?;
+    println!(
+        "{} points compared, {:.1} % agree",
+        found.points,
+        100.0 * found.accuracy
+    );
+    for (name, iou) in &found.iou {
+        println!("  {name:<10} IoU {iou:.3}");
+    }
+    let names = terrainmesh_geometry::classes::NAMES;
+    println!("confusion (rows: the file's class, columns: derived):");
+    println!(
+        "  {:<10} {}",
+        "",
+        names.map(|n| format!("{n:>10}")).join(" ")
+    );
+    for (c, row) in found.confusion.iter().enumerate() {
+        println!(
+            "  {:<10} {}",
+            names[c],
+            row.map(|v| format!("{v:>10}")).join(" ")
+        );
+    }
+    if let Some(path) = &a.out_npy {
+        let mut labelled = cloud.clone();
+        let counts =
+            derive_classes(&mut labelled, a.classes, &rules).context("deriving the classes")?;
+        let ids: Vec<u16> = labelled
+            .las_class
+            .iter()
+            .map(|&c| u16::from(terrainmesh_class(c)))
+            .collect();
+        write_npy(path, &[ids.len()], &ids)?;
+        println!(
+            "wrote {} point classes to {} ({counts:?})",
+            ids.len(),
+            path.display()
+        );
+    }
+    if let Some(path) = &a.json {
+        let text = serde_json::to_string_pretty(&serde_json::json!({
+            "las": a.las,
+            "region": a.region,
+            "rules": rules,
+            "agreement": found,
+        }))?;
+        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
+    }
     Ok(())
 }

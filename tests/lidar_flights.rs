@@ -3,6 +3,7 @@
 
 mod common;
 
+use terrainmesh_dataset::derived_classes::{ClassLabels, ClassRules, agreement};
 use terrainmesh_dataset::flight::FlightPlan;
 use terrainmesh_dataset::generate::{
     RenderSettings, SurfaceSource, build_surface, flight_poses, render_frame,
@@ -25,6 +26,7 @@ fn median_depth_error(
         ortho,
         unit_m: None,
         cell_m: None,
+        classes: ClassLabels::file(),
     };
     let hf = build_surface(&source).expect("surface");
     let cloud = read_point_clouds(las, None).expect("cloud");
@@ -159,4 +161,57 @@ fn sevilla_frames_agree_with_the_point_cloud() {
     assert!(n > 5_000);
     assert!(median < 0.5, "median depth error {median} m");
     assert!(grey_sd > 10.0, "class texture too flat: grey sd {grey_sd}");
+}
+
+/// The derived classes (`render --classes`) against the classes of the classified tiles:
+/// the ground filter finds the ground of France and Delft, and colour tells France's
+/// vegetation from its ground (training/README.md, *Derived classes*, has the table).
+#[test]
+fn derived_classes_agree_with_the_classified_tiles() {
+    let Some(fr) = common::real_data(
+        "lidar-fr",
+        "derived_classes_agree_with_the_classified_tiles",
+    ) else {
+        return;
+    };
+    let Some(delft) = common::real_data("delft", "derived_classes_agree_with_the_classified_tiles")
+    else {
+        return;
+    };
+    let rules = ClassRules {
+        roads: false,
+        ..ClassRules::default()
+    };
+    let iou = |found: &terrainmesh_dataset::derived_classes::ClassAgreement, name: &str| {
+        found
+            .iou
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, v)| *v)
+            .unwrap_or_else(|| panic!("no {name} IoU in {found:?}"))
+    };
+    let cloud = read_point_clouds(&[fr.join("las_with_several_extra_byte_bloc.laz")], None)
+        .expect("france");
+    let found = agreement(&cloud, &rules, [0.0, 0.0, 1.0, 1.0]).expect("agreement");
+    assert!(iou(&found, "ground") > 0.99, "{found:?}");
+    assert!(iou(&found, "vegetation") > 0.75, "{found:?}");
+    let cloud = read_point_clouds(
+        &[
+            delft.join("ahn3_cropped_1.laz"),
+            delft.join("ahn3_cropped_2.laz"),
+        ],
+        None,
+    )
+    .expect("delft");
+    let found = agreement(&cloud, &rules, [0.0, 0.0, 1.0, 1.0]).expect("agreement");
+    assert!(iou(&found, "ground") > 0.9, "{found:?}");
+    // No colours: nothing off the ground is guessed.
+    let building = terrainmesh_geometry::classes::BUILDING as usize;
+    let vegetation = terrainmesh_geometry::classes::VEGETATION as usize;
+    assert!(
+        found
+            .confusion
+            .iter()
+            .all(|row| row[building] == 0 && row[vegetation] == 0)
+    );
 }

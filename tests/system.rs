@@ -474,6 +474,7 @@ async fn two_drones_fly_the_autzen_lidar() {
             ortho: Some(dir.join("autzen.jpg")),
             unit_m: None,
             cell_m: None,
+            classes: terrainmesh_dataset::derived_classes::ClassLabels::file(),
         },
     )
     .expect("surface");

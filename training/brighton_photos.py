@@ -216,12 +216,22 @@ def main():
     ap.add_argument("--data", type=Path, default=data / "brighton")
     ap.add_argument("--out", type=Path, default=Path("training/data/brighton-photos"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--classes", type=Path, default=None,
+                    help="TerrainMesh class per cloud point (.npy, the cloud's order), e.g. from "
+                         "`terrainmesh dataset check-classes --las model.laz --out-npy F`: "
+                         "also writes Semantics_5 label images rendered from them")
     a = ap.parse_args()
     t_start = time.time()
     xyz_utm, rgb = load_cloud(a.data / "model.laz")
     origin = np.floor(xyz_utm.min(axis=0))
     xyz = xyz_utm - origin
     log(f"cloud: {len(xyz)} points, origin {origin.tolist()} (UTM 15N, m)")
+    point_classes = None
+    if a.classes is not None:
+        point_classes = np.load(a.classes)
+        if point_classes.shape != (len(xyz),) or point_classes.max() > 4:
+            raise SystemExit(f"{a.classes}: {point_classes.shape} class ids (0-4) for {len(xyz)} points")
+        point_classes = np.repeat(point_classes.astype(np.uint8)[:, None], 3, axis=1)
     rows = list(csv.DictReader(open(a.data / "cameras_from_exif.csv")))
     w, h = int(FULL_W * WORK_SCALE), int(FULL_H * WORK_SCALE)
     f35 = float(rows[0]["focal35_mm"])
@@ -336,6 +346,10 @@ def main():
         und = cv2.undistort(p["full"], kcv_full, dist_cal, None, kund_full)
         crop = cv2.resize(und[y0 : y0 + CROP, x0 : x0 + CROP], (OUT_SIZE, OUT_SIZE), interpolation=cv2.INTER_AREA)
         depth, _ = render(xyz, rgb, r, t, k512, OUT_SIZE, OUT_SIZE)
+        labels = None
+        if point_classes is not None:
+            _, labels = render(xyz, point_classes, r, t, k512, OUT_SIZE, OUT_SIZE)
+            labels = labels[:, :, 0]
         # The photo's own features (detected at 1024 px, as SfM would at full size).
         big = cv2.resize(und[y0 : y0 + CROP, x0 : x0 + CROP], (1024, 1024), interpolation=cv2.INTER_AREA)
         fk = sift().detect(cv2.cvtColor(big, cv2.COLOR_BGR2GRAY), None)
@@ -404,7 +418,7 @@ def main():
         rel_err = np.abs(real_d[has] - gt_at[has])
         frames[name] = dict(rgb=crop, depth=depth, pix=pix, d_true=d_true,
                             real_pix=real_pix, real_d=real_d,
-                            sfm_d=sfm_noise(d_true, rng), pose=(r, t))
+                            sfm_d=sfm_noise(d_true, rng), pose=(r, t), labels=labels)
         report["photos"][name] = dict(
             split="val" if name in VAL_PHOTOS else "train", **p["pnp"],
             gt_valid_fraction=float((depth > 0).mean()),
@@ -438,6 +452,9 @@ def main():
                 if len(pix):
                     sparse[pix[:, 0], pix[:, 1]] = np.maximum(d, 0.01)
                 write_png16(root / f"Pcds_{SPARSE_COUNT}" / f"{stem}.png", sparse)
+                if fr["labels"] is not None:
+                    (root / "Semantics_5").mkdir(exist_ok=True)
+                    cv2.imwrite(str(root / "Semantics_5" / f"{stem}.png"), fr["labels"])
                 r, t = fr["pose"]
                 rw = r.T
                 cw = centre(r, t)

@@ -10,10 +10,10 @@
 #   bash training/eval_semantic.sh                       # the committed segmenter
 #   SEGMENTER=path.onnx EVAL_OUT=dir bash training/eval_semantic.sh   # another one
 #
-# Autzen's labels are ground and unknown only (its LiDAR classes are ground and
-# unclassified); Delft, Sevilla and the procedural scene are textured from their classes
-# (the segmenter never saw those colours: training recolours them), France and Autzen
-# have real colours.
+# Autzen's labels are its LiDAR's ground plus classes derived for its unclassified
+# returns (make_data.sh, `--classes fill`); Delft, Sevilla and the procedural scene are
+# textured from their classes (the segmenter never saw those colours: training recolours
+# them), France and Autzen have real colours.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${TRAINING_DATA:-training/data}

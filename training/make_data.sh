@@ -50,7 +50,15 @@ TEST_FLIGHTS=${TEST_FLIGHTS:-1}
 TM=target/release/terrainmesh
 cargo build --release --bin terrainmesh
 
-AUTZEN=(--las "$DATA/autzen/autzen_trim.laz" --ortho "$DATA/autzen/autzen.jpg")
+# Class labels: Autzen's LiDAR leaves trees and buildings unclassified (class 1) and
+# Brighton's photogrammetric cloud has no classes at all; both get classes derived by
+# the rules of `terrainmesh_dataset::derived_classes` (`--classes fill`: ground filter,
+# height above ground and colour; checked against the classified tiles with
+# `terrainmesh dataset check-classes`, training/README.md). The images are the same as
+# without (their colours are real); only Semantics_5 changes. Autzen's grey paths are not
+# roads (`"roads": false`); Brighton's asphalt loop is.
+AUTZEN=(--las "$DATA/autzen/autzen_trim.laz" --ortho "$DATA/autzen/autzen.jpg" --classes fill
+  --class-rules-json '{"roads": false}')
 FRANCE=(--las "$DATA/lidar-fr/las_with_several_extra_byte_bloc.laz")
 DELFT=(--las "$DATA/delft/ahn3_cropped_1.laz,$DATA/delft/ahn3_cropped_2.laz")
 SEVILLA=(--las "$DATA/sevilla/catedral.laz")
@@ -196,7 +204,7 @@ oblique_area procedural-12 0,0,1,1 5300 --scene-seed 12
 # with its real colours at the altitudes its photos were taken from (the cloud is 106 x
 # 98 m). Camera centres in the north-east quarter only: the south-west photos
 # (DJI_0027-0031) are the real-photo validation of brighton_photos.py.
-BRIGHTON=(--las "$DATA/brighton/model.laz")
+BRIGHTON=(--las "$DATA/brighton/model.laz" --classes fill)
 if have "$DATA/brighton/model.laz"; then
   j=0
   for noise in none slam sfm; do
@@ -205,20 +213,36 @@ if have "$DATA/brighton/model.laz"; then
       --pitch-range-deg 0,45 --frames "$FRAMES" --noise "$noise" --focal "${FOCALS[$j]}" \
       --points 1000 --seed "$((8000 + j))"
     export_split train-extra "$f" 1000
+    # The south-west quarter (never trained on) validates the segmenter on real colours
+    # (train_segmenter.py --extra-val).
+    render "brighton-val-$noise" "${BRIGHTON[@]}" --region 0,0,0.5,0.5 --random-poses \
+      --altitude-range-m 20,60 --pitch-range-deg 0,45 --frames "$((FRAMES / 3))" \
+      --noise "$noise" --focal "${FOCALS[$j]}" --points 1000 --seed "$((8100 + j))"
+    export_split val-extra "brighton-val-$noise" 1000
     j=$((j + 1))
   done
   # Real photo -> depth pairs (poses refined against the cloud); the north-east photos
   # train, the south-west ones validate (eval only, see training/README.md).
-  if [ ! -f "$OUT/brighton-photos/report.json" ]; then
-    training/.venv/bin/python training/brighton_photos.py --out "$OUT/brighton-photos"
+  # Their label images (Semantics_5) are rendered from the cloud's derived classes.
+  if [ ! -f "$OUT/brighton-classes.npy" ]; then
+    "$TM" dataset check-classes --las "$DATA/brighton/model.laz" --classes fill \
+      --out-npy "$OUT/brighton-classes.npy" > /dev/null
   fi
-  for noise in none real; do
-    if ! current_export "$EXPORTS/train-extra/brighton-photos-$noise"; then
-      rm -rf "$EXPORTS/train-extra/brighton-photos-$noise"
-      "$TM" dataset export-training --dataset "$OUT/brighton-photos/train-$noise" \
-        --out "$EXPORTS/train-extra/brighton-photos-$noise" --points 1000 --sigma none \
+  if [ ! -f "$OUT/brighton-photos/report.json" ] || [ ! -d "$OUT/brighton-photos/train-none/Semantics_5" ]; then
+    training/.venv/bin/python training/brighton_photos.py --out "$OUT/brighton-photos" \
+      --classes "$OUT/brighton-classes.npy"
+  fi
+  # split:noise:export folder (the validation photos validate the segmenter only).
+  for job in train:none:train-extra train:real:train-extra val:none:val-extra; do
+    IFS=: read -r split noise dest <<< "$job"
+    name="brighton-photos-$noise"
+    [ "$split" = val ] && name="brighton-photos-val-$noise"
+    if ! current_export "$EXPORTS/$dest/$name"; then
+      rm -rf "${EXPORTS:?}/$dest/$name"
+      "$TM" dataset export-training --dataset "$OUT/brighton-photos/$split-$noise" \
+        --out "$EXPORTS/$dest/$name" --points 1000 --sigma none \
         --input-size "$INPUT_SIZE" --init "$INIT" > /dev/null
-      echo "exported train-extra/brighton-photos-$noise"
+      echo "exported $dest/$name"
     fi
   done
 fi

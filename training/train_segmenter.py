@@ -15,7 +15,8 @@ segmenter trained on them as they are learns that code, not the world. Their sam
 therefore **recoloured** every time they are drawn: each class's pixels get a random mean
 colour (the texture and shading within the class are kept, scaled), so colour carries no
 class there and the class must come from shape, texture boundaries and the depth
-channels. Autzen (orthophoto) and France (LiDAR colours) keep their real colours.
+channels. Autzen (orthophoto), France (LiDAR colours) and Brighton (a photogrammetric
+cloud's colours) keep their real colours.
 
 Loss: cross-entropy over pixels with a known class (unknown = 0 is not a target: it is
 the LiDAR's "unclassified", not a class of its own), class weights 1/sqrt(frequency)
@@ -34,10 +35,10 @@ import torch
 from PIL import Image
 
 from terrainmesh_train.augment import photometric
+from terrainmesh_train.data import REAL_COLOUR_AREAS, export_dirs
 from terrainmesh_train.segmenter import CLASSES, Segmenter, load_onnx_weights
 from terrainmesh_train.warm_start import freeze_batchnorm
 
-REAL_COLOUR_AREAS = ("autzen", "france")
 N_CLASSES = 5
 
 
@@ -69,16 +70,20 @@ def parse_args():
                         "BatchNorms are folded, so they stay frozen for the whole run")
     p.add_argument("--note", default=None,
                    help="free text for the manifest (e.g. the runs this one continues)")
+    p.add_argument("--extra-train", nargs="*", default=[],
+                   help="more export folders to train on (e.g. training/data/train-extra/brighton-none: "
+                        "real colours with derived classes)")
+    p.add_argument("--extra-val", nargs="*", default=[],
+                   help="more export folders to validate on; model selection uses the pooled "
+                        "confusion of val/ and these")
     p.add_argument("--export-only", action="store_true",
                    help="export RUN/best.pt (with RUN/history.json) without training")
     return p.parse_args()
 
 
 class SegSet:
-    def __init__(self, root):
-        dirs = sorted(p.parent for p in Path(root).glob("*/meta.json"))
-        if not dirs:
-            raise FileNotFoundError(f"no exports under {root}: run training/make_data.sh")
+    def __init__(self, roots):
+        dirs = export_dirs(roots)
         inputs, labels, real = [], [], []
         self.names = []
         for d in dirs:
@@ -160,8 +165,8 @@ def main():
     gen = torch.Generator().manual_seed(a.seed)
     run = Path(a.run)
     run.mkdir(parents=True, exist_ok=True)
-    train = SegSet(Path(a.data) / "train")
-    val = SegSet(Path(a.data) / "val")
+    train = SegSet([Path(a.data) / "train", *a.extra_train])
+    val = SegSet([Path(a.data) / "val", *a.extra_val])
     freq = torch.bincount(train.labels.flatten(), minlength=N_CLASSES).double()
     freq[0] = 0
     present = freq > 0
@@ -210,17 +215,24 @@ def main():
         sched.step()
         net.eval()
         conf = torch.zeros(N_CLASSES, N_CLASSES, dtype=torch.int64)
+        conf_real = torch.zeros(N_CLASSES, N_CLASSES, dtype=torch.int64)
         vgen.manual_seed(12345)
         with torch.no_grad():
             for s in range(0, len(val), 16):
                 idx = list(range(s, min(s + 16, len(val))))
                 x, y, real = val.batch(idx)
                 x = recolour(x, y, real, vgen)
-                conf += confusion(logits_at_input(net, x).argmax(1), y)
+                pred = logits_at_input(net, x).argmax(1)
+                conf += confusion(pred, y)
+                if real.any():
+                    conf_real += confusion(pred[real], y[real])
         iou = iou_of(conf)
+        iou_real = iou_of(conf_real)
         minutes = (time.time() - t0) / 60
-        history.append({"epoch": epoch, "loss": float(np.mean(losses)), "val_iou": iou, "minutes": minutes})
+        history.append({"epoch": epoch, "loss": float(np.mean(losses)), "val_iou": iou,
+                        "val_iou_real_colours": iou_real, "minutes": minutes})
         print(f"epoch {epoch}: loss {np.mean(losses):.4f}, val {json.dumps({k: round(v, 3) for k, v in iou.items()})}, "
+              f"real colours {json.dumps({k: round(v, 3) for k, v in iou_real.items()})}, "
               f"{minutes:.1f} min", flush=True)
         if best is None or iou["miou"] > best["val_iou"]["miou"]:
             best = history[-1]

@@ -33,7 +33,7 @@ import torch
 from PIL import Image
 
 from terrainmesh_train.augment import photometric
-from terrainmesh_train.data import ExportSet
+from terrainmesh_train.data import ExportSet, export_dirs
 from terrainmesh_train.losses import WEIGHTS, chamfer, depth_l1, edge_length, laplacian, sample_ground_truth, sample_mesh
 from terrainmesh_train.model import RefineNet
 from terrainmesh_train.render import render_attributes
@@ -78,6 +78,10 @@ def parse_args():
     p.add_argument("--init-stage", default=None,
                    help="start the stage from this run's best.pt (continue a run with a new schedule)")
     p.add_argument("--note", default=None)
+    p.add_argument("--extra-train", nargs="*", default=[],
+                   help="more export folders to train on (as train_segmenter.py --extra-train)")
+    p.add_argument("--extra-val", nargs="*", default=[],
+                   help="more export folders to validate on (pooled with val/)")
     p.add_argument("--export-only", action="store_true")
     return p.parse_args()
 
@@ -89,7 +93,7 @@ class SemSet:
     def __init__(self, root, loss_size):
         self.ex = ExportSet(root, loss_size)
         lab_in, lab_loss, real = [], [], []
-        for d in sorted(p.parent for p in Path(root).glob("*/meta.json")):
+        for d in export_dirs(root):
             meta = json.loads((d / "meta.json").read_text())
             flight = Path(meta["source"])
             size = meta["input_size"]
@@ -215,8 +219,8 @@ def main():
     for p in seg.parameters():
         p.requires_grad_(False)
     net = SemRefineNet(seg, nbrs, a.segmenter_width)
-    train = SemSet(Path(a.data) / "train", a.loss_size)
-    val = SemSet(Path(a.data) / "val", a.loss_size)
+    train = SemSet([Path(a.data) / "train", *a.extra_train], a.loss_size)
+    val = SemSet([Path(a.data) / "val", *a.extra_val], a.loss_size)
     tag = hashlib.sha256(Path(a.refine_onnx).read_bytes()).hexdigest()[:12]
     train.refined = refined_vertices(refiner, train, run, f"train-{tag}")
     val.refined = refined_vertices(refiner, val, run, f"val-{tag}")

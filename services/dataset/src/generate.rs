@@ -1,5 +1,6 @@
 //! Rendering whole flights into the TerrainMesh layout.
 
+use crate::derived_classes::{ClassLabels, derive_classes};
 use crate::flight::{FlightPlan, plan, random_poses};
 use crate::layout::{FrameData, SequenceInfo, SequenceWriter};
 use crate::lidar::{auto_cell_m, dsm, orthophoto_texture, read_point_clouds, read_world_file};
@@ -25,6 +26,9 @@ pub enum SurfaceSource {
         unit_m: Option<f64>,
         /// DSM cell size (default: from the point density).
         cell_m: Option<f64>,
+        /// The points' classes: the file's, or derived where it has none
+        /// (`crate::derived_classes`).
+        classes: ClassLabels,
     },
 }
 
@@ -45,8 +49,10 @@ pub fn build_surface(source: &SurfaceSource) -> Result<Heightfield, DatasetError
             ortho,
             unit_m,
             cell_m,
+            classes,
         } => {
-            let cloud = read_point_clouds(paths, *unit_m)?;
+            let mut cloud = read_point_clouds(paths, *unit_m)?;
+            derive_classes(&mut cloud, classes.source, &classes.rules)?;
             let cell = cell_m.unwrap_or_else(|| auto_cell_m(&cloud));
             let names: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
             let mut hf = dsm(&cloud, cell, &names.join(" + "));

@@ -2,6 +2,7 @@
 //! 2.5-D surfaces from LAS/LAZ point clouds or a procedural scene, planning drone flights
 //! and rendering keyframes (RGB, depth, semantics, feature-like sparse depth).
 
+pub mod derived_classes;
 pub mod flight;
 pub mod generate;
 pub mod io;

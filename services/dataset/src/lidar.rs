@@ -55,6 +55,18 @@ pub struct PointCloud {
     pub has_color: bool,
 }
 
+impl PointCloud {
+    /// The xy bounding box `(min, max)` of the points (infinite, inverted, when empty).
+    pub fn xy_bounds(&self) -> ([f64; 2], [f64; 2]) {
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for p in &self.xyz {
+            lo = [lo[0].min(p[0]), lo[1].min(p[1])];
+            hi = [hi[0].max(p[0]), hi[1].max(p[1])];
+        }
+        (lo, hi)
+    }
+}
+
 /// The linear unit (metres per unit) of the last `UNIT`/`LENGTHUNIT` of a WKT string.
 pub fn wkt_linear_unit_m(wkt: &str) -> Option<f64> {
     let mut best = None;
@@ -253,11 +265,7 @@ pub fn orthophoto_texture(
 
 /// Point density per square metre over the xy bounding box.
 pub fn density_per_m2(cloud: &PointCloud) -> f64 {
-    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-    for p in &cloud.xyz {
-        lo = [lo[0].min(p[0]), lo[1].min(p[1])];
-        hi = [hi[0].max(p[0]), hi[1].max(p[1])];
-    }
+    let (lo, hi) = cloud.xy_bounds();
     cloud.xyz.len() as f64 / ((hi[0] - lo[0]) * (hi[1] - lo[1])).max(1.0)
 }
 
@@ -269,11 +277,7 @@ pub fn auto_cell_m(cloud: &PointCloud) -> f64 {
 
 /// Builds the DSM surface of a cloud (module docs).
 pub fn dsm(cloud: &PointCloud, cell_m: f64, source: &str) -> Heightfield {
-    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-    for p in &cloud.xyz {
-        lo = [lo[0].min(p[0]), lo[1].min(p[1])];
-        hi = [hi[0].max(p[0]), hi[1].max(p[1])];
-    }
+    let (lo, hi) = cloud.xy_bounds();
     let nx = ((hi[0] - lo[0]) / cell_m).floor() as usize + 1;
     let ny = ((hi[1] - lo[1]) / cell_m).floor() as usize + 1;
     let mut hf = Heightfield::new(lo[0], lo[1], cell_m, nx.max(2), ny.max(2), source);
