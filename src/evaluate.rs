@@ -436,7 +436,10 @@ pub struct EvalArgs {
     /// 2D segmenter of the class scores (`default`, `none` or an ONNX file): with one, every
     /// method's mesh gets class scores and the JSON per-class IoU against `Semantics_5/`
     /// (dataset IoU: pixel counts summed over the frames), plus `seg_2d`, the segmentation
-    /// itself.
+    /// itself: that of the first method's network input, whose depth channels come from
+    /// that method's mesh (list a grid method such as `init` first, as a worker's; after
+    /// `sdtri`, whose mesh leaves the image outside the points' hull without depth, the
+    /// segmentation is worse there).
     #[arg(long, default_value = "default")]
     pub segmenter: String,
     #[command(flatten)]

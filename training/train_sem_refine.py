@@ -252,7 +252,10 @@ def main():
     iou0, d0 = evaluate(net, val, faces, a)
     print(f"validation before training: {json.dumps(iou0)} depth {d0}", flush=True)
     history = [{"epoch": 0, "val_iou": iou0, "val_depth": d0, "minutes": 0.0}]
-    best = None
+    # Model selection includes the stage as it starts (epoch 0: with zero heads exactly
+    # Geo Refine), so a run whose epochs all do worse ships no worse than that.
+    best = history[0]
+    torch.save(net.stage.state_dict(), run / "best.pt")
     t0 = time.time()
     for epoch in range(1, a.epochs + 1):
         net.train()
@@ -286,7 +289,7 @@ def main():
         print(f"epoch {epoch}: sem {json.dumps({k: round(v, 3) for k, v in iou['sem_refine'].items()})} "
               f"(geo {iou['geo_refine']['miou']:.3f}), depth sem {dl['sem_refine']:.4f} geo {dl['geo_refine']:.4f}, "
               f"{minutes:.1f} min", flush=True)
-        if best is None or iou["sem_refine"]["miou"] > best["val_iou"]["sem_refine"]["miou"]:
+        if iou["sem_refine"]["miou"] > best["val_iou"]["sem_refine"]["miou"]:
             best = rec
             torch.save(net.stage.state_dict(), run / "best.pt")
         (run / "history.json").write_text(json.dumps(history, indent=1))
@@ -309,9 +312,18 @@ def export(a, net, run, val, history, refiner):
     import onnx
     import onnxruntime
 
-    net.stage.load_state_dict(torch.load(run / "best.pt"))
+    best = max(history, key=lambda h: h["val_iou"]["sem_refine"]["miou"])
+    if best["epoch"] == 0:
+        # The stage as it started (runs before epoch 0 was selectable kept the best later
+        # epoch in best.pt): zero heads, or --init-stage's weights.
+        if a.init_stage:
+            net.stage.load_state_dict(torch.load(a.init_stage))
+        if a.offset_lr_factor == 0:
+            for p in net.stage.offset.parameters():
+                p.data.zero_()
+    else:
+        net.stage.load_state_dict(torch.load(run / "best.pt"))
     net.eval()
-    best = max(history[1:], key=lambda h: h["val_iou"]["sem_refine"]["miou"])
     seg_meta = {p.key: p.value for p in onnx.load(str(a.segmenter_onnx)).metadata_props}
     ref_meta = {p.key: p.value for p in onnx.load(str(a.refine_onnx)).metadata_props}
     stamp = time.strftime("%Y%m%d")
@@ -397,9 +409,16 @@ def export(a, net, run, val, history, refiner):
         "history": history,
     }
     seg_manifest = Path(a.ship).parent / "segment-manifest.json"
-    if seg_manifest.exists():
+    # The segmenter's own manifest: its run's (train_segmenter.py writes one beside the
+    # ONNX), else the one the shipped model keeps when the segmenter is the shipped one.
+    own = Path(a.segmenter_onnx).parent / "manifest.json"
+    if own.exists() and json.loads(own.read_text()).get("model_id") == seg_meta["terrainmesh.model_id"]:
+        manifest["segmenter_manifest"] = json.loads(own.read_text())
+    elif seg_manifest.exists():
         old = json.loads(seg_manifest.read_text())
-        manifest["segmenter_manifest"] = old.get("segmenter_manifest", old) if old.get("contract") == CONTRACT else old
+        kept = old.get("segmenter_manifest", old) if old.get("contract") == CONTRACT else old
+        if kept.get("model_id") == seg_meta["terrainmesh.model_id"]:
+            manifest["segmenter_manifest"] = kept
     (run / "manifest.json").write_text(json.dumps(manifest, indent=1))
     print(f"{model_id}: {params} parameters ({stage_params} in the stage), best epoch {best['epoch']}")
     if not a.no_ship:

@@ -95,29 +95,53 @@ fn segmenter_matches_pytorch_on_the_fixture() {
             "{name}: all near zero, the test would prove nothing"
         );
     }
-    // The stage changes what sampling the 2D logits alone gives (Geo Refine) on some
-    // vertices, else it would be a no-op and this test would prove little.
-    let changed = init
+    // Against sampling the 2D logits alone (Geo Refine) at each refined vertex: a trained
+    // stage relabels some vertices, else it would be a no-op and this test would prove
+    // little; a shipped stage selected at epoch 0 (its class head still zero: no epoch
+    // beat it on validation, `train_sem_refine.py`) gives exactly the samples, which also
+    // checks the model's sampling against `ClassLogits::logits_at`.
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("model/segment-manifest.json"),
+        )
+        .expect("segment manifest"),
+    )
+    .expect("manifest JSON");
+    let untrained = manifest["selected_epoch"].as_u64().expect("selected_epoch") == 0;
+    let (mut changed, mut max_from_sampled) = (0, 0.0f32);
+    for ((p, o), l) in init
         .chunks_exact(3)
         .zip(offsets.chunks_exact(3))
         .zip(&sem.vertex_logits)
-        .filter(|((p, o), l)| {
-            let (x, y, z) = (p[0] + o[0], p[1] + o[1], (p[2] + o[2]).max(1e-3));
-            let u = camera[0] * x / z + camera[2];
-            let v = camera[1] * y / z + camera[3];
-            let sampled = out.logits.logits_at(u as f64, v as f64);
-            terrainmesh_geometry::semantics::argmax(&sampled)
-                != terrainmesh_geometry::semantics::argmax(l)
-        })
-        .count();
+    {
+        let (x, y, z) = (p[0] + o[0], p[1] + o[1], (p[2] + o[2]).max(1e-3));
+        let u = camera[0] * x / z + camera[2];
+        let v = camera[1] * y / z + camera[3];
+        let sampled = out.logits.logits_at(u as f64, v as f64);
+        if terrainmesh_geometry::semantics::argmax(&sampled)
+            != terrainmesh_geometry::semantics::argmax(l)
+        {
+            changed += 1;
+        }
+        for (a, b) in sampled.iter().zip(l) {
+            max_from_sampled = max_from_sampled.max((a - b).abs());
+        }
+    }
     println!(
-        "Sem Refine relabels {changed} of {} vertices",
+        "Sem Refine relabels {changed} of {} vertices (max |stage - sampled logit| {max_from_sampled:.2e}; stage selected at epoch 0: {untrained})",
         sem.vertex_logits.len()
     );
-    assert!(
-        changed > 0,
-        "Sem Refine labels every vertex as sampling does"
-    );
+    if untrained {
+        assert!(
+            max_from_sampled <= 1e-3,
+            "an untrained stage must give the sampled logits: {max_from_sampled}"
+        );
+    } else {
+        assert!(
+            changed > 0,
+            "Sem Refine labels every vertex as sampling does"
+        );
+    }
     let got = out.logits;
     let (shape, want) = read_npy::<f32>(&fixture("segment_logits_torch.npy")).expect("logits");
     let side = got.side;
