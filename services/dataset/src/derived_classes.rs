@@ -36,6 +36,10 @@ use crate::DatasetError;
 use crate::lidar::{PointCloud, terrainmesh_class};
 use terrainmesh_geometry::classes;
 
+/// The most cells the ground filter's grid may have (1 m cells over 10 x 10 km; a few
+/// grids of this size fit in memory).
+const MAX_GRID_CELLS: f64 = 1e8;
+
 /// Where a rendered surface's classes come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum ClassSource {
@@ -312,6 +316,16 @@ pub fn derive_classes(
             rules.cell_m
         )));
     }
+    let (lo, hi) = cloud.xy_bounds();
+    let cells = ((hi[0] - lo[0]) / rules.cell_m + 1.0) * ((hi[1] - lo[1]) / rules.cell_m + 1.0);
+    if !(cells <= MAX_GRID_CELLS) {
+        return Err(DatasetError::Invalid(format!(
+            "class rules: {} m cells over {:.0} x {:.0} m make {cells:.3e} cells (at most {MAX_GRID_CELLS:.0e})",
+            rules.cell_m,
+            hi[0] - lo[0],
+            hi[1] - lo[1]
+        )));
+    }
     let grid = Grid::over(cloud, rules.cell_m);
     let ground = ground_surface(cloud, &grid, rules)
         .ok_or_else(|| DatasetError::Invalid("class rules: no ground cells".into()))?;
@@ -566,6 +580,24 @@ mod tests {
                     "point {i} of class {t}"
                 );
             }
+        }
+    }
+
+    /// Rules that would need a grid too large for memory, or no cell size, are refused
+    /// with an error, and the cloud keeps its classes.
+    #[test]
+    fn rules_that_need_an_impossible_grid_are_refused() {
+        let (mut cloud, _) = scene();
+        let before = cloud.las_class.clone();
+        for cell_m in [1e-4, 0.0, f64::NAN] {
+            let rules = ClassRules {
+                cell_m,
+                ..ClassRules::default()
+            };
+            let err =
+                derive_classes(&mut cloud, ClassSource::DeriveAll, &rules).expect_err("refused");
+            assert!(matches!(err, DatasetError::Invalid(_)), "{err}");
+            assert_eq!(cloud.las_class, before);
         }
     }
 }
