@@ -4,7 +4,7 @@ use crate::progress;
 use anyhow::{Context, Result, bail};
 use std::path::PathBuf;
 use terrainmesh_dataset::derived_classes::{
-    ClassLabels, ClassRules, ClassSource, agreement, derive_classes,
+    ClassLabels, ClassRules, ClassSource, agreement_of, classify, height_above_ground,
 };
 use terrainmesh_dataset::flight::{FlightPlan, PoseRanges};
 use terrainmesh_dataset::generate::{
@@ -108,10 +108,7 @@ impl RenderArgs {
                 cell_m: self.cell_m,
                 classes: ClassLabels {
                     source: self.classes,
-                    rules: match &self.class_rules_json {
-                        Some(text) => serde_json::from_str(text).context("--class-rules-json")?,
-                        None => ClassRules::default(),
-                    },
+                    rules: class_rules(self.class_rules_json.as_deref(), "--class-rules-json")?,
                 },
             },
             true => {
@@ -164,6 +161,26 @@ impl RenderArgs {
     }
 }
 
+/// The class rules: the defaults, or the JSON of `flag` (fields of `ClassRules`).
+fn class_rules(json: Option<&str>, flag: &str) -> Result<ClassRules> {
+    match json {
+        Some(text) => serde_json::from_str(text).with_context(|| flag.to_string()),
+        None => Ok(ClassRules::default()),
+    }
+}
+
+/// `--region` checked: `x0,y0,x1,y1` fractions with `0 <= x0 < x1 <= 1`, the same for y.
+fn checked_region(r: &[f64]) -> Result<[f64; 4]> {
+    match r {
+        [x0, y0, x1, y1] if x0 < x1 && y0 < y1 && r.iter().all(|v| (0.0..=1.0).contains(v)) => {
+            Ok([*x0, *y0, *x1, *y1])
+        }
+        _ => bail!(
+            "--region needs x0,y0,x1,y1 with 0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1, got {r:?}"
+        ),
+    }
+}
+
 fn pair(v: &[f64], default: [f64; 2]) -> [f64; 2] {
     match v {
         [a, b] => [*a, *b],
@@ -186,10 +203,7 @@ pub fn run(a: &RenderArgs) -> Result<()> {
             a.noise_scale
         );
     }
-    let r = &a.region;
-    if r.len() != 4 || !(r[0] < r[2] && r[1] < r[3]) || r.iter().any(|v| !(0.0..=1.0).contains(v)) {
-        bail!("--region needs x0,y0,x1,y1 with 0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1, got {r:?}");
-    }
+    checked_region(&a.region)?;
     let source = a.source()?;
     let t = std::time::Instant::now();
     let hf = build_surface(&source).context("building the surface")?;
@@ -275,17 +289,14 @@ pub struct CheckClassesArgs {
 }
 
 pub fn check_classes(a: &CheckClassesArgs) -> Result<()> {
-    let r = &a.region;
-    if r.len() != 4 || !(r[0] < r[2] && r[1] < r[3]) || r.iter().any(|v| !(0.0..=1.0).contains(v)) {
-        bail!("--region needs x0,y0,x1,y1 with 0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1, got {r:?}");
-    }
+    let region = checked_region(&a.region)?;
     let cloud = read_point_clouds(&a.las, a.unit_m).context("reading the cloud")?;
-    let rules: ClassRules = match &a.rules_json {
-        Some(text) => serde_json::from_str(text).context("--rules-json")?,
-        None => ClassRules::default(),
-    };
-    let found =
-        agreement(&cloud, &rules, [r[0], r[1], r[2], r[3]]).context("deriving the classes")?;
+    let rules = class_rules(a.rules_json.as_deref(), "--rules-json")?;
+    // One ground filter for both the agreement and `--out-npy`.
+    let hag = height_above_ground(&cloud, &rules).context("deriving the classes")?;
+    let mut derived = cloud.clone();
+    classify(&mut derived, ClassSource::DeriveAll, &rules, &hag);
+    let found = agreement_of(&cloud, &derived, region);
     println!(
         "{} points compared, {:.1} % agree",
         found.points,
@@ -310,8 +321,7 @@ pub fn check_classes(a: &CheckClassesArgs) -> Result<()> {
     }
     if let Some(path) = &a.out_npy {
         let mut labelled = cloud.clone();
-        let counts =
-            derive_classes(&mut labelled, a.classes, &rules).context("deriving the classes")?;
+        let counts = classify(&mut labelled, a.classes, &rules, &hag);
         let ids: Vec<u16> = labelled
             .las_class
             .iter()

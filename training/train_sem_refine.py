@@ -253,9 +253,9 @@ def main():
     print(f"validation before training: {json.dumps(iou0)} depth {d0}", flush=True)
     history = [{"epoch": 0, "val_iou": iou0, "val_depth": d0, "minutes": 0.0}]
     # Model selection includes the stage as it starts (epoch 0: with zero heads exactly
-    # Geo Refine), so a run whose epochs all do worse ships no worse than that.
+    # Geo Refine), so a run whose epochs all do worse ships no worse than that; `export`
+    # rebuilds that stage, best.pt holds the best later epoch.
     best = history[0]
-    torch.save(net.stage.state_dict(), run / "best.pt")
     t0 = time.time()
     for epoch in range(1, a.epochs + 1):
         net.train()
@@ -314,8 +314,8 @@ def export(a, net, run, val, history, refiner):
 
     best = max(history, key=lambda h: h["val_iou"]["sem_refine"]["miou"])
     if best["epoch"] == 0:
-        # The stage as it started (runs before epoch 0 was selectable kept the best later
-        # epoch in best.pt): zero heads, or --init-stage's weights.
+        # The stage as it started, as `main` built it: zero heads, or --init-stage's
+        # weights with the offset head zeroed when it is frozen.
         if a.init_stage:
             net.stage.load_state_dict(torch.load(a.init_stage))
         if a.offset_lr_factor == 0:
@@ -411,9 +411,10 @@ def export(a, net, run, val, history, refiner):
     seg_manifest = Path(a.ship).parent / "segment-manifest.json"
     # The segmenter's own manifest: its run's (train_segmenter.py writes one beside the
     # ONNX), else the one the shipped model keeps when the segmenter is the shipped one.
-    own = Path(a.segmenter_onnx).parent / "manifest.json"
-    if own.exists() and json.loads(own.read_text()).get("model_id") == seg_meta["terrainmesh.model_id"]:
-        manifest["segmenter_manifest"] = json.loads(own.read_text())
+    own_path = Path(a.segmenter_onnx).parent / "manifest.json"
+    own = json.loads(own_path.read_text()) if own_path.exists() else {}
+    if own.get("model_id") == seg_meta["terrainmesh.model_id"]:
+        manifest["segmenter_manifest"] = own
     elif seg_manifest.exists():
         old = json.loads(seg_manifest.read_text())
         kept = old.get("segmenter_manifest", old) if old.get("contract") == CONTRACT else old

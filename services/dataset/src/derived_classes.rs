@@ -144,11 +144,33 @@ struct Grid {
 }
 
 impl Grid {
-    fn over(cloud: &PointCloud, cell_m: f64) -> Self {
+    /// A grid of `cell_m` cells over the cloud, refused when the cell is not positive or
+    /// the grid would pass [`MAX_GRID_CELLS`].
+    fn over(cloud: &PointCloud, cell_m: f64) -> Result<Self, DatasetError> {
+        if !(cell_m > 0.0) {
+            return Err(DatasetError::Invalid(format!(
+                "class rules: cell {cell_m} m is not positive"
+            )));
+        }
         let (lo, hi) = cloud.xy_bounds();
-        let nx = ((hi[0] - lo[0]) / cell_m).floor() as usize + 1;
-        let ny = ((hi[1] - lo[1]) / cell_m).floor() as usize + 1;
-        Self { lo, cell_m, nx, ny }
+        let (nx, ny) = (
+            (hi[0] - lo[0]) / cell_m + 1.0,
+            (hi[1] - lo[1]) / cell_m + 1.0,
+        );
+        if !(nx * ny <= MAX_GRID_CELLS) {
+            return Err(DatasetError::Invalid(format!(
+                "class rules: {cell_m} m cells over {:.0} x {:.0} m make {:.3e} cells (at most {MAX_GRID_CELLS:.0e})",
+                hi[0] - lo[0],
+                hi[1] - lo[1],
+                nx * ny
+            )));
+        }
+        Ok(Self {
+            lo,
+            cell_m,
+            nx: nx.floor() as usize,
+            ny: ny.floor() as usize,
+        })
     }
 
     fn cell_of(&self, p: &[f64; 3]) -> usize {
@@ -296,46 +318,52 @@ pub fn derive_classes(
     source: ClassSource,
     rules: &ClassRules,
 ) -> Result<DerivedCounts, DatasetError> {
-    let mut counts = DerivedCounts::default();
-    let selected: Vec<bool> = cloud
-        .las_class
-        .iter()
-        .map(|&c| match source {
-            ClassSource::File => false,
-            ClassSource::FillUnclassified => c <= 1,
-            ClassSource::DeriveAll => true,
-        })
-        .collect();
-    if !selected.iter().any(|&s| s) {
-        counts.kept = cloud.xyz.len();
-        return Ok(counts);
+    if !cloud.las_class.iter().any(|&c| selects(source, c)) {
+        return Ok(DerivedCounts {
+            kept: cloud.xyz.len(),
+            ..DerivedCounts::default()
+        });
     }
-    if !(rules.cell_m > 0.0) {
-        return Err(DatasetError::Invalid(format!(
-            "class rules: cell {} m is not positive",
-            rules.cell_m
-        )));
+    let hag = height_above_ground(cloud, rules)?;
+    Ok(classify(cloud, source, rules, &hag))
+}
+
+/// Whether `source` derives a class for a point of file class `las_class`.
+fn selects(source: ClassSource, las_class: u8) -> bool {
+    match source {
+        ClassSource::File => false,
+        ClassSource::FillUnclassified => las_class <= 1,
+        ClassSource::DeriveAll => true,
     }
-    let (lo, hi) = cloud.xy_bounds();
-    let cells = ((hi[0] - lo[0]) / rules.cell_m + 1.0) * ((hi[1] - lo[1]) / rules.cell_m + 1.0);
-    if !(cells <= MAX_GRID_CELLS) {
-        return Err(DatasetError::Invalid(format!(
-            "class rules: {} m cells over {:.0} x {:.0} m make {cells:.3e} cells (at most {MAX_GRID_CELLS:.0e})",
-            rules.cell_m,
-            hi[0] - lo[0],
-            hi[1] - lo[1]
-        )));
-    }
-    let grid = Grid::over(cloud, rules.cell_m);
+}
+
+/// Every point's height above the cloud's ground surface (steps 1 and 2 of the module
+/// docs; the whole cloud makes the ground whatever the points' classes).
+pub fn height_above_ground(
+    cloud: &PointCloud,
+    rules: &ClassRules,
+) -> Result<Vec<f64>, DatasetError> {
+    let grid = Grid::over(cloud, rules.cell_m)?;
     let ground = ground_surface(cloud, &grid, rules)
         .ok_or_else(|| DatasetError::Invalid("class rules: no ground cells".into()))?;
-    let hag: Vec<f64> = cloud
+    Ok(cloud
         .xyz
         .iter()
         .map(|p| p[2] - grid.sample(&ground, p[0], p[1]))
-        .collect();
+        .collect())
+}
+
+/// [`derive_classes`] with the heights above ground already known
+/// ([`height_above_ground`] of this cloud and rules), for deriving more than once.
+pub fn classify(
+    cloud: &mut PointCloud,
+    source: ClassSource,
+    rules: &ClassRules,
+    hag: &[f64],
+) -> DerivedCounts {
+    let mut counts = DerivedCounts::default();
     for i in 0..cloud.xyz.len() {
-        if !selected[i] {
+        if !selects(source, cloud.las_class[i]) {
             counts.kept += 1;
             continue;
         }
@@ -372,7 +400,7 @@ pub fn derive_classes(
         };
         cloud.las_class[i] = class;
     }
-    Ok(counts)
+    counts
 }
 
 /// How derived classes agree with a classified cloud's own, per TerrainMesh class.
@@ -398,6 +426,12 @@ pub fn agreement(
 ) -> Result<ClassAgreement, DatasetError> {
     let mut derived = cloud.clone();
     derive_classes(&mut derived, ClassSource::DeriveAll, rules)?;
+    Ok(agreement_of(cloud, &derived, region))
+}
+
+/// [`agreement`] of a cloud with its classes derived by [`ClassSource::DeriveAll`]
+/// (`derived`: the same points).
+pub fn agreement_of(cloud: &PointCloud, derived: &PointCloud, region: [f64; 4]) -> ClassAgreement {
     let (lo, hi) = cloud.xy_bounds();
     let inside = |p: &[f64; 3]| {
         let fx = (p[0] - lo[0]) / (hi[0] - lo[0]).max(1e-9);
@@ -427,12 +461,12 @@ pub fn agreement(
         ));
     }
     let correct: usize = (0..classes::COUNT).map(|c| confusion[c][c]).sum();
-    Ok(ClassAgreement {
+    ClassAgreement {
         points,
         confusion,
         iou,
         accuracy: correct as f64 / points.max(1) as f64,
-    })
+    }
 }
 
 #[cfg(test)]
