@@ -68,6 +68,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         merge: false,
         every: 10,
         duplicate_coverage: 0.85,
+        topdown_cell_m: 0.5,
+        no_fill: false,
         image: Default::default(),
         ceiling: false,
     })?;

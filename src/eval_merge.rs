@@ -9,6 +9,9 @@ use anyhow::{Context, Result, bail};
 use serde_json::{Map, Value, json};
 use std::time::Instant;
 use terrainmesh_dataset::layout::Sequence;
+use terrainmesh_geometry::map_quality::{
+    FinParams, FinReport, HoleReport, TopDownGrid, TrueSurface, fins, holes, top_down_coverage,
+};
 use terrainmesh_geometry::merge::{
     MergeOutcome, MergeStrategy, Observation, PaperMerge, PaperMergeConfig, SimpleStacking,
     concat_parts,
@@ -20,6 +23,77 @@ use terrainmesh_geometry::{Pose, TriMesh};
 /// Overlaps count as a double layer when the two faces' depths differ by less than this
 /// fraction (a surface occluding another is not one).
 const DOUBLE_LAYER_DEPTH_GAP: f64 = 0.05;
+
+/// The true surface for fins is built from every this many pixels of each keyframe's
+/// ground-truth depth (rows and columns).
+const TRUTH_STRIDE_PX: usize = 2;
+
+/// World points of the ground truth of keyframes `0..n` (every [`TRUTH_STRIDE_PX`]-th
+/// pixel with a depth).
+fn truth_points(seq: &Sequence, n: usize) -> Result<Vec<nalgebra::Vector3<f64>>> {
+    let k = seq.intrinsics;
+    let mut out = Vec::new();
+    for i in 0..n {
+        let gt = seq.depth(i)?;
+        let pose = seq.frames[i].world_from_camera;
+        for r in (0..gt.height as usize).step_by(TRUTH_STRIDE_PX) {
+            for c in (0..gt.width as usize).step_by(TRUTH_STRIDE_PX) {
+                let d = gt.data[r * gt.width as usize + c] as f64;
+                if d.is_finite() && d > 0.0 {
+                    let p = k.unproject(c as f64 + 0.5, r as f64 + 0.5, d);
+                    out.push(pose.world_from_camera(&p));
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// A top-down picture of a map's holes ([`holes`]' labels) and fins: light grey map,
+/// blue fin faces, red interior holes, orange footprint the map leaves at its edges,
+/// white outside. North up.
+fn holes_image(
+    grid: &TopDownGrid,
+    labels: &[u8],
+    map: &TriMesh,
+    is_fin: &[bool],
+) -> terrainmesh_geometry::Image<u8> {
+    let fin_mesh = TriMesh::new(
+        map.vertices.clone(),
+        map.faces
+            .iter()
+            .zip(is_fin)
+            .filter(|(_, f)| **f)
+            .map(|(f, _)| *f)
+            .collect(),
+    );
+    let fin_cells = top_down_coverage(&fin_mesh, grid);
+    let (w, h) = (grid.nx, grid.ny);
+    let mut data = Vec::with_capacity(w * h * 3);
+    for row in 0..h {
+        let iy = h - 1 - row;
+        for ix in 0..w {
+            let i = iy * w + ix;
+            let px = if fin_cells[i] {
+                [40, 80, 230]
+            } else {
+                match labels[i] {
+                    0 => [200, 200, 200],
+                    1 => [230, 20, 20],
+                    2 => [250, 160, 30],
+                    _ => [255, 255, 255],
+                }
+            };
+            data.extend_from_slice(&px);
+        }
+    }
+    terrainmesh_geometry::Image {
+        width: w as u32,
+        height: h as u32,
+        channels: 3,
+        data,
+    }
+}
 
 /// A world mesh in a camera's frame and its z-buffer there.
 fn render_in_camera(
@@ -218,6 +292,11 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             used.len()
         );
     }
+    let merge_config = PaperMergeConfig {
+        duplicate_coverage: a.duplicate_coverage,
+        fill_holes: !a.no_fill,
+        ..Default::default()
+    };
     let mut strategies = vec![
         Strategy {
             key: "stacking",
@@ -228,10 +307,7 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
         },
         Strategy {
             key: "merge",
-            merge: Box::new(PaperMerge::new(PaperMergeConfig {
-                duplicate_coverage: a.duplicate_coverage,
-                ..Default::default()
-            })),
+            merge: Box::new(PaperMerge::new(merge_config)),
             merge_ms: Vec::new(),
             duplicates: 0,
             holes: Vec::new(),
@@ -240,8 +316,7 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             key: "merge_no_fuse",
             merge: Box::new(PaperMerge::new(PaperMergeConfig {
                 fuse: false,
-                duplicate_coverage: a.duplicate_coverage,
-                ..Default::default()
+                ..merge_config
             })),
             merge_ms: Vec::new(),
             duplicates: 0,
@@ -250,6 +325,8 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
     ];
     // Local meshes of the used keyframes, each evaluated in its own frame too.
     let mut per_frame_local = Vec::new();
+    // The same in the world: their union is the footprint holes are measured in.
+    let mut local_world: Vec<TriMesh> = Vec::new();
     let pb = crate::progress::bar(used.len(), "reconstructing and merging");
     for (j, &i) in used.iter().enumerate() {
         pb.set_position(j as u64);
@@ -262,6 +339,7 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             per_frame_local.push(eval_mesh(&k, &out.mesh, &gt, &gts, &s)?.0);
         }
         let pose = seq.frames[i].world_from_camera;
+        local_world.push(out.mesh.transformed(&pose));
         for st in &mut strategies {
             let t = Instant::now();
             let outcome = st.merge.add(&Observation {
@@ -281,6 +359,20 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
     let meshes: Vec<TriMesh> = strategies
         .iter()
         .map(|st| concat_parts(&st.merge.parts()))
+        .collect();
+    // Holes and fins from above.
+    let footprint_mesh = concat_meshes(&local_world);
+    let grid = TopDownGrid::over_meshes(&[&footprint_mesh], a.topdown_cell_m)?;
+    let footprint = top_down_coverage(&footprint_mesh, &grid);
+    let truth = TrueSurface::from_points(grid, &truth_points(&seq, n)?)?;
+    let fin_params = FinParams::default();
+    let quality: Vec<(HoleReport, Vec<u8>, FinReport, Vec<bool>)> = meshes
+        .iter()
+        .map(|m| {
+            let (h, labels) = holes(&grid, &top_down_coverage(m, &grid), &footprint);
+            let (f, is_fin) = fins(m, &truth, &fin_params);
+            (h, labels, f, is_fin)
+        })
         .collect();
     // Render every global mesh into every keyframe of the flight.
     let mut metrics: Vec<Vec<FrameMetrics>> = vec![Vec::new(); strategies.len()];
@@ -400,8 +492,54 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             json!(st.holes.iter().sum::<f64>() / st.holes.len().max(1) as f64);
         v["own_view_holes_max_frac"] = json!(st.holes.iter().copied().fold(0.0, f64::max));
         v["boundary_edges"] = json!(topo.boundary_edges);
+        v["holes"] = serde_json::to_value(quality[m].0)?;
+        v["fins"] = serde_json::to_value(quality[m].2)?;
         out.insert(st.key.into(), v);
     }
+    println!(
+        "from above ({} m cells; fins: faces >= {} deg and {} deg steeper than the truth under them; heights: vertices > {} m outside the true {:.1}..{:.1} m)",
+        grid.cell_m,
+        fin_params.steep_deg,
+        fin_params.excess_deg,
+        fin_params.height_tolerance_m,
+        truth.z_min_m,
+        truth.z_max_m
+    );
+    println!(
+        "{:<14} {:>6} {:>9} {:>9} {:>9} {:>9} {:>10} {:>9} {:>9} {:>16}",
+        "strategy",
+        "holes",
+        "hole m2",
+        "largest",
+        "edge m2",
+        "fin faces",
+        "fin area %",
+        "outside",
+        "max out m",
+        "map z m"
+    );
+    for (st, (h, _, f, _)) in strategies.iter().zip(&quality) {
+        println!(
+            "{:<14} {:>6} {:>9.1} {:>9.1} {:>9.1} {:>9} {:>9.3}% {:>9} {:>9.2} {:>7.1}..{:<7.1}",
+            st.key,
+            h.interior_holes,
+            h.interior_hole_area_m2,
+            h.largest_interior_hole_m2,
+            h.uncovered_edge_area_m2,
+            f.fin_faces,
+            f.fin_area_frac * 100.0,
+            f.vertices_outside_height_range,
+            f.max_outside_height_m,
+            f.map_z_min_m,
+            f.map_z_max_m
+        );
+    }
+    out.insert("topdown_cell_m".into(), json!(grid.cell_m));
+    out.insert("fin_params".into(), serde_json::to_value(fin_params)?);
+    out.insert(
+        "footprint_area_m2".into(),
+        json!(quality.first().map_or(0.0, |q| q.0.footprint_area_m2)),
+    );
     let local = FrameMetrics::mean(&per_frame_local);
     println!(
         "per-frame local meshes of the used keyframes: l2 {:.3} m, Chamfer {:.3}",
@@ -423,6 +561,7 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
     out.insert("chamfer_change_merge_no_fuse".into(), json!(no_fuse_change));
     out.insert("every".into(), json!(every));
     out.insert("duplicate_coverage".into(), json!(a.duplicate_coverage));
+    out.insert("fill_holes".into(), json!(!a.no_fill));
     out.insert("keyframes_used".into(), json!(used.len()));
     out.insert("frames_rendered".into(), json!(metrics[0].len()));
     out.insert(
@@ -469,6 +608,22 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             }
             rows.push(terrainmesh_dataset::viz::panel_row(&panels));
         }
+        let panels: Vec<_> = strategies
+            .iter()
+            .zip(&quality)
+            .zip(&meshes)
+            .map(|((st, (_, labels, _, is_fin)), m)| {
+                (st.key, holes_image(&grid, labels, m, is_fin))
+            })
+            .collect();
+        let refs: Vec<(&str, &terrainmesh_geometry::Image<u8>)> =
+            panels.iter().map(|(k, i)| (*k, i)).collect();
+        let path = dir.join("holes.png");
+        terrainmesh_dataset::io::write_rgb(&path, &terrainmesh_dataset::viz::panel_row(&refs))?;
+        eprintln!(
+            "figures: {} (from above, north up: grey map, red interior holes, orange footprint left at the edges, blue fins)",
+            path.display()
+        );
         let path = dir.join("layers.png");
         terrainmesh_dataset::io::write_rgb(&path, &terrainmesh_dataset::viz::stack_rows(&rows))?;
         eprintln!(
@@ -477,6 +632,18 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
         );
     }
     Ok(result)
+}
+
+/// One mesh of several (vertices renumbered).
+fn concat_meshes(meshes: &[TriMesh]) -> TriMesh {
+    let mut out = TriMesh::default();
+    for m in meshes {
+        let base = out.vertices.len() as u32;
+        out.vertices.extend_from_slice(&m.vertices);
+        out.faces
+            .extend(m.faces.iter().map(|f| f.map(|i| i + base)));
+    }
+    out
 }
 
 fn pipeline_name(

@@ -456,6 +456,14 @@ pub struct EvalArgs {
     /// already covers).
     #[arg(long, default_value_t = 0.85)]
     pub duplicate_coverage: f64,
+    /// With `--merge`: cell of the top-down grid on which holes and fins are measured
+    /// (`terrainmesh_geometry::map_quality`), metres.
+    #[arg(long, default_value_t = 0.5)]
+    pub topdown_cell_m: f64,
+    /// With `--merge`: the paper merges without restoring the local faces the stitch
+    /// leaves open (`PaperMergeConfig::fill_holes` off; an ablation).
+    #[arg(long)]
+    pub no_fill: bool,
     /// Image ablation: `as-is` (the keyframe's photo) or `grey` (every pixel mid grey, so
     /// the learned stages see only the keypoints and the init mesh: what the image adds is
     /// the difference).

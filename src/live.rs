@@ -160,6 +160,11 @@ pub struct MergeArgs {
     /// duplicates change nothing) instead of fusing repeated observations.
     #[arg(long)]
     pub no_fuse: bool,
+    /// The paper merge: leave open the local faces the stitch does not cover, seen from
+    /// above (the paper's behaviour), instead of putting them back and stitching again
+    /// (fewer holes; about twice the cost of a keyframe that is not a duplicate).
+    #[arg(long)]
+    pub no_fill: bool,
     /// The paper merge: a keyframe whose image the map already covers this much is a
     /// duplicate (nothing of it is added).
     #[arg(long, default_value_t = 0.85)]
@@ -209,6 +214,7 @@ impl MergeArgs {
     pub fn paper(&self) -> terrainmesh_geometry::merge::PaperMergeConfig {
         terrainmesh_geometry::merge::PaperMergeConfig {
             fuse: !self.no_fuse,
+            fill_holes: !self.no_fill,
             duplicate_coverage: self.duplicate_coverage,
             ..Default::default()
         }

@@ -6,27 +6,54 @@ mod common;
 use terrainmesh_dataset::io::sparse_points;
 use terrainmesh_dataset::layout::Sequence;
 
-#[test]
-fn render_then_evaluate_a_procedural_flight() {
-    let dir = common::temp_dir("procedural-flight");
-    let seq_dir = dir.join("seq");
-    let seq = seq_dir.to_str().expect("path");
-    common::terrainmesh(&[
+/// `terrainmesh dataset render` of a 260 m procedural scene into `out`, with `extra`
+/// arguments.
+fn render_procedural(out: &str, extra: &[&str]) {
+    let mut args = vec![
         "dataset",
         "render",
         "--scene",
         "procedural",
         "--scene-size-m",
         "260",
-        "--seed",
-        "11",
         "--out",
+        out,
+    ];
+    args.extend_from_slice(extra);
+    common::terrainmesh(&args);
+}
+
+/// `terrainmesh eval` of the sequence at `seq` with `extra` arguments, its JSON written to
+/// `json` and read back, figures into `figures`.
+fn evaluate(
+    seq: &str,
+    json: &std::path::Path,
+    figures: &std::path::Path,
+    extra: &[&str],
+) -> serde_json::Value {
+    let mut args = vec![
+        "eval",
+        "--dataset",
         seq,
-        "--frames",
-        "6",
-        "--points",
-        "500,1000",
-    ]);
+        "--json",
+        json.to_str().expect("path"),
+        "--figures",
+        figures.to_str().expect("path"),
+    ];
+    args.extend_from_slice(extra);
+    common::terrainmesh(&args);
+    serde_json::from_str(&std::fs::read_to_string(json).expect("json")).expect("parse")
+}
+
+#[test]
+fn render_then_evaluate_a_procedural_flight() {
+    let dir = common::temp_dir("procedural-flight");
+    let seq_dir = dir.join("seq");
+    let seq = seq_dir.to_str().expect("path");
+    render_procedural(
+        seq,
+        &["--seed", "11", "--frames", "6", "--points", "500,1000"],
+    );
     let s = Sequence::open(&seq_dir, None).expect("open");
     assert_eq!(s.frames.len(), 6);
     assert_eq!(s.sparse_counts, vec![500, 1000]);
@@ -46,26 +73,21 @@ fn render_then_evaluate_a_procedural_flight() {
             assert!(p1000.contains(p));
         }
     }
-    let json_path = dir.join("eval.json");
     let figures = dir.join("figures");
-    common::terrainmesh(&[
-        "eval",
-        "--dataset",
+    let v = evaluate(
         seq,
-        "--methods",
-        "sdtri,init",
-        "--points",
-        "1000",
-        "--json",
-        json_path.to_str().expect("path"),
-        "--figures",
-        figures.to_str().expect("path"),
-        "--figure-frames",
-        "2",
-        "--ceiling",
-    ]);
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json_path).expect("json")).expect("parse");
+        &dir.join("eval.json"),
+        &figures,
+        &[
+            "--methods",
+            "sdtri,init",
+            "--points",
+            "1000",
+            "--figure-frames",
+            "2",
+            "--ceiling",
+        ],
+    );
     assert_eq!(v["frames"], 6);
     for m in ["sdtri", "init_1024"] {
         let l1 = v[m]["l1_m"].as_f64().expect("l1");
@@ -89,5 +111,62 @@ fn render_then_evaluate_a_procedural_flight() {
         );
     }
     assert!(figures.join("fig8_1000pts.png").is_file());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `eval --merge` measures holes and fins from above: the footprint is the union of the
+/// local meshes, so stacking (that union) has no hole, and for every map the footprint
+/// splits exactly into what it covers, its interior holes and what it leaves at its
+/// edges.
+#[test]
+fn merge_evaluation_reports_holes_and_fins_from_above() {
+    let dir = common::temp_dir("procedural-merge");
+    let seq_dir = dir.join("seq");
+    let seq = seq_dir.to_str().expect("path");
+    render_procedural(
+        seq,
+        &[
+            "--seed", "12", "--frames", "8", "--noise", "slam", "--points", "1000",
+        ],
+    );
+    let figures = dir.join("figures");
+    let v = evaluate(
+        seq,
+        &dir.join("merge.json"),
+        &figures,
+        &[
+            "--merge",
+            "--every",
+            "1",
+            "--methods",
+            "init",
+            "--figure-frames",
+            "1",
+        ],
+    );
+    assert_eq!(v["fill_holes"], true);
+    let footprint = v["footprint_area_m2"].as_f64().expect("footprint");
+    assert!(footprint > 1000.0, "{footprint}");
+    let cell_m2 = v["topdown_cell_m"].as_f64().expect("cell").powi(2);
+    for key in ["stacking", "merge", "merge_no_fuse"] {
+        let h = &v[key]["holes"];
+        let area = |k: &str| h[k].as_f64().unwrap_or(f64::NAN);
+        let parts = area("covered_footprint_area_m2")
+            + area("interior_hole_area_m2")
+            + area("uncovered_edge_area_m2");
+        assert!(
+            (parts - footprint).abs() <= 0.5 * cell_m2,
+            "{key}: {parts} against {footprint}"
+        );
+        let f = &v[key]["fins"];
+        let frac = f["fin_area_frac"].as_f64().expect("fins");
+        assert!((0.0..=1.0).contains(&frac), "{key}: {frac}");
+        assert!(f["true_z_min_m"].as_f64() < f["true_z_max_m"].as_f64());
+    }
+    assert_eq!(v["stacking"]["holes"]["interior_holes"], 0);
+    assert_eq!(v["stacking"]["holes"]["uncovered_edge_area_m2"], 0.0);
+    assert!(v["merge"]["vertices"].as_u64() < v["stacking"]["vertices"].as_u64());
+    assert!(figures.join("holes.png").is_file());
+    // Best effort: a temporary folder left behind changes no result.
     let _ = std::fs::remove_dir_all(&dir);
 }

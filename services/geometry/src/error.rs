@@ -42,6 +42,8 @@ pub enum GeometryError {
     Solver(String),
     #[error("too few points for a triangulation: {0} distinct pixel positions")]
     TooFewPoints(usize),
+    #[error("top-down grid is invalid: {0}")]
+    BadTopDownGrid(String),
     #[error("mesh is empty: {0}")]
     EmptyMesh(&'static str),
 }

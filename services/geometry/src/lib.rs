@@ -24,6 +24,7 @@ pub mod image;
 pub mod init;
 pub mod keyframe;
 pub mod keypoint_correction;
+pub mod map_quality;
 pub mod merge;
 pub mod mesh;
 pub mod mesh_check;

@@ -39,6 +39,8 @@ pub enum MergeOutcome {
         moved_vertices: u32,
         /// Boundary edges the stitch could not constrain (they crossed another).
         skipped_constraints: u32,
+        /// Removed local faces restored because the stitch left them open.
+        restored_local_faces: u32,
     },
     /// The global mesh already covered the keyframe (nothing added).
     Duplicate { coverage: f64, moved_vertices: u32 },

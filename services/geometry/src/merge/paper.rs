@@ -33,6 +33,18 @@
 //!    and has no edge longer than [`PaperMergeConfig::max_stitch_edge_depth_frac`] of the
 //!    keyframe's median depth (no curtains across depth jumps). Its vertices already have
 //!    3D positions (global vertices, or local ones lifted by their depths and the pose).
+//! 5. **Fill** (beyond the paper; [`PaperMergeConfig::fill_holes`]). The stitch refuses
+//!    triangles (too long an edge, a non-manifold edge, a bowtie), and a global face can
+//!    cover a local one in this view yet lie elsewhere in the world (a roof's curtain seen
+//!    from the other side): both leave the map with holes, seen from above, where the
+//!    keyframe saw ground. The map near the keyframe (global faces, kept local faces,
+//!    stitch faces) and the removed local faces are rasterized top-down on world x-y cells
+//!    of [`PaperMergeConfig::fill_cell_depth_frac`] of the median depth; a removed face
+//!    with at least [`PaperMergeConfig::fill_min_lost_frac`] of its cells open is restored
+//!    to the kept faces and the stitch is redone, at most [`MAX_FILL_ROUNDS`] times. A
+//!    restored face may overlap the global mesh in the image (a double layer: up to about
+//!    3 % of an image more on the held-out flights, README "The global map") in exchange
+//!    for the ground it keeps.
 //!
 //! Everything is deterministic: candidate faces are processed in id order, the target
 //! sample is seeded by the map's size, and no hash map is iterated for output.
@@ -98,6 +110,7 @@ pub const OVERLAP_EPS_PX2: f64 = 1e-3;
 /// Tuning of the paper merge. Depth-relative lengths scale with the keyframe's median
 /// depth, so the merge behaves the same at every altitude.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct PaperMergeConfig {
     /// A keyframe whose image the global mesh covers at least this much is a duplicate.
     /// The paper's example is 70 %; 85 % maps more of what drones see when keyframes are
@@ -131,6 +144,14 @@ pub struct PaperMergeConfig {
     /// New stitch faces with a 3D edge longer than this fraction of the median depth are
     /// not made.
     pub max_stitch_edge_depth_frac: f64,
+    /// Restore removed local faces the stitch leaves open and redo it (step 5 of the
+    /// module docs).
+    pub fill_holes: bool,
+    /// A removed local face is restored when at least this fraction of the world x-y
+    /// cells under it is open from above.
+    pub fill_min_lost_frac: f64,
+    /// Side of those cells as a fraction of the keyframe's median depth (0.9 m at 90 m).
+    pub fill_cell_depth_frac: f64,
 }
 
 impl Default for PaperMergeConfig {
@@ -155,6 +176,9 @@ impl Default for PaperMergeConfig {
             fusion_gate_depth_frac: 0.1,
             cell_m: 16.0,
             max_stitch_edge_depth_frac: 0.15,
+            fill_holes: true,
+            fill_min_lost_frac: 0.25,
+            fill_cell_depth_frac: 0.01,
         }
     }
 }
@@ -543,54 +567,82 @@ impl PaperMerge {
                 kept.push(i);
             }
         }
-        // The cut may leave a local vertex with two separate fans of kept faces (a bowtie):
+        // 4. Stitch in the image plane, then 5. fill what is still open from above. The
+        // cut may leave a local vertex with two separate fans of kept faces (a bowtie):
         // those faces go too, and the stitch fills the gap.
+        let mut new_faces: Vec<[Source; 3]> = Vec::new();
+        let mut skipped_constraints;
+        let mut restored = 0u32;
+        let mut round = 0;
         loop {
-            let mut fans: HashMap<u32, Vec<[Source; 3]>> = HashMap::default();
-            for &i in &kept {
-                let f = local_faces[i];
-                for v in f {
-                    fans.entry(v).or_default().push(f.map(Source::Local));
-                }
+            drop_bowties(&local_faces, &mut kept, &mut removed);
+            removed.sort_unstable();
+            kept.sort_unstable();
+            new_faces.clear();
+            skipped_constraints = 0;
+            if !removed.is_empty() && !kept.is_empty() && !global_tris.is_empty() {
+                let (faces, skipped) = self.stitch(
+                    &front_now,
+                    &candidates,
+                    &slot_px,
+                    &slot_of,
+                    &local_faces,
+                    &local_tris,
+                    &local_px,
+                    &local_world,
+                    &kept,
+                    &removed,
+                    &global_tris,
+                    &global_buckets,
+                    depth_m,
+                    [w_px, h_px],
+                );
+                new_faces = faces;
+                skipped_constraints = skipped;
             }
-            let bad: HashSet<u32> = fans
-                .iter()
-                .filter(|(v, fan)| !single_fan(Source::Local(**v), fan))
-                .map(|(v, _)| *v)
-                .collect();
-            if bad.is_empty() {
+            if !cfg.fill_holes || round == MAX_FILL_ROUNDS || removed.is_empty() {
                 break;
             }
-            let (gone, stay): (Vec<usize>, Vec<usize>) = kept
-                .iter()
-                .partition(|&&i| local_faces[i].iter().any(|v| bad.contains(v)));
-            kept = stay;
-            removed.extend(gone);
-        }
-        removed.sort_unstable();
 
-        // 4. Stitch in the image plane.
-        let mut new_faces: Vec<[Source; 3]> = Vec::new();
-        let mut skipped_constraints = 0u32;
-        if !removed.is_empty() && !kept.is_empty() && !global_tris.is_empty() {
-            let (faces, skipped) = self.stitch(
-                &front_now,
-                &candidates,
-                &slot_px,
+            let slot_world: Vec<Vector3<f64>> = slot_vertex
+                .iter()
+                .map(|&v| self.vertices[v as usize])
+                .collect();
+            let map_faces: Vec<[u32; 3]> = candidates
+                .iter()
+                .filter_map(|&fi| {
+                    let f = self.faces[fi as usize].map(|v| slot_of.get(&v).copied());
+                    match f {
+                        [Some(a), Some(b), Some(c)] => Some([a, b, c]),
+                        _ => None,
+                    }
+                })
+                .collect();
+            let lost = lost_from_above(
+                cfg.fill_cell_depth_frac * depth_m,
+                cfg.fill_min_lost_frac,
+                &slot_world,
                 &slot_of,
-                &local_faces,
-                &local_tris,
-                &local_px,
+                &map_faces,
                 &local_world,
+                &local_faces,
                 &kept,
                 &removed,
-                &global_tris,
-                &global_buckets,
-                depth_m,
-                [w_px, h_px],
+                &new_faces,
             );
-            new_faces = faces;
-            skipped_constraints = skipped;
+            if lost.is_empty() {
+                break;
+            }
+            restored += lost.len() as u32;
+            kept.extend(lost.iter().map(|&j| removed[j]));
+            let lost: HashSet<usize> = lost.into_iter().collect();
+            removed = removed
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| !lost.contains(j))
+                .map(|(_, i)| *i)
+                .collect();
+            round += 1;
         }
 
         // Append the kept local faces and the stitch.
@@ -659,6 +711,7 @@ impl PaperMerge {
             removed_local_faces: removed.len() as u32,
             moved_vertices,
             skipped_constraints,
+            restored_local_faces: restored,
         }
     }
 
@@ -1102,6 +1155,91 @@ impl PaperMerge {
     }
 }
 
+/// Restoring removed local faces and redoing the stitch is tried at most this often per
+/// keyframe.
+pub const MAX_FILL_ROUNDS: usize = 2;
+
+/// Removes the kept local faces around any vertex whose kept faces form more than one fan
+/// (a bowtie), until none is left.
+fn drop_bowties(local_faces: &[[u32; 3]], kept: &mut Vec<usize>, removed: &mut Vec<usize>) {
+    loop {
+        let mut fans: HashMap<u32, Vec<[Source; 3]>> = HashMap::default();
+        for &i in kept.iter() {
+            let f = local_faces[i];
+            for v in f {
+                fans.entry(v).or_default().push(f.map(Source::Local));
+            }
+        }
+        let bad: HashSet<u32> = fans
+            .iter()
+            .filter(|(v, fan)| !single_fan(Source::Local(**v), fan))
+            .map(|(v, _)| *v)
+            .collect();
+        if bad.is_empty() {
+            return;
+        }
+        let (gone, stay): (Vec<usize>, Vec<usize>) = kept
+            .iter()
+            .partition(|&&i| local_faces[i].iter().any(|v| bad.contains(v)));
+        *kept = stay;
+        removed.extend(gone);
+    }
+}
+
+/// Indices into `removed` of the local faces that the map would leave open from above:
+/// at least `min_lost_frac` of the world x-y cells of side `cell_m` under the face (and
+/// one) are covered by no face of the map (every candidate global face, kept local faces,
+/// stitch faces).
+#[allow(clippy::too_many_arguments)]
+fn lost_from_above(
+    cell_m: f64,
+    min_lost_frac: f64,
+    slot_world: &[Vector3<f64>],
+    slot_of: &HashMap<u32, u32>,
+    map_faces_slots: &[[u32; 3]],
+    local_world: &[Vector3<f64>],
+    local_faces: &[[u32; 3]],
+    kept: &[usize],
+    removed: &[usize],
+    stitch: &[[Source; 3]],
+) -> Vec<usize> {
+    use crate::map_quality::{TopDownGrid, for_each_cell_of_face, top_down_coverage};
+    let n_slots = slot_world.len() as u32;
+    let removed_mesh = TriMesh::new(
+        local_world.to_vec(),
+        removed.iter().map(|&i| local_faces[i]).collect(),
+    );
+    let Ok(grid) = TopDownGrid::over_meshes(&[&removed_mesh], cell_m) else {
+        return Vec::new();
+    };
+    let mut map_faces = map_faces_slots.to_vec();
+    map_faces.extend(kept.iter().map(|&i| local_faces[i].map(|l| n_slots + l)));
+    for f in stitch {
+        let ids = f.map(|s| match s {
+            Source::Global(v) => slot_of.get(&v).copied(),
+            Source::Local(l) => Some(n_slots + l),
+        });
+        if let [Some(a), Some(b), Some(c)] = ids {
+            map_faces.push([a, b, c]);
+        }
+    }
+    let map = TriMesh::new(
+        slot_world.iter().chain(local_world).copied().collect(),
+        map_faces,
+    );
+    let covered = top_down_coverage(&map, &grid);
+    (0..removed.len())
+        .filter(|&j| {
+            let (mut cells, mut open) = (0usize, 0usize);
+            for_each_cell_of_face(&removed_mesh, &removed_mesh.faces[j], &grid, |i| {
+                cells += 1;
+                open += !covered[i] as usize;
+            });
+            open > 0 && open as f64 >= min_lost_frac * cells as f64
+        })
+        .collect()
+}
+
 /// Perspective-correct barycentric weights of image point `p` in a projected triangle
 /// with per-vertex depths `z` (the weights of a surface point, not of the image point);
 /// `None` for a degenerate triangle or non-finite depths.
@@ -1459,8 +1597,23 @@ mod tests {
     }
 
     /// Merges the keyframes; checks after each that the map has no double layer in the
-    /// image plane of the keyframe just merged (the merge's own guarantee).
-    fn merge_flight(m: &mut PaperMerge, k: &Intrinsics, poses: &[Pose]) -> Vec<MergeOutcome> {
+    /// image plane of the keyframe just merged (the merge's own guarantee), except where
+    /// the fill restored faces (they may overlap the map in this view to keep ground it
+    /// leaves open from above): then at most 1 % of the image. `own_view_check` false
+    /// skips the check.
+    fn merge_flight_checked(
+        m: &mut PaperMerge,
+        k: &Intrinsics,
+        poses: &[Pose],
+        own_view_check: bool,
+    ) -> Vec<MergeOutcome> {
+        let tolerance_px2 = if !own_view_check {
+            f64::INFINITY
+        } else if m.config.fill_holes {
+            1e-2 * (k.width * k.height) as f64
+        } else {
+            0.0
+        };
         poses
             .iter()
             .enumerate()
@@ -1475,8 +1628,9 @@ mod tests {
                 if matches!(out, MergeOutcome::Merged { .. }) {
                     let mut r = image_overlap(&m.mesh(), k, pose, OVERLAP_EPS_PX2, None);
                     r.overlapping_pairs.retain(|p| p.1 >= first_new);
+                    let area: f64 = r.overlapping_pairs.iter().map(|p| p.2).sum();
                     assert!(
-                        r.overlapping_pairs.is_empty(),
+                        area <= tolerance_px2,
                         "keyframe {i}: {} px^2 overlap in its own view: {:?}",
                         r.overlap_area_px,
                         &r.overlapping_pairs[..r.overlapping_pairs.len().min(5)]
@@ -1485,6 +1639,10 @@ mod tests {
                 out
             })
             .collect()
+    }
+
+    fn merge_flight(m: &mut PaperMerge, k: &Intrinsics, poses: &[Pose]) -> Vec<MergeOutcome> {
+        merge_flight_checked(m, k, poses, true)
     }
 
     #[test]
@@ -1517,7 +1675,8 @@ mod tests {
         );
         // In the other contributing views, seams leave slivers (parallax: faces that do not
         // overlap where they were stitched can overlap slightly from elsewhere, and CPD
-        // moves vertices later): bounded far below stacking's double layer.
+        // moves vertices later), and the fill's restored faces overlap a little: bounded
+        // far below stacking's double layer.
         let mut stacking = crate::merge::SimpleStacking::default();
         for pose in &poses {
             let local = local_grid(&k, pose, 32, 0.2, 0.0);
@@ -1533,7 +1692,7 @@ mod tests {
             let merged = image_overlap(&mesh, &k, pose, 0.05, None).overlap_area_px;
             let layered = image_overlap(&stacked, &k, pose, 0.05, None).overlap_area_px;
             assert!(
-                merged < 1e-3 * image_px2 && merged * 100.0 < layered,
+                merged < 1e-2 * image_px2 && merged * 100.0 < layered,
                 "keyframe {i}: {merged} px^2 of double layer (stacking {layered})"
             );
         }
@@ -1547,6 +1706,89 @@ mod tests {
             "{again:?}"
         );
         assert_eq!((m.vertex_count(), m.face_count()), (v, f));
+    }
+
+    #[test]
+    fn the_paper_merge_alone_leaves_no_double_layer_in_the_merged_view() {
+        let k = Intrinsics::square(256, 256.0);
+        let mut m = PaperMerge::new(PaperMergeConfig {
+            fill_holes: false,
+            ..Default::default()
+        });
+        let outcomes = merge_flight(&mut m, &k, &flight());
+        assert!(check_topology(&m.mesh()).is_valid());
+        assert!(outcomes.iter().all(|o| !matches!(
+            o,
+            MergeOutcome::Merged {
+                restored_local_faces: 1..,
+                ..
+            }
+        )));
+    }
+
+    /// The stitch is made to refuse most of its triangles (no edge may pass 2 % of the
+    /// depth): without the fill the map has interior holes from above where the
+    /// keyframes saw ground (207 m^2, the largest 44 m^2); the fill closes most of it
+    /// (32 m^2 left in slivers of at most 1.5 m^2; not all: a face with under a quarter of
+    /// it open stays removed) and the map stays a valid oriented manifold.
+    #[test]
+    fn the_fill_closes_most_of_the_holes_the_stitch_leaves() {
+        use crate::map_quality::{TopDownGrid, holes, top_down_coverage};
+        let k = Intrinsics::square(256, 256.0);
+        let poses = flight();
+        let footprint_parts: Vec<TriMesh> = poses
+            .iter()
+            .map(|p| local_grid(&k, p, 32, 0.2, 0.0).transformed(p))
+            .collect();
+        let mut footprint = TriMesh::default();
+        for part in &footprint_parts {
+            let base = footprint.vertices.len() as u32;
+            footprint.vertices.extend_from_slice(&part.vertices);
+            footprint
+                .faces
+                .extend(part.faces.iter().map(|f| f.map(|i| i + base)));
+        }
+        let grid = TopDownGrid::over_meshes(&[&footprint], 0.25).expect("grid");
+        let seen = top_down_coverage(&footprint, &grid);
+        let holes_of = |fill_holes: bool| {
+            let mut m = PaperMerge::new(PaperMergeConfig {
+                fill_holes,
+                max_stitch_edge_depth_frac: 0.02,
+                ..Default::default()
+            });
+            // Restored faces overlap the map in their view far more than in a normal
+            // flight here: only the holes and the topology are checked.
+            let outcomes = merge_flight_checked(&mut m, &k, &poses, false);
+            let mesh = m.mesh();
+            let topo = check_topology(&mesh);
+            assert!(topo.is_valid(), "fill {fill_holes}: {topo:?}");
+            let restored: u32 = outcomes
+                .iter()
+                .map(|o| match o {
+                    MergeOutcome::Merged {
+                        restored_local_faces,
+                        ..
+                    } => *restored_local_faces,
+                    _ => 0,
+                })
+                .sum();
+            (
+                holes(&grid, &top_down_coverage(&mesh, &grid), &seen).0,
+                restored,
+            )
+        };
+        let (open, restored_open) = holes_of(false);
+        assert!(open.interior_holes > 0, "{open:?}");
+        assert_eq!(restored_open, 0);
+        let (filled, restored) = holes_of(true);
+        assert!(restored > 0);
+        assert!(
+            filled.interior_hole_area_m2 <= 0.2 * open.interior_hole_area_m2
+                && filled.largest_interior_hole_m2 <= 2.0
+                && open.largest_interior_hole_m2 > 10.0
+                && filled.uncovered_edge_area_m2 <= 0.2 * open.uncovered_edge_area_m2,
+            "with the fill {filled:?}, without {open:?}"
+        );
     }
 
     /// Flying the area again with independent noise: fusion brings the map closer to the
