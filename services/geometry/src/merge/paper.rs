@@ -45,6 +45,13 @@
 //!    restored face may overlap the global mesh in the image (a double layer: up to about
 //!    3 % of an image more on the held-out flights, README "The global map") in exchange
 //!    for the ground it keeps.
+//! 6. **Close** (beyond the paper; with the fill, [`PaperMergeConfig::close_loop_depth_frac`]).
+//!    Holes of the map near the keyframe that remain (boundary loops winding clockwise
+//!    from above, up to the square of that fraction of the median depth in area, inside
+//!    the keyframe's x-y bounds) are triangulated from above between their own vertices
+//!    ([`PaperMerge::close_small_loops`]). Loops along faces that face down from above
+//!    (folds), through a vertex on two loops, or that cross themselves from above (beside
+//!    a fin) stay open.
 //!
 //! Everything is deterministic: candidate faces are processed in id order, the target
 //! sample is seeded by the map's size, and no hash map is iterated for output.
@@ -152,6 +159,10 @@ pub struct PaperMergeConfig {
     pub fill_min_lost_frac: f64,
     /// Side of those cells as a fraction of the keyframe's median depth (0.9 m at 90 m).
     pub fill_cell_depth_frac: f64,
+    /// With `fill_holes`: the map's holes near the keyframe enclosing at most the square of
+    /// this fraction of the median depth are closed (0 leaves them; 13.5 m, 182 m^2, at
+    /// 90 m).
+    pub close_loop_depth_frac: f64,
 }
 
 impl Default for PaperMergeConfig {
@@ -179,6 +190,7 @@ impl Default for PaperMergeConfig {
             fill_holes: true,
             fill_min_lost_frac: 0.25,
             fill_cell_depth_frac: 0.01,
+            close_loop_depth_frac: 0.15,
         }
     }
 }
@@ -702,17 +714,157 @@ impl PaperMerge {
         for fi in first_new_face..self.faces.len() as u32 {
             self.index_face(fi);
         }
+        let closed = if cfg.fill_holes && cfg.close_loop_depth_frac > 0.0 {
+            let near: Vec<u32> = candidates
+                .iter()
+                .copied()
+                .chain(first_new_face..self.faces.len() as u32)
+                .collect();
+            let first_loop_face = self.faces.len() as u32;
+            let closed = self.close_small_loops(
+                &near,
+                lo,
+                hi,
+                (cfg.close_loop_depth_frac * depth_m).powi(2),
+            );
+            for fi in first_loop_face..self.faces.len() as u32 {
+                self.index_face(fi);
+            }
+            closed
+        } else {
+            0
+        };
         self.invalidate();
         MergeOutcome::Merged {
             coverage,
             added_vertices: local_to_global.len() as u32,
-            added_faces: kept.len() as u32 + stitched,
-            stitched_faces: stitched,
+            added_faces: kept.len() as u32 + stitched + closed,
+            stitched_faces: stitched + closed,
             removed_local_faces: removed.len() as u32,
             moved_vertices,
             skipped_constraints,
             restored_local_faces: restored,
         }
+    }
+
+    /// Closes the map's small holes near a keyframe (step 6 of the module docs): boundary
+    /// loops of `faces` that wind clockwise from above (a hole, not the map's outline),
+    /// enclose at most `max_area_m2` in x-y and lie inside the keyframe's x-y bounds
+    /// `lo..hi` (where `faces` holds every face of the map, so an edge used once is the
+    /// map's boundary) are triangulated from above (spade's constrained Delaunay
+    /// triangulation of the loop, triangles inside it), each new face wound against the
+    /// loop's edges. A loop along a face that faces down from above (a fold, not a hole),
+    /// through a vertex on two loops, crossing itself, or whose faces would repeat an
+    /// existing face or directed edge is left open. Returns the faces added.
+    fn close_small_loops(
+        &mut self,
+        faces: &[u32],
+        lo: [f64; 2],
+        hi: [f64; 2],
+        max_area_m2: f64,
+    ) -> u32 {
+        let mut uses: HashMap<[u32; 2], u32> = HashMap::default();
+        let mut directed: HashSet<(u32, u32)> = HashSet::default();
+        for &fi in faces {
+            let f = self.faces[fi as usize];
+            for e in 0..3 {
+                let (a, b) = (f[e], f[(e + 1) % 3]);
+                *uses.entry(edge_key(a, b)).or_default() += 1;
+                directed.insert((a, b));
+            }
+        }
+        // Boundary edges, with whether their face faces up (counter-clockwise from above):
+        // a loop along faces that face down (a fold seen from above) is not a hole.
+        let mut next: HashMap<u32, Vec<(u32, bool)>> = HashMap::default();
+        let mut existing: HashSet<[u32; 3]> = HashSet::default();
+        for &fi in faces {
+            let f = self.faces[fi as usize];
+            let mut sorted = f;
+            sorted.sort_unstable();
+            existing.insert(sorted);
+            let [a, b, c] = f.map(|i| {
+                let p = self.vertices[i as usize];
+                [p.x, p.y]
+            });
+            let up = cross2(a, b, c) > 0.0;
+            for e in 0..3 {
+                let (a, b) = (f[e], f[(e + 1) % 3]);
+                if uses[&edge_key(a, b)] == 1 {
+                    next.entry(a).or_default().push((b, up));
+                }
+            }
+        }
+        let inside = |v: u32| {
+            let p = self.vertices[v as usize];
+            p.x >= lo[0] && p.x <= hi[0] && p.y >= lo[1] && p.y <= hi[1]
+        };
+        let mut starts: Vec<u32> = next.keys().copied().collect();
+        starts.sort_unstable();
+        let mut visited: HashSet<u32> = HashSet::default();
+        let mut added = 0u32;
+        for start in starts {
+            if visited.contains(&start) {
+                continue;
+            }
+            // Walk the loop; give up on a vertex with other than one outgoing boundary edge.
+            let mut ring = vec![start];
+            let mut ok = true;
+            let mut v = start;
+            loop {
+                visited.insert(v);
+                let Some(out) = next.get(&v).filter(|o| o.len() == 1 && o[0].1) else {
+                    ok = false;
+                    break;
+                };
+                v = out[0].0;
+                if v == start {
+                    break;
+                }
+                if visited.contains(&v) || ring.len() >= MAX_CLOSED_LOOP_VERTICES {
+                    ok = false;
+                    break;
+                }
+                ring.push(v);
+            }
+            if !ok || ring.len() < 3 || !ring.iter().all(|&v| inside(v)) {
+                continue;
+            }
+            let xy: Vec<[f64; 2]> = ring
+                .iter()
+                .map(|&v| {
+                    let p = self.vertices[v as usize];
+                    [p.x, p.y]
+                })
+                .collect();
+            let n = xy.len();
+            let twice_area: f64 = (0..n)
+                .map(|i| xy[i][0] * xy[(i + 1) % n][1] - xy[(i + 1) % n][0] * xy[i][1])
+                .sum();
+            if !(twice_area < 0.0 && -0.5 * twice_area <= max_area_m2) {
+                continue;
+            }
+            let faces = triangulate_hole(&ring, &xy);
+            let Some(faces) = faces else { continue };
+            let duplicate = |f: &[u32; 3]| {
+                let mut sorted = *f;
+                sorted.sort_unstable();
+                existing.contains(&sorted)
+            };
+            if faces
+                .iter()
+                .any(|f| duplicate(f) || (0..3).any(|e| directed.contains(&(f[e], f[(e + 1) % 3]))))
+            {
+                continue;
+            }
+            for f in faces {
+                for e in 0..3 {
+                    directed.insert((f[e], f[(e + 1) % 3]));
+                }
+                self.faces.push(f);
+                added += 1;
+            }
+        }
+        added
     }
 
     /// CPD from the visible global vertices to samples of the overlapped local faces, then
@@ -1238,6 +1390,79 @@ fn lost_from_above(
             open > 0 && open as f64 >= min_lost_frac * cells as f64
         })
         .collect()
+}
+
+/// Loops of more vertices than this are not closed.
+pub const MAX_CLOSED_LOOP_VERTICES: usize = 256;
+
+/// Triangles of a hole's loop (`ring`: map vertices in the loop's clockwise order from
+/// above, `xy` their positions): spade's constrained Delaunay triangulation with the loop's
+/// edges as constraints, the triangles whose centroid lies inside the loop, each wound
+/// counter-clockwise from above (facing up, against the loop's clockwise edges). `None`
+/// when two vertices share a position or a loop edge cannot be a constraint (the loop
+/// crosses itself) or the triangles do not cover the loop (faces != vertices - 2).
+fn triangulate_hole(ring: &[u32], xy: &[[f64; 2]]) -> Option<Vec<[u32; 3]>> {
+    #[derive(Clone, Copy)]
+    struct LoopVertex {
+        position: Point2<f64>,
+        id: u32,
+    }
+    impl HasPosition for LoopVertex {
+        type Scalar = f64;
+        fn position(&self) -> Point2<f64> {
+            self.position
+        }
+    }
+    let mut cdt = ConstrainedDelaunayTriangulation::<LoopVertex>::new();
+    let mut handles = Vec::with_capacity(ring.len());
+    for (&id, p) in ring.iter().zip(xy) {
+        let h = cdt
+            .insert(LoopVertex {
+                position: Point2::new(p[0], p[1]),
+                id,
+            })
+            .ok()?;
+        handles.push(h);
+    }
+    if cdt.num_vertices() != ring.len() {
+        return None;
+    }
+    let n = ring.len();
+    for i in 0..n {
+        let (a, b) = (handles[i], handles[(i + 1) % n]);
+        if !cdt.exists_constraint(a, b) && cdt.try_add_constraint(a, b).is_empty() {
+            return None;
+        }
+        if !cdt.exists_constraint(a, b) {
+            return None;
+        }
+    }
+    let inside = |p: [f64; 2]| {
+        let mut c = false;
+        for i in 0..n {
+            let (a, b) = (xy[i], xy[(i + 1) % n]);
+            if (a[1] > p[1]) != (b[1] > p[1])
+                && p[0] < a[0] + (p[1] - a[1]) / (b[1] - a[1]) * (b[0] - a[0])
+            {
+                c = !c;
+            }
+        }
+        c
+    };
+    let mut out = Vec::new();
+    for face in cdt.inner_faces() {
+        let vs = face.vertices();
+        let pos = vs.map(|v| [v.position().x, v.position().y]);
+        let centroid = [
+            (pos[0][0] + pos[1][0] + pos[2][0]) / 3.0,
+            (pos[0][1] + pos[1][1] + pos[2][1]) / 3.0,
+        ];
+        if inside(centroid) {
+            // spade's faces are counter-clockwise in x-y.
+            out.push(vs.map(|v| v.data().id));
+        }
+    }
+    (out.len() == n - 2).then_some(out)
 }
 
 /// Perspective-correct barycentric weights of image point `p` in a projected triangle
@@ -1789,6 +2014,80 @@ mod tests {
                 && filled.uncovered_edge_area_m2 <= 0.2 * open.uncovered_edge_area_m2,
             "with the fill {filled:?}, without {open:?}"
         );
+    }
+
+    /// A keyframe whose local mesh lacks one grid square (two faces) inside: the close
+    /// step triangulates the hole from above with the loop's own four vertices, wound
+    /// like the map, so the map is closed and still a valid oriented manifold; with the
+    /// close off the hole stays.
+    #[test]
+    fn a_small_hole_inside_the_map_is_closed_from_above() {
+        let k = Intrinsics::square(256, 256.0);
+        let pose = camera(0.0, 0.0, 60.0, 0.0);
+        let mut local = local_grid(&k, &pose, 32, 0.2, 0.0);
+        // The square at row 15, column 15: faces 2 * (15 * 31 + 15) and the next.
+        let square = 2 * (15 * 31 + 15);
+        local.faces.drain(square..square + 2);
+        let boundary = |m: &PaperMerge| check_topology(&m.mesh()).boundary_edges;
+        let mut closed = PaperMerge::new(PaperMergeConfig::default());
+        let out = closed.add(&Observation {
+            mesh_camera_m: &local,
+            world_from_camera: &pose,
+            intrinsics: &k,
+        });
+        let mut open = PaperMerge::new(PaperMergeConfig {
+            close_loop_depth_frac: 0.0,
+            ..Default::default()
+        });
+        open.add(&Observation {
+            mesh_camera_m: &local,
+            world_from_camera: &pose,
+            intrinsics: &k,
+        });
+        assert!(
+            matches!(
+                out,
+                MergeOutcome::Merged {
+                    stitched_faces: 2,
+                    ..
+                }
+            ),
+            "{out:?}"
+        );
+        assert_eq!(closed.face_count(), 31 * 31 * 2);
+        assert_eq!(open.face_count(), 31 * 31 * 2 - 2);
+        // The outline of the grid is all that is left open.
+        assert_eq!(boundary(&closed), 4 * 31);
+        assert_eq!(boundary(&open), 4 * 31 + 4);
+        assert!(check_topology(&closed.mesh()).is_valid());
+    }
+
+    #[test]
+    fn holes_are_triangulated_inside_their_loop_or_not_at_all() {
+        // A clockwise L-shaped loop (6 vertices): 4 triangles, all inside, all
+        // counter-clockwise from above.
+        let xy = [
+            [0.0, 0.0],
+            [0.0, 2.0],
+            [1.0, 2.0],
+            [1.0, 1.0],
+            [2.0, 1.0],
+            [2.0, 0.0],
+        ];
+        let ring: Vec<u32> = (10..16).collect();
+        let faces = triangulate_hole(&ring, &xy).expect("a simple loop");
+        assert_eq!(faces.len(), 4);
+        let at = |v: u32| xy[(v - 10) as usize];
+        let mut area = 0.0;
+        for f in &faces {
+            let twice = cross2(at(f[0]), at(f[1]), at(f[2]));
+            assert!(twice > 0.0, "{f:?}");
+            area += 0.5 * twice;
+        }
+        assert!((area - 3.0).abs() < 1e-12, "{area}");
+        // A bowtie crosses itself: left open.
+        let bowtie = [[0.0, 0.0], [1.0, 1.0], [1.0, 0.0], [0.0, 1.0]];
+        assert!(triangulate_hole(&[0, 1, 2, 3], &bowtie).is_none());
     }
 
     /// Flying the area again with independent noise: fusion brings the map closer to the
