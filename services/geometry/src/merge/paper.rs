@@ -1402,24 +1402,13 @@ pub const MAX_CLOSED_LOOP_VERTICES: usize = 256;
 /// when two vertices share a position or a loop edge cannot be a constraint (the loop
 /// crosses itself) or the triangles do not cover the loop (faces != vertices - 2).
 fn triangulate_hole(ring: &[u32], xy: &[[f64; 2]]) -> Option<Vec<[u32; 3]>> {
-    #[derive(Clone, Copy)]
-    struct LoopVertex {
-        position: Point2<f64>,
-        id: u32,
-    }
-    impl HasPosition for LoopVertex {
-        type Scalar = f64;
-        fn position(&self) -> Point2<f64> {
-            self.position
-        }
-    }
-    let mut cdt = ConstrainedDelaunayTriangulation::<LoopVertex>::new();
+    let mut cdt = ConstrainedDelaunayTriangulation::<StitchVertex>::new();
     let mut handles = Vec::with_capacity(ring.len());
     for (&id, p) in ring.iter().zip(xy) {
         let h = cdt
-            .insert(LoopVertex {
+            .insert(StitchVertex {
                 position: Point2::new(p[0], p[1]),
-                id,
+                source: Source::Global(id),
             })
             .ok()?;
         handles.push(h);
@@ -1459,7 +1448,9 @@ fn triangulate_hole(ring: &[u32], xy: &[[f64; 2]]) -> Option<Vec<[u32; 3]>> {
         ];
         if inside(centroid) {
             // spade's faces are counter-clockwise in x-y.
-            out.push(vs.map(|v| v.data().id));
+            out.push(vs.map(|v| match v.data().source {
+                Source::Global(id) | Source::Local(id) => id,
+            }));
         }
     }
     (out.len() == n - 2).then_some(out)
