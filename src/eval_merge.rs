@@ -28,25 +28,23 @@ const DOUBLE_LAYER_DEPTH_GAP: f64 = 0.05;
 /// ground-truth depth (rows and columns).
 const TRUTH_STRIDE_PX: usize = 2;
 
-/// World points of the ground truth of keyframes `0..n` (every [`TRUTH_STRIDE_PX`]-th
-/// pixel with a depth).
-fn truth_points(seq: &Sequence, n: usize) -> Result<Vec<nalgebra::Vector3<f64>>> {
-    let k = seq.intrinsics;
-    let mut out = Vec::new();
-    for i in 0..n {
-        let gt = seq.depth(i)?;
-        let pose = seq.frames[i].world_from_camera;
-        for r in (0..gt.height as usize).step_by(TRUTH_STRIDE_PX) {
-            for c in (0..gt.width as usize).step_by(TRUTH_STRIDE_PX) {
-                let d = gt.data[r * gt.width as usize + c] as f64;
-                if d.is_finite() && d > 0.0 {
-                    let p = k.unproject(c as f64 + 0.5, r as f64 + 0.5, d);
-                    out.push(pose.world_from_camera(&p));
-                }
+/// Appends the world points of a keyframe's ground truth (every [`TRUTH_STRIDE_PX`]-th
+/// pixel with a depth) to `out`.
+fn push_truth_points(
+    out: &mut Vec<nalgebra::Vector3<f64>>,
+    k: &terrainmesh_geometry::Intrinsics,
+    gt: &terrainmesh_geometry::DepthImage,
+    world_from_camera: &Pose,
+) {
+    for r in (0..gt.height as usize).step_by(TRUTH_STRIDE_PX) {
+        for c in (0..gt.width as usize).step_by(TRUTH_STRIDE_PX) {
+            let d = gt.data[r * gt.width as usize + c] as f64;
+            if d.is_finite() && d > 0.0 {
+                let p = k.unproject(c as f64 + 0.5, r as f64 + 0.5, d);
+                out.push(world_from_camera.world_from_camera(&p));
             }
         }
     }
-    Ok(out)
 }
 
 /// A top-down picture of a map's holes ([`holes`]' labels) and fins: light grey map,
@@ -360,20 +358,6 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
         .iter()
         .map(|st| concat_parts(&st.merge.parts()))
         .collect();
-    // Holes and fins from above.
-    let footprint_mesh = concat_meshes(&local_world);
-    let grid = TopDownGrid::over_meshes(&[&footprint_mesh], a.topdown_cell_m)?;
-    let footprint = top_down_coverage(&footprint_mesh, &grid);
-    let truth = TrueSurface::from_points(grid, &truth_points(&seq, n)?)?;
-    let fin_params = FinParams::default();
-    let quality: Vec<(HoleReport, Vec<u8>, FinReport, Vec<bool>)> = meshes
-        .iter()
-        .map(|m| {
-            let (h, labels) = holes(&grid, &top_down_coverage(m, &grid), &footprint);
-            let (f, is_fin) = fins(m, &truth, &fin_params);
-            (h, labels, f, is_fin)
-        })
-        .collect();
     // Render every global mesh into every keyframe of the flight.
     let mut metrics: Vec<Vec<FrameMetrics>> = vec![Vec::new(); strategies.len()];
     // Chamfer of the surface the view sees (rendered pixels), beside the one of whole
@@ -381,10 +365,13 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
     let mut rendered_chamfer: Vec<Vec<f64>> = vec![Vec::new(); strategies.len()];
     let mut layers: Vec<Vec<f64>> = vec![Vec::new(); strategies.len()];
     let mut skipped = Vec::new();
+    // The ground truth in the world, for fins (`TrueSurface`).
+    let mut truth_world = Vec::new();
     let pb = crate::progress::bar(n, "rendering the maps into every keyframe");
     for i in 0..n {
         pb.set_position(i as u64);
         let gt = seq.depth(i)?;
+        push_truth_points(&mut truth_world, &k, &gt, &seq.frames[i].world_from_camera);
         let gts = match GroundTruthSamples::new(&k, &gt, &s) {
             Ok(g) => g,
             Err(e) => {
@@ -417,6 +404,20 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
         }
     }
     pb.finish_and_clear();
+    // Holes and fins from above.
+    let footprint_mesh = concat_meshes(&local_world);
+    let grid = TopDownGrid::over_meshes(&[&footprint_mesh], a.topdown_cell_m)?;
+    let footprint = top_down_coverage(&footprint_mesh, &grid);
+    let truth = TrueSurface::from_points(grid, &truth_world)?;
+    let fin_params = FinParams::default();
+    let quality: Vec<(HoleReport, Vec<u8>, FinReport, Vec<bool>)> = meshes
+        .iter()
+        .map(|m| {
+            let (h, labels) = holes(&grid, &top_down_coverage(m, &grid), &footprint);
+            let (f, is_fin) = fins(m, &truth, &fin_params);
+            (h, labels, f, is_fin)
+        })
+        .collect();
     let mut out = Map::new();
     println!(
         "{}: global maps from {} of {} keyframes (every {every}), rendered into all {}; method {}",

@@ -62,9 +62,17 @@ impl TopDownGrid {
 
     /// A grid over the x-y bounds of these meshes.
     pub fn over_meshes(meshes: &[&TriMesh], cell_m: f64) -> Result<Self, GeometryError> {
+        Self::over_points(meshes.iter().flat_map(|m| &m.vertices), cell_m)
+    }
+
+    /// A grid over the x-y bounds of the finite points.
+    pub fn over_points<'a>(
+        points: impl IntoIterator<Item = &'a Vector3<f64>>,
+        cell_m: f64,
+    ) -> Result<Self, GeometryError> {
         let mut lo = [f64::INFINITY; 2];
         let mut hi = [f64::NEG_INFINITY; 2];
-        for v in meshes.iter().flat_map(|m| &m.vertices) {
+        for v in points {
             if v.x.is_finite() && v.y.is_finite() {
                 lo = [lo[0].min(v.x), lo[1].min(v.y)];
                 hi = [hi[0].max(v.x), hi[1].max(v.y)];

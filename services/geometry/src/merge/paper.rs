@@ -586,6 +586,7 @@ impl PaperMerge {
         let mut skipped_constraints;
         let mut restored = 0u32;
         let mut round = 0;
+        let mut above: Option<MapFromAbove> = None;
         loop {
             drop_bowties(&local_faces, &mut kept, &mut removed);
             removed.sort_unstable();
@@ -616,44 +617,40 @@ impl PaperMerge {
                 break;
             }
 
-            let slot_world: Vec<Vector3<f64>> = slot_vertex
-                .iter()
-                .map(|&v| self.vertices[v as usize])
-                .collect();
-            let map_faces: Vec<[u32; 3]> = candidates
-                .iter()
-                .filter_map(|&fi| {
-                    let f = self.faces[fi as usize].map(|v| slot_of.get(&v).copied());
-                    match f {
-                        [Some(a), Some(b), Some(c)] => Some([a, b, c]),
-                        _ => None,
-                    }
+            let lost = above
+                .get_or_insert_with(|| {
+                    MapFromAbove::new(
+                        &self.vertices,
+                        &self.faces,
+                        &candidates,
+                        &slot_vertex,
+                        &slot_of,
+                        &local_world,
+                        cfg.fill_cell_depth_frac * depth_m,
+                    )
                 })
-                .collect();
-            let lost = lost_from_above(
-                cfg.fill_cell_depth_frac * depth_m,
-                cfg.fill_min_lost_frac,
-                &slot_world,
-                &slot_of,
-                &map_faces,
-                &local_world,
-                &local_faces,
-                &kept,
-                &removed,
-                &new_faces,
-            );
+                .lost(
+                    cfg.fill_min_lost_frac,
+                    &slot_of,
+                    &local_faces,
+                    &kept,
+                    &removed,
+                    &new_faces,
+                );
             if lost.is_empty() {
                 break;
             }
             restored += lost.len() as u32;
+            let mut restore = vec![false; removed.len()];
+            for &j in &lost {
+                restore[j] = true;
+            }
             kept.extend(lost.iter().map(|&j| removed[j]));
-            let lost: HashSet<usize> = lost.into_iter().collect();
-            removed = removed
-                .iter()
-                .enumerate()
-                .filter(|(j, _)| !lost.contains(j))
-                .map(|(_, i)| *i)
-                .collect();
+            let mut j = 0;
+            removed.retain(|_| {
+                j += 1;
+                !restore[j - 1]
+            });
             round += 1;
         }
 
@@ -1338,58 +1335,95 @@ fn drop_bowties(local_faces: &[[u32; 3]], kept: &mut Vec<usize>, removed: &mut V
     }
 }
 
-/// Indices into `removed` of the local faces that the map would leave open from above:
-/// at least `min_lost_frac` of the world x-y cells of side `cell_m` under the face (and
-/// one) are covered by no face of the map (every candidate global face, kept local faces,
-/// stitch faces).
-#[allow(clippy::too_many_arguments)]
-fn lost_from_above(
-    cell_m: f64,
-    min_lost_frac: f64,
-    slot_world: &[Vector3<f64>],
-    slot_of: &HashMap<u32, u32>,
-    map_faces_slots: &[[u32; 3]],
-    local_world: &[Vector3<f64>],
-    local_faces: &[[u32; 3]],
-    kept: &[usize],
-    removed: &[usize],
-    stitch: &[[Source; 3]],
-) -> Vec<usize> {
-    use crate::map_quality::{TopDownGrid, for_each_cell_of_face, top_down_coverage};
-    let n_slots = slot_world.len() as u32;
-    let removed_mesh = TriMesh::new(
-        local_world.to_vec(),
-        removed.iter().map(|&i| local_faces[i]).collect(),
-    );
-    let Ok(grid) = TopDownGrid::over_meshes(&[&removed_mesh], cell_m) else {
-        return Vec::new();
-    };
-    let mut map_faces = map_faces_slots.to_vec();
-    map_faces.extend(kept.iter().map(|&i| local_faces[i].map(|l| n_slots + l)));
-    for f in stitch {
-        let ids = f.map(|s| match s {
-            Source::Global(v) => slot_of.get(&v).copied(),
-            Source::Local(l) => Some(n_slots + l),
-        });
-        if let [Some(a), Some(b), Some(c)] = ids {
-            map_faces.push([a, b, c]);
+/// The map near a keyframe seen from above, for the fill: vertices are the candidate
+/// global vertices (by slot) then the local ones, in the world; faces are the candidate
+/// global faces, then (per round) the kept local faces and the stitch. Built once per
+/// keyframe: the global part does not change between rounds.
+struct MapFromAbove {
+    mesh: TriMesh,
+    global_faces: usize,
+    slots: u32,
+    /// Over the local mesh, cells of the fill's size (`None`: no finite vertex or too many
+    /// cells, and nothing is restored).
+    grid: Option<crate::map_quality::TopDownGrid>,
+}
+
+impl MapFromAbove {
+    fn new(
+        global_vertices: &[Vector3<f64>],
+        global_faces: &[[u32; 3]],
+        candidates: &[u32],
+        slot_vertex: &[u32],
+        slot_of: &HashMap<u32, u32>,
+        local_world: &[Vector3<f64>],
+        cell_m: f64,
+    ) -> Self {
+        let faces: Vec<[u32; 3]> = candidates
+            .iter()
+            .filter_map(
+                |&fi| match global_faces[fi as usize].map(|v| slot_of.get(&v).copied()) {
+                    [Some(a), Some(b), Some(c)] => Some([a, b, c]),
+                    _ => None,
+                },
+            )
+            .collect();
+        let vertices = slot_vertex
+            .iter()
+            .map(|&v| global_vertices[v as usize])
+            .chain(local_world.iter().copied())
+            .collect();
+        Self {
+            global_faces: faces.len(),
+            mesh: TriMesh::new(vertices, faces),
+            slots: slot_vertex.len() as u32,
+            grid: crate::map_quality::TopDownGrid::over_points(local_world, cell_m).ok(),
         }
     }
-    let map = TriMesh::new(
-        slot_world.iter().chain(local_world).copied().collect(),
-        map_faces,
-    );
-    let covered = top_down_coverage(&map, &grid);
-    (0..removed.len())
-        .filter(|&j| {
-            let (mut cells, mut open) = (0usize, 0usize);
-            for_each_cell_of_face(&removed_mesh, &removed_mesh.faces[j], &grid, |i| {
-                cells += 1;
-                open += !covered[i] as usize;
-            });
-            open > 0 && open as f64 >= min_lost_frac * cells as f64
-        })
-        .collect()
+
+    /// Indices into `removed` of the local faces the map would leave open from above: at
+    /// least `min_lost_frac` of the grid's cells under the face (and one) are covered by no
+    /// face of the map (every candidate global face, the kept local faces and the stitch
+    /// faces).
+    fn lost(
+        &mut self,
+        min_lost_frac: f64,
+        slot_of: &HashMap<u32, u32>,
+        local_faces: &[[u32; 3]],
+        kept: &[usize],
+        removed: &[usize],
+        stitch: &[[Source; 3]],
+    ) -> Vec<usize> {
+        use crate::map_quality::{for_each_cell_of_face, top_down_coverage};
+        let Some(grid) = self.grid else {
+            return Vec::new();
+        };
+        let slots = self.slots;
+        let local = |f: [u32; 3]| f.map(|l| slots + l);
+        let faces = &mut self.mesh.faces;
+        faces.truncate(self.global_faces);
+        faces.extend(kept.iter().map(|&i| local(local_faces[i])));
+        faces.extend(stitch.iter().filter_map(|f| {
+            match f.map(|s| match s {
+                Source::Global(v) => slot_of.get(&v).copied(),
+                Source::Local(l) => Some(slots + l),
+            }) {
+                [Some(a), Some(b), Some(c)] => Some([a, b, c]),
+                _ => None,
+            }
+        }));
+        let covered = top_down_coverage(&self.mesh, &grid);
+        (0..removed.len())
+            .filter(|&j| {
+                let (mut cells, mut open) = (0usize, 0usize);
+                let face = local(local_faces[removed[j]]);
+                for_each_cell_of_face(&self.mesh, &face, &grid, |i| {
+                    cells += 1;
+                    open += !covered[i] as usize;
+                });
+                open > 0 && open as f64 >= min_lost_frac * cells as f64
+            })
+            .collect()
+    }
 }
 
 /// Loops of more vertices than this are not closed.
