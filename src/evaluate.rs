@@ -461,8 +461,8 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 0.5)]
     pub topdown_cell_m: f64,
     /// With `--merge`: the paper merges without restoring the local faces the stitch
-    /// leaves open or closing small holes (`PaperMergeConfig::fill_holes` off; an
-    /// ablation).
+    /// leaves open, closing small holes or zipping cracks (`PaperMergeConfig::fill_holes`
+    /// off; an ablation).
     #[arg(long)]
     pub no_fill: bool,
     /// Image ablation: `as-is` (the keyframe's photo) or `grey` (every pixel mid grey, so

@@ -161,9 +161,9 @@ pub struct MergeArgs {
     #[arg(long)]
     pub no_fuse: bool,
     /// The paper merge: leave open the local faces the stitch does not cover, seen from
-    /// above, and the small holes that remain (the paper's behaviour), instead of putting
-    /// the faces back, stitching again and closing the holes (fewer holes; about twice the
-    /// cost of a keyframe that is not a duplicate).
+    /// above, and the holes and cracks that remain (the paper's behaviour), instead of
+    /// putting the faces back, stitching again, closing the holes and zipping the cracks
+    /// (far fewer holes; about twice the cost of a keyframe that is not a duplicate).
     #[arg(long)]
     pub no_fill: bool,
     /// The paper merge: a keyframe whose image the map already covers this much is a

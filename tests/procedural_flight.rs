@@ -167,6 +167,34 @@ fn merge_evaluation_reports_holes_and_fins_from_above() {
     assert_eq!(v["stacking"]["holes"]["uncovered_edge_area_m2"], 0.0);
     assert!(v["merge"]["vertices"].as_u64() < v["stacking"]["vertices"].as_u64());
     assert!(figures.join("holes.png").is_file());
+    // The paper's merge alone (`--no-fill`) leaves holes that the fill, the close and the
+    // zip take away (measured: 1052 m^2 in 53 holes against 8 m^2 in 3), and both maps
+    // stay valid oriented manifolds.
+    let paper = evaluate(
+        seq,
+        &dir.join("paper.json"),
+        &dir.join("paper-figures"),
+        &["--merge", "--every", "1", "--methods", "init", "--no-fill"],
+    );
+    assert_eq!(paper["fill_holes"], false);
+    let hole_m2 = |v: &serde_json::Value| {
+        v["merge"]["holes"]["interior_hole_area_m2"]
+            .as_f64()
+            .expect("hole area")
+    };
+    assert!(
+        hole_m2(&v) <= 0.1 * hole_m2(&paper) && hole_m2(&paper) > 100.0,
+        "holes with the fill {} m^2, without {} m^2",
+        hole_m2(&v),
+        hole_m2(&paper)
+    );
+    for map in [&v, &paper] {
+        assert_eq!(
+            map["merge"]["topology_valid"], true,
+            "{}",
+            map["merge"]["topology"]
+        );
+    }
     // Best effort: a temporary folder left behind changes no result.
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -45,13 +45,22 @@
 //!    restored face may overlap the global mesh in the image (a double layer: up to about
 //!    3 % of an image more on the held-out flights, README "The global map") in exchange
 //!    for the ground it keeps.
-//! 6. **Close** (beyond the paper; with the fill, [`PaperMergeConfig::close_loop_depth_frac`]).
-//!    Holes of the map near the keyframe that remain (boundary loops winding clockwise
-//!    from above, up to the square of that fraction of the median depth in area, inside
-//!    the keyframe's x-y bounds) are triangulated from above between their own vertices
-//!    ([`PaperMerge::close_small_loops`]). Loops along faces that face down from above
-//!    (folds), through a vertex on two loops, or that cross themselves from above (beside
-//!    a fin) stay open.
+//! 6. **Close and zip** (beyond the paper; with the fill). Holes of the map near the
+//!    keyframe that remain are closed ([`PaperMerge::close_small_loops`]): the map's
+//!    boundary near the keyframe is split into loops ([`boundary_loops`]: at a vertex two
+//!    loops touch, the walk takes the tightest turn), and a loop that winds against the
+//!    side its faces show from above (clockwise along faces that face up, or
+//!    counter-clockwise along a fold that faces down: a hole, not an island's outline),
+//!    up to the square of [`PaperMergeConfig::close_loop_depth_frac`] of the median depth
+//!    in area, is triangulated between its own vertices: from above when it is simple
+//!    there, else by the least-area patch ([`least_area_patch`], a loop beside a fin that
+//!    crosses itself from above). Then cracks are zipped from their tips
+//!    ([`PaperMerge::zip_cracks`]): an ear of the boundary that opens towards the hole,
+//!    with a tip angle of at most [`ZIP_MAX_TIP_DEG`] and a gap of at most
+//!    [`PaperMergeConfig::zip_gap_depth_frac`] of the depth, gets a face, narrowest first.
+//!    Both look as far beyond the keyframe's bounds as the candidate faces hold every face
+//!    of the map, and never repeat a face or a directed edge, so the map stays an oriented
+//!    manifold.
 //!
 //! Everything is deterministic: candidate faces are processed in id order, the target
 //! sample is seeded by the map's size, and no hash map is iterated for output.
@@ -163,6 +172,10 @@ pub struct PaperMergeConfig {
     /// this fraction of the median depth are closed (0 leaves them; 13.5 m, 182 m^2, at
     /// 90 m).
     pub close_loop_depth_frac: f64,
+    /// With `fill_holes`: cracks of the map near a keyframe are zipped from their tips with
+    /// faces across gaps of at most this fraction of the median depth (3D; 0 leaves them;
+    /// 9 m at 90 m).
+    pub zip_gap_depth_frac: f64,
 }
 
 impl Default for PaperMergeConfig {
@@ -191,6 +204,7 @@ impl Default for PaperMergeConfig {
             fill_min_lost_frac: 0.25,
             fill_cell_depth_frac: 0.01,
             close_loop_depth_frac: 0.15,
+            zip_gap_depth_frac: 0.1,
         }
     }
 }
@@ -492,6 +506,7 @@ impl PaperMerge {
             };
         };
         let margin = 2.0 * self.max_face_extent_m + self.max_drift_m + self.config.cell_m;
+        let extent_before_m = self.max_face_extent_m;
         let candidates = self.faces_in(
             [lo[0] - margin, lo[1] - margin],
             [hi[0] + margin, hi[1] + margin],
@@ -711,20 +726,31 @@ impl PaperMerge {
         for fi in first_new_face..self.faces.len() as u32 {
             self.index_face(fi);
         }
-        let closed = if cfg.fill_holes && cfg.close_loop_depth_frac > 0.0 {
+        let closed = if cfg.fill_holes {
             let near: Vec<u32> = candidates
                 .iter()
                 .copied()
                 .chain(first_new_face..self.faces.len() as u32)
                 .collect();
-            let first_loop_face = self.faces.len() as u32;
-            let closed = self.close_small_loops(
-                &near,
-                lo,
-                hi,
-                (cfg.close_loop_depth_frac * depth_m).powi(2),
+            // Every face with a vertex this far beyond the keyframe's bounds is near: its
+            // centroid (when indexed) was within its extent and its vertices' drift of the
+            // vertex, so its index cell meets the candidates' box.
+            let reach = (margin - extent_before_m - self.max_drift_m).max(0.0);
+            let (lo, hi) = (
+                [lo[0] - reach, lo[1] - reach],
+                [hi[0] + reach, hi[1] + reach],
             );
-            for fi in first_loop_face..self.faces.len() as u32 {
+            let first_closing_face = self.faces.len() as u32;
+            let mut edges = NearEdges::new(&self.vertices, &self.faces, &near);
+            let mut closed = 0;
+            if cfg.close_loop_depth_frac > 0.0 {
+                let max_area_m2 = (cfg.close_loop_depth_frac * depth_m).powi(2);
+                closed += self.close_small_loops(&mut edges, lo, hi, max_area_m2);
+            }
+            if cfg.zip_gap_depth_frac > 0.0 {
+                closed += self.zip_cracks(&mut edges, lo, hi, cfg.zip_gap_depth_frac * depth_m);
+            }
+            for fi in first_closing_face..self.faces.len() as u32 {
                 self.index_face(fi);
             }
             closed
@@ -744,122 +770,194 @@ impl PaperMerge {
         }
     }
 
-    /// Closes the map's small holes near a keyframe (step 6 of the module docs): boundary
-    /// loops of `faces` that wind clockwise from above (a hole, not the map's outline),
-    /// enclose at most `max_area_m2` in x-y and lie inside the keyframe's x-y bounds
-    /// `lo..hi` (where `faces` holds every face of the map, so an edge used once is the
-    /// map's boundary) are triangulated from above (spade's constrained Delaunay
-    /// triangulation of the loop, triangles inside it), each new face wound against the
-    /// loop's edges. A loop along a face that faces down from above (a fold, not a hole),
-    /// through a vertex on two loops, crossing itself, or whose faces would repeat an
-    /// existing face or directed edge is left open. Returns the faces added.
+    /// Closes the map's small holes near a keyframe (step 6 of the module docs): the
+    /// boundary loops of `edges` ([`boundary_loops`]) that lie inside `lo..hi` (where
+    /// `edges` holds every face with a vertex there, so an edge used once is the map's
+    /// boundary), wind against the side their faces show from above (by the length of
+    /// their edges along faces that face up and down) and enclose at most `max_area_m2`
+    /// in x-y are triangulated: from above (spade's constrained Delaunay triangulation
+    /// of the loop, triangles inside it) when the loop is simple there, else by
+    /// [`least_area_patch`]; each new face runs against the loop's edges. A loop whose
+    /// faces would repeat an existing face or directed edge is left open. Returns the
+    /// faces added.
     fn close_small_loops(
         &mut self,
-        faces: &[u32],
+        edges: &mut NearEdges,
         lo: [f64; 2],
         hi: [f64; 2],
         max_area_m2: f64,
     ) -> u32 {
-        let mut uses: HashMap<[u32; 2], u32> = HashMap::default();
-        let mut directed: HashSet<(u32, u32)> = HashSet::default();
-        for &fi in faces {
-            let f = self.faces[fi as usize];
-            for e in 0..3 {
-                let (a, b) = (f[e], f[(e + 1) % 3]);
-                *uses.entry(edge_key(a, b)).or_default() += 1;
-                directed.insert((a, b));
-            }
-        }
-        // Boundary edges, with whether their face faces up (counter-clockwise from above):
-        // a loop along faces that face down (a fold seen from above) is not a hole.
         let mut next: HashMap<u32, Vec<(u32, bool)>> = HashMap::default();
-        let mut existing: HashSet<[u32; 3]> = HashSet::default();
-        for &fi in faces {
-            let f = self.faces[fi as usize];
-            let mut sorted = f;
-            sorted.sort_unstable();
-            existing.insert(sorted);
-            let [a, b, c] = f.map(|i| {
-                let p = self.vertices[i as usize];
-                [p.x, p.y]
-            });
-            let up = cross2(a, b, c) > 0.0;
-            for e in 0..3 {
-                let (a, b) = (f[e], f[(e + 1) % 3]);
-                if uses[&edge_key(a, b)] == 1 {
-                    next.entry(a).or_default().push((b, up));
-                }
+        for &(a, b, up) in &edges.boundary {
+            if edges.uses[&edge_key(a, b)] == 1 {
+                next.entry(a).or_default().push((b, up));
             }
         }
         let inside = |v: u32| {
             let p = self.vertices[v as usize];
             p.x >= lo[0] && p.x <= hi[0] && p.y >= lo[1] && p.y <= hi[1]
         };
-        let mut starts: Vec<u32> = next.keys().copied().collect();
-        starts.sort_unstable();
-        let mut visited: HashSet<u32> = HashSet::default();
+        let xy_of = |v: u32| {
+            let p = self.vertices[v as usize];
+            [p.x, p.y]
+        };
+        let mut loops = boundary_loops(&next, xy_of);
+        loops.retain(|l| l.ring.iter().all(|&v| inside(v)));
         let mut added = 0u32;
-        for start in starts {
-            if visited.contains(&start) {
-                continue;
-            }
-            // Walk the loop; give up on a vertex with other than one outgoing boundary edge.
-            let mut ring = vec![start];
-            let mut ok = true;
-            let mut v = start;
-            loop {
-                visited.insert(v);
-                let Some(out) = next.get(&v).filter(|o| o.len() == 1 && o[0].1) else {
-                    ok = false;
-                    break;
-                };
-                v = out[0].0;
-                if v == start {
-                    break;
-                }
-                if visited.contains(&v) || ring.len() >= MAX_CLOSED_LOOP_VERTICES {
-                    ok = false;
-                    break;
-                }
-                ring.push(v);
-            }
-            if !ok || ring.len() < 3 || !ring.iter().all(|&v| inside(v)) {
-                continue;
-            }
-            let xy: Vec<[f64; 2]> = ring
-                .iter()
-                .map(|&v| {
-                    let p = self.vertices[v as usize];
-                    [p.x, p.y]
-                })
-                .collect();
+        for BoundaryLoop { ring, up } in loops {
+            let mut xy: Vec<[f64; 2]> = ring.iter().map(|&v| xy_of(v)).collect();
             let n = xy.len();
+            let length = |i: usize| {
+                let (a, b) = (xy[i], xy[(i + 1) % n]);
+                (b[0] - a[0]).hypot(b[1] - a[1])
+            };
+            // The side its faces show from above, by the length of their loop edges: the
+            // loop is a hole where it winds against them (clockwise along faces that face
+            // up, counter-clockwise along a fold that faces down), not an island's outline.
+            let facing_up: f64 = (0..n)
+                .map(|i| if up[i] { length(i) } else { -length(i) })
+                .sum();
             let twice_area: f64 = (0..n)
                 .map(|i| xy[i][0] * xy[(i + 1) % n][1] - xy[(i + 1) % n][0] * xy[i][1])
                 .sum();
-            if !(twice_area < 0.0 && -0.5 * twice_area <= max_area_m2) {
+            let hole = winds_against(&xy, if facing_up >= 0.0 { 1 } else { -1 });
+            if !(hole && 0.5 * twice_area.abs() <= max_area_m2) {
                 continue;
             }
-            let faces = triangulate_hole(&ring, &xy);
-            let Some(faces) = faces else { continue };
-            let duplicate = |f: &[u32; 3]| {
-                let mut sorted = *f;
-                sorted.sort_unstable();
-                existing.contains(&sorted)
+            if twice_area > 0.0 {
+                // Mirrored, the loop winds clockwise and the faces still run against it.
+                for p in &mut xy {
+                    p[1] = -p[1];
+                }
+            }
+            let faces = triangulate_hole(&ring, &xy).or_else(|| {
+                let points: Vec<Vector3<f64>> =
+                    ring.iter().map(|&v| self.vertices[v as usize]).collect();
+                least_area_patch(&ring, &points, |a, b| {
+                    edges.uses.contains_key(&edge_key(a, b))
+                })
+            });
+            let Some(faces) = faces else {
+                continue;
             };
-            if faces
-                .iter()
-                .any(|f| duplicate(f) || (0..3).any(|e| directed.contains(&(f[e], f[(e + 1) % 3]))))
-            {
+            if !faces.iter().all(|f| edges.admits(f)) {
                 continue;
             }
             for f in faces {
-                for e in 0..3 {
-                    directed.insert((f[e], f[(e + 1) % 3]));
-                }
+                edges.add(f);
                 self.faces.push(f);
                 added += 1;
             }
+        }
+        added
+    }
+
+    /// Zips the map's cracks near a keyframe (step 6 of the module docs, after the loops):
+    /// along boundary edges inside `lo..hi` (where `edges` holds every face with a vertex
+    /// there), an ear `a -> b -> c` that turns towards the open side, whose faces show the
+    /// same side from above and whose gap `a - c` is at most `max_gap_m` (3D) gets the face
+    /// `[c, b, a]`, narrowest gap first, again from its neighbours, until no ear is left: a
+    /// thin crack between two meshes closes from its tip, a wide gap stays. Only boundary
+    /// vertices with one edge in and one out are ears; the gap edge may not be an edge of
+    /// the map already unless it is that crack's last boundary edge (the face then closes
+    /// the crack). Returns the faces added.
+    fn zip_cracks(
+        &mut self,
+        edges: &mut NearEdges,
+        lo: [f64; 2],
+        hi: [f64; 2],
+        max_gap_m: f64,
+    ) -> u32 {
+        let xy_of = |v: u32| {
+            let p = self.vertices[v as usize];
+            [p.x, p.y]
+        };
+        let inside = |v: u32| {
+            let p = self.vertices[v as usize];
+            p.x >= lo[0] && p.x <= hi[0] && p.y >= lo[1] && p.y <= hi[1]
+        };
+        // Boundary edges out of and into each vertex, with whether their face faces up.
+        let mut out: HashMap<u32, Vec<(u32, bool)>> = HashMap::default();
+        let mut into: HashMap<u32, Vec<(u32, bool)>> = HashMap::default();
+        for &(a, b, up) in &edges.boundary {
+            if edges.uses[&edge_key(a, b)] == 1 && inside(a) && inside(b) {
+                out.entry(a).or_default().push((b, up));
+                into.entry(b).or_default().push((a, up));
+            }
+        }
+        let gap = |a: u32, c: u32| (self.vertices[c as usize] - self.vertices[a as usize]).norm();
+        // The ear at b, if b is one: (a, c, up, gap).
+        let ear = |b: u32,
+                   out: &HashMap<u32, Vec<(u32, bool)>>,
+                   into: &HashMap<u32, Vec<(u32, bool)>>|
+         -> Option<(u32, u32, bool, f64)> {
+            let (&[(a, up_in)], &[(c, up_out)]) =
+                (into.get(&b)?.as_slice(), out.get(&b)?.as_slice())
+            else {
+                return None;
+            };
+            let turn = cross2(xy_of(a), xy_of(b), xy_of(c));
+            let open_side = if up_in { turn < 0.0 } else { turn > 0.0 };
+            let g = gap(a, c);
+            let (pb, ba, bc) = (
+                self.vertices[b as usize],
+                self.vertices[a as usize],
+                self.vertices[c as usize],
+            );
+            let tip = (ba - pb).angle(&(bc - pb));
+            (a != c
+                && up_in == up_out
+                && open_side
+                && g <= max_gap_m
+                && tip <= ZIP_MAX_TIP_DEG.to_radians())
+            .then_some((a, c, up_in, g))
+        };
+        let mut added = 0u32;
+        let mut candidates: Vec<u32> = out.keys().copied().collect();
+        for _round in 0..MAX_ZIP_ROUNDS {
+            let mut ears: Vec<(f64, u32)> = candidates
+                .iter()
+                .filter_map(|&b| ear(b, &out, &into).map(|(_, _, _, g)| (g, b)))
+                .collect();
+            if ears.is_empty() {
+                break;
+            }
+            ears.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+            candidates.clear();
+            for (_, b) in ears {
+                // Earlier zips may have changed this ear.
+                let Some((a, c, up, _)) = ear(b, &out, &into) else {
+                    continue;
+                };
+                let face = [c, b, a];
+                // The gap edge closes the crack when it is its last boundary edge (c -> a).
+                let closes = edges.uses.contains_key(&edge_key(a, c));
+                if !edges.admits(&face) || (closes && edges.uses[&edge_key(a, c)] != 1) {
+                    continue;
+                }
+                edges.add(face);
+                let drop = |m: &mut HashMap<u32, Vec<(u32, bool)>>, k: u32, v: u32| {
+                    if let Some(list) = m.get_mut(&k) {
+                        list.retain(|&(w, _)| w != v);
+                    }
+                };
+                drop(&mut out, a, b);
+                drop(&mut into, b, a);
+                drop(&mut out, b, c);
+                drop(&mut into, c, b);
+                if closes {
+                    drop(&mut out, c, a);
+                    drop(&mut into, a, c);
+                } else {
+                    out.entry(a).or_default().push((c, up));
+                    into.entry(c).or_default().push((a, up));
+                }
+                self.faces.push(face);
+                added += 1;
+                candidates.extend([a, c]);
+            }
+            candidates.sort_unstable();
+            candidates.dedup();
         }
         added
     }
@@ -1304,6 +1402,67 @@ impl PaperMerge {
     }
 }
 
+/// The map's faces near a keyframe as edges, for closing its holes: how often each edge
+/// is used, every directed edge and face (by its sorted vertices), and the boundary edges
+/// (used once when made) in their face's direction with whether that face faces up from
+/// above (counter-clockwise in x-y). [`NearEdges::add`] keeps the counts; an edge of
+/// `boundary` is still boundary while `uses` says 1.
+struct NearEdges {
+    uses: HashMap<[u32; 2], u32>,
+    directed: HashSet<(u32, u32)>,
+    faces: HashSet<[u32; 3]>,
+    boundary: Vec<(u32, u32, bool)>,
+}
+
+impl NearEdges {
+    fn new(vertices: &[Vector3<f64>], faces: &[[u32; 3]], near: &[u32]) -> Self {
+        let mut edges = Self {
+            uses: HashMap::default(),
+            directed: HashSet::default(),
+            faces: HashSet::default(),
+            boundary: Vec::new(),
+        };
+        for &fi in near {
+            edges.add(faces[fi as usize]);
+        }
+        for &fi in near {
+            let f = faces[fi as usize];
+            let [a, b, c] = f.map(|i| {
+                let p = vertices[i as usize];
+                [p.x, p.y]
+            });
+            let up = cross2(a, b, c) > 0.0;
+            for e in 0..3 {
+                let (a, b) = (f[e], f[(e + 1) % 3]);
+                if edges.uses[&edge_key(a, b)] == 1 {
+                    edges.boundary.push((a, b, up));
+                }
+            }
+        }
+        edges
+    }
+
+    /// Whether `face` keeps the map an oriented manifold: not a face it has, and none of
+    /// its directed edges already used.
+    fn admits(&self, face: &[u32; 3]) -> bool {
+        let mut sorted = *face;
+        sorted.sort_unstable();
+        !self.faces.contains(&sorted)
+            && (0..3).all(|e| !self.directed.contains(&(face[e], face[(e + 1) % 3])))
+    }
+
+    fn add(&mut self, face: [u32; 3]) {
+        for e in 0..3 {
+            let (a, b) = (face[e], face[(e + 1) % 3]);
+            *self.uses.entry(edge_key(a, b)).or_default() += 1;
+            self.directed.insert((a, b));
+        }
+        let mut sorted = face;
+        sorted.sort_unstable();
+        self.faces.insert(sorted);
+    }
+}
+
 /// Restoring removed local faces and redoing the stitch is tried at most this often per
 /// keyframe.
 pub const MAX_FILL_ROUNDS: usize = 2;
@@ -1426,8 +1585,134 @@ impl MapFromAbove {
     }
 }
 
+/// [`PaperMerge::zip_cracks`] zips ears whose angle at the tip (3D) is at most this: a
+/// crack's tip, not a slightly concave stretch of the map's outline. Chosen on the tuning
+/// flight (scene 7001, 90 m, every 2: 60, 90, 120, 150 and 180 degrees; README "Holes and
+/// fins from above").
+pub const ZIP_MAX_TIP_DEG: f64 = 120.0;
+
+/// [`PaperMerge::zip_cracks`] looks for new ears at most this often per keyframe.
+pub const MAX_ZIP_ROUNDS: usize = 64;
+
 /// Loops of more vertices than this are not closed.
 pub const MAX_CLOSED_LOOP_VERTICES: usize = 256;
+
+/// A cycle of the map's boundary: `ring[i] -> ring[i + 1]` (and the last back to the
+/// first) are boundary edges in their face's direction, `up[i]` whether that face faces
+/// up from above.
+#[derive(Debug, Clone, PartialEq)]
+struct BoundaryLoop {
+    ring: Vec<u32>,
+    up: Vec<bool>,
+}
+
+/// The map's boundary loops from its boundary edges (`next[a]` holds `(b, up)` for every
+/// edge `a -> b` used by one face, `up` when that face faces up from above), as simple
+/// cycles of vertices in their edges' direction: a hole winds clockwise from above, the
+/// outline counter-clockwise. At a vertex with several outgoing boundary edges (a pinch:
+/// two holes, or a hole and the outline, touch there) the walk takes the tightest turn
+/// towards the open side (the smallest counter-clockwise angle from the edge it came in
+/// by, in x-y), so it follows one hole; a walk that comes back to a vertex it passed
+/// splits off that cycle. Cycles of at least 3 and at most [`MAX_CLOSED_LOOP_VERTICES`]
+/// vertices are returned. Deterministic: walks start from the smallest vertex and edge.
+fn boundary_loops(
+    next: &HashMap<u32, Vec<(u32, bool)>>,
+    xy_of: impl Fn(u32) -> [f64; 2],
+) -> Vec<BoundaryLoop> {
+    let mut outgoing: Vec<(u32, Vec<(u32, bool)>)> = next
+        .iter()
+        .map(|(&a, out)| {
+            let mut out = out.clone();
+            out.sort_unstable();
+            (a, out)
+        })
+        .collect();
+    outgoing.sort_unstable_by_key(|(a, _)| *a);
+    let index: HashMap<u32, usize> = outgoing
+        .iter()
+        .enumerate()
+        .map(|(i, (a, _))| (*a, i))
+        .collect();
+    let mut used: Vec<Vec<bool>> = outgoing.iter().map(|(_, o)| vec![false; o.len()]).collect();
+    // The unused edge out of `v` turning least counter-clockwise from the way back to
+    // `from`, marked used: (its end, up).
+    let take = |v: u32, from: Option<u32>, used: &mut Vec<Vec<bool>>| -> Option<(u32, bool)> {
+        let i = *index.get(&v)?;
+        let p = xy_of(v);
+        let back = from.map(|u| {
+            let q = xy_of(u);
+            [q[0] - p[0], q[1] - p[1]]
+        });
+        let mut best: Option<(f64, usize)> = None;
+        for (j, &(w, _)) in outgoing[i].1.iter().enumerate() {
+            if used[i][j] {
+                continue;
+            }
+            let angle = match back {
+                None => 0.0,
+                Some(b) => {
+                    let q = xy_of(w);
+                    let d = [q[0] - p[0], q[1] - p[1]];
+                    let a = (b[0] * d[1] - b[1] * d[0]).atan2(b[0] * d[0] + b[1] * d[1]);
+                    if a <= 0.0 {
+                        a + std::f64::consts::TAU
+                    } else {
+                        a
+                    }
+                }
+            };
+            if best.is_none_or(|(ba, _)| angle < ba) {
+                best = Some((angle, j));
+            }
+        }
+        let (_, j) = best?;
+        used[i][j] = true;
+        Some(outgoing[i].1[j])
+    };
+    let mut loops = Vec::new();
+    let starts: Vec<u32> = outgoing.iter().map(|(a, _)| *a).collect();
+    for start in starts {
+        // path[k] -> path[k + 1] is an edge whose face faces up when up[k].
+        while let Some((first, first_up)) = take(start, None, &mut used) {
+            let mut path = vec![start, first];
+            let mut up = vec![first_up];
+            let mut at: HashMap<u32, usize> = HashMap::default();
+            at.insert(start, 0);
+            at.insert(first, 1);
+            while path.len() >= 2 {
+                let v = path[path.len() - 1];
+                let from = path[path.len() - 2];
+                let Some((w, w_up)) = take(v, Some(from), &mut used) else {
+                    break; // an open chain (the boundary leaves the faces given)
+                };
+                up.push(w_up);
+                if let Some(&k) = at.get(&w) {
+                    // path[k..] and the edge back to w form a cycle.
+                    let cycle = path.split_off(k);
+                    let cycle_up = up.split_off(k);
+                    for v in &cycle {
+                        at.remove(v);
+                    }
+                    if (3..=MAX_CLOSED_LOOP_VERTICES).contains(&cycle.len()) {
+                        loops.push(BoundaryLoop {
+                            ring: cycle,
+                            up: cycle_up,
+                        });
+                    }
+                    path.push(w);
+                    at.insert(w, path.len() - 1);
+                    if path.len() == 1 {
+                        break;
+                    }
+                } else {
+                    at.insert(w, path.len());
+                    path.push(w);
+                }
+            }
+        }
+    }
+    loops
+}
 
 /// Triangles of a hole's loop (`ring`: map vertices in the loop's clockwise order from
 /// above, `xy` their positions): spade's constrained Delaunay triangulation with the loop's
@@ -1488,6 +1773,124 @@ fn triangulate_hole(ring: &[u32], xy: &[[f64; 2]]) -> Option<Vec<[u32; 3]>> {
         }
     }
     (out.len() == n - 2).then_some(out)
+}
+
+/// Whether the closed polygon `xy` winds against `side` (+1: faces on its left, as along
+/// faces that face up; -1: on its right) around some point: a winding number of the
+/// other sign at a sample point (a 16 x 16 lattice over its bounds, and a point just off
+/// each edge's midpoint on the side away from its faces). A simple polygon winds against
+/// its faces exactly when it runs the other way round (clockwise for faces that face up);
+/// a loop that crosses itself from above (beside a fin) may hold such a part while its
+/// net area says otherwise.
+fn winds_against(xy: &[[f64; 2]], side: i32) -> bool {
+    let n = xy.len();
+    let winding = |p: [f64; 2]| {
+        let mut w = 0i32;
+        for i in 0..n {
+            let (a, b) = (xy[i], xy[(i + 1) % n]);
+            let left = cross2(a, b, p);
+            if a[1] <= p[1] {
+                if b[1] > p[1] && left > 0.0 {
+                    w += 1;
+                }
+            } else if b[1] <= p[1] && left < 0.0 {
+                w -= 1;
+            }
+        }
+        w
+    };
+    let against = |p: [f64; 2]| winding(p) * side < 0;
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for p in xy {
+        lo = [lo[0].min(p[0]), lo[1].min(p[1])];
+        hi = [hi[0].max(p[0]), hi[1].max(p[1])];
+    }
+    const SAMPLES: usize = 16;
+    let lattice = (0..SAMPLES * SAMPLES).any(|k| {
+        let (i, j) = ((k % SAMPLES) as f64 + 0.5, (k / SAMPLES) as f64 + 0.5);
+        let s = SAMPLES as f64;
+        against([
+            lo[0] + (hi[0] - lo[0]) * i / s,
+            lo[1] + (hi[1] - lo[1]) * j / s,
+        ])
+    });
+    lattice
+        || (0..n).any(|i| {
+            let (a, b) = (xy[i], xy[(i + 1) % n]);
+            // Away from the faces: right of a -> b when they are on its left.
+            let off = 1e-3 * side as f64;
+            against([
+                0.5 * (a[0] + b[0]) + off * (b[1] - a[1]),
+                0.5 * (a[1] + b[1]) - off * (b[0] - a[0]),
+            ])
+        })
+}
+
+/// Loops of more vertices than this are patched by [`least_area_patch`] only from above.
+pub const MAX_PATCHED_LOOP_VERTICES: usize = 64;
+
+/// Triangles closing a loop that crosses itself from above (`ring`: map vertices in the
+/// loop's edge order, `points` their positions): the triangulation of the polygon with
+/// the least total 3D area (dynamic programming over its diagonals, as in Liepa's hole
+/// filling), each face `[ring[j], ring[k], ring[i]]` for `i < k < j`, so the faces run
+/// against the loop's edges and the patch is a disk whatever its shape. A diagonal the
+/// mesh already has (`is_edge`) is not used (it would be a third face on that edge).
+/// `None` for fewer than 3 or more than [`MAX_PATCHED_LOOP_VERTICES`] vertices, or when
+/// no triangulation avoids the existing edges.
+fn least_area_patch(
+    ring: &[u32],
+    points: &[Vector3<f64>],
+    is_edge: impl Fn(u32, u32) -> bool,
+) -> Option<Vec<[u32; 3]>> {
+    let n = ring.len();
+    if !(3..=MAX_PATCHED_LOOP_VERTICES).contains(&n) {
+        return None;
+    }
+    let area = |i: usize, k: usize, j: usize| {
+        0.5 * (points[k] - points[i])
+            .cross(&(points[j] - points[i]))
+            .norm()
+    };
+    // A diagonal (i, j) may be used unless the mesh has it; loop edges are given.
+    let usable =
+        |i: usize, j: usize| j == i + 1 || (i == 0 && j == n - 1) || !is_edge(ring[i], ring[j]);
+    // best[i][j]: least area of the polygon i..=j closed by the diagonal (i, j); split
+    // holds its apex.
+    let mut best = vec![vec![f64::INFINITY; n]; n];
+    let mut split = vec![vec![usize::MAX; n]; n];
+    for i in 0..n - 1 {
+        best[i][i + 1] = 0.0;
+    }
+    for len in 2..n {
+        for i in 0..n - len {
+            let j = i + len;
+            if !usable(i, j) {
+                continue;
+            }
+            for k in i + 1..j {
+                let w = best[i][k] + best[k][j] + area(i, k, j);
+                if w < best[i][j] {
+                    best[i][j] = w;
+                    split[i][j] = k;
+                }
+            }
+        }
+    }
+    if !best[0][n - 1].is_finite() {
+        return None;
+    }
+    let mut faces = Vec::with_capacity(n - 2);
+    let mut stack = vec![(0, n - 1)];
+    while let Some((i, j)) = stack.pop() {
+        if j <= i + 1 {
+            continue;
+        }
+        let k = split[i][j];
+        faces.push([ring[j], ring[k], ring[i]]);
+        stack.push((i, k));
+        stack.push((k, j));
+    }
+    Some(faces)
 }
 
 /// Perspective-correct barycentric weights of image point `p` in a projected triangle
@@ -1891,6 +2294,26 @@ mod tests {
             .collect()
     }
 
+    /// The flight's footprint from above (the union of its keyframes' local meshes, as
+    /// [`merge_flight`] makes them) on 0.25 m cells: the grid and its coverage.
+    fn footprint_from_above(
+        k: &Intrinsics,
+        poses: &[Pose],
+    ) -> (crate::map_quality::TopDownGrid, Vec<bool>) {
+        let mut footprint = TriMesh::default();
+        for p in poses {
+            let part = local_grid(k, p, 32, 0.2, 0.0).transformed(p);
+            let base = footprint.vertices.len() as u32;
+            footprint.vertices.extend_from_slice(&part.vertices);
+            footprint
+                .faces
+                .extend(part.faces.iter().map(|f| f.map(|i| i + base)));
+        }
+        let grid = crate::map_quality::TopDownGrid::over_meshes(&[&footprint], 0.25).expect("grid");
+        let seen = crate::map_quality::top_down_coverage(&footprint, &grid);
+        (grid, seen)
+    }
+
     fn merge_flight(m: &mut PaperMerge, k: &Intrinsics, poses: &[Pose]) -> Vec<MergeOutcome> {
         merge_flight_checked(m, k, poses, true)
     }
@@ -1978,28 +2401,16 @@ mod tests {
 
     /// The stitch is made to refuse most of its triangles (no edge may pass 2 % of the
     /// depth): without the fill the map has interior holes from above where the
-    /// keyframes saw ground (207 m^2, the largest 44 m^2); the fill closes most of it
-    /// (32 m^2 left in slivers of at most 1.5 m^2; not all: a face with under a quarter of
-    /// it open stays removed) and the map stays a valid oriented manifold.
+    /// keyframes saw ground (207 m^2, the largest 44 m^2); the fill, the close and the zip
+    /// close most of it (10 m^2 left in slivers of at most 1.5 m^2; not all: a face with
+    /// under a quarter of it open stays removed, and a gap wider than the stitch allows
+    /// here stays open) and the map stays a valid oriented manifold.
     #[test]
     fn the_fill_closes_most_of_the_holes_the_stitch_leaves() {
-        use crate::map_quality::{TopDownGrid, holes, top_down_coverage};
+        use crate::map_quality::{holes, top_down_coverage};
         let k = Intrinsics::square(256, 256.0);
         let poses = flight();
-        let footprint_parts: Vec<TriMesh> = poses
-            .iter()
-            .map(|p| local_grid(&k, p, 32, 0.2, 0.0).transformed(p))
-            .collect();
-        let mut footprint = TriMesh::default();
-        for part in &footprint_parts {
-            let base = footprint.vertices.len() as u32;
-            footprint.vertices.extend_from_slice(&part.vertices);
-            footprint
-                .faces
-                .extend(part.faces.iter().map(|f| f.map(|i| i + base)));
-        }
-        let grid = TopDownGrid::over_meshes(&[&footprint], 0.25).expect("grid");
-        let seen = top_down_coverage(&footprint, &grid);
+        let (grid, seen) = footprint_from_above(&k, &poses);
         let holes_of = |fill_holes: bool| {
             let mut m = PaperMerge::new(PaperMergeConfig {
                 fill_holes,
@@ -2028,6 +2439,7 @@ mod tests {
             )
         };
         let (open, restored_open) = holes_of(false);
+
         assert!(open.interior_holes > 0, "{open:?}");
         assert_eq!(restored_open, 0);
         let (filled, restored) = holes_of(true);
@@ -2039,6 +2451,34 @@ mod tests {
                 && filled.uncovered_edge_area_m2 <= 0.2 * open.uncovered_edge_area_m2,
             "with the fill {filled:?}, without {open:?}"
         );
+    }
+
+    /// Two overlapping strips of noisy keyframes (the synthetic flight) merged with the
+    /// default settings leave no interior hole from above (0.25 m cells, inside the union
+    /// of the keyframes' local meshes) and a valid oriented manifold; without the fill,
+    /// the close and the zip (`fill_holes: false`, the paper's merge) the same flight has
+    /// holes.
+    #[test]
+    fn overlapping_strips_merge_without_holes() {
+        use crate::map_quality::{holes, top_down_coverage};
+        let k = Intrinsics::square(256, 256.0);
+        let poses = flight();
+        let (grid, seen) = footprint_from_above(&k, &poses);
+        let holes_of = |fill_holes: bool| {
+            let mut m = PaperMerge::new(PaperMergeConfig {
+                fill_holes,
+                ..Default::default()
+            });
+            merge_flight(&mut m, &k, &poses);
+            let mesh = m.mesh();
+            let topo = check_topology(&mesh);
+            assert!(topo.is_valid(), "fill {fill_holes}: {topo:?}");
+            holes(&grid, &top_down_coverage(&mesh, &grid), &seen).0
+        };
+        let paper = holes_of(false);
+        let shipped = holes_of(true);
+        assert!(paper.interior_holes > 0, "{paper:?}");
+        assert_eq!(shipped.interior_holes, 0, "{shipped:?}");
     }
 
     /// A keyframe whose local mesh lacks one grid square (two faces) inside: the close
@@ -2062,6 +2502,7 @@ mod tests {
         });
         let mut open = PaperMerge::new(PaperMergeConfig {
             close_loop_depth_frac: 0.0,
+            zip_gap_depth_frac: 0.0,
             ..Default::default()
         });
         open.add(&Observation {
@@ -2085,6 +2526,146 @@ mod tests {
         assert_eq!(boundary(&closed), 4 * 31);
         assert_eq!(boundary(&open), 4 * 31 + 4);
         assert!(check_topology(&closed.mesh()).is_valid());
+    }
+
+    /// A slot one grid square wide and eight long cut into a keyframe's mesh: with the
+    /// loop close off, the zip closes it from its ends (16 faces, the ears at its corners
+    /// are right angles), so only the grid's outline stays open and the map is a valid
+    /// oriented manifold; with the zip off too, the slot's 18 edges stay open. The outline's
+    /// own corners and gentle notches are not zipped (no face is added outside the slot).
+    #[test]
+    fn a_crack_in_the_map_is_zipped_from_its_tips() {
+        let k = Intrinsics::square(256, 256.0);
+        let pose = camera(0.0, 0.0, 60.0, 0.0);
+        let mut local = local_grid(&k, &pose, 32, 0.2, 0.0);
+        // Row 15, columns 10..18: faces 2 * (15 * 31 + c) and the next.
+        let first = 2 * (15 * 31 + 10);
+        local.faces.drain(first..first + 16);
+        let boundary = |m: &PaperMerge| check_topology(&m.mesh()).boundary_edges;
+        let merged = |zip_gap_depth_frac: f64| {
+            let mut m = PaperMerge::new(PaperMergeConfig {
+                close_loop_depth_frac: 0.0,
+                zip_gap_depth_frac,
+                ..Default::default()
+            });
+            let out = m.add(&Observation {
+                mesh_camera_m: &local,
+                world_from_camera: &pose,
+                intrinsics: &k,
+            });
+            (m, out)
+        };
+        let (zipped, out) = merged(0.1);
+        let (open, _) = merged(0.0);
+        assert!(
+            matches!(
+                out,
+                MergeOutcome::Merged {
+                    stitched_faces: 16,
+                    ..
+                }
+            ),
+            "{out:?}"
+        );
+        assert_eq!(zipped.face_count(), 31 * 31 * 2);
+        assert_eq!(boundary(&zipped), 4 * 31);
+        assert_eq!(boundary(&open), 4 * 31 + 18);
+        assert!(check_topology(&zipped.mesh()).is_valid());
+        // Gaps wider than the limit stay: 0.1 % of 60 m is 6 cm, less than a square.
+        let (narrow, _) = merged(0.001);
+        assert_eq!(boundary(&narrow), 4 * 31 + 18);
+    }
+
+    /// Two square holes of a map that touch at one vertex (a pinch: two boundary edges
+    /// leave it) come back as two loops of four, each in its edges' order, whichever edge
+    /// the walk starts from; the outline comes back whole.
+    #[test]
+    fn boundary_loops_split_at_pinch_vertices() {
+        // A 4 x 3 lattice of points (id = 4 * row + column, x = column, y = row) with the
+        // squares (0, 0) and (1, 1) missing: holes 0 -> 4 -> 5 -> 1 and 5 -> 9 -> 10 -> 6
+        // (clockwise from above, faces on their left), meeting at vertex 5.
+        let xy = |v: u32| [(v % 4) as f64, (v / 4) as f64];
+        let mut next: HashMap<u32, Vec<(u32, bool)>> = HashMap::default();
+        let mut edge = |a: u32, b: u32| next.entry(a).or_default().push((b, true));
+        for (a, b) in [
+            (0, 4),
+            (4, 5),
+            (5, 1),
+            (1, 0),
+            (5, 9),
+            (9, 10),
+            (10, 6),
+            (6, 5),
+        ] {
+            edge(a, b);
+        }
+        let loops = boundary_loops(&next, xy);
+        let mut rings: Vec<Vec<u32>> = loops.iter().map(|l| l.ring.clone()).collect();
+        for r in &mut rings {
+            // Start each at its smallest vertex, keeping its order.
+            let i = (0..r.len())
+                .min_by_key(|&i| r[i])
+                .expect("a loop has vertices");
+            r.rotate_left(i);
+        }
+        rings.sort();
+        assert_eq!(rings, vec![vec![0, 4, 5, 1], vec![5, 9, 10, 6]]);
+        assert!(loops.iter().all(|l| l.up.iter().all(|&u| u)));
+    }
+
+    /// A loop that crosses itself from above (a square folded along a diagonal, like the
+    /// rim of a hole beside a fin) is closed by the least-area patch: n - 2 faces, each
+    /// against the loop's edges (every loop edge appears reversed exactly once), of the
+    /// smaller of the two diagonals' areas; a diagonal the map already has is avoided, and
+    /// with both diagonals taken there is no patch.
+    #[test]
+    fn a_self_crossing_loop_gets_the_least_area_patch() {
+        // A skew bowtie from above, its corners at different heights.
+        let points = [
+            Vector3::new(0.0, 0.0, 0.0),
+            Vector3::new(2.0, 2.0, 0.5),
+            Vector3::new(2.0, 0.0, 0.0),
+            Vector3::new(0.0, 2.0, 3.0),
+        ];
+        let ring = [10, 11, 12, 13];
+        let xy: Vec<[f64; 2]> = points.iter().map(|p| [p.x, p.y]).collect();
+        assert!(triangulate_hole(&ring, &xy).is_none());
+        let patch = least_area_patch(&ring, &points, |_, _| false).expect("a patch");
+        assert_eq!(patch.len(), 2);
+        let area = |f: &[u32; 3]| {
+            let [a, b, c] = f.map(|v| points[(v - 10) as usize]);
+            0.5 * (b - a).cross(&(c - a)).norm()
+        };
+        let total: f64 = patch.iter().map(area).sum();
+        let by = |d: [[u32; 3]; 2]| d.iter().map(area).sum::<f64>();
+        let via_02 = by([[12, 11, 10], [13, 12, 10]]);
+        let via_13 = by([[13, 11, 10], [13, 12, 11]]);
+        assert!(
+            (total - via_02.min(via_13)).abs() < 1e-12,
+            "{total} {via_02} {via_13}"
+        );
+        let mut reversed: Vec<(u32, u32)> = patch
+            .iter()
+            .flat_map(|f| (0..3).map(move |e| (f[(e + 1) % 3], f[e])))
+            .collect();
+        reversed.sort_unstable();
+        for i in 0..4 {
+            let loop_edge = (ring[i], ring[(i + 1) % 4]);
+            assert_eq!(
+                reversed.iter().filter(|&&e| e == loop_edge).count(),
+                1,
+                "{patch:?}"
+            );
+        }
+        // The map has the short diagonal already: the patch takes the other one.
+        let has_02 = |a: u32, b: u32| edge_key(a, b) == [10, 12];
+        let other = least_area_patch(&ring, &points, has_02).expect("a patch");
+        assert!(
+            other.iter().all(|f| !(f.contains(&10) && f.contains(&12))),
+            "{other:?}"
+        );
+        let both = |a: u32, b: u32| edge_key(a, b) == [10, 12] || edge_key(a, b) == [11, 13];
+        assert!(least_area_patch(&ring, &points, both).is_none());
     }
 
     #[test]
