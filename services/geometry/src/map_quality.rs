@@ -14,7 +14,9 @@
 //!   [`FinParams::excess_deg`] than the steepest true cell under its x-y bounding box
 //!   (grown by one cell): a wall over a real wall is not a fin, a curtain over flat ground
 //!   is. Vertices more than [`FinParams::height_tolerance_m`] outside the true surface's
-//!   height range are counted too.
+//!   height range are counted too. The fin area near a true wall (a cell at least
+//!   `steep_deg - excess_deg` steep within [`FinParams::wall_reach_m`]) is reported apart:
+//!   a wall that depth noise placed off the true one, not a curtain over flat ground.
 
 use crate::mesh_check::{cross2, triangle_bounds};
 use crate::{GeometryError, TriMesh};
@@ -351,8 +353,13 @@ impl TrueSurface {
 
     /// Steepest known slope of the cells under the x-y box `lo..hi` grown by one cell.
     fn steepest_under(&self, lo: [f64; 2], hi: [f64; 2]) -> Option<f64> {
+        self.steepest_near(lo, hi, 1.5 * self.grid.cell_m)
+    }
+
+    /// Steepest known slope of the cells whose centres lie in the x-y box `lo..hi` grown by
+    /// `grow` metres.
+    fn steepest_near(&self, lo: [f64; 2], hi: [f64; 2], grow: f64) -> Option<f64> {
         let g = &self.grid;
-        let grow = 1.5 * g.cell_m;
         let [x0, x1, y0, y1] =
             g.centre_range([lo[0] - grow, lo[1] - grow], [hi[0] + grow, hi[1] + grow])?;
         let mut best: Option<f64> = None;
@@ -374,6 +381,11 @@ pub struct FinParams {
     pub steep_deg: f64,
     pub excess_deg: f64,
     pub height_tolerance_m: f64,
+    /// A fin with a true cell at least `steep_deg - excess_deg` steep within this distance
+    /// of its x-y bounds is counted apart, as a wall placed off the true one (depth noise
+    /// moves walls), not a curtain or spike over flat ground; the fin count itself is
+    /// unchanged.
+    pub wall_reach_m: f64,
 }
 
 impl Default for FinParams {
@@ -382,6 +394,7 @@ impl Default for FinParams {
             steep_deg: 60.0,
             excess_deg: 30.0,
             height_tolerance_m: 2.0,
+            wall_reach_m: 3.0,
         }
     }
 }
@@ -394,6 +407,10 @@ pub struct FinReport {
     pub fin_area_m2: f64,
     pub map_area_m2: f64,
     pub fin_area_frac: f64,
+    /// Of the fin area, what lies near a true wall ([`FinParams::wall_reach_m`]), m^2, and
+    /// its share of the map's area (the rest is curtains and spikes over flatter ground).
+    pub fin_area_near_walls_m2: f64,
+    pub fin_area_near_walls_frac: f64,
     /// Faces over known true cells (the others cannot be judged).
     pub judged_faces: usize,
     /// Vertices more than the tolerance below or above the true height range.
@@ -438,6 +455,12 @@ pub fn fins(mesh: &TriMesh, truth: &TrueSurface, params: &FinParams) -> (FinRepo
             is_fin[fi] = true;
             report.fin_faces += 1;
             report.fin_area_m2 += area;
+            let wall = truth
+                .steepest_near(lo, hi, params.wall_reach_m)
+                .is_some_and(|s| s >= params.steep_deg - params.excess_deg);
+            if wall {
+                report.fin_area_near_walls_m2 += area;
+            }
         }
     }
     for v in &mesh.vertices {
@@ -452,11 +475,15 @@ pub fn fins(mesh: &TriMesh, truth: &TrueSurface, params: &FinParams) -> (FinRepo
             report.vertices_outside_height_range += 1;
         }
     }
-    report.fin_area_frac = if report.map_area_m2 > 0.0 {
-        report.fin_area_m2 / report.map_area_m2
-    } else {
-        0.0
+    let share = |a: f64| {
+        if report.map_area_m2 > 0.0 {
+            a / report.map_area_m2
+        } else {
+            0.0
+        }
     };
+    report.fin_area_frac = share(report.fin_area_m2);
+    report.fin_area_near_walls_frac = share(report.fin_area_near_walls_m2);
     (report, is_fin)
 }
 
@@ -574,13 +601,31 @@ mod tests {
         assert_eq!(r.vertices_outside_height_range, 1);
         assert!((r.max_outside_height_m - 10.0).abs() < 1e-12);
         assert!(r.fin_area_frac > 0.0 && r.fin_area_frac < 0.2);
+        assert_eq!(r.fin_area_near_walls_m2, 0.0, "{r:?}");
+
+        // A true 10 m step 2 m beyond the spike's faces (x 9..11; the step at x = 13):
+        // still a fin, counted near a wall (within 3 m); 5 m beyond (x = 16) it is not.
+        let step_at = |x0: f64| -> Vec<Vector3<f64>> {
+            points
+                .iter()
+                .map(|p| Vector3::new(p.x, p.y, if p.x > x0 { 15.0 } else { 5.0 }))
+                .collect()
+        };
+        let truth = TrueSurface::from_points(grid, &step_at(13.0)).expect("truth");
+        let (r, _) = fins(&spike, &truth, &FinParams::default());
+        assert_eq!(r.fin_faces, 6, "{r:?}");
+        assert!(
+            (r.fin_area_near_walls_m2 - r.fin_area_m2).abs() < 1e-9,
+            "{r:?}"
+        );
+        assert!((r.fin_area_near_walls_frac - r.fin_area_frac).abs() < 1e-12);
+        let truth = TrueSurface::from_points(grid, &step_at(16.0)).expect("truth");
+        let (r, _) = fins(&spike, &truth, &FinParams::default());
+        assert_eq!(r.fin_faces, 6, "{r:?}");
+        assert_eq!(r.fin_area_near_walls_m2, 0.0, "{r:?}");
 
         // The same spike where the truth has a 10 m step beside it is not a fin.
-        let stepped: Vec<Vector3<f64>> = points
-            .iter()
-            .map(|p| Vector3::new(p.x, p.y, if p.x > 10.0 { 15.0 } else { 5.0 }))
-            .collect();
-        let truth = TrueSurface::from_points(grid, &stepped).expect("truth");
+        let truth = TrueSurface::from_points(grid, &step_at(10.0)).expect("truth");
         let (r, _) = fins(&spike, &truth, &FinParams::default());
         assert_eq!(r.fin_faces, 0, "{r:?}");
         assert_eq!(r.vertices_outside_height_range, 0);
