@@ -602,6 +602,7 @@ impl PaperMerge {
         let mut restored = 0u32;
         let mut round = 0;
         let mut above: Option<MapFromAbove> = None;
+        let mut global_edges: Option<GlobalEdges> = None;
         loop {
             drop_bowties(&local_faces, &mut kept, &mut removed);
             removed.sort_unstable();
@@ -609,8 +610,10 @@ impl PaperMerge {
             new_faces.clear();
             skipped_constraints = 0;
             if !removed.is_empty() && !kept.is_empty() && !global_tris.is_empty() {
+                let global = global_edges
+                    .get_or_insert_with(|| GlobalEdges::new(&self.faces, &candidates, &front_now));
                 let (faces, skipped) = self.stitch(
-                    &front_now,
+                    global,
                     &candidates,
                     &slot_px,
                     &slot_of,
@@ -1134,7 +1137,7 @@ impl PaperMerge {
     #[allow(clippy::too_many_arguments)]
     fn stitch(
         &self,
-        front: &[(u32, [Pixel; 3], [u32; 3])],
+        global: &GlobalEdges,
         candidates: &[u32],
         slot_px: &[Option<[f64; 3]>],
         slot_of: &HashMap<u32, u32>,
@@ -1150,46 +1153,16 @@ impl PaperMerge {
         image_px: [f64; 2],
     ) -> (Vec<[Source; 3]>, u32) {
         let (w_px, h_px) = (image_px[0], image_px[1]);
-        // Directed and undirected edges of the global candidates and the kept local faces.
-        let mut directed: HashMap<(Source, Source), ()> = HashMap::default();
-        let mut undirected_global: HashMap<[u32; 2], u32> = HashMap::default();
-        for &fi in candidates {
-            let f = self.faces[fi as usize];
-            for e in 0..3 {
-                let (a, b) = (f[e], f[(e + 1) % 3]);
-                directed.insert((Source::Global(a), Source::Global(b)), ());
-                *undirected_global.entry(edge_key(a, b)).or_default() += 1;
-            }
-        }
+        // Directed and undirected edges of the kept local faces (the global candidates'
+        // are in `global`); new stitch faces join `directed`.
+        let mut directed: HashSet<(Source, Source)> = HashSet::default();
         let mut undirected_local: HashMap<[u32; 2], u32> = HashMap::default();
         for &i in kept {
             let f = local_faces[i];
             for e in 0..3 {
                 let (a, b) = (f[e], f[(e + 1) % 3]);
-                directed.insert((Source::Local(a), Source::Local(b)), ());
+                directed.insert((Source::Local(a), Source::Local(b)));
                 *undirected_local.entry(edge_key(a, b)).or_default() += 1;
-            }
-        }
-        // Boundary edges in this view, in a deterministic order: edges of one front face
-        // only (the mesh's boundary, and silhouettes where the neighbour faces away; the
-        // latter are constraints but no stitch face attaches to them, see below).
-        let mut undirected_front: HashMap<[u32; 2], u32> = HashMap::default();
-        for &(fi, _, _) in front {
-            let f = self.faces[fi as usize];
-            for e in 0..3 {
-                *undirected_front
-                    .entry(edge_key(f[e], f[(e + 1) % 3]))
-                    .or_default() += 1;
-            }
-        }
-        let mut global_boundary: Vec<[u32; 2]> = Vec::new();
-        for &(fi, _, _) in front {
-            let f = self.faces[fi as usize];
-            for e in 0..3 {
-                let (a, b) = (f[e], f[(e + 1) % 3]);
-                if undirected_front[&edge_key(a, b)] == 1 {
-                    global_boundary.push([a, b]);
-                }
             }
         }
         let mut local_boundary: Vec<[u32; 2]> = Vec::new();
@@ -1214,7 +1187,12 @@ impl PaperMerge {
             let p = local_px[l as usize].unwrap_or([f64::NAN; 3]);
             [p[0], p[1]]
         };
-        global_boundary.retain(|e| near_image(gpx(e[0])) || near_image(gpx(e[1])));
+        let global_boundary: Vec<[u32; 2]> = global
+            .boundary
+            .iter()
+            .copied()
+            .filter(|e| near_image(gpx(e[0])) || near_image(gpx(e[1])))
+            .collect();
 
         let mut cdt = ConstrainedDelaunayTriangulation::<StitchVertex>::new();
         let mut handle_of: HashMap<(bool, u32), spade::handles::FixedVertexHandle> =
@@ -1291,7 +1269,7 @@ impl PaperMerge {
         let existing_count = |a: Source, b: Source| -> u32 {
             match (a, b) {
                 (Source::Global(x), Source::Global(y)) => {
-                    undirected_global.get(&edge_key(x, y)).copied().unwrap_or(0)
+                    global.undirected.get(&edge_key(x, y)).copied().unwrap_or(0)
                 }
                 (Source::Local(x), Source::Local(y)) => {
                     undirected_local.get(&edge_key(x, y)).copied().unwrap_or(0)
@@ -1341,7 +1319,12 @@ impl PaperMerge {
             // Orientation and manifoldness: no directed edge twice, at most two faces an edge.
             let ok = (0..3).all(|e| {
                 let (a, b) = (src[e], src[(e + 1) % 3]);
-                !directed.contains_key(&(a, b))
+                let global_edge = match (a, b) {
+                    (Source::Global(x), Source::Global(y)) => global.directed.contains(&(x, y)),
+                    _ => false,
+                };
+                !global_edge
+                    && !directed.contains(&(a, b))
                     && existing_count(a, b) + undirected_new.get(&ukey(a, b)).copied().unwrap_or(0)
                         < 2
             });
@@ -1350,7 +1333,7 @@ impl PaperMerge {
             }
             for e in 0..3 {
                 let (a, b) = (src[e], src[(e + 1) % 3]);
-                directed.insert((a, b), ());
+                directed.insert((a, b));
                 *undirected_new.entry(ukey(a, b)).or_default() += 1;
             }
             out.push(src);
@@ -1399,6 +1382,56 @@ impl PaperMerge {
 
     fn invalidate(&mut self) {
         *self.snapshot.lock().unwrap_or_else(|p| p.into_inner()) = None;
+    }
+}
+
+/// The global candidates' edges for the stitch, the same in every fill round of a
+/// keyframe (only the kept local faces change): every directed edge, how often each edge
+/// is used, and the boundary edges in this view (edges of one front-facing face only: the
+/// mesh's boundary, and silhouettes where the neighbour faces away; the latter are
+/// constraints but no stitch face attaches to them), in a deterministic order.
+struct GlobalEdges {
+    directed: HashSet<(u32, u32)>,
+    undirected: HashMap<[u32; 2], u32>,
+    boundary: Vec<[u32; 2]>,
+}
+
+impl GlobalEdges {
+    fn new(faces: &[[u32; 3]], candidates: &[u32], front: &[(u32, [Pixel; 3], [u32; 3])]) -> Self {
+        let mut directed = HashSet::default();
+        let mut undirected: HashMap<[u32; 2], u32> = HashMap::default();
+        for &fi in candidates {
+            let f = faces[fi as usize];
+            for e in 0..3 {
+                let (a, b) = (f[e], f[(e + 1) % 3]);
+                directed.insert((a, b));
+                *undirected.entry(edge_key(a, b)).or_default() += 1;
+            }
+        }
+        let mut undirected_front: HashMap<[u32; 2], u32> = HashMap::default();
+        for &(fi, _, _) in front {
+            let f = faces[fi as usize];
+            for e in 0..3 {
+                *undirected_front
+                    .entry(edge_key(f[e], f[(e + 1) % 3]))
+                    .or_default() += 1;
+            }
+        }
+        let mut boundary = Vec::new();
+        for &(fi, _, _) in front {
+            let f = faces[fi as usize];
+            for e in 0..3 {
+                let (a, b) = (f[e], f[(e + 1) % 3]);
+                if undirected_front[&edge_key(a, b)] == 1 {
+                    boundary.push([a, b]);
+                }
+            }
+        }
+        Self {
+            directed,
+            undirected,
+            boundary,
+        }
     }
 }
 
