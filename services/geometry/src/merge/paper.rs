@@ -2646,6 +2646,28 @@ mod tests {
         assert!(loops.iter().all(|l| l.up.iter().all(|&u| u)));
     }
 
+    /// Holes are told by winding: a clockwise square along faces that face up (+1) is a
+    /// hole and a counter-clockwise one (an island's outline) is not; along faces that
+    /// face down (-1) it is the other way round; a figure eight with one clockwise lobe
+    /// is a hole although its net area is zero.
+    #[test]
+    fn loops_that_wind_against_their_faces_are_holes() {
+        let ccw = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
+        let cw: Vec<[f64; 2]> = ccw.iter().rev().copied().collect();
+        assert!(winds_against(&cw, 1));
+        assert!(!winds_against(&ccw, 1));
+        assert!(winds_against(&ccw, -1));
+        assert!(!winds_against(&cw, -1));
+        // Lobe x 0..1 counter-clockwise, lobe x 1..2 clockwise, crossing at (1, 0.5).
+        let eight = [[0.0, 0.0], [2.0, 1.0], [2.0, 0.0], [0.0, 1.0]];
+        let twice_area: f64 = (0..4)
+            .map(|i| eight[i][0] * eight[(i + 1) % 4][1] - eight[(i + 1) % 4][0] * eight[i][1])
+            .sum();
+        assert!(twice_area.abs() < 1e-12, "{twice_area}");
+        assert!(winds_against(&eight, 1));
+        assert!(winds_against(&eight, -1));
+    }
+
     /// A loop that crosses itself from above (a square folded along a diagonal, like the
     /// rim of a hole beside a fin) is closed by the least-area patch: n - 2 faces, each
     /// against the loop's edges (every loop edge appears reversed exactly once), of the
