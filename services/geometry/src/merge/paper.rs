@@ -790,22 +790,10 @@ impl PaperMerge {
         hi: [f64; 2],
         max_area_m2: f64,
     ) -> u32 {
-        let mut next: HashMap<u32, Vec<(u32, bool)>> = HashMap::default();
-        for &(a, b, up) in &edges.boundary {
-            if edges.uses[&edge_key(a, b)] == 1 {
-                next.entry(a).or_default().push((b, up));
-            }
-        }
-        let inside = |v: u32| {
-            let p = self.vertices[v as usize];
-            p.x >= lo[0] && p.x <= hi[0] && p.y >= lo[1] && p.y <= hi[1]
-        };
-        let xy_of = |v: u32| {
-            let p = self.vertices[v as usize];
-            [p.x, p.y]
-        };
-        let mut loops = boundary_loops(&next, xy_of);
-        loops.retain(|l| l.ring.iter().all(|&v| inside(v)));
+        let vertices = &self.vertices;
+        let xy_of = |v: u32| vertex_xy(vertices, v);
+        let mut loops = boundary_loops(edges.open_boundary(), xy_of);
+        loops.retain(|l| l.ring.iter().all(|&v| within(xy_of(v), lo, hi)));
         let mut added = 0u32;
         for BoundaryLoop { ring, up } in loops {
             let mut xy: Vec<[f64; 2]> = ring.iter().map(|&v| xy_of(v)).collect();
@@ -871,19 +859,14 @@ impl PaperMerge {
         hi: [f64; 2],
         max_gap_m: f64,
     ) -> u32 {
-        let xy_of = |v: u32| {
-            let p = self.vertices[v as usize];
-            [p.x, p.y]
-        };
-        let inside = |v: u32| {
-            let p = self.vertices[v as usize];
-            p.x >= lo[0] && p.x <= hi[0] && p.y >= lo[1] && p.y <= hi[1]
-        };
+        let vertices = &self.vertices;
+        let xy_of = |v: u32| vertex_xy(vertices, v);
+        let inside = |v: u32| within(xy_of(v), lo, hi);
         // Boundary edges out of and into each vertex, with whether their face faces up.
         let mut out: HashMap<u32, Vec<(u32, bool)>> = HashMap::default();
         let mut into: HashMap<u32, Vec<(u32, bool)>> = HashMap::default();
-        for &(a, b, up) in &edges.boundary {
-            if edges.uses[&edge_key(a, b)] == 1 && inside(a) && inside(b) {
+        for (a, b, up) in edges.open_boundary() {
+            if inside(a) && inside(b) {
                 out.entry(a).or_default().push((b, up));
                 into.entry(b).or_default().push((a, up));
             }
@@ -1460,10 +1443,7 @@ impl NearEdges {
         }
         for &fi in near {
             let f = faces[fi as usize];
-            let [a, b, c] = f.map(|i| {
-                let p = vertices[i as usize];
-                [p.x, p.y]
-            });
+            let [a, b, c] = f.map(|i| vertex_xy(vertices, i));
             let up = cross2(a, b, c) > 0.0;
             for e in 0..3 {
                 let (a, b) = (f[e], f[(e + 1) % 3]);
@@ -1473,6 +1453,14 @@ impl NearEdges {
             }
         }
         edges
+    }
+
+    /// The boundary edges still used by one face only, in `boundary`'s order.
+    fn open_boundary(&self) -> impl Iterator<Item = (u32, u32, bool)> + '_ {
+        self.boundary
+            .iter()
+            .copied()
+            .filter(|&(a, b, _)| self.uses[&edge_key(a, b)] == 1)
     }
 
     /// Whether `face` keeps the map an oriented manifold: not a face it has, and none of
@@ -1639,8 +1627,8 @@ struct BoundaryLoop {
     up: Vec<bool>,
 }
 
-/// The map's boundary loops from its boundary edges (`next[a]` holds `(b, up)` for every
-/// edge `a -> b` used by one face, `up` when that face faces up from above), as simple
+/// The map's boundary loops from its boundary edges (`(a, b, up)` for every edge `a -> b`
+/// used by one face, `up` when that face faces up from above), as simple
 /// cycles of vertices in their edges' direction: a hole winds clockwise from above, the
 /// outline counter-clockwise. At a vertex with several outgoing boundary edges (a pinch:
 /// two holes, or a hole and the outline, touch there) the walk takes the tightest turn
@@ -1649,18 +1637,19 @@ struct BoundaryLoop {
 /// splits off that cycle. Cycles of at least 3 and at most [`MAX_CLOSED_LOOP_VERTICES`]
 /// vertices are returned. Deterministic: walks start from the smallest vertex and edge.
 fn boundary_loops(
-    next: &HashMap<u32, Vec<(u32, bool)>>,
+    edges: impl IntoIterator<Item = (u32, u32, bool)>,
     xy_of: impl Fn(u32) -> [f64; 2],
 ) -> Vec<BoundaryLoop> {
-    let mut outgoing: Vec<(u32, Vec<(u32, bool)>)> = next
-        .iter()
-        .map(|(&a, out)| {
-            let mut out = out.clone();
-            out.sort_unstable();
-            (a, out)
-        })
-        .collect();
-    outgoing.sort_unstable_by_key(|(a, _)| *a);
+    // Outgoing edges per vertex, both sorted.
+    let mut sorted: Vec<(u32, u32, bool)> = edges.into_iter().collect();
+    sorted.sort_unstable();
+    let mut outgoing: Vec<(u32, Vec<(u32, bool)>)> = Vec::new();
+    for (a, b, up) in sorted {
+        match outgoing.last_mut() {
+            Some((last, out)) if *last == a => out.push((b, up)),
+            _ => outgoing.push((a, vec![(b, up)])),
+        }
+    }
     let index: HashMap<u32, usize> = outgoing
         .iter()
         .enumerate()
@@ -1988,6 +1977,17 @@ fn front_faces(
         }
     }
     out
+}
+
+/// Vertex `v`'s x-y.
+fn vertex_xy(vertices: &[Vector3<f64>], v: u32) -> [f64; 2] {
+    let p = vertices[v as usize];
+    [p.x, p.y]
+}
+
+/// Whether x-y point `p` lies in the box `lo..hi` (edges included).
+fn within(p: [f64; 2], lo: [f64; 2], hi: [f64; 2]) -> bool {
+    p[0] >= lo[0] && p[0] <= hi[0] && p[1] >= lo[1] && p[1] <= hi[1]
 }
 
 fn bounds_xy(points: &[Vector3<f64>]) -> Option<([f64; 2], [f64; 2])> {
@@ -2327,24 +2327,37 @@ mod tests {
             .collect()
     }
 
-    /// The flight's footprint from above (the union of its keyframes' local meshes, as
-    /// [`merge_flight`] makes them) on 0.25 m cells: the grid and its coverage.
-    fn footprint_from_above(
-        k: &Intrinsics,
-        poses: &[Pose],
-    ) -> (crate::map_quality::TopDownGrid, Vec<bool>) {
+    /// The synthetic flight merged with `config` (`check_views`: as [`merge_flight_checked`]):
+    /// its interior holes from above on 0.25 m cells inside the footprint (the union of
+    /// the keyframes' local meshes, as the flight makes them) and the outcomes; the map
+    /// must be a valid oriented manifold.
+    fn flight_holes_from_above(
+        config: PaperMergeConfig,
+        check_views: bool,
+    ) -> (crate::map_quality::HoleReport, Vec<MergeOutcome>) {
+        use crate::map_quality::{TopDownGrid, holes, top_down_coverage};
+        let k = Intrinsics::square(256, 256.0);
+        let poses = flight();
         let mut footprint = TriMesh::default();
-        for p in poses {
-            let part = local_grid(k, p, 32, 0.2, 0.0).transformed(p);
+        for p in &poses {
+            let part = local_grid(&k, p, 32, 0.2, 0.0).transformed(p);
             let base = footprint.vertices.len() as u32;
             footprint.vertices.extend_from_slice(&part.vertices);
             footprint
                 .faces
                 .extend(part.faces.iter().map(|f| f.map(|i| i + base)));
         }
-        let grid = crate::map_quality::TopDownGrid::over_meshes(&[&footprint], 0.25).expect("grid");
-        let seen = crate::map_quality::top_down_coverage(&footprint, &grid);
-        (grid, seen)
+        let grid = TopDownGrid::over_meshes(&[&footprint], 0.25).expect("grid");
+        let seen = top_down_coverage(&footprint, &grid);
+        let mut m = PaperMerge::new(config);
+        let outcomes = merge_flight_checked(&mut m, &k, &poses, check_views);
+        let mesh = m.mesh();
+        let topo = check_topology(&mesh);
+        assert!(topo.is_valid(), "fill {}: {topo:?}", config.fill_holes);
+        (
+            holes(&grid, &top_down_coverage(&mesh, &grid), &seen).0,
+            outcomes,
+        )
     }
 
     fn merge_flight(m: &mut PaperMerge, k: &Intrinsics, poses: &[Pose]) -> Vec<MergeOutcome> {
@@ -2440,22 +2453,17 @@ mod tests {
     /// here stays open) and the map stays a valid oriented manifold.
     #[test]
     fn the_fill_closes_most_of_the_holes_the_stitch_leaves() {
-        use crate::map_quality::{holes, top_down_coverage};
-        let k = Intrinsics::square(256, 256.0);
-        let poses = flight();
-        let (grid, seen) = footprint_from_above(&k, &poses);
         let holes_of = |fill_holes: bool| {
-            let mut m = PaperMerge::new(PaperMergeConfig {
-                fill_holes,
-                max_stitch_edge_depth_frac: 0.02,
-                ..Default::default()
-            });
             // Restored faces overlap the map in their view far more than in a normal
             // flight here: only the holes and the topology are checked.
-            let outcomes = merge_flight_checked(&mut m, &k, &poses, false);
-            let mesh = m.mesh();
-            let topo = check_topology(&mesh);
-            assert!(topo.is_valid(), "fill {fill_holes}: {topo:?}");
+            let (holes, outcomes) = flight_holes_from_above(
+                PaperMergeConfig {
+                    fill_holes,
+                    max_stitch_edge_depth_frac: 0.02,
+                    ..Default::default()
+                },
+                false,
+            );
             let restored: u32 = outcomes
                 .iter()
                 .map(|o| match o {
@@ -2466,13 +2474,9 @@ mod tests {
                     _ => 0,
                 })
                 .sum();
-            (
-                holes(&grid, &top_down_coverage(&mesh, &grid), &seen).0,
-                restored,
-            )
+            (holes, restored)
         };
         let (open, restored_open) = holes_of(false);
-
         assert!(open.interior_holes > 0, "{open:?}");
         assert_eq!(restored_open, 0);
         let (filled, restored) = holes_of(true);
@@ -2493,20 +2497,12 @@ mod tests {
     /// holes.
     #[test]
     fn overlapping_strips_merge_without_holes() {
-        use crate::map_quality::{holes, top_down_coverage};
-        let k = Intrinsics::square(256, 256.0);
-        let poses = flight();
-        let (grid, seen) = footprint_from_above(&k, &poses);
         let holes_of = |fill_holes: bool| {
-            let mut m = PaperMerge::new(PaperMergeConfig {
+            let config = PaperMergeConfig {
                 fill_holes,
                 ..Default::default()
-            });
-            merge_flight(&mut m, &k, &poses);
-            let mesh = m.mesh();
-            let topo = check_topology(&mesh);
-            assert!(topo.is_valid(), "fill {fill_holes}: {topo:?}");
-            holes(&grid, &top_down_coverage(&mesh, &grid), &seen).0
+            };
+            flight_holes_from_above(config, true).0
         };
         let paper = holes_of(false);
         let shipped = holes_of(true);
@@ -2618,9 +2614,7 @@ mod tests {
         // squares (0, 0) and (1, 1) missing: holes 0 -> 4 -> 5 -> 1 and 5 -> 9 -> 10 -> 6
         // (clockwise from above, faces on their left), meeting at vertex 5.
         let xy = |v: u32| [(v % 4) as f64, (v / 4) as f64];
-        let mut next: HashMap<u32, Vec<(u32, bool)>> = HashMap::default();
-        let mut edge = |a: u32, b: u32| next.entry(a).or_default().push((b, true));
-        for (a, b) in [
+        let edges = [
             (0, 4),
             (4, 5),
             (5, 1),
@@ -2629,10 +2623,8 @@ mod tests {
             (9, 10),
             (10, 6),
             (6, 5),
-        ] {
-            edge(a, b);
-        }
-        let loops = boundary_loops(&next, xy);
+        ];
+        let loops = boundary_loops(edges.map(|(a, b)| (a, b, true)), xy);
         let mut rings: Vec<Vec<u32>> = loops.iter().map(|l| l.ring.clone()).collect();
         for r in &mut rings {
             // Start each at its smallest vertex, keeping its order.
