@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The global map's held-out sweep: procedural scene 8101 at 35 / 70 / 100 / 150 m nadir and
 # 100 m tilted 15 / 30 degrees, and Autzen's LiDAR at 70 m, 60 keyframes each, SLAM noise,
-# 1000 points, refine workers; `eval --merge` at --every 2 and 5, with the fill and without
-# (`--no-fill`). Then prints the table (examples/merge_table.py).
-#   bash examples/merge-sweep.sh [OUT]      (after cargo build --release, or TERRAINMESH_BIN=...; about 15 min on 2 cores)
+# 1000 points, refine workers; `eval --merge` at --every 1, 2, 5 and 10 with the fill, and at
+# 2 and 5 without it too (`--no-fill`). Then prints the tables (examples/merge_table.py).
+#   bash examples/merge-sweep.sh [OUT]      (after cargo build --release, or TERRAINMESH_BIN=...; about 25 min on 2 cores)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 T=${TERRAINMESH_BIN:-./target/release/terrainmesh}
@@ -23,8 +23,9 @@ else
 fi
 for f in "$S"/p8101-a* "$S"/autzen-a*; do
   [ -d "$f" ] || continue
-  for every in 2 5; do
-    for fill in fill nofill; do
+  for every in 1 2 5 10; do
+    fills=(fill); [ "$every" = 2 ] || [ "$every" = 5 ] && fills=(fill nofill)
+    for fill in "${fills[@]}"; do
       extra=(); [ "$fill" = nofill ] && extra=(--no-fill)
       out="$f-e$every-$fill.json"
       [ -f "$out" ] || $T eval --dataset "$f" --merge --every "$every" --methods refine "${extra[@]}" \

@@ -507,7 +507,7 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
         truth.z_max_m
     );
     println!(
-        "{:<14} {:>6} {:>9} {:>9} {:>9} {:>9} {:>10} {:>11} {:>9} {:>9} {:>16}",
+        "{:<14} {:>6} {:>9} {:>9} {:>9} {:>9} {:>10} {:>11} {:>9} {:>9} {:>9} {:>9} {:>16}",
         "strategy",
         "holes",
         "hole m2",
@@ -516,13 +516,15 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
         "fin faces",
         "fin area %",
         "near wall %",
+        "hidden %",
         "outside",
+        "hidden",
         "max out m",
         "map z m"
     );
     for (st, (h, _, f, _)) in strategies.iter().zip(&quality) {
         println!(
-            "{:<14} {:>6} {:>9.1} {:>9.1} {:>9.1} {:>9} {:>9.3}% {:>10.3}% {:>9} {:>9.2} {:>7.1}..{:<7.1}",
+            "{:<14} {:>6} {:>9.1} {:>9.1} {:>9.1} {:>9} {:>9.3}% {:>10.3}% {:>8.3}% {:>9} {:>9} {:>9.2} {:>7.1}..{:<7.1}",
             st.key,
             h.interior_holes,
             h.interior_hole_area_m2,
@@ -531,7 +533,9 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             f.fin_faces,
             f.fin_area_frac * 100.0,
             f.fin_area_near_walls_frac * 100.0,
+            f.fin_area_hidden_frac * 100.0,
             f.vertices_outside_height_range,
+            f.vertices_outside_hidden,
             f.max_outside_height_m,
             f.map_z_min_m,
             f.map_z_max_m

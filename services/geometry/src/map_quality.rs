@@ -106,6 +106,15 @@ impl TopDownGrid {
             .then_some((fx as usize, fy as usize))
     }
 
+    /// The x-y centre of cell `i` (row-major).
+    pub fn centre(&self, i: usize) -> [f64; 2] {
+        let (ix, iy) = (i % self.nx, i / self.nx);
+        [
+            self.min_xy[0] + (ix as f64 + 0.5) * self.cell_m,
+            self.min_xy[1] + (iy as f64 + 0.5) * self.cell_m,
+        ]
+    }
+
     /// Inclusive cell ranges whose centres may lie in the x-y box `lo..hi`, clamped.
     fn centre_range(&self, lo: [f64; 2], hi: [f64; 2]) -> Option<[usize; 4]> {
         let first = |a: f64, min: f64| ((a - min) / self.cell_m - 0.5).ceil().max(0.0);
@@ -386,6 +395,10 @@ pub struct FinParams {
     /// moves walls), not a curtain or spike over flat ground; the fin count itself is
     /// unchanged.
     pub wall_reach_m: f64,
+    /// A fin face (or a vertex outside the height range) whose highest point lies more
+    /// than this below the map's own upper surface at its x-y centre is counted apart as
+    /// hidden under the map: what a view from above never shows, an oblique one does.
+    pub hidden_depth_m: f64,
 }
 
 impl Default for FinParams {
@@ -395,6 +408,7 @@ impl Default for FinParams {
             excess_deg: 30.0,
             height_tolerance_m: 2.0,
             wall_reach_m: 3.0,
+            hidden_depth_m: 1.0,
         }
     }
 }
@@ -411,10 +425,16 @@ pub struct FinReport {
     /// its share of the map's area (the rest is curtains and spikes over flatter ground).
     pub fin_area_near_walls_m2: f64,
     pub fin_area_near_walls_frac: f64,
+    /// Of the fin area, what lies under the map's own upper surface
+    /// ([`FinParams::hidden_depth_m`]), m^2, and its share of the map's area.
+    pub fin_area_hidden_m2: f64,
+    pub fin_area_hidden_frac: f64,
     /// Faces over known true cells (the others cannot be judged).
     pub judged_faces: usize,
     /// Vertices more than the tolerance below or above the true height range.
     pub vertices_outside_height_range: usize,
+    /// Of those, the ones under the map's own upper surface.
+    pub vertices_outside_hidden: usize,
     /// The furthest any vertex lies outside the true height range, metres (0 inside).
     pub max_outside_height_m: f64,
     pub true_z_min_m: f64,
@@ -433,6 +453,13 @@ pub fn fins(mesh: &TriMesh, truth: &TrueSurface, params: &FinParams) -> (FinRepo
         ..Default::default()
     };
     let mut is_fin = vec![false; mesh.faces.len()];
+    let top = map_top_z(mesh, &truth.grid);
+    let hidden_at = |p: [f64; 2], z: f64| {
+        truth
+            .grid
+            .cell_of(p)
+            .is_some_and(|(ix, iy)| top[iy * truth.grid.nx + ix] > z + params.hidden_depth_m)
+    };
     for (fi, f) in mesh.faces.iter().enumerate() {
         let [a, b, c] = f.map(|i| mesh.vertices[i as usize]);
         let n = (b - a).cross(&(c - a));
@@ -461,6 +488,10 @@ pub fn fins(mesh: &TriMesh, truth: &TrueSurface, params: &FinParams) -> (FinRepo
             if wall {
                 report.fin_area_near_walls_m2 += area;
             }
+            let centre = (a + b + c) / 3.0;
+            if hidden_at([centre.x, centre.y], a.z.max(b.z).max(c.z)) {
+                report.fin_area_hidden_m2 += area;
+            }
         }
     }
     for v in &mesh.vertices {
@@ -473,6 +504,9 @@ pub fn fins(mesh: &TriMesh, truth: &TrueSurface, params: &FinParams) -> (FinRepo
         report.max_outside_height_m = report.max_outside_height_m.max(outside);
         if outside > params.height_tolerance_m {
             report.vertices_outside_height_range += 1;
+            if hidden_at([v.x, v.y], v.z) {
+                report.vertices_outside_hidden += 1;
+            }
         }
     }
     let share = |a: f64| {
@@ -484,7 +518,32 @@ pub fn fins(mesh: &TriMesh, truth: &TrueSurface, params: &FinParams) -> (FinRepo
     };
     report.fin_area_frac = share(report.fin_area_m2);
     report.fin_area_near_walls_frac = share(report.fin_area_near_walls_m2);
+    report.fin_area_hidden_frac = share(report.fin_area_hidden_m2);
     (report, is_fin)
+}
+
+/// Per cell of `grid`: the highest z of `mesh` above the cell's centre (its faces'
+/// planes there), metres; NaN where no face covers the centre.
+pub fn map_top_z(mesh: &TriMesh, grid: &TopDownGrid) -> Vec<f64> {
+    let mut top = vec![f64::NAN; grid.len()];
+    for f in &mesh.faces {
+        let Some(p) = face_xy(mesh, f) else { continue };
+        let z = f.map(|i| mesh.vertices[i as usize].z);
+        let area2 = cross2(p[0], p[1], p[2]);
+        for_each_cell_of_face(mesh, f, grid, |i| {
+            let c = grid.centre(i);
+            let w = [
+                cross2(p[1], p[2], c) / area2,
+                cross2(p[2], p[0], c) / area2,
+                cross2(p[0], p[1], c) / area2,
+            ];
+            let zc = w[0] * z[0] + w[1] * z[1] + w[2] * z[2];
+            if zc.is_finite() && !(top[i] >= zc) {
+                top[i] = zc;
+            }
+        });
+    }
+    top
 }
 
 fn face_xy(mesh: &TriMesh, f: &[u32; 3]) -> Option<[[f64; 2]; 3]> {
@@ -602,6 +661,30 @@ mod tests {
         assert!((r.max_outside_height_m - 10.0).abs() < 1e-12);
         assert!(r.fin_area_frac > 0.0 && r.fin_area_frac < 0.2);
         assert_eq!(r.fin_area_near_walls_m2, 0.0, "{r:?}");
+        // The spike is the map's upper surface: not hidden.
+        assert_eq!(r.fin_area_hidden_m2, 0.0, "{r:?}");
+        assert_eq!(r.vertices_outside_hidden, 0);
+
+        // A funnel 10 m down under a second layer 3 m up: its faces are hidden fins, its
+        // vertex a hidden outlier (the layer's vertices are outliers in plain sight).
+        let mut buried = flat.clone();
+        buried.vertices[centre].z = -5.0;
+        let layer = flat_grid(20, 8.0, &[]);
+        let base = buried.vertices.len() as u32;
+        buried.vertices.extend_from_slice(&layer.vertices);
+        buried
+            .faces
+            .extend(layer.faces.iter().map(|f| f.map(|i| i + base)));
+        let (r, _) = fins(&buried, &truth, &FinParams::default());
+        assert_eq!(r.fin_faces, 6, "{r:?}");
+        assert!((r.fin_area_hidden_m2 - r.fin_area_m2).abs() < 1e-9, "{r:?}");
+        assert_eq!(r.vertices_outside_height_range, 1 + layer.vertices.len());
+        assert_eq!(r.vertices_outside_hidden, 1, "{r:?}");
+        let top = map_top_z(&buried, &grid);
+        let covered: Vec<f64> = top.iter().copied().filter(|z| !z.is_nan()).collect();
+        // The 20 m x 20 m layer covers 40 x 40 cells of the (padded) grid.
+        assert_eq!(covered.len(), 40 * 40);
+        assert!(covered.iter().all(|z| (z - 8.0).abs() < 1e-9));
 
         // A true 10 m step 2 m beyond the spike's faces (x 9..11; the step at x = 13):
         // still a fin, counted near a wall (within 3 m); 5 m beyond (x = 16) it is not.

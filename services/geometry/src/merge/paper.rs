@@ -61,6 +61,15 @@
 //!    Both look as far beyond the keyframe's bounds as the candidate faces hold every face
 //!    of the map, and never repeat a face or a directed edge, so the map stays an oriented
 //!    manifold.
+//! 7. **Pits** (beyond the paper). A vertex near the keyframe below all its neighbours,
+//!    more than [`PaperMergeConfig::pit_depth_frac`] of the depth under their median
+//!    height, in faces [`PaperMergeConfig::pit_min_slope_deg`] steep on average, is lifted
+//!    to its lowest neighbour ([`PaperMerge::lift_pits`]): terrain seen from above has bumps
+//!    (trees, roofs) but hardly any one-vertex pits, while a grid border extrapolated past
+//!    what its keyframe saw, or a keypoint with a wrong depth, leaves a funnel metres under
+//!    the ground. Bumps are left alone: lowering them on the tuning flights cost l2 and
+//!    Chamfer (they are mostly real), and so did lifting pits to the median instead of
+//!    the lowest neighbour (a real dip between roofs). Only z changes.
 //!
 //! Everything is deterministic: candidate faces are processed in id order, the target
 //! sample is seeded by the map's size, and no hash map is iterated for output.
@@ -123,6 +132,9 @@ use std::sync::{Arc, Mutex};
 /// Two projected faces overlap when their intersection is larger than this, pixels^2.
 pub const OVERLAP_EPS_PX2: f64 = 1e-3;
 
+/// World-frame (min, max), metres.
+type Bounds = ([f32; 3], [f32; 3]);
+
 /// Tuning of the paper merge. Depth-relative lengths scale with the keyframe's median
 /// depth, so the merge behaves the same at every altitude.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -176,6 +188,12 @@ pub struct PaperMergeConfig {
     /// faces across gaps of at most this fraction of the median depth (3D; 0 leaves them;
     /// 9 m at 90 m).
     pub zip_gap_depth_frac: f64,
+    /// Pits (step 7 of the module docs): a vertex of the map near the keyframe that lies
+    /// below every neighbour, by more than this fraction of the median depth under their
+    /// median height (0 leaves them; 4.5 m at 90 m)...
+    pub pit_depth_frac: f64,
+    /// ...with faces this steep on average, degrees, is lifted to its lowest neighbour.
+    pub pit_min_slope_deg: f64,
 }
 
 impl Default for PaperMergeConfig {
@@ -205,6 +223,8 @@ impl Default for PaperMergeConfig {
             fill_cell_depth_frac: 0.01,
             close_loop_depth_frac: 0.15,
             zip_gap_depth_frac: 0.1,
+            pit_depth_frac: 0.05,
+            pit_min_slope_deg: 45.0,
         }
     }
 }
@@ -232,9 +252,13 @@ pub struct PaperMerge {
     /// Largest x-y extent of any face, metres.
     max_face_extent_m: f64,
     max_drift_m: f64,
+    /// Grown by every position a vertex ever had (never shrinks; kept in the state).
     bounds: Option<([f32; 3], [f32; 3])>,
     /// The map as one part, built on demand, dropped on every change.
     snapshot: Mutex<Option<Arc<MapPart>>>,
+    /// The vertices' bounds now ([`MergeStrategy::bounds`]), computed on demand, dropped on
+    /// every change (a lifted pit or a fused vertex may leave `bounds` behind).
+    exact_bounds: Mutex<Option<Option<Bounds>>>,
 }
 
 /// Where a stitch vertex comes from (ordered: global vertices first, then by id).
@@ -378,6 +402,7 @@ impl PaperMerge {
             max_drift_m: 0.0,
             bounds: None,
             snapshot: Mutex::new(None),
+            exact_bounds: Mutex::new(None),
         }
     }
 
@@ -760,6 +785,24 @@ impl PaperMerge {
         } else {
             0
         };
+        let lifted = if cfg.pit_depth_frac > 0.0 {
+            // As for the close: every face with a vertex in this box is near (the
+            // candidates, this keyframe's faces and the closing faces).
+            let reach = (margin - extent_before_m - self.max_drift_m).max(0.0);
+            let near: Vec<u32> = candidates
+                .iter()
+                .copied()
+                .chain(first_new_face..self.faces.len() as u32)
+                .collect();
+            self.lift_pits(
+                &near,
+                [lo[0] - reach, lo[1] - reach],
+                [hi[0] + reach, hi[1] + reach],
+                cfg.pit_depth_frac * depth_m,
+            )
+        } else {
+            0
+        };
         self.invalidate();
         MergeOutcome::Merged {
             coverage,
@@ -770,7 +813,79 @@ impl PaperMerge {
             moved_vertices,
             skipped_constraints,
             restored_local_faces: restored,
+            lifted_pits: lifted,
         }
+    }
+
+    /// Lifts the pits of the map near a keyframe (step 7 of the module docs): every vertex
+    /// with x-y in `lo..hi` (where `near` holds all its faces) that lies below all its
+    /// neighbours, more than `min_depth_m` under their median height, with faces
+    /// [`PaperMergeConfig::pit_min_slope_deg`] steep on average, gets its lowest
+    /// neighbour's height. All are judged on the heights before any lift (one pass); a
+    /// vertex on the map's outline is judged on its half ring (a border flap hanging
+    /// down). Returns how many moved.
+    fn lift_pits(&mut self, near: &[u32], lo: [f64; 2], hi: [f64; 2], min_depth_m: f64) -> u32 {
+        let min_slope = self.config.pit_min_slope_deg.to_radians();
+        // Per judged vertex: its neighbours and the slopes of its faces.
+        let mut rings: HashMap<u32, (Vec<u32>, Vec<f64>)> = HashMap::default();
+        let mut order: Vec<u32> = Vec::new();
+        for &fi in near {
+            let f = self.faces[fi as usize];
+            let [a, b, c] = f.map(|i| self.vertices[i as usize]);
+            let n = (b - a).cross(&(c - a));
+            let len = n.norm();
+            if !(len > 1e-12) {
+                continue;
+            }
+            let slope = (n.z.abs() / len).clamp(0.0, 1.0).acos();
+            for k in 0..3 {
+                let v = f[k];
+                if !within(vertex_xy(&self.vertices, v), lo, hi) {
+                    continue;
+                }
+                let ring = rings.entry(v).or_insert_with(|| {
+                    order.push(v);
+                    (Vec::new(), Vec::new())
+                });
+                ring.1.push(slope);
+                for u in [f[(k + 1) % 3], f[(k + 2) % 3]] {
+                    if !ring.0.contains(&u) {
+                        ring.0.push(u);
+                    }
+                }
+            }
+        }
+        order.sort_unstable();
+        let mut lifts: Vec<(u32, f64)> = Vec::new();
+        let mut heights: Vec<f64> = Vec::new();
+        for &v in &order {
+            let (neighbours, slopes) = &rings[&v];
+            if neighbours.len() < 3 {
+                continue;
+            }
+            let mean_slope = slopes.iter().sum::<f64>() / slopes.len() as f64;
+            if !(mean_slope > min_slope) {
+                continue;
+            }
+            heights.clear();
+            heights.extend(neighbours.iter().map(|&u| self.vertices[u as usize].z));
+            heights.sort_by(f64::total_cmp);
+            let n = heights.len();
+            let median = if n % 2 == 1 {
+                heights[n / 2]
+            } else {
+                0.5 * (heights[n / 2 - 1] + heights[n / 2])
+            };
+            let z = self.vertices[v as usize].z;
+            if z < heights[0] && median - z > min_depth_m {
+                lifts.push((v, heights[0]));
+            }
+        }
+        for &(v, z) in &lifts {
+            let step = Vector3::new(0.0, 0.0, z - self.vertices[v as usize].z);
+            self.move_vertex(v as usize, step);
+        }
+        lifts.len() as u32
     }
 
     /// Closes the map's small holes near a keyframe (step 6 of the module docs): the
@@ -1365,6 +1480,7 @@ impl PaperMerge {
 
     fn invalidate(&mut self) {
         *self.snapshot.lock().unwrap_or_else(|p| p.into_inner()) = None;
+        *self.exact_bounds.lock().unwrap_or_else(|p| p.into_inner()) = None;
     }
 }
 
@@ -2040,7 +2156,20 @@ impl MergeStrategy for PaperMerge {
     }
 
     fn bounds(&self) -> Option<([f32; 3], [f32; 3])> {
-        self.bounds
+        let mut exact = self.exact_bounds.lock().unwrap_or_else(|p| p.into_inner());
+        *exact.get_or_insert_with(|| {
+            let mut it = self
+                .vertices
+                .iter()
+                .map(|v| [v.x as f32, v.y as f32, v.z as f32]);
+            let first = it.next()?;
+            Some(it.fold((first, first), |(lo, hi), q| {
+                (
+                    std::array::from_fn(|k| lo[k].min(q[k])),
+                    std::array::from_fn(|k| hi[k].max(q[k])),
+                )
+            }))
+        })
     }
 
     fn heap_bytes(&self) -> usize {
@@ -2603,6 +2732,95 @@ mod tests {
         // Gaps wider than the limit stay: 0.1 % of 60 m is 6 cm, less than a square.
         let (narrow, _) = merged(0.001);
         assert_eq!(boundary(&narrow), 4 * 31 + 18);
+    }
+
+    /// A keyframe whose grid has a funnel (one vertex 20 m down its ray, 4 grid squares
+    /// wide at 60 m, the map's lowest point) and a spire (one vertex 8 m up): the merge
+    /// lifts the funnel's vertex to its lowest neighbour's height (within 1 m of the
+    /// surface) and leaves the spire (a tree or a mast could be one); a 1 m dip (under the
+    /// 3 m limit at 60 m) stays, and with `pit_depth_frac` 0 nothing moves. Faces and
+    /// topology are unchanged, and the map's bounds follow the lift.
+    #[test]
+    fn pits_are_lifted_and_spires_left() {
+        let k = Intrinsics::square(256, 256.0);
+        let pose = camera(0.0, 0.0, 60.0, 0.0);
+        let surface = local_grid(&k, &pose, 32, 0.0, 0.0);
+        let mut local = surface.clone();
+        let id = |r: usize, c: usize| r * 32 + c;
+        let surface_z = |v: usize| pose.world_from_camera(&surface.vertices[v]).z;
+        // Moves a vertex along its ray (camera frame) by `dz_m` in world height.
+        let push = |m: &mut TriMesh, v: usize, dz_m: f64| {
+            let p = m.vertices[v];
+            let below_camera_m = 60.0 - pose.world_from_camera(&p).z;
+            m.vertices[v] = p * (1.0 - dz_m / below_camera_m);
+        };
+        push(&mut local, id(16, 16), -20.0);
+        push(&mut local, id(8, 8), 8.0);
+        push(&mut local, id(24, 24), -1.0);
+        let world = |m: &PaperMerge, local_id: usize| {
+            let p = pose.world_from_camera(&local.vertices[local_id]);
+            m.mesh()
+                .vertices
+                .iter()
+                .copied()
+                .min_by(|a, b| {
+                    let d = |q: &Vector3<f64>| (q.x - p.x).powi(2) + (q.y - p.y).powi(2);
+                    d(a).total_cmp(&d(b))
+                })
+                .expect("a vertex")
+        };
+        let merged = |pit_depth_frac: f64| {
+            let mut m = PaperMerge::new(PaperMergeConfig {
+                pit_depth_frac,
+                ..Default::default()
+            });
+            let out = m.add(&Observation {
+                mesh_camera_m: &local,
+                world_from_camera: &pose,
+                intrinsics: &k,
+            });
+            (m, out)
+        };
+        let (lifted, out) = merged(0.05);
+        let (left, _) = merged(0.0);
+        assert!(
+            matches!(out, MergeOutcome::Merged { lifted_pits: 1, .. }),
+            "{out:?}"
+        );
+        let funnel = world(&lifted, id(16, 16));
+        let ground_z = surface_z(id(16, 16));
+        let lowest = [(15, 16), (17, 16), (16, 15), (16, 17), (15, 15), (17, 17)]
+            .map(|(r, c)| surface_z(id(r, c)))
+            .into_iter()
+            .fold(f64::INFINITY, f64::min);
+        assert!((funnel.z - lowest).abs() < 1e-6, "{funnel:?} vs {lowest}");
+        assert!(
+            (funnel.z - ground_z).abs() < 1.0,
+            "{funnel:?} vs {ground_z}"
+        );
+        let raw = world(&left, id(16, 16));
+        assert!((raw.z - (ground_z - 20.0)).abs() < 1e-6, "{raw:?}");
+        for (v, dz) in [(id(8, 8), 8.0), (id(24, 24), -1.0)] {
+            let p = world(&lifted, v);
+            assert!(
+                (p.z - surface_z(v) - dz).abs() < 1e-6,
+                "vertex {v}: {p:?} should stay {dz} m off the surface"
+            );
+        }
+        assert_eq!(lifted.mesh().faces, left.mesh().faces);
+        assert!(check_topology(&lifted.mesh()).is_valid());
+        // The map's bounds are its vertices' now, not the funnel's depth before the lift.
+        let lowest_z = |m: &PaperMerge| {
+            m.mesh()
+                .vertices
+                .iter()
+                .map(|v| v.z as f32)
+                .fold(f32::INFINITY, f32::min)
+        };
+        let (lo, _) = lifted.bounds().expect("bounds");
+        assert_eq!(lo[2], lowest_z(&lifted));
+        assert_eq!(left.bounds().expect("bounds").0[2], lowest_z(&left));
+        assert!(lo[2] > lowest_z(&left) + 10.0, "{lo:?}");
     }
 
     /// Two square holes of a map that touch at one vertex (a pinch: two boundary edges
