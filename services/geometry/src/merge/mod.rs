@@ -41,7 +41,7 @@ pub enum MergeOutcome {
         skipped_constraints: u32,
         /// Removed local faces restored because the stitch left them open.
         restored_local_faces: u32,
-        /// Pits of the map near the keyframe lifted to their neighbours' height.
+        /// Pits of the map near the keyframe lifted to their lowest neighbour's height.
         lifted_pits: u32,
     },
     /// The global mesh already covered the keyframe (nothing added).

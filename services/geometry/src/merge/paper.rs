@@ -2489,6 +2489,22 @@ mod tests {
         )
     }
 
+    /// A new map with `config` after merging one keyframe.
+    fn merge_one(
+        config: PaperMergeConfig,
+        local: &TriMesh,
+        pose: &Pose,
+        k: &Intrinsics,
+    ) -> (PaperMerge, MergeOutcome) {
+        let mut m = PaperMerge::new(config);
+        let out = m.add(&Observation {
+            mesh_camera_m: local,
+            world_from_camera: pose,
+            intrinsics: k,
+        });
+        (m, out)
+    }
+
     fn merge_flight(m: &mut PaperMerge, k: &Intrinsics, poses: &[Pose]) -> Vec<MergeOutcome> {
         merge_flight_checked(m, k, poses, true)
     }
@@ -2701,17 +2717,12 @@ mod tests {
         local.faces.drain(first..first + 16);
         let boundary = |m: &PaperMerge| check_topology(&m.mesh()).boundary_edges;
         let merged = |zip_gap_depth_frac: f64| {
-            let mut m = PaperMerge::new(PaperMergeConfig {
+            let config = PaperMergeConfig {
                 close_loop_depth_frac: 0.0,
                 zip_gap_depth_frac,
                 ..Default::default()
-            });
-            let out = m.add(&Observation {
-                mesh_camera_m: &local,
-                world_from_camera: &pose,
-                intrinsics: &k,
-            });
-            (m, out)
+            };
+            merge_one(config, &local, &pose, &k)
         };
         let (zipped, out) = merged(0.1);
         let (open, _) = merged(0.0);
@@ -2770,16 +2781,11 @@ mod tests {
                 .expect("a vertex")
         };
         let merged = |pit_depth_frac: f64| {
-            let mut m = PaperMerge::new(PaperMergeConfig {
+            let config = PaperMergeConfig {
                 pit_depth_frac,
                 ..Default::default()
-            });
-            let out = m.add(&Observation {
-                mesh_camera_m: &local,
-                world_from_camera: &pose,
-                intrinsics: &k,
-            });
-            (m, out)
+            };
+            merge_one(config, &local, &pose, &k)
         };
         let (lifted, out) = merged(0.05);
         let (left, _) = merged(0.0);
