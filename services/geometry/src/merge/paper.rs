@@ -252,12 +252,10 @@ pub struct PaperMerge {
     /// Largest x-y extent of any face, metres.
     max_face_extent_m: f64,
     max_drift_m: f64,
-    /// Grown by every position a vertex ever had (never shrinks; kept in the state).
-    bounds: Option<([f32; 3], [f32; 3])>,
     /// The map as one part, built on demand, dropped on every change.
     snapshot: Mutex<Option<Arc<MapPart>>>,
-    /// The vertices' bounds now ([`MergeStrategy::bounds`]), computed on demand, dropped on
-    /// every change (a lifted pit or a fused vertex may leave `bounds` behind).
+    /// The vertices' bounds ([`MergeStrategy::bounds`]), computed on demand, dropped on
+    /// every change (vertices move both ways: fusion, CPD, lifted pits).
     exact_bounds: Mutex<Option<Option<Bounds>>>,
 }
 
@@ -400,7 +398,6 @@ impl PaperMerge {
             grid: HashMap::default(),
             max_face_extent_m: 0.0,
             max_drift_m: 0.0,
-            bounds: None,
             snapshot: Mutex::new(None),
             exact_bounds: Mutex::new(None),
         }
@@ -468,15 +465,6 @@ impl PaperMerge {
         }
         out.sort_unstable();
         out
-    }
-
-    fn grow_bounds(&mut self, p: &Vector3<f64>) {
-        let q = [p.x as f32, p.y as f32, p.z as f32];
-        let (lo, hi) = self.bounds.get_or_insert((q, q));
-        for k in 0..3 {
-            lo[k] = lo[k].min(q[k]);
-            hi[k] = hi[k].max(q[k]);
-        }
     }
 
     fn merge(&mut self, obs: &Observation) -> MergeOutcome {
@@ -735,7 +723,6 @@ impl PaperMerge {
                         .filter(|_| scores_ok)
                         .map_or([0.0; classes::COUNT], |c| c[l as usize]),
                 );
-                this.grow_bounds(&p);
                 (this.vertices.len() - 1) as u32
             })
         };
@@ -754,52 +741,46 @@ impl PaperMerge {
         for fi in first_new_face..self.faces.len() as u32 {
             self.index_face(fi);
         }
-        let closed = if cfg.fill_holes {
-            let near: Vec<u32> = candidates
+        // Every face with a vertex this far beyond the keyframe's bounds is near (the
+        // candidates and this keyframe's faces): its centroid (when indexed) was within its
+        // extent and its vertices' drift of the vertex, so its index cell meets the
+        // candidates' box. The close, the zip and the pits work inside that box.
+        let reach = (margin - extent_before_m - self.max_drift_m).max(0.0);
+        let (near_lo, near_hi) = (
+            [lo[0] - reach, lo[1] - reach],
+            [hi[0] + reach, hi[1] + reach],
+        );
+        let mut near: Vec<u32> = if cfg.fill_holes || cfg.pit_depth_frac > 0.0 {
+            candidates
                 .iter()
                 .copied()
                 .chain(first_new_face..self.faces.len() as u32)
-                .collect();
-            // Every face with a vertex this far beyond the keyframe's bounds is near: its
-            // centroid (when indexed) was within its extent and its vertices' drift of the
-            // vertex, so its index cell meets the candidates' box.
-            let reach = (margin - extent_before_m - self.max_drift_m).max(0.0);
-            let (lo, hi) = (
-                [lo[0] - reach, lo[1] - reach],
-                [hi[0] + reach, hi[1] + reach],
-            );
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let closed = if cfg.fill_holes {
             let first_closing_face = self.faces.len() as u32;
             let mut edges = NearEdges::new(&self.vertices, &self.faces, &near);
             let mut closed = 0;
             if cfg.close_loop_depth_frac > 0.0 {
                 let max_area_m2 = (cfg.close_loop_depth_frac * depth_m).powi(2);
-                closed += self.close_small_loops(&mut edges, lo, hi, max_area_m2);
+                closed += self.close_small_loops(&mut edges, near_lo, near_hi, max_area_m2);
             }
             if cfg.zip_gap_depth_frac > 0.0 {
-                closed += self.zip_cracks(&mut edges, lo, hi, cfg.zip_gap_depth_frac * depth_m);
+                let max_gap_m = cfg.zip_gap_depth_frac * depth_m;
+                closed += self.zip_cracks(&mut edges, near_lo, near_hi, max_gap_m);
             }
             for fi in first_closing_face..self.faces.len() as u32 {
                 self.index_face(fi);
             }
+            near.extend(first_closing_face..self.faces.len() as u32);
             closed
         } else {
             0
         };
         let lifted = if cfg.pit_depth_frac > 0.0 {
-            // As for the close: every face with a vertex in this box is near (the
-            // candidates, this keyframe's faces and the closing faces).
-            let reach = (margin - extent_before_m - self.max_drift_m).max(0.0);
-            let near: Vec<u32> = candidates
-                .iter()
-                .copied()
-                .chain(first_new_face..self.faces.len() as u32)
-                .collect();
-            self.lift_pits(
-                &near,
-                [lo[0] - reach, lo[1] - reach],
-                [hi[0] + reach, hi[1] + reach],
-                cfg.pit_depth_frac * depth_m,
-            )
+            self.lift_pits(&near, near_lo, near_hi, cfg.pit_depth_frac * depth_m)
         } else {
             0
         };
@@ -1217,16 +1198,13 @@ impl PaperMerge {
         moved.iter().filter(|m| **m).count() as u32
     }
 
-    /// Moves a vertex by `step` (keeping its drift bound; the map's bounds grow to it and
-    /// never shrink, so they may be a little larger than the vertices); whether it moved.
+    /// Moves a vertex by `step` (keeping its drift bound); whether it moved.
     fn move_vertex(&mut self, v: usize, step: Vector3<f64>) -> bool {
         let len = step.norm();
         if !(len > 1e-9) || !len.is_finite() {
             return false;
         }
         self.vertices[v] += step;
-        let p = self.vertices[v];
-        self.grow_bounds(&p);
         self.drift_m[v] += len as f32;
         self.max_drift_m = self.max_drift_m.max(self.drift_m[v] as f64);
         true
@@ -2202,7 +2180,7 @@ impl PaperMerge {
     /// The global mesh, exactly (f64 positions, fusion weights, index cells), in a
     /// little-endian binary format: `"TMPM"`, u32 version, u8 colors_complete, u8
     /// scores_complete, f64 max_face_extent, f64 max_drift, u8 has_bounds + 6 x f32 (min,
-    /// max; they only grow), u32 vertices, each 3 x f64 +
+    /// max of the vertices; ignored when read), u32 vertices, each 3 x f64 +
     /// f32 fusion weight + f32 drift + 3 x u8 colour + 5 x f32 scores, u32 faces, each 3 x
     /// u32 + 2 x i32 cell.
     pub fn encode(&self) -> Vec<u8> {
@@ -2213,7 +2191,7 @@ impl PaperMerge {
         out.push(self.scores_complete as u8);
         out.extend_from_slice(&self.max_face_extent_m.to_le_bytes());
         out.extend_from_slice(&self.max_drift_m.to_le_bytes());
-        match self.bounds {
+        match self.bounds() {
             None => out.push(0),
             Some((lo, hi)) => {
                 out.push(1);
@@ -2264,11 +2242,10 @@ impl PaperMerge {
         m.max_face_extent_m = r.f64()?;
         m.max_drift_m = r.f64()?;
         if r.take(1)?[0] != 0 {
-            let mut b = [0.0f32; 6];
-            for x in &mut b {
-                *x = f32::from_bits(r.u32()?);
+            // The vertices' bounds: derived from the vertices on demand, not kept.
+            for _ in 0..6 {
+                r.u32()?;
             }
-            m.bounds = Some(([b[0], b[1], b[2]], [b[3], b[4], b[5]]));
         }
         let nv = r.u32()? as usize;
         if nv.saturating_mul(63) > bytes.len() {
