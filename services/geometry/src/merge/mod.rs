@@ -43,6 +43,8 @@ pub enum MergeOutcome {
         restored_local_faces: u32,
         /// Pits of the map near the keyframe lifted to their lowest neighbour's height.
         lifted_pits: u32,
+        /// New faces left out as islands: pieces no stitch joined to the map.
+        dropped_island_faces: u32,
     },
     /// The global mesh already covered the keyframe (nothing added).
     Duplicate { coverage: f64, moved_vertices: u32 },

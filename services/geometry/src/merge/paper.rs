@@ -45,6 +45,18 @@
 //!    restored face may overlap the global mesh in the image (a double layer: up to about
 //!    3 % of an image more on the held-out flights, README "The global map") in exchange
 //!    for the ground it keeps.
+//!    **Islands** (5b, beyond the paper). The new faces (kept local faces and the stitch,
+//!    joined where they share a local vertex) fall into pieces; a piece that no stitch
+//!    face joins to the map and that holds fewer than
+//!    [`PaperMergeConfig::island_max_local_frac`] of the keyframe's faces is not added
+//!    ([`drop_islands`]). Such scraps are what the cut and the fill leave of a keyframe's
+//!    border where the map already lies: in the map of a 150 m, 15° tuning flight they were
+//!    3 % of the faces and held two thirds of its vertices more than 2 m outside the true
+//!    surface's height range (the image border's extrapolated depths, metres under the
+//!    ground or under the map). A keyframe's main piece is never one (a new strip starts a
+//!    piece of its own), nor is anything of the first keyframe. A scrap the fill restored
+//!    goes too: it is where most of those vertices were, and later keyframes cover the
+//!    place again.
 //! 6. **Close and zip** (beyond the paper; with the fill). Holes of the map near the
 //!    keyframe that remain are closed ([`PaperMerge::close_small_loops`]): the map's
 //!    boundary near the keyframe is split into loops ([`boundary_loops`]: at a vertex two
@@ -194,6 +206,10 @@ pub struct PaperMergeConfig {
     pub pit_depth_frac: f64,
     /// ...with faces this steep on average, degrees, is lifted to its lowest neighbour.
     pub pit_min_slope_deg: f64,
+    /// Islands (step 5b of the module docs): a piece of a keyframe's new faces that no
+    /// stitch joins to the map and that holds fewer than this fraction of the keyframe's
+    /// front-facing faces is not added (0 keeps every piece).
+    pub island_max_local_frac: f64,
 }
 
 impl Default for PaperMergeConfig {
@@ -225,6 +241,7 @@ impl Default for PaperMergeConfig {
             zip_gap_depth_frac: 0.1,
             pit_depth_frac: 0.05,
             pit_min_slope_deg: 45.0,
+            island_max_local_frac: 0.1,
         }
     }
 }
@@ -685,6 +702,20 @@ impl PaperMerge {
             round += 1;
         }
 
+        // 5b. Islands: pieces of the new faces that nothing joins to the map.
+        let dropped_islands = if cfg.island_max_local_frac > 0.0 && !self.faces.is_empty() {
+            let max_faces = cfg.island_max_local_frac * local_faces.len() as f64;
+            drop_islands(
+                local.vertices.len(),
+                &local_faces,
+                &mut kept,
+                &mut new_faces,
+                max_faces,
+            )
+        } else {
+            0
+        };
+
         // Append the kept local faces and the stitch.
         let mut local_to_global: HashMap<u32, u32> = HashMap::default();
         let colors_ok = local
@@ -795,6 +826,7 @@ impl PaperMerge {
             skipped_constraints,
             restored_local_faces: restored,
             lifted_pits: lifted,
+            dropped_island_faces: dropped_islands,
         }
     }
 
@@ -1607,6 +1639,86 @@ fn drop_bowties(local_faces: &[[u32; 3]], kept: &mut Vec<usize>, removed: &mut V
         *kept = stay;
         removed.extend(gone);
     }
+}
+
+/// Drops the pieces of a keyframe's new faces (its `kept` local faces and the stitch's
+/// `new_faces`, joined where they share a local vertex) that share no vertex with the map
+/// and hold fewer than `max_faces` faces. Returns how many faces went.
+fn drop_islands(
+    local_vertices: usize,
+    local_faces: &[[u32; 3]],
+    kept: &mut Vec<usize>,
+    new_faces: &mut Vec<[Source; 3]>,
+    max_faces: f64,
+) -> u32 {
+    fn root(parent: &mut [u32], mut v: u32) -> u32 {
+        while parent[v as usize] != v {
+            let up = parent[parent[v as usize] as usize];
+            parent[v as usize] = up;
+            v = up;
+        }
+        v
+    }
+    let mut parent: Vec<u32> = (0..local_vertices as u32).collect();
+    let join = |parent: &mut [u32], vs: &mut dyn Iterator<Item = u32>| {
+        let Some(first) = vs.next() else { return };
+        let mut top = root(parent, first);
+        for v in vs {
+            let r = root(parent, v);
+            if r != top {
+                parent[r.max(top) as usize] = r.min(top);
+                top = r.min(top);
+            }
+        }
+    };
+    for &i in kept.iter() {
+        join(&mut parent, &mut local_faces[i].into_iter());
+    }
+    for f in new_faces.iter() {
+        join(
+            &mut parent,
+            &mut f.iter().filter_map(|s| match s {
+                Source::Local(l) => Some(*l),
+                Source::Global(_) => None,
+            }),
+        );
+    }
+    // Per piece (by root): faces, and whether a stitch face joins it to the map.
+    let mut pieces: HashMap<u32, (usize, bool)> = HashMap::default();
+    for &i in kept.iter() {
+        pieces
+            .entry(root(&mut parent, local_faces[i][0]))
+            .or_default()
+            .0 += 1;
+    }
+    let mut piece_of_stitch: Vec<Option<u32>> = Vec::with_capacity(new_faces.len());
+    for f in new_faces.iter() {
+        let local = f.iter().find_map(|s| match s {
+            Source::Local(l) => Some(*l),
+            Source::Global(_) => None,
+        });
+        let attached = f.iter().any(|s| matches!(s, Source::Global(_)));
+        let piece = local.map(|l| root(&mut parent, l));
+        if let Some(r) = piece {
+            let e = pieces.entry(r).or_default();
+            e.0 += 1;
+            e.1 |= attached;
+        }
+        piece_of_stitch.push(piece);
+    }
+    let island = |r: &u32| {
+        pieces
+            .get(r)
+            .is_some_and(|&(n, attached)| !attached && (n as f64) < max_faces)
+    };
+    let before = kept.len() + new_faces.len();
+    kept.retain(|&i| !island(&root(&mut parent, local_faces[i][0])));
+    let mut j = 0;
+    new_faces.retain(|_| {
+        j += 1;
+        !piece_of_stitch[j - 1].as_ref().is_some_and(&island)
+    });
+    (before - kept.len() - new_faces.len()) as u32
 }
 
 /// The map near a keyframe seen from above, for the fill: vertices are the candidate
@@ -2572,7 +2684,10 @@ mod tests {
     /// keyframes saw ground (207 m^2, the largest 44 m^2); the fill, the close and the zip
     /// close most of it (10 m^2 left in slivers of at most 1.5 m^2; not all: a face with
     /// under a quarter of it open stays removed, and a gap wider than the stitch allows
-    /// here stays open) and the map stays a valid oriented manifold.
+    /// here stays open) and the map stays a valid oriented manifold. Islands are kept
+    /// here: with the stitch refusing this much, restored faces that nothing joins to the
+    /// map are most of what the fill adds (with the default, 20 m^2 stay open, the
+    /// largest hole 5.6 m^2).
     #[test]
     fn the_fill_closes_most_of_the_holes_the_stitch_leaves() {
         let holes_of = |fill_holes: bool| {
@@ -2582,6 +2697,7 @@ mod tests {
                 PaperMergeConfig {
                     fill_holes,
                     max_stitch_edge_depth_frac: 0.02,
+                    island_max_local_frac: 0.0,
                     ..Default::default()
                 },
                 false,
@@ -2804,6 +2920,103 @@ mod tests {
         assert_eq!(lo[2], lowest_z(&lifted));
         assert_eq!(left.bounds().expect("bounds").0[2], lowest_z(&left));
         assert!(lo[2] > lowest_z(&left) + 10.0, "{lo:?}");
+    }
+
+    /// Pieces of the map that share no vertex (union-find over the faces), largest first:
+    /// their face counts.
+    fn pieces(m: &TriMesh) -> Vec<usize> {
+        let mut parent: Vec<usize> = (0..m.vertices.len()).collect();
+        fn root(p: &mut [usize], mut v: usize) -> usize {
+            while p[v] != v {
+                v = p[v];
+            }
+            v
+        }
+        for f in &m.faces {
+            let a = root(&mut parent, f[0] as usize);
+            for &v in &f[1..] {
+                let b = root(&mut parent, v as usize);
+                parent[b] = a;
+            }
+        }
+        let mut count: HashMap<usize, usize> = HashMap::default();
+        for f in &m.faces {
+            *count.entry(root(&mut parent, f[0] as usize)).or_default() += 1;
+        }
+        let mut sizes: Vec<usize> = count.into_values().collect();
+        sizes.sort_unstable_by(|a, b| b.cmp(a));
+        sizes
+    }
+
+    /// A second keyframe half over the map whose mesh has a 3 x 3 cell block (18 faces)
+    /// cut loose at its far corner (a flap the stitch cannot reach): the block is not
+    /// added, the rest is; with `island_max_local_frac` 0
+    /// the block stays, one more piece. A first keyframe is never an island, nor is the
+    /// bulk of a keyframe away from the map (a new strip).
+    #[test]
+    fn pieces_no_stitch_joins_to_the_map_are_left_out() {
+        let k = Intrinsics::square(256, 256.0);
+        let (a, b) = (camera(0.0, 0.0, 60.0, 0.0), camera(30.0, 0.0, 60.0, 0.0));
+        let block = |v: u32| v / 32 <= 3 && v % 32 >= 28;
+        let cut_loose = |pose: &Pose| {
+            let mut m = local_grid(&k, pose, 32, 0.0, 0.0);
+            m.faces
+                .retain(|f| f.iter().all(|&v| block(v)) || f.iter().all(|&v| !block(v)));
+            m
+        };
+        let merged = |island_max_local_frac: f64, second: &Pose| {
+            let config = PaperMergeConfig {
+                island_max_local_frac,
+                ..Default::default()
+            };
+            let (mut m, first) = merge_one(config, &cut_loose(&a), &a, &k);
+            let out = m.add(&Observation {
+                mesh_camera_m: &cut_loose(second),
+                world_from_camera: second,
+                intrinsics: &k,
+            });
+            (m, first, out)
+        };
+        // Whether the map holds the second keyframe's block (a vertex where it put one).
+        let holds_block = |m: &PaperMerge, pose: &Pose| {
+            let local = cut_loose(pose);
+            let map = m.mesh();
+            (0..local.vertices.len() as u32)
+                .filter(|&v| block(v))
+                .all(|v| {
+                    let p = pose.world_from_camera(&local.vertices[v as usize]);
+                    map.vertices.iter().any(|q| (q - p).norm() < 1e-9)
+                })
+        };
+        let dropped_faces = |o: &MergeOutcome| match o {
+            MergeOutcome::Merged {
+                dropped_island_faces,
+                ..
+            } => Some(*dropped_island_faces),
+            _ => None,
+        };
+        let (dropped, first, out) = merged(0.1, &b);
+        // The first keyframe keeps its block: there is no map to join it to yet.
+        assert_eq!(dropped_faces(&first), Some(0), "{first:?}");
+        // The block and any scrap the cut leaves go; a stitch joins the rest.
+        assert!(dropped_faces(&out).is_some_and(|d| d >= 18), "{out:?}");
+        assert!(
+            matches!(out, MergeOutcome::Merged { stitched_faces: s, .. } if s > 0),
+            "{out:?}"
+        );
+        assert!(!holds_block(&dropped, &b));
+        assert!(check_topology(&dropped.mesh()).is_valid());
+        let (kept, _, out) = merged(0.0, &b);
+        assert_eq!(dropped_faces(&out), Some(0), "{out:?}");
+        assert!(holds_block(&kept, &b));
+        assert!(pieces(&kept.mesh()).contains(&18));
+        // A keyframe 500 m away is a new strip: its main piece stays (it is most of its
+        // faces); its block is an island.
+        let far = camera(500.0, 0.0, 60.0, 0.0);
+        let (m, _, out) = merged(0.1, &far);
+        assert_eq!(dropped_faces(&out), Some(18), "{out:?}");
+        let main = cut_loose(&far).faces.len() - 18;
+        assert_eq!(pieces(&m.mesh()), [main, main, 18]);
     }
 
     /// Two square holes of a map that touch at one vertex (a pinch: two boundary edges
