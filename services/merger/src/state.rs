@@ -227,6 +227,11 @@ impl MapState {
                         world_from_camera: &world_from_camera,
                         intrinsics: &m.intrinsics,
                     });
+                    // What the merge did (coverage; cut, stitch, fill, islands and pits
+                    // counts), for the log; a stacked part is a whole mesh.
+                    if !matches!(outcome, MergeOutcome::Part(_)) {
+                        tracing::debug!(?outcome, "merge outcome");
+                    }
                     let part = outcome.part();
                     let outcome = match outcome {
                         MergeOutcome::Part(_) => FrameOutcome::Stacked,

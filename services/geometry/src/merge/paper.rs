@@ -1659,64 +1659,60 @@ fn drop_islands(
         }
         v
     }
-    let mut parent: Vec<u32> = (0..local_vertices as u32).collect();
-    let join = |parent: &mut [u32], vs: &mut dyn Iterator<Item = u32>| {
+    // Union-find over the local vertices and one more node, the map, which every stitch
+    // face with a global vertex joins.
+    let map = local_vertices as u32;
+    let mut parent: Vec<u32> = (0..=map).collect();
+    let mut join = |vs: &mut dyn Iterator<Item = u32>| {
         let Some(first) = vs.next() else { return };
-        let mut top = root(parent, first);
+        let mut top = root(&mut parent, first);
         for v in vs {
-            let r = root(parent, v);
+            let r = root(&mut parent, v);
             if r != top {
                 parent[r.max(top) as usize] = r.min(top);
                 top = r.min(top);
             }
         }
     };
-    for &i in kept.iter() {
-        join(&mut parent, &mut local_faces[i].into_iter());
-    }
-    for f in new_faces.iter() {
-        join(
-            &mut parent,
-            &mut f.iter().filter_map(|s| match s {
-                Source::Local(l) => Some(*l),
-                Source::Global(_) => None,
-            }),
-        );
-    }
-    // Per piece (by root): faces, and whether a stitch face joins it to the map.
-    let mut pieces: HashMap<u32, (usize, bool)> = HashMap::default();
-    for &i in kept.iter() {
-        pieces
-            .entry(root(&mut parent, local_faces[i][0]))
-            .or_default()
-            .0 += 1;
-    }
-    let mut piece_of_stitch: Vec<Option<u32>> = Vec::with_capacity(new_faces.len());
-    for f in new_faces.iter() {
-        let local = f.iter().find_map(|s| match s {
-            Source::Local(l) => Some(*l),
-            Source::Global(_) => None,
-        });
-        let attached = f.iter().any(|s| matches!(s, Source::Global(_)));
-        let piece = local.map(|l| root(&mut parent, l));
-        if let Some(r) = piece {
-            let e = pieces.entry(r).or_default();
-            e.0 += 1;
-            e.1 |= attached;
-        }
-        piece_of_stitch.push(piece);
-    }
-    let island = |r: &u32| {
-        pieces
-            .get(r)
-            .is_some_and(|&(n, attached)| !attached && (n as f64) < max_faces)
+    let stitch_nodes = |f: &[Source; 3]| {
+        f.map(|s| match s {
+            Source::Local(l) => l,
+            Source::Global(_) => map,
+        })
     };
+    for &i in kept.iter() {
+        join(&mut local_faces[i].into_iter());
+    }
+    for f in new_faces.iter() {
+        join(&mut stitch_nodes(f).into_iter());
+    }
+    // The piece of each new face (by its first node; a stitch face of global vertices
+    // only is the map's), and the faces per piece.
+    let kept_piece: Vec<u32> = kept
+        .iter()
+        .map(|&i| root(&mut parent, local_faces[i][0]))
+        .collect();
+    let stitch_piece: Vec<u32> = new_faces
+        .iter()
+        .map(|f| root(&mut parent, stitch_nodes(f)[0]))
+        .collect();
+    let map_piece = root(&mut parent, map);
+    let mut faces_of: HashMap<u32, usize> = HashMap::default();
+    for &r in kept_piece.iter().chain(&stitch_piece) {
+        *faces_of.entry(r).or_default() += 1;
+    }
+    let island =
+        |r: &u32| *r != map_piece && faces_of.get(r).is_some_and(|&n| (n as f64) < max_faces);
     let before = kept.len() + new_faces.len();
-    kept.retain(|&i| !island(&root(&mut parent, local_faces[i][0])));
+    let mut j = 0;
+    kept.retain(|_| {
+        j += 1;
+        !island(&kept_piece[j - 1])
+    });
     let mut j = 0;
     new_faces.retain(|_| {
         j += 1;
-        !piece_of_stitch[j - 1].as_ref().is_some_and(&island)
+        !island(&stitch_piece[j - 1])
     });
     (before - kept.len() - new_faces.len()) as u32
 }
