@@ -145,6 +145,18 @@ struct Strategy {
     /// Per merged keyframe: the fraction of its image its own local mesh covers that the
     /// map does not, right after the merge (holes the stitch left).
     holes: Vec<f64>,
+    /// The paper merge's step counts summed over the flight (`MergeOutcome::Merged`).
+    steps: MergeSteps,
+}
+
+/// What the paper merge's steps did over a flight, summed over its merged keyframes.
+#[derive(Debug, Default, Clone, Copy, serde::Serialize)]
+struct MergeSteps {
+    removed_local_faces: u64,
+    stitched_faces: u64,
+    restored_local_faces: u64,
+    dropped_island_faces: u64,
+    lifted_pits: u64,
 }
 
 /// Fraction of pixels covered by `local` (camera frame) but not by `world` seen from
@@ -302,6 +314,7 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             merge_ms: Vec::new(),
             duplicates: 0,
             holes: Vec::new(),
+            steps: MergeSteps::default(),
         },
         Strategy {
             key: "merge",
@@ -309,6 +322,7 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             merge_ms: Vec::new(),
             duplicates: 0,
             holes: Vec::new(),
+            steps: MergeSteps::default(),
         },
         Strategy {
             key: "merge_no_fuse",
@@ -319,6 +333,7 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             merge_ms: Vec::new(),
             duplicates: 0,
             holes: Vec::new(),
+            steps: MergeSteps::default(),
         },
     ];
     // Local meshes of the used keyframes, each evaluated in its own frame too.
@@ -347,6 +362,22 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             });
             st.merge_ms.push(t.elapsed().as_secs_f64() * 1e3);
             st.duplicates += matches!(outcome, MergeOutcome::Duplicate { .. }) as usize;
+            if let MergeOutcome::Merged {
+                removed_local_faces,
+                stitched_faces,
+                restored_local_faces,
+                dropped_island_faces,
+                lifted_pits,
+                ..
+            } = outcome
+            {
+                let s = &mut st.steps;
+                s.removed_local_faces += removed_local_faces as u64;
+                s.stitched_faces += stitched_faces as u64;
+                s.restored_local_faces += restored_local_faces as u64;
+                s.dropped_island_faces += dropped_island_faces as u64;
+                s.lifted_pits += lifted_pits as u64;
+            }
             if !matches!(outcome, MergeOutcome::Duplicate { .. }) {
                 let world = concat_parts(&st.merge.parts());
                 st.holes.push(hole_fraction(&world, &out.mesh, &k, &pose));
@@ -495,6 +526,7 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
         v["boundary_edges"] = json!(topo.boundary_edges);
         v["holes"] = serde_json::to_value(quality[m].0)?;
         v["fins"] = serde_json::to_value(quality[m].2)?;
+        v["merge_steps"] = serde_json::to_value(st.steps)?;
         out.insert(st.key.into(), v);
     }
     println!(
@@ -539,6 +571,21 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             f.max_outside_height_m,
             f.map_z_min_m,
             f.map_z_max_m
+        );
+    }
+    for st in strategies
+        .iter()
+        .filter(|st| st.steps.removed_local_faces > 0)
+    {
+        let s = st.steps;
+        println!(
+            "{}: cut {} local faces, stitched {}, restored {}, left out {} in islands, lifted {} pits",
+            st.key,
+            s.removed_local_faces,
+            s.stitched_faces,
+            s.restored_local_faces,
+            s.dropped_island_faces,
+            s.lifted_pits
         );
     }
     out.insert("topdown_cell_m".into(), json!(grid.cell_m));
