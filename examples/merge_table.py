@@ -6,7 +6,10 @@
    own local meshes (each in its own view), with the merge's change against stacking;
 2. what a person sees from above, per flight and --every where the sweep also ran
    --no-fill: holes without and with the fill, fins, vertices outside the true height
-   range, double layers and the merge's cost."""
+   range, double layers and the merge's cost;
+3. what the shipped merge's steps did over each flight (`merge_steps`, in JSONs that
+   have it): local faces cut, stitch and closing faces, faces the fill restored, faces
+   left out as islands, pits lifted."""
 import glob
 import json
 import os
@@ -74,11 +77,28 @@ def above_table(rows):
         )
 
 
+def steps_table(rows):
+    rows = [r for r in rows if "merge_steps" in r[2]["merge"]]
+    if not rows:
+        return
+    print()
+    print("| flight | every | local faces cut | stitch + closing faces | restored by the fill | "
+          "left out as islands | pits lifted |")
+    print("|---|---|---|---|---|---|---|")
+    for flight, every, a, _ in rows:
+        s = a["merge"]["merge_steps"]
+        print(
+            f"| {flight} | {every} | {s['removed_local_faces']} | {s['stitched_faces']} | "
+            f"{s['restored_local_faces']} | {s['dropped_island_faces']} | {s['lifted_pits']} |"
+        )
+
+
 def main(folder):
     rows = runs(folder)
     accuracy_table(rows)
     print()
     above_table(rows)
+    steps_table(rows)
 
 
 if __name__ == "__main__":
