@@ -241,7 +241,7 @@ pub struct WorkerArgs {
     /// How the segmenter labels the mesh: `sampled` (its 2D segmentation sampled at the
     /// vertices: Geo Init / Geo Refine) or `sem-refine` (the semantic graph-convolution
     /// stage of a `terrainmesh-segment/2` model, which also moves refined vertices).
-    /// Default: the one measured better on the held-out lanes (README, *Semantics*).
+    /// Default: the one measured better on the held-out lanes (docs/RESULTS.md, *Semantics*).
     #[arg(long, value_enum, default_value_t = SemanticsArg::default())]
     pub semantics: SemanticsArg,
     #[command(flatten)]

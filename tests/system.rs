@@ -433,7 +433,7 @@ async fn two_drones_two_workers_one_map_and_one_worker_gives_the_same_bytes() {
     // (parallax, and CPD moving vertices later). Stacking layers over 300 % of an image on
     // such flights (`terrainmesh eval --merge`). This flight's worst keyframe: 4.9 %
     // without the merge's pit step, 5.1 % with it (the held-out eval flights' worst
-    // keyframes: 0.3-13.6 %, README "The global map").
+    // keyframes: 0.3-13.6 %, docs/RESULTS.md, "The global map").
     assert!(
         worst < 0.06,
         "double layer over {:.3} % of a keyframe's image",

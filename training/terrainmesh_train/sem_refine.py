@@ -12,7 +12,7 @@ Per vertex:
 - two zero-initialized heads: a 3D vertex offset (units of the keyframe's depth scale)
   and 5 class-logit corrections added to the sampled logits.
 
-Choices where we differ from the authors (README "Semantics"): the stage reads the
+Choices where we differ from the authors (docs/RESULTS.md, "Semantics"): the stage reads the
 segmenter's features, not the refinement backbone's (that backbone was trained on
 class-textured colours, so its features carry a colour code that real images do not
 have; the segmenter was trained with those areas recoloured), and the class head is

@@ -89,7 +89,7 @@ fn segmenter_matches_pytorch_on_the_fixture() {
             "{name}: max {max}, mean {mean}"
         );
         // The offsets may all be zero (the shipped stage keeps the refined geometry:
-        // README, *Semantics*); the logits must not be.
+        // docs/RESULTS.md, *Semantics*); the logits must not be.
         assert!(
             name.contains("offsets") || scale > 0.1,
             "{name}: all near zero, the test would prove nothing"

@@ -43,7 +43,7 @@
 //!    with at least [`PaperMergeConfig::fill_min_lost_frac`] of its cells open is restored
 //!    to the kept faces and the stitch is redone, at most [`MAX_FILL_ROUNDS`] times. A
 //!    restored face may overlap the global mesh in the image (a double layer: up to about
-//!    3 % of an image more on the held-out flights, README "The global map") in exchange
+//!    3 % of an image more on the held-out flights, docs/RESULTS.md, "The global map") in exchange
 //!    for the ground it keeps.
 //!    **Islands** (5b, beyond the paper). The new faces (kept local faces and the stitch,
 //!    joined where they share a local vertex) fall into pieces; a piece that no stitch
@@ -155,7 +155,7 @@ pub struct PaperMergeConfig {
     /// A keyframe whose image the global mesh covers at least this much is a duplicate.
     /// The paper's example is 70 %; 85 % maps more of what drones see when keyframes are
     /// sparse (a duplicate's uncovered rest is never added), and gave lower Chamfer on
-    /// three of the four evaluation flights (README, "The global map").
+    /// three of the four evaluation flights (docs/RESULTS.md, "The global map").
     pub duplicate_coverage: f64,
     /// Longest side of the coverage raster, pixels.
     pub coverage_raster_px: u32,
@@ -1810,7 +1810,7 @@ impl MapFromAbove {
 
 /// [`PaperMerge::zip_cracks`] zips ears whose angle at the tip (3D) is at most this: a
 /// crack's tip, not a slightly concave stretch of the map's outline. Chosen on the tuning
-/// flight (scene 7001, 90 m, every 2: 60, 90, 120, 150 and 180 degrees; README "Holes and
+/// flight (scene 7001, 90 m, every 2: 60, 90, 120, 150 and 180 degrees; docs/RESULTS.md, "Holes and
 /// fins from above").
 pub const ZIP_MAX_TIP_DEG: f64 = 120.0;
 
