@@ -127,6 +127,38 @@ pub fn inside_triangle(p: Pixel, t: [Pixel; 3]) -> bool {
     d.iter().all(|x| *x > eps)
 }
 
+/// Disjoint sets over `0..n` (union-find with path halving): which items are joined.
+#[derive(Debug, Clone)]
+pub(crate) struct DisjointSets {
+    parent: Vec<u32>,
+}
+
+impl DisjointSets {
+    pub(crate) fn new(n: usize) -> Self {
+        Self {
+            parent: (0..n as u32).collect(),
+        }
+    }
+
+    /// The representative of `i`'s set.
+    pub(crate) fn root(&mut self, mut i: u32) -> u32 {
+        while self.parent[i as usize] != i {
+            let up = self.parent[self.parent[i as usize] as usize];
+            self.parent[i as usize] = up;
+            i = up;
+        }
+        i
+    }
+
+    /// Joins the sets of `a` and `b`.
+    pub(crate) fn join(&mut self, a: u32, b: u32) {
+        let (ra, rb) = (self.root(a), self.root(b));
+        if ra != rb {
+            self.parent[ra.max(rb) as usize] = ra.min(rb);
+        }
+    }
+}
+
 /// Whether a vertex whose link edges (the edge opposite it in each incident face) are
 /// `links` is manifold: the link is one path or one cycle (connected, no link vertex of
 /// degree above two). One fan of faces, not two glued at the vertex (a bowtie).
@@ -134,28 +166,20 @@ pub fn is_single_fan<T: Copy + Ord>(links: &[[T; 2]]) -> bool {
     let mut nodes: Vec<T> = links.iter().flatten().copied().collect();
     nodes.sort_unstable();
     nodes.dedup();
-    let at = |x: &T| nodes.binary_search(x).unwrap_or(0);
+    let at = |x: &T| nodes.binary_search(x).unwrap_or(0) as u32;
     let mut degree = vec![0u32; nodes.len()];
-    let mut parent: Vec<usize> = (0..nodes.len()).collect();
-    fn root(p: &mut [usize], mut i: usize) -> usize {
-        while p[i] != i {
-            p[i] = p[p[i]];
-            i = p[i];
-        }
-        i
-    }
+    let mut sets = DisjointSets::new(nodes.len());
     for [a, b] in links {
         let (i, j) = (at(a), at(b));
-        degree[i] += 1;
-        degree[j] += 1;
-        let (ri, rj) = (root(&mut parent, i), root(&mut parent, j));
-        parent[ri] = rj;
+        degree[i as usize] += 1;
+        degree[j as usize] += 1;
+        sets.join(i, j);
     }
     if degree.iter().any(|d| *d > 2) {
         return false;
     }
-    let first = root(&mut parent, 0);
-    (1..nodes.len()).all(|i| root(&mut parent, i) == first)
+    let first = sets.root(0);
+    (1..nodes.len() as u32).all(|i| sets.root(i) == first)
 }
 
 /// What is wrong with a mesh's topology (empty when nothing is).

@@ -88,7 +88,9 @@
 
 use super::{MapPart, MergeOutcome, MergeStrategy, Observation};
 use crate::cpd::{self, CpdParams};
-use crate::mesh_check::{Pixel, cross2, inside_triangle, intersection_area, triangle_bounds};
+use crate::mesh_check::{
+    DisjointSets, Pixel, cross2, inside_triangle, intersection_area, triangle_bounds,
+};
 use crate::raster::{NO_FACE, Raster, rasterize_projected};
 use crate::{TriMesh, classes};
 use nalgebra::Vector3;
@@ -1651,54 +1653,31 @@ fn drop_islands(
     new_faces: &mut Vec<[Source; 3]>,
     max_faces: f64,
 ) -> u32 {
-    fn root(parent: &mut [u32], mut v: u32) -> u32 {
-        while parent[v as usize] != v {
-            let up = parent[parent[v as usize] as usize];
-            parent[v as usize] = up;
-            v = up;
-        }
-        v
-    }
-    // Union-find over the local vertices and one more node, the map, which every stitch
-    // face with a global vertex joins.
+    // Over the local vertices and one more node, the map, which every stitch face with a
+    // global vertex joins.
     let map = local_vertices as u32;
-    let mut parent: Vec<u32> = (0..=map).collect();
-    let mut join = |vs: &mut dyn Iterator<Item = u32>| {
-        let Some(first) = vs.next() else { return };
-        let mut top = root(&mut parent, first);
-        for v in vs {
-            let r = root(&mut parent, v);
-            if r != top {
-                parent[r.max(top) as usize] = r.min(top);
-                top = r.min(top);
-            }
-        }
-    };
+    let mut sets = DisjointSets::new(local_vertices + 1);
     let stitch_nodes = |f: &[Source; 3]| {
         f.map(|s| match s {
             Source::Local(l) => l,
             Source::Global(_) => map,
         })
     };
-    for &i in kept.iter() {
-        join(&mut local_faces[i].into_iter());
-    }
-    for f in new_faces.iter() {
-        join(&mut stitch_nodes(f).into_iter());
-    }
-    // The piece of each new face (by its first node; a stitch face of global vertices
-    // only is the map's), and the faces per piece.
-    let kept_piece: Vec<u32> = kept
+    let faces = kept
         .iter()
-        .map(|&i| root(&mut parent, local_faces[i][0]))
-        .collect();
-    let stitch_piece: Vec<u32> = new_faces
-        .iter()
-        .map(|f| root(&mut parent, stitch_nodes(f)[0]))
-        .collect();
-    let map_piece = root(&mut parent, map);
+        .map(|&i| local_faces[i])
+        .chain(new_faces.iter().map(stitch_nodes));
+    for [a, b, c] in faces.clone() {
+        sets.join(a, b);
+        sets.join(a, c);
+    }
+    // The piece of each new face (a stitch face of global vertices only is the map's), and
+    // the faces per piece.
+    let piece: Vec<u32> = faces.map(|f| sets.root(f[0])).collect();
+    let (kept_piece, stitch_piece) = piece.split_at(kept.len());
+    let map_piece = sets.root(map);
     let mut faces_of: HashMap<u32, usize> = HashMap::default();
-    for &r in kept_piece.iter().chain(&stitch_piece) {
+    for &r in &piece {
         *faces_of.entry(r).or_default() += 1;
     }
     let island =
@@ -2921,23 +2900,14 @@ mod tests {
     /// Pieces of the map that share no vertex (union-find over the faces), largest first:
     /// their face counts.
     fn pieces(m: &TriMesh) -> Vec<usize> {
-        let mut parent: Vec<usize> = (0..m.vertices.len()).collect();
-        fn root(p: &mut [usize], mut v: usize) -> usize {
-            while p[v] != v {
-                v = p[v];
-            }
-            v
+        let mut sets = DisjointSets::new(m.vertices.len());
+        for &[a, b, c] in &m.faces {
+            sets.join(a, b);
+            sets.join(a, c);
         }
+        let mut count: HashMap<u32, usize> = HashMap::default();
         for f in &m.faces {
-            let a = root(&mut parent, f[0] as usize);
-            for &v in &f[1..] {
-                let b = root(&mut parent, v as usize);
-                parent[b] = a;
-            }
-        }
-        let mut count: HashMap<usize, usize> = HashMap::default();
-        for f in &m.faces {
-            *count.entry(root(&mut parent, f[0] as usize)).or_default() += 1;
+            *count.entry(sets.root(f[0])).or_default() += 1;
         }
         let mut sizes: Vec<usize> = count.into_values().collect();
         sizes.sort_unstable_by(|a, b| b.cmp(a));
