@@ -340,14 +340,28 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
     let mut per_frame_local = Vec::new();
     // The same in the world: their union is the footprint holes are measured in.
     let mut local_world: Vec<TriMesh> = Vec::new();
+    let method_name = if a.ceiling {
+        crate::evaluate::ceiling_name(a.grid)
+    } else {
+        pipeline_name(&spec, refiner.as_deref(), a.grid)
+    };
+    let ceiling_solver = a
+        .ceiling
+        .then(|| crate::evaluate::grid_ceiling_solver(&k, a.grid))
+        .transpose()?;
     let pb = crate::progress::bar(used.len(), "reconstructing and merging");
     for (j, &i) in used.iter().enumerate() {
         pb.set_position(j as u64);
         let (points, sigma) =
             seq.keypoints(i, a.points, a.sigma == crate::evaluate::SigmaUse::Given)?;
         let kf = terrainmesh::drone::local_keyframe(k, seq.rgb(i)?, points, sigma);
-        let out = pipeline.run(&kf)?;
+        let mut out = pipeline.run(&kf)?;
         let gt = seq.depth(i)?;
+        if let Some(solver) = &ceiling_solver {
+            // The map of what a perfect grid reconstruction would give (it reads the
+            // truth): the fins and holes no method that ships this grid avoids.
+            out.mesh = crate::evaluate::grid_ceiling_mesh(solver, &gt)?;
+        }
         if let Ok(gts) = GroundTruthSamples::new(&k, &gt, &s) {
             per_frame_local.push(eval_mesh(&k, &out.mesh, &gt, &gts, &s)?.0);
         }
@@ -456,7 +470,7 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
         used.len(),
         n,
         metrics[0].len(),
-        pipeline_name(&spec, refiner.as_deref(), a.grid)
+        method_name
     );
     println!(
         "{:<14} {:>8} {:>10} {:>10} {:>9} {:>9} {:>8} {:>9} {:>9} {:>10} {:>10}",
@@ -618,10 +632,7 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
     out.insert("fill_holes".into(), json!(!a.no_fill));
     out.insert("keyframes_used".into(), json!(used.len()));
     out.insert("frames_rendered".into(), json!(metrics[0].len()));
-    out.insert(
-        "method".into(),
-        json!(pipeline_name(&spec, refiner.as_deref(), a.grid)),
-    );
+    out.insert("method".into(), json!(&method_name));
     out.insert("points".into(), json!(a.points));
     out.insert("dataset".into(), json!(a.dataset.display().to_string()));
     if !skipped.is_empty() {
@@ -646,6 +657,7 @@ pub fn eval_merge(a: &EvalArgs, every: usize) -> Result<Value> {
             if let Ok(png) = png {
                 std::fs::write(dir.join(format!("map_{}.png", st.key)), png)?;
             }
+            std::fs::write(dir.join(format!("map_{}.obj", st.key)), meshes[m].to_obj())?;
         }
         // Layers seen from a few keyframes of the flight.
         let mut rows = Vec::new();

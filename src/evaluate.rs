@@ -472,7 +472,8 @@ pub struct EvalArgs {
     pub image: ImageUse,
     /// Also evaluate `grid_ceiling_N`: the `--grid` mesh fitted to the ground-truth depth
     /// itself ([`grid_ceiling_mesh`]), what no method that ships that grid can beat by
-    /// much (a diagnostic: it reads the truth).
+    /// much (a diagnostic: it reads the truth). With `--merge`: the maps are merged from
+    /// these meshes instead of the method's.
     #[arg(long)]
     pub ceiling: bool,
 }
@@ -986,7 +987,7 @@ pub fn eval_dataset(a: &EvalArgs) -> Result<Value> {
     Ok(result)
 }
 
-fn ceiling_name(grid_n: usize) -> String {
+pub fn ceiling_name(grid_n: usize) -> String {
     format!("grid_ceiling_{}", grid_n * grid_n)
 }
 
