@@ -524,3 +524,124 @@ async fn the_viewer_shows_the_map_and_follows_it_live() {
     );
     within("stop", sys.stop()).await;
 }
+
+/// `GET /maps/{map}` answered `status`, with a JSON error naming what to do.
+async fn refused(addr: std::net::SocketAddr, path: &str, status: u16, says: &str) {
+    let (got, _, body) = http_get(addr, path, "").await;
+    let text = String::from_utf8_lossy(&body);
+    assert_eq!(got, status, "{path}: {text}");
+    let e: serde_json::Value = serde_json::from_slice(&body).expect("a JSON error");
+    let msg = e["error"].as_str().expect("error");
+    assert!(msg.contains(says), "{path}: `{msg}` should say `{says}`");
+}
+
+/// The `Content-Disposition` file name of a response head.
+fn file_name(head: &str) -> String {
+    head.lines()
+        .find_map(|l| {
+            let l = l.to_ascii_lowercase();
+            l.strip_prefix("content-disposition: attachment; filename=")
+                .map(|n| n.trim_matches('"').to_string())
+        })
+        .unwrap_or_else(|| panic!("no attachment name in {head}"))
+}
+
+/// The exports in real coordinates, read by independent tools (tests/exports/
+/// check_exports.py in a venv of pinned PyPI wheels: GDAL through rasterio, rio-cogeo,
+/// pyproj, trimesh, laspy): the DSM is a valid COG in the map's UTM zone whose heights are
+/// the map's upper surface within 1 cm where pyproj puts it; the PLY and the LAZ hold the
+/// map's vertices where pyproj projects its local OBJ, to 1 mm, the LAZ with its CRS;
+/// names say map, version and CRS.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn exports_in_real_coordinates_pass_gdal_pyproj_and_trimesh() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let venv = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("exports-venv");
+    let setup = {
+        let mut cmd = std::process::Command::new("bash");
+        cmd.arg(root.join("tests/exports/setup.sh")).arg(&venv);
+        tokio::task::spawn_blocking(move || common::run(cmd, Duration::from_secs(900)))
+    };
+    let sys = start(2_000).await;
+    let mut kfs = flights(4);
+    for kf in &mut kfs {
+        kf.geodetic_origin = Some(origin_a());
+    }
+    send_all(&sys, &kfs).await;
+    wait_for_map(sys.http_addr, "field", 8).await;
+    let addr = sys.http_addr;
+    let dir = common::temp_dir("exports");
+    let summary = get_json(addr, "/maps/field").await;
+    let version = summary["version"].as_u64().expect("version");
+    std::fs::write(dir.join("summary.json"), summary.to_string()).expect("write");
+    // Autzen's origin lies in UTM zone 10 N.
+    let mut names = Vec::new();
+    for (path, file) in [
+        ("/maps/field/mesh.obj?crs=local", "local.obj"),
+        ("/maps/field/mesh.ply", "utm.ply"),
+        ("/maps/field/dsm.tif?cell_m=0.5", "dsm.tif"),
+        ("/maps/field/mesh.obj?crs=EPSG:32610", "utm.obj"),
+        ("/maps/field/mesh.glb?color=elevation", "map.glb"),
+        ("/maps/field/points.laz", "utm.laz"),
+    ] {
+        let (status, head, body) = http_get(addr, path, "").await;
+        assert_eq!(status, 200, "{path}: {}", String::from_utf8_lossy(&body));
+        std::fs::write(dir.join(file), body).expect("write");
+        names.push(file_name(&head));
+    }
+    assert_eq!(
+        names,
+        [
+            format!("field-v{version}-local.obj"),
+            format!("field-v{version}-epsg32610.ply"),
+            format!("field-v{version}-dsm-epsg32610.tif"),
+            format!("field-v{version}-epsg32610.obj"),
+            format!("field-v{version}-elevation.glb"),
+            format!("field-v{version}-epsg32610.laz"),
+        ]
+    );
+    // What is refused, and why.
+    refused(
+        addr,
+        "/maps/field/dsm.tif?crs=4326",
+        400,
+        "not a projected CRS",
+    )
+    .await;
+    refused(addr, "/maps/field/dsm.tif?crs=2994", 400, "not in metres").await;
+    refused(addr, "/maps/field/mesh.ply?crs=north", 400, "an EPSG code").await;
+    refused(addr, "/maps/field/dsm.tif?cell_m=0", 400, "at least 0.01 m").await;
+    refused(
+        addr,
+        "/maps/field/dsm.tif?cell_m=0.01",
+        400,
+        "larger cell size",
+    )
+    .await;
+    refused(addr, "/maps/nowhere/dsm.tif", 404, "no map").await;
+    within("stop", sys.stop()).await;
+
+    let (ok, out) = setup.await.expect("setup task");
+    assert!(ok, "tests/exports/setup.sh (pip from PyPI) failed:\n{out}");
+    let mut cmd = std::process::Command::new(venv.join("bin/python"));
+    cmd.arg(root.join("tests/exports/check_exports.py"))
+        .arg(dir.join("summary.json"))
+        .arg(dir.join("local.obj"))
+        .arg(dir.join("utm.ply"))
+        .arg(dir.join("dsm.tif"))
+        .arg(dir.join("utm.laz"))
+        .arg("32610");
+    let (ok, out) = tokio::task::spawn_blocking(move || common::run(cmd, Duration::from_secs(300)))
+        .await
+        .expect("check task");
+    assert!(ok, "the exports failed their checks:\n{out}");
+    println!("exports: {}", out.trim());
+    // The OBJ in UTM has the PLY's vertices.
+    let obj = std::fs::read_to_string(dir.join("utm.obj")).expect("obj");
+    let ply = std::fs::read(dir.join("utm.ply")).expect("ply");
+    let vertices = obj.lines().filter(|l| l.starts_with("v ")).count();
+    let header = String::from_utf8_lossy(&ply[..ply.len().min(2048)]).to_string();
+    assert!(
+        header.contains(&format!("element vertex {vertices}\n")),
+        "{header}"
+    );
+}

@@ -5,42 +5,11 @@
 
 mod common;
 
-use common::{wait_for_map, wait_for_workers, within};
+use common::{run, wait_for_map, wait_for_workers, within};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use terrainmesh::system::{System, SystemConfig};
-
-/// Runs `cmd` to completion, killing it after `limit`; returns (success, stdout + stderr).
-fn run(mut cmd: Command, limit: Duration) -> (bool, String) {
-    let mut child = cmd
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .expect("spawn");
-    let start = Instant::now();
-    loop {
-        if let Some(_status) = child.try_wait().expect("wait") {
-            let out = child.wait_with_output().expect("output");
-            let text = format!(
-                "{}{}",
-                String::from_utf8_lossy(&out.stdout),
-                String::from_utf8_lossy(&out.stderr)
-            );
-            return (out.status.success(), text);
-        }
-        if start.elapsed() > limit {
-            child.kill().expect("kill");
-            let out = child.wait_with_output().expect("output");
-            panic!(
-                "{cmd:?} ran over {limit:?}:\n{}{}",
-                String::from_utf8_lossy(&out.stdout),
-                String::from_utf8_lossy(&out.stderr)
-            );
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
 
 fn venv() -> PathBuf {
     let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("python-client-venv");

@@ -44,6 +44,10 @@ pub enum GeometryError {
     TooFewPoints(usize),
     #[error("top-down grid is invalid: {0}")]
     BadTopDownGrid(String),
+    #[error("CRS: {0}")]
+    BadCrs(String),
+    #[error("export: {0}")]
+    BadExport(String),
     #[error("mesh is empty: {0}")]
     EmptyMesh(&'static str),
 }

@@ -5,6 +5,8 @@
 //! | `GET /maps` | JSON list: id, version, keyframes, vertices, faces, bounds, pending, failed, strategy |
 //! | `GET /maps/{map}/mesh.glb[?color=rgb\|semantic\|elevation]` | the merged map (GLB; `COLOR_0` shows the image colours (default), the class colours or an elevation ramp; with class scores on every vertex, `_FEATURE_ID_0` + `EXT_mesh_features` class ids and the `EXT_structural_metadata` class table), encoded off the async runtime and outside the map lock, once per version and colour for concurrent downloads (shared bytes, not kept between downloads); `ETag` from map id, incarnation, version and colour (rgb: without it), `If-None-Match` gives 304; unknown map 404 with a JSON error; an unknown colour 400; `semantic` on a map with keyframes without class scores 409; a map too large for one GLB (4 GiB) 413 naming the tiled endpoint |
 //! | `GET /maps/{map}/preview.png[?color=rgb\|semantic\|elevation]` | a 1024-pixel top-down picture of the merged map (north up), in image, class or elevation colours |
+//! | `GET /maps/{map}/dsm.tif[?crs=utm\|EPSG\|local&cell_m=M]` | the map's upper surface as a cloud-optimized float32 GeoTIFF in the UTM zone of its origin (default), a projected EPSG CRS in metres or its local frame ([`terrainmesh_geometry::export`], [`terrainmesh_geometry::geotiff`]); WGS84 ellipsoidal heights; named `{map}-v{version}-dsm-{crs}.tif`; a CRS it cannot give or a bad cell size 400 |
+//! | `GET /maps/{map}/mesh.obj`, `GET /maps/{map}/mesh.ply`, `GET /maps/{map}/points.laz` (`?crs=` as for the DSM) | the mesh in that CRS: OBJ with vertex colours, binary PLY with double coordinates, colours and classes; its vertices as LAZ (LAS 1.4 point format 7 with the CRS's WKT; ASPRS classes); named `{map}-v{version}-{crs}.obj` / `.ply` / `.laz`; 413 above the GLB limit |
 //! | `GET /maps/{map}/frames` | JSON list of applied keyframes: map_seq, drone, drone_seq, worker, method, refinement model id, segmenter id, what the merge did (`merge`: stacked, merged, duplicate or rejected; `duplicate`; `coverage`; `added_faces`), part sizes (stacking), or the failure |
 //! | `GET /maps/{map}/frames/{seq}/mesh.glb` | one keyframe's world-frame local mesh (stacking maps only: the paper merge keeps one global mesh) |
 //! | `GET /maps/{map}` | one map's summary (as in `/maps`), with its geodetic origin, `ecef_from_enu` and geographic bounds when georeferenced, and `class_area_m2` (surface area per class, each face counted for the class of its vertices' mean scores; `null` unless every keyframe has class scores) |
@@ -162,11 +164,23 @@ async fn read_only() -> Response {
 }
 
 fn glb_response(bytes: impl IntoResponse, etag: Option<String>) -> Response {
+    glb_response_named(bytes, etag, None)
+}
+
+/// A GLB answer; `name` becomes its `Content-Disposition` file name.
+fn glb_response_named(
+    bytes: impl IntoResponse,
+    etag: Option<String>,
+    name: Option<String>,
+) -> Response {
     let mut h = HeaderMap::new();
     h.insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("model/gltf-binary"),
     );
+    if let Some(name) = name {
+        h.insert(header::CONTENT_DISPOSITION, attachment(&name));
+    }
     if let Some(tag) = etag.and_then(|t| HeaderValue::from_str(&t).ok()) {
         h.insert(header::ETAG, tag);
     }
@@ -507,9 +521,10 @@ async fn map_glb(
             return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response();
         }
         if let Some(bytes) = m.cached_glb(color) {
-            return glb_response(
+            return glb_response_named(
                 axum::body::Body::from(bytes::Bytes::from_owner(SharedBytes(bytes))),
                 Some(etag),
+                Some(glb_file_name(&map, m.version, color)),
             );
         }
         let size = m.glb_bytes_estimate();
@@ -553,9 +568,10 @@ async fn map_glb(
             if let Some(m) = s.maps.read().await.get(&map) {
                 m.cache_glb(version, color, &bytes);
             }
-            glb_response(
+            glb_response_named(
                 axum::body::Body::from(bytes::Bytes::from_owner(SharedBytes(bytes))),
                 Some(etag),
+                Some(glb_file_name(&map, version, color)),
             )
         }
         Err(e) => error(
@@ -764,6 +780,213 @@ async fn preview(
     }
 }
 
+/// `{map}-v{version}.glb`, with the colouring when it is not the images'.
+fn glb_file_name(map: &str, version: u64, color: GlbColor) -> String {
+    let stem = format!("{}-v{version}", file_stem(map));
+    match color {
+        GlbColor::Rgb => format!("{stem}.glb"),
+        other => format!("{stem}-{}.glb", other.name()),
+    }
+}
+
+/// What `/maps/{map}/dsm.tif`, `mesh.obj` and `mesh.ply` take.
+#[derive(Debug, serde::Deserialize)]
+struct ExportQuery {
+    /// `utm` (the default for a georeferenced map: the UTM zone of its origin), an EPSG
+    /// code (`32631` or `EPSG:32631`), or `local` (the map's ENU frame; the only choice for
+    /// a map without a geodetic origin, and its default).
+    crs: Option<String>,
+    /// DSM pixel size, metres (default [`DEFAULT_DSM_CELL_M`]).
+    cell_m: Option<f64>,
+}
+
+/// The DSM's default pixel size, metres.
+pub const DEFAULT_DSM_CELL_M: f64 = 0.5;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ExportFormat {
+    Dsm,
+    Obj,
+    Ply,
+    Laz,
+}
+
+/// The CRS an export asks for (see [`ExportQuery::crs`]).
+fn export_crs(
+    crs: Option<&str>,
+    origin: Option<&terrainmesh_geometry::geodesy::GeodeticOrigin>,
+) -> Result<terrainmesh_geometry::export::ExportCrs, String> {
+    use terrainmesh_geometry::export::{ExportCrs, ProjectedCrs};
+    let wanted = crs
+        .map(str::trim)
+        .unwrap_or(if origin.is_some() { "utm" } else { "local" });
+    if wanted.eq_ignore_ascii_case("local") {
+        return Ok(ExportCrs::Local);
+    }
+    let Some(o) = origin else {
+        return Err(format!(
+            "the map has no geodetic origin (its keyframes carried none), so it has no place              on the globe: `crs={wanted}` is not possible; use crs=local (its ENU frame, metres)"
+        ));
+    };
+    let crs = if wanted.eq_ignore_ascii_case("utm") {
+        ProjectedCrs::utm_for(o.latitude_deg, o.longitude_deg)
+    } else {
+        let code = wanted
+            .strip_prefix("EPSG:")
+            .or_else(|| wanted.strip_prefix("epsg:"))
+            .unwrap_or(wanted);
+        let code: u32 = code.parse().map_err(|_| {
+            format!("crs `{wanted}`: give `utm`, `local` or an EPSG code such as 32631")
+        })?;
+        ProjectedCrs::from_epsg(code)
+    };
+    crs.map(|c| ExportCrs::Projected(Box::new(c)))
+        .map_err(|e| e.to_string())
+}
+
+/// A file name part from a map id: letters, digits, `-`, `_` and `.` (others become `_`).
+fn file_stem(map: &str) -> String {
+    map.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "-_.".contains(c) {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+/// `Content-Disposition` naming the map, its version and what the file holds.
+fn attachment(name: &str) -> HeaderValue {
+    HeaderValue::from_str(&format!("attachment; filename=\"{name}\""))
+        .unwrap_or_else(|_| HeaderValue::from_static("attachment"))
+}
+
+async fn export_dsm(s: State<AppState>, map: JsonPath<String>, q: Query<ExportQuery>) -> Response {
+    map_export(s, map, q, ExportFormat::Dsm).await
+}
+
+async fn export_obj(s: State<AppState>, map: JsonPath<String>, q: Query<ExportQuery>) -> Response {
+    map_export(s, map, q, ExportFormat::Obj).await
+}
+
+async fn export_ply(s: State<AppState>, map: JsonPath<String>, q: Query<ExportQuery>) -> Response {
+    map_export(s, map, q, ExportFormat::Ply).await
+}
+
+async fn export_laz(s: State<AppState>, map: JsonPath<String>, q: Query<ExportQuery>) -> Response {
+    map_export(s, map, q, ExportFormat::Laz).await
+}
+
+/// The map in real coordinates ([`terrainmesh_geometry::export`]): a DSM GeoTIFF, OBJ or
+/// PLY, built off the async runtime from a snapshot taken under the lock.
+async fn map_export(
+    State(s): State<AppState>,
+    JsonPath(map): JsonPath<String>,
+    Query(q): Query<ExportQuery>,
+    format: ExportFormat,
+) -> Response {
+    let (version, origin, snapshot) = {
+        let maps = s.maps.read().await;
+        let Some(m) = maps.get(&map) else {
+            return error(StatusCode::NOT_FOUND, format!("no map `{map}`"));
+        };
+        if format != ExportFormat::Dsm && m.glb_bytes_estimate() > s.glb_limit_bytes {
+            return error(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                format!(
+                    "map `{map}` is larger than one download may be here ({} MiB): \
+                     download it by tiles from /maps/{map}/tileset.json",
+                    s.glb_limit_bytes >> 20
+                ),
+            );
+        }
+        (m.version, m.origin, m.parts())
+    };
+    if snapshot.iter().all(|p| p.faces.is_empty()) {
+        return error(
+            StatusCode::NOT_FOUND,
+            format!("map `{map}` has no mesh yet"),
+        );
+    }
+    let crs = match export_crs(q.crs.as_deref(), origin.as_ref()) {
+        Ok(c) => c,
+        Err(e) => return error(StatusCode::BAD_REQUEST, format!("map `{map}`: {e}")),
+    };
+    let cell_m = q.cell_m.unwrap_or(DEFAULT_DSM_CELL_M);
+    let label = crs.label();
+    let stem = format!("{}-v{version}", file_stem(&map));
+    let described = match (&crs, origin.as_ref()) {
+        (terrainmesh_geometry::export::ExportCrs::Projected(c), Some(o)) => format!(
+            "terrainmesh map {map} version {version}; EPSG:{} ({}); heights: WGS84 \
+             ellipsoidal, metres; map origin {:.8} {:.8} {:.3} m",
+            c.epsg(),
+            c.proj4(),
+            o.latitude_deg,
+            o.longitude_deg,
+            o.height_m
+        ),
+        _ => format!(
+            "terrainmesh map {map} version {version}; the map's local ENU frame, metres \
+             (x east, y north, z up)"
+        ),
+    };
+    let built = tokio::task::spawn_blocking(move || {
+        let mesh = terrainmesh_geometry::export::export_mesh(&snapshot, origin.as_ref(), &crs)
+            .map_err(|e| (StatusCode::BAD_REQUEST, e.to_string()))?;
+        let bad = |e: terrainmesh_geometry::GeometryError| (StatusCode::BAD_REQUEST, e.to_string());
+        Ok::<_, (StatusCode, String)>(match format {
+            ExportFormat::Dsm => {
+                let dsm = terrainmesh_geometry::export::Dsm::of_mesh(&mesh, cell_m).map_err(bad)?;
+                let epsg = match &crs {
+                    terrainmesh_geometry::export::ExportCrs::Projected(c) => Some(c.epsg()),
+                    terrainmesh_geometry::export::ExportCrs::Local => None,
+                };
+                let tif = terrainmesh_geometry::geotiff::encode_dsm(&dsm, epsg, &described)
+                    .map_err(|e| (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+                (tif, "image/tiff", format!("{stem}-dsm-{label}.tif"))
+            }
+            ExportFormat::Obj => (
+                mesh.to_obj(&described).into_bytes(),
+                "model/obj",
+                format!("{stem}-{label}.obj"),
+            ),
+            ExportFormat::Ply => (
+                mesh.to_ply(&described),
+                "application/octet-stream",
+                format!("{stem}-{label}.ply"),
+            ),
+            ExportFormat::Laz => {
+                let wkt = match &crs {
+                    terrainmesh_geometry::export::ExportCrs::Projected(c) => Some(c.wkt()),
+                    terrainmesh_geometry::export::ExportCrs::Local => None,
+                };
+                let laz = mesh
+                    .to_laz(wkt, "terrainmesh")
+                    .map_err(|e| (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+                (laz, "application/vnd.laszip", format!("{stem}-{label}.laz"))
+            }
+        })
+    })
+    .await;
+    match built {
+        Ok(Ok((bytes, content_type, name))) => (
+            [
+                (header::CONTENT_TYPE, HeaderValue::from_static(content_type)),
+                (header::CONTENT_DISPOSITION, attachment(&name)),
+            ],
+            bytes,
+        )
+            .into_response(),
+        Ok(Err((status, e))) => error(status, format!("map `{map}`: {e}")),
+        Err(e) => error(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("map `{map}`: the export task failed: {e}"),
+        ),
+    }
+}
+
 pub fn router(state: AppState) -> Router {
     let service = if state.metrics_here {
         terrainmesh_runtime::http::service_routes(state.metrics.clone(), state.readiness.clone())
@@ -788,6 +1011,10 @@ pub fn router(state: AppState) -> Router {
         .route("/maps/{map}/mesh.glb", get(map_glb))
         .route("/maps/{map}/frames", get(frames))
         .route("/maps/{map}/preview.png", get(preview))
+        .route("/maps/{map}/dsm.tif", get(export_dsm))
+        .route("/maps/{map}/mesh.obj", get(export_obj))
+        .route("/maps/{map}/mesh.ply", get(export_ply))
+        .route("/maps/{map}/points.laz", get(export_laz))
         .route("/maps/{map}/frames/{seq}/mesh.glb", get(frame_glb))
         .with_state(state)
         .merge(service)
