@@ -46,6 +46,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         side_overlap: 0.6,
         cell_m: None,
         unit_m: None,
+        las_epsg: None,
         size: 512,
         focal: 512.0,
         region: vec![0.0, 0.0, 1.0, 1.0],

@@ -1,7 +1,7 @@
 //! `terrainmesh run`, `replay`, `demo`, `service` and `bench-system`: the live pipeline.
 
 use crate::progress;
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -17,8 +17,8 @@ use terrainmesh_dataset::generate::{
 use terrainmesh_dataset::layout::Sequence;
 use terrainmesh_dataset::procedural::SceneParams;
 use terrainmesh_dataset::sparse::NoiseModel;
-use terrainmesh_geometry::Intrinsics;
 use terrainmesh_geometry::keyframe::Keyframe;
+use terrainmesh_geometry::{Intrinsics, Pose};
 use terrainmesh_runtime::{Metrics, ZenohConfig};
 
 /// Where the refinement network runs.
@@ -420,7 +420,9 @@ pub struct ReplayArgs {
     #[arg(long, default_value_t = 30)]
     pub max_attempts: u32,
     /// The geodetic origin of the sequence's ENU frame, `LAT,LON,HEIGHT` (WGS84 degrees,
-    /// ellipsoidal metres), sent with every keyframe.
+    /// ellipsoidal metres), sent with every keyframe. Default: a sequence rendered from
+    /// LiDAR of a known CRS (`dataset render --las`) sends its recorded place, its poses
+    /// turned from grid north to true north; others none.
     #[arg(long, value_parser = parse_origin)]
     pub geodetic_origin: Option<terrainmesh_geometry::geodesy::GeodeticOrigin>,
 }
@@ -494,12 +496,34 @@ pub async fn replay(a: &ReplayArgs) -> Result<()> {
         max_attempts: a.max_attempts.max(1),
         ..Default::default()
     };
+    // A sequence rendered from LiDAR of a known CRS knows its place: its frame's axes are
+    // the CRS's grid, turned here to the origin's east-north-up.
+    let (origin, enu_from_sequence) = match (a.geodetic_origin, seq.globe_place()) {
+        (Some(o), _) => (Some(o), None),
+        (None, Some(g)) => {
+            println!(
+                "{}: on the globe at {:.6}, {:.6} (EPSG:{}, from its provenance)",
+                a.dataset.display(),
+                g.frame.origin.latitude_deg,
+                g.frame.origin.longitude_deg,
+                g.epsg
+            );
+            (Some(g.frame.origin), Some(g.frame.enu_from_grid()))
+        }
+        (None, None) => (None, None),
+    };
     let report = fly(
         &drone,
         (0..n).map(|i| {
             keyframe_from_sequence(&seq, i, a.points, &a.map, &a.drone).map(|mut k| {
                 k.drone_session = a.session.clone();
-                k.geodetic_origin = a.geodetic_origin;
+                k.geodetic_origin = origin;
+                if let Some(r) = enu_from_sequence {
+                    k.world_from_camera = Pose {
+                        translation_m: r * k.world_from_camera.translation_m,
+                        rotation: r * k.world_from_camera.rotation,
+                    };
+                }
                 k
             })
         }),
@@ -555,11 +579,19 @@ pub struct DemoArgs {
     /// Exit after the flights instead of serving until Ctrl-C.
     #[arg(long)]
     pub exit: bool,
-    /// Where the drones say their ENU frame is on the globe, `LAT,LON,HEIGHT` (the
-    /// procedural scene has no real place: by default it is put in a field near Delft, so
-    /// the tileset lands somewhere on a globe), or `none`.
-    #[arg(long, default_value = "52.0,4.37,45")]
-    pub geodetic_origin: String,
+    /// Where the drones say their ENU frame is on the globe, `LAT,LON,HEIGHT`, or `none`.
+    /// The procedural scene has no real place: by default it is put in a field near Delft
+    /// (52.0,4.37,45), so the tileset lands somewhere on a globe. With `--las` the default
+    /// is where the data is: the centre of the tiles, unprojected from their CRS, with the
+    /// drones' poses turned from the CRS's grid axes to east-north-up there.
+    #[arg(long)]
+    pub geodetic_origin: Option<String>,
+    /// The EPSG code of the `--las` file's CRS. By default it is the one the file names
+    /// (a GeoTIFF key or its WKT's authority) or, for a WKT that names none (Autzen's),
+    /// the EPSG definition with the same projection parameters; a file without any CRS
+    /// (Delft's AHN3 tiles: EPSG:28992) needs this.
+    #[arg(long, requires = "las")]
+    pub las_epsg: Option<u32>,
     #[command(flatten)]
     pub worker: WorkerArgs,
     #[command(flatten)]
@@ -601,6 +633,51 @@ fn drone_flights(
     Ok(out)
 }
 
+/// Where the demo's map lies on the globe, and the rotation from the scene's axes to its
+/// ENU frame (for a LiDAR file's grid axes; none for the procedural scene or an origin
+/// given by hand). See [`DemoArgs::geodetic_origin`].
+fn demo_place(
+    a: &DemoArgs,
+) -> Result<(
+    Option<terrainmesh_geometry::geodesy::GeodeticOrigin>,
+    Option<nalgebra::UnitQuaternion<f64>>,
+)> {
+    let given = |o: &str| -> Result<_> {
+        Ok(match o {
+            "none" => None,
+            o => Some(parse_origin(o).map_err(|e| anyhow::anyhow!("--geodetic-origin {e}"))?),
+        })
+    };
+    if let Some(o) = &a.geodetic_origin {
+        return Ok((given(o)?, None));
+    }
+    let Some(las) = &a.las else {
+        return Ok((given("52.0,4.37,45")?, None));
+    };
+    let Some(place) =
+        terrainmesh_dataset::lidar::globe_place(std::slice::from_ref(las), a.las_epsg)
+            .with_context(|| format!("the CRS of {}", las.display()))?
+    else {
+        println!(
+            "{} names no CRS: the map stays in its local frame (give --las-epsg CODE to place \
+             it on the globe)",
+            las.display()
+        );
+        return Ok((None, None));
+    };
+    println!(
+        "{} (EPSG:{}, {}): the map's origin is {:.6}, {:.6} (the tiles' centre); true north \
+         lies {:.3} deg from grid north there",
+        las.display(),
+        place.epsg,
+        place.found.describe(),
+        place.frame.origin.latitude_deg,
+        place.frame.origin.longitude_deg,
+        place.frame.north_bearing_deg
+    );
+    Ok((Some(place.frame.origin), Some(place.frame.enu_from_grid())))
+}
+
 /// `terrainmesh demo`: `run` plus two drones flying into map `demo`.
 pub async fn demo(a: &DemoArgs) -> Result<()> {
     let source = match &a.las {
@@ -634,10 +711,7 @@ pub async fn demo(a: &DemoArgs) -> Result<()> {
          GLB http://{}/maps/demo/mesh.glb | 3D Tiles http://{}/maps/demo/tileset.json",
         sys.router_endpoint, sys.http_addr, sys.http_addr, sys.http_addr, sys.http_addr
     );
-    let origin = match a.geodetic_origin.as_str() {
-        "none" => None,
-        o => Some(parse_origin(o).map_err(|e| anyhow::anyhow!("--geodetic-origin {e}"))?),
-    };
+    let (origin, enu_from_scene) = demo_place(a)?;
     let mut flights = tokio::task::spawn_blocking({
         let (source, frames) = (source.clone(), a.frames);
         move || drone_flights(&source, frames, "demo")
@@ -645,6 +719,12 @@ pub async fn demo(a: &DemoArgs) -> Result<()> {
     .await??;
     for kf in flights.iter_mut().flat_map(|f| f.1.iter_mut()) {
         kf.geodetic_origin = origin;
+        if let Some(r) = enu_from_scene {
+            kf.world_from_camera = Pose {
+                translation_m: r * kf.world_from_camera.translation_m,
+                rotation: r * kf.world_from_camera.rotation,
+            };
+        }
     }
     let pb = progress::bar(flights.iter().map(|f| f.1.len()).sum(), "flying");
     let mut tasks = Vec::new();

@@ -87,6 +87,11 @@ pub struct RenderArgs {
     /// Metres per LAS unit (default: from the file's WKT).
     #[arg(long)]
     pub unit_m: Option<f64>,
+    /// The EPSG code of the `--las` tiles' CRS, when they name none and their WKT matches
+    /// no EPSG definition (Delft's AHN3 tiles: 28992). With a known CRS the sequence
+    /// records where its frame lies on the globe, and `replay` sends that origin.
+    #[arg(long)]
+    pub las_epsg: Option<u32>,
     /// Image size (square) and focal length, pixels.
     #[arg(long, default_value_t = 512)]
     pub size: u32,
@@ -245,7 +250,26 @@ pub fn run(a: &RenderArgs) -> Result<()> {
             a.scene_size_m
         ),
     };
-    let summary = render_sequence(&hf, &settings, &a.out, &desc, |done, _| {
+    let globe = match a.las.is_empty() {
+        true => None,
+        false => terrainmesh_dataset::lidar::globe_place(&a.las, a.las_epsg)
+            .context("placing the tiles on the globe")?,
+    };
+    match &globe {
+        Some(g) => eprintln!(
+            "on the globe: EPSG:{} ({}), origin {:.6}, {:.6}, true north {:.3} deg from grid north",
+            g.epsg,
+            g.found.describe(),
+            g.frame.origin.latitude_deg,
+            g.frame.origin.longitude_deg,
+            g.frame.north_bearing_deg
+        ),
+        None if !a.las.is_empty() => eprintln!(
+            "the tiles name no CRS: the sequence has no place on the globe (give --las-epsg)"
+        ),
+        None => {}
+    }
+    let summary = render_sequence(&hf, &settings, &a.out, &desc, globe.as_ref(), |done, _| {
         pb.set_position(done as u64)
     })?;
     pb.finish_and_clear();

@@ -215,3 +215,247 @@ fn derived_classes_agree_with_the_classified_tiles() {
             .all(|row| row[building] == 0 && row[vegetation] == 0)
     );
 }
+
+/// The tiles' CRS as the files name it: a GeoTIFF key or a WKT's own EPSG authority;
+/// Autzen's WKT has none and is matched by its parameters (EPSG:2994, Oregon GIC Lambert
+/// in feet, on NAD83(HARN)); Delft's AHN3 tiles carry no CRS (EPSG:28992 by their
+/// provenance).
+#[test]
+fn lidar_tiles_name_their_crs() {
+    let Some(root) = common::real_data("autzen", "lidar_tiles_name_their_crs") else {
+        return;
+    };
+    let root = root.parent().expect("data root").to_path_buf();
+    let place = |p: &str| terrainmesh_dataset::lidar::tiles_place(&[root.join(p)]).expect("header");
+    let epsg = |p: &str| place(p).epsg;
+    assert_eq!(epsg("brighton/model.laz"), Some(32615));
+    assert_eq!(
+        epsg("lidar-fr/las_with_several_extra_byte_bloc.laz"),
+        Some(2154)
+    );
+    assert_eq!(epsg("sevilla/catedral.laz"), Some(3042));
+    assert_eq!(epsg("autzen/autzen_trim.laz"), Some(2994));
+    assert!(!place("autzen/autzen_trim.laz").epsg_named);
+    assert!(place("brighton/model.laz").epsg_named);
+    assert_eq!(epsg("delft/ahn3_cropped_1.laz"), None);
+}
+
+/// `demo --las` (the real binary, a separate process; the CRS found from the file's WKT)
+/// puts the map where its LiDAR is:
+/// the exported DSM (UTM 10 N) fits the LiDAR's own points, moved to UTM by pyproj, better
+/// than with them turned by 1.5 degrees or shifted by 3 m (tests/exports/check_placement.py).
+#[test]
+fn demo_las_places_the_map_where_the_lidar_is() {
+    let Some(dir) = common::real_data("autzen", "demo_las_places_the_map_where_the_lidar_is")
+    else {
+        return;
+    };
+    use std::io::BufRead;
+    use std::time::Duration;
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let venv = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("exports-venv");
+    let setup = {
+        let mut cmd = std::process::Command::new("bash");
+        cmd.arg(root.join("tests/exports/setup.sh")).arg(&venv);
+        std::thread::spawn(move || common::run(cmd, Duration::from_secs(900)))
+    };
+    let laz = dir.join("autzen_trim.laz");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_terrainmesh"))
+        .args(["demo", "--las"])
+        .arg(&laz)
+        .args(["--frames", "12", "--rate", "20"])
+        .args(["--http", "127.0.0.1:0", "--listen", "tcp/127.0.0.1:0"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("terrainmesh demo");
+    let stdout = child.stdout.take().expect("stdout");
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    let mut said = Vec::new();
+    let addr = loop {
+        let line = rx
+            .recv_timeout(common::TIMEOUT)
+            .unwrap_or_else(|_| panic!("demo printed no address: {said:?}"));
+        if let Some(rest) = line.split("live view http://").nth(1) {
+            break rest.split('/').next().expect("addr").to_string();
+        }
+        said.push(line);
+    };
+    let runtime = tokio::runtime::Runtime::new().expect("runtime");
+    let (summary, tif) = runtime.block_on(async {
+        let summary = common::within("the flights in the map", async {
+            loop {
+                let (status, _, body) = common::http_get(addr.as_str(), "/maps/demo", "").await;
+                if status == 200 {
+                    let m: serde_json::Value = serde_json::from_slice(&body).expect("json");
+                    if m["keyframes"].as_u64() == Some(24) && m["pending"].as_u64() == Some(0) {
+                        break m;
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+        })
+        .await;
+        let (status, _, tif) =
+            common::http_get(addr.as_str(), "/maps/demo/dsm.tif?cell_m=1", "").await;
+        assert_eq!(status, 200, "{}", String::from_utf8_lossy(&tif));
+        (summary, tif)
+    });
+    child.kill().expect("stop the demo");
+    child.wait().expect("demo exits");
+    let o = &summary["geodetic_origin"];
+    let (lat, lon) = (
+        o["latitude_deg"].as_f64().expect("lat"),
+        o["longitude_deg"].as_f64().expect("lon"),
+    );
+    // Autzen Stadium, Eugene, Oregon.
+    assert!(
+        (lat - 44.05).abs() < 0.01 && (lon + 123.07).abs() < 0.01,
+        "{o}"
+    );
+    let out = common::temp_dir("demo-las-placement");
+    std::fs::write(out.join("dsm.tif"), tif).expect("write");
+    let (ok, text) = setup.join().expect("setup thread");
+    assert!(ok, "tests/exports/setup.sh (pip from PyPI) failed:\n{text}");
+    let mut cmd = std::process::Command::new(venv.join("bin/python"));
+    cmd.arg(root.join("tests/exports/check_placement.py"))
+        .arg(out.join("dsm.tif"))
+        .arg(&laz)
+        .args(["2994", "3740"]);
+    let (ok, text) = common::run(cmd, Duration::from_secs(300));
+    assert!(ok, "the map is not where its LiDAR is:\n{text}");
+    println!("placement: {}", text.trim());
+}
+
+/// A flight rendered from LiDAR of a known CRS records its place (`camera.json`'s
+/// provenance), and `replay` sends it: the map lands at the tiles' centre, its cameras
+/// turned from the CRS's grid axes to east-north-up by the meridian convergence.
+#[test]
+fn rendered_lidar_flights_carry_their_place_to_the_map() {
+    let Some(dir) = common::real_data(
+        "autzen",
+        "rendered_lidar_flights_carry_their_place_to_the_map",
+    ) else {
+        return;
+    };
+    let laz = dir.join("autzen_trim.laz");
+    let out = common::temp_dir("lidar-place");
+    let seq_dir = out.join("seq");
+    common::terrainmesh(&[
+        "dataset",
+        "render",
+        "--las",
+        laz.to_str().expect("path"),
+        "--out",
+        seq_dir.to_str().expect("path"),
+        "--frames",
+        "4",
+        "--altitude-m",
+        "70",
+        "--points",
+        "1000",
+    ]);
+    let seq = terrainmesh_dataset::layout::Sequence::open(&seq_dir, None).expect("sequence");
+    let place = seq.globe_place().expect("a place in the provenance");
+    assert_eq!(place.epsg, 2994);
+    assert_eq!(place.found, terrainmesh_dataset::lidar::CrsFound::Matched);
+    let want = terrainmesh_dataset::lidar::globe_place(&[laz], None)
+        .expect("place")
+        .expect("a CRS");
+    // The same place, to the last digits JSON keeps.
+    assert_eq!((place.epsg, place.found), (want.epsg, want.found));
+    let (a, b) = (place.frame, want.frame);
+    assert!(
+        (a.origin.latitude_deg - b.origin.latitude_deg).abs() < 1e-12
+            && (a.origin.longitude_deg - b.origin.longitude_deg).abs() < 1e-12
+            && (a.north_bearing_deg - b.north_bearing_deg).abs() < 1e-12,
+        "{a:?} vs {b:?}"
+    );
+    // Autzen Stadium; Oregon's Lambert turns 1.79 deg from true north there.
+    assert!(
+        (a.origin.latitude_deg - 44.0507).abs() < 1e-3
+            && (a.origin.longitude_deg + 123.0712).abs() < 1e-3
+    );
+    assert!(
+        (a.north_bearing_deg - 1.794).abs() < 1e-3,
+        "{}",
+        a.north_bearing_deg
+    );
+    let runtime = tokio::runtime::Runtime::new().expect("runtime");
+    runtime.block_on(async {
+        let sys = common::within(
+            "start",
+            terrainmesh::system::System::start(terrainmesh::system::SystemConfig {
+                workers: 1,
+                ..Default::default()
+            }),
+        )
+        .await
+        .expect("system");
+        common::wait_for_workers(&sys, 1).await;
+        let (endpoint, seq_s) = (
+            sys.router_endpoint.clone(),
+            seq_dir.to_str().expect("path").to_string(),
+        );
+        let said = common::within(
+            "replay",
+            tokio::task::spawn_blocking(move || {
+                common::terrainmesh(&[
+                    "replay",
+                    &seq_s,
+                    "--map",
+                    "autzen",
+                    "--drone",
+                    "d1",
+                    "--rate",
+                    "0",
+                    "--connect",
+                    &endpoint,
+                ])
+            }),
+        )
+        .await
+        .expect("replay");
+        assert!(
+            said.contains("4 keyframes accepted") && said.contains("EPSG:2994"),
+            "{said}"
+        );
+        common::wait_for_map(sys.http_addr, "autzen", 4).await;
+        let (_, _, body) = common::http_get(sys.http_addr, "/maps/autzen", "").await;
+        let m: serde_json::Value = serde_json::from_slice(&body).expect("json");
+        let o = &m["geodetic_origin"];
+        assert_eq!(
+            o["latitude_deg"].as_f64(),
+            Some(place.frame.origin.latitude_deg),
+            "{o}"
+        );
+        assert_eq!(
+            o["longitude_deg"].as_f64(),
+            Some(place.frame.origin.longitude_deg),
+            "{o}"
+        );
+        let (_, _, body) = common::http_get(sys.http_addr, "/maps/autzen/frames", "").await;
+        let frames: serde_json::Value = serde_json::from_slice(&body).expect("json");
+        let r = place.frame.enu_from_grid();
+        for f in frames.as_array().expect("frames") {
+            let i = f["drone_seq"].as_u64().expect("seq") as usize;
+            let p: [f64; 3] = serde_json::from_value(f["camera"]["position_m"].clone()).expect("p");
+            let want = r * seq.frames[i].world_from_camera.translation_m;
+            assert!(
+                (nalgebra::Vector3::from(p) - want).norm() < 1e-6,
+                "{p:?} vs {want:?}"
+            );
+        }
+        common::within("stop", sys.stop()).await;
+    });
+}

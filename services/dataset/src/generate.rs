@@ -143,18 +143,22 @@ pub struct RenderSummary {
 }
 
 /// Renders every keyframe of the flight into `out` (the TerrainMesh layout), calling
-/// `progress(done, total)` after each.
+/// `progress(done, total)` after each. `globe` (a LiDAR surface's place, when its CRS is
+/// known) goes into the provenance, where `replay` finds it
+/// ([`crate::layout::Sequence::globe_place`]).
 pub fn render_sequence(
     hf: &Heightfield,
     s: &RenderSettings,
     out: &Path,
     source_description: &str,
+    globe: Option<&crate::lidar::GlobePlace>,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<RenderSummary, DatasetError> {
     let poses = flight_poses(hf, s);
     let info = SequenceInfo {
         intrinsics: s.intrinsics,
         provenance: json!({
+            "globe": globe,
             "source": source_description,
             "surface": {
                 "cell_m": hf.cell_m,

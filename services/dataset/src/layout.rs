@@ -67,6 +67,12 @@ fn read_text(path: &Path) -> Result<String, DatasetError> {
 }
 
 impl Sequence {
+    /// Where the sequence's frame lies on the globe, when it was rendered from LiDAR tiles
+    /// of a known CRS (`camera.json`'s `provenance.globe`).
+    pub fn globe_place(&self) -> Option<crate::lidar::GlobePlace> {
+        serde_json::from_value(self.provenance.get("globe")?.clone()).ok()
+    }
+
     /// Opens a sequence folder. Without `camera.json` the camera is taken as the paper's
     /// (f = image width, principal point at the centre) unless `intrinsics` is given.
     pub fn open(root: &Path, intrinsics: Option<Intrinsics>) -> Result<Self, DatasetError> {
