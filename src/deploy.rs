@@ -70,6 +70,9 @@ pub struct ViewerEntry {
     /// Maps it may read (empty: every map).
     #[serde(default)]
     pub maps: Vec<String>,
+    /// It may also delete those maps (`DELETE /maps/{map}`).
+    #[serde(default)]
+    pub admin: bool,
 }
 
 fn default_listen() -> Vec<String> {
@@ -137,6 +140,18 @@ pub fn grants(role: &str, id: &str, maps: &[String]) -> Result<Vec<Grant>> {
             vec![
                 grant("send its keyframes", &["query"], "ingress", own.clone()),
                 grant("ingest's verdicts", &["reply"], "egress", own),
+                grant(
+                    "ask whether ingest is up",
+                    &["liveliness_query"],
+                    "ingress",
+                    k(keys::INGEST_ALIVE),
+                ),
+                grant(
+                    "ingest's liveliness",
+                    &["liveliness_token"],
+                    "egress",
+                    k(keys::INGEST_ALIVE),
+                ),
             ]
         }
         "viewer" => {
@@ -162,6 +177,12 @@ pub fn grants(role: &str, id: &str, maps: &[String]) -> Result<Vec<Grant>> {
                 &["declare_queryable", "reply"],
                 "ingress",
                 k(keys::KEYFRAMES_ALL),
+            ),
+            grant(
+                "tell drones it is up",
+                &["liveliness_token"],
+                "ingress",
+                k(keys::INGEST_ALIVE),
             ),
             grant(
                 "drones' keyframes",
@@ -430,6 +451,55 @@ impl Fleet {
     }
 }
 
+/// The zenoh key of a router file's password dictionary.
+const DICTIONARY_KEY: &str = "transport/auth/usrpwd/dictionary_file";
+
+/// A router configuration `file` as found at run time. `deploy acl` writes the path its
+/// password dictionary will have where the folder is installed (the fleet's `installed_at`,
+/// or `--installed-at`); run from where the folder is instead (`run --secure DIR`, `router
+/// --zenoh-config DIR/router.json5`), the file's own folder holds it: the configuration
+/// then takes that one (logged). Neither there: an error naming both paths and the fix.
+pub fn router_config_as_found(
+    config: terrainmesh_runtime::ZenohConfig,
+) -> Result<terrainmesh_runtime::ZenohConfig> {
+    let Some(file) = config.file.clone() else {
+        return Ok(config);
+    };
+    let zenoh = zenoh::Config::from_file(&file)
+        .map_err(|e| anyhow::anyhow!("zenoh configuration {}: {e}", file.display()))?;
+    let Ok(named) = zenoh.get_json(DICTIONARY_KEY) else {
+        return Ok(config);
+    };
+    let Ok(Some(named)) = serde_json::from_str::<Option<PathBuf>>(&named) else {
+        return Ok(config);
+    };
+    if named.is_file() {
+        return Ok(config);
+    }
+    let beside = file
+        .parent()
+        .unwrap_or_else(|| Path::new("."))
+        .join(named.file_name().unwrap_or_else(|| "users.txt".as_ref()));
+    if !beside.is_file() {
+        bail!(
+            "{} names the password file {} ({DICTIONARY_KEY}), which does not exist, and {} \
+             is not there either: run `terrainmesh deploy acl --fleet FLEET --out DIR \
+             --installed-at DIR` with DIR where the folder is at run time",
+            file.display(),
+            named.display(),
+            beside.display()
+        );
+    }
+    tracing::info!(
+        "{} names the password file {} (the fleet's installed_at), which is not on this \
+         machine; using {} beside it",
+        file.display(),
+        named.display(),
+        beside.display()
+    );
+    Ok(config.with_override(DICTIONARY_KEY, serde_json::to_string(&beside)?))
+}
+
 /// What `deploy acl` wrote.
 #[derive(Debug, Clone)]
 pub struct Generated {
@@ -669,11 +739,11 @@ pub fn generate(fleet: &Fleet, dir: &Path) -> Result<Generated> {
         }
     }
 
-    // HTTP bearer tokens of the viewers: `ID TOKEN MAPS` (MAPS `*` or a comma list).
+    // HTTP bearer tokens of the viewers: `ID TOKEN MAPS [admin]` (MAPS `*` or a comma list).
     let tokens_path = dir.join("http-tokens.txt");
     let old_tokens = read_tokens(&tokens_path)?;
     let mut tokens = String::from(
-        "# The merger's HTTP bearer tokens (`--http-tokens`): ID TOKEN MAPS, MAPS `*` or a comma list.\n",
+        "# The merger's HTTP bearer tokens (`--http-tokens`): ID TOKEN MAPS [admin], MAPS `*` or a comma list, admin: may delete them.\n",
     );
     for v in &fleet.viewers {
         let token = match old_tokens.get(&v.id) {
@@ -685,7 +755,8 @@ pub fn generate(fleet: &Fleet, dir: &Path) -> Result<Generated> {
         } else {
             v.maps.join(",")
         };
-        tokens.push_str(&format!("{} {token} {maps}\n", v.id));
+        let admin = if v.admin { " admin" } else { "" };
+        tokens.push_str(&format!("{} {token} {maps}{admin}\n", v.id));
     }
     write_secret(&tokens_path, &tokens)?;
     write_public(
@@ -790,11 +861,19 @@ mod tests {
             keys,
             BTreeSet::from([
                 "terrainmesh/v1/keyframes/north/d7".to_owned(),
-                "terrainmesh/v1/keyframes/south/d7".to_owned()
+                "terrainmesh/v1/keyframes/south/d7".to_owned(),
+                keys::INGEST_ALIVE.to_owned(),
             ])
         );
         let msgs: BTreeSet<_> = g.iter().flat_map(|g| g.messages.iter().copied()).collect();
-        assert_eq!(msgs, BTreeSet::from(["query", "reply"]));
+        assert_eq!(
+            msgs,
+            BTreeSet::from(["query", "reply", "liveliness_query", "liveliness_token"])
+        );
+        // Its liveliness grants cover ingest's token only.
+        for g in g.iter().filter(|g| g.messages[0].starts_with("liveliness")) {
+            assert_eq!(g.key_exprs, vec![keys::INGEST_ALIVE.to_owned()]);
+        }
         // Only the merger may subscribe to meshes; no role but ingest receives keyframes.
         for role in ["drone", "viewer", "ingest", "worker"] {
             for g in grants(role, "x", &[]).expect("grants") {

@@ -123,7 +123,8 @@ pub struct RunArgs {
     /// HTTP address of the map server.
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub http: SocketAddr,
-    /// Folder where the merger keeps every mesh result (replayed at start).
+    /// Folder of the durable state: ingest's journal of accepted keyframes and the
+    /// merger's maps, both replayed at start [default: in memory only].
     #[arg(long)]
     pub state: Option<PathBuf>,
     /// Reconstruction workers in this process.
@@ -179,6 +180,10 @@ pub struct MergeArgs {
     /// `https://viewer.example`), for browser viewers (CesiumJS) served from elsewhere.
     #[arg(long)]
     pub cors_allow_origin: Option<String>,
+    /// Seconds without a keyframe after which a map is `idle` rather than `live` (in
+    /// `/maps`, the list of maps and the viewer).
+    #[arg(long, default_value_t = terrainmesh_merger::DEFAULT_MAP_IDLE_AFTER.as_secs_f64())]
+    pub map_idle_s: f64,
 }
 
 /// `LAT,LON,HEIGHT` (WGS84 degrees, ellipsoidal metres).
@@ -206,6 +211,12 @@ fn parse_map_origin(
 }
 
 impl MergeArgs {
+    /// `--map-idle-s` as a duration (a bad value: the default).
+    pub fn map_idle_after(&self) -> Duration {
+        Duration::try_from_secs_f64(self.map_idle_s)
+            .unwrap_or(terrainmesh_merger::DEFAULT_MAP_IDLE_AFTER)
+    }
+
     pub fn origins(
         &self,
     ) -> std::collections::BTreeMap<String, terrainmesh_geometry::geodesy::GeodeticOrigin> {
@@ -363,6 +374,7 @@ impl RunArgs {
             paper: self.merge.paper(),
             origins: self.merge.origins(),
             cors_allow_origin: self.merge.cors_allow_origin.clone(),
+            map_idle_after: self.merge.map_idle_after(),
             tiles: Default::default(),
             metrics,
         })
@@ -466,6 +478,14 @@ async fn fly(
                     drone.drone_id, kf.id.drone_seq
                 );
             }
+            Delivery::Refused { attempts, reason } => {
+                // Every later keyframe of this drone and map would be refused the same way.
+                bail!(
+                    "{} keyframe {} refused after {attempts} attempts, stopping: {reason}",
+                    drone.drone_id,
+                    kf.id.drone_seq
+                );
+            }
             Delivery::GaveUp {
                 attempts,
                 last_error,
@@ -484,12 +504,89 @@ async fn fly(
     Ok(report)
 }
 
+/// The host and port of a zenoh locator (`tls/router:7447#iface=eth0` -> `router:7447`);
+/// `None` for protocols without one (unix sockets, serial).
+fn locator_address(endpoint: &str) -> Option<&str> {
+    let (protocol, rest) = endpoint.split_once('/')?;
+    if !matches!(protocol, "tcp" | "tls" | "udp" | "quic" | "ws") {
+        return None;
+    }
+    Some(rest.split(['?', '#']).next().unwrap_or(rest))
+}
+
+/// A client session to the router of `--connect`, or of the endpoints in `file`: fails at
+/// once when none of the endpoints resolves on this machine (a container name such as
+/// `router` used from the host), and says every 10 s that it is still waiting for a router
+/// instead of hanging silently.
+pub async fn open_client(
+    connect: Option<&str>,
+    file: Option<&std::path::Path>,
+) -> Result<zenoh::Session> {
+    let config = ZenohConfig::client_from(connect, file.map(PathBuf::from));
+    let endpoints: Vec<String> = serde_json::from_str(
+        &config
+            .to_zenoh()?
+            .get_json("connect/endpoints")
+            .map_err(|e| anyhow::anyhow!("the zenoh configuration's connect endpoints: {e}"))?,
+    )?;
+    let source = match (connect, file) {
+        (None, Some(f)) => format!(" (from {})", f.display()),
+        _ => String::new(),
+    };
+    anyhow::ensure!(
+        !endpoints.is_empty(),
+        "no router endpoint to connect to{source}: pass --connect, e.g. --connect tls/127.0.0.1:7447"
+    );
+    let mut unresolved = Vec::new();
+    for endpoint in &endpoints {
+        let Some(address) = locator_address(endpoint) else {
+            continue;
+        };
+        match tokio::net::lookup_host(address).await {
+            Ok(mut found) => {
+                if found.next().is_none() {
+                    unresolved.push(format!("{endpoint}: no address"));
+                }
+            }
+            Err(e) => unresolved.push(format!("{endpoint}: {e}")),
+        }
+    }
+    if unresolved.len() == endpoints.len() {
+        bail!(
+            "no router endpoint{source} resolves on this machine ({}); a name such as `router` \
+             is the router's name inside the containers: from the host pass --connect with an \
+             address its certificate names, e.g. --connect tls/127.0.0.1:7447",
+            unresolved.join("; ")
+        );
+    }
+    println!(
+        "connecting to the zenoh router at {}{source}",
+        endpoints.join(", ")
+    );
+    let opening = config.open();
+    tokio::pin!(opening);
+    let started = Instant::now();
+    let mut ticks = tokio::time::interval_at(
+        tokio::time::Instant::now() + Duration::from_secs(10),
+        Duration::from_secs(10),
+    );
+    loop {
+        tokio::select! {
+            session = &mut opening => return Ok(session?),
+            _ = ticks.tick() => eprintln!(
+                "still no zenoh router at {} after {:.0} s{source}: is it running and reachable \
+                 from here, and do its TLS names and credentials match? (retrying)",
+                endpoints.join(", "),
+                started.elapsed().as_secs_f64()
+            ),
+        }
+    }
+}
+
 /// `terrainmesh replay`: a drone publishing a recorded sequence.
 pub async fn replay(a: &ReplayArgs) -> Result<()> {
     let seq = Sequence::open(&a.dataset, None)?;
-    let session = ZenohConfig::client_from(a.connect.as_deref(), a.zenoh_config.clone())
-        .open()
-        .await?;
+    let session = open_client(a.connect.as_deref(), a.zenoh_config.as_deref()).await?;
     let drone = Drone::new(session.clone(), &a.map, &a.drone);
     let n = seq.frames.len();
     let policy = RetryPolicy {
@@ -945,10 +1042,7 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
             state,
             limits,
         } => {
-            let s =
-                ZenohConfig::client_from(common.connect.as_deref(), common.zenoh_config.clone())
-                    .open()
-                    .await?;
+            let s = open_client(common.connect.as_deref(), common.zenoh_config.as_deref()).await?;
             let readiness = terrainmesh_runtime::http::Readiness::new(s.clone(), None);
             service_http(common, &metrics, &readiness, &shutdown).await?;
             let config = limits.config(terrainmesh_ingest::IngestConfig {
@@ -967,10 +1061,7 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
             worker,
             concurrency,
         } => {
-            let s =
-                ZenohConfig::client_from(common.connect.as_deref(), common.zenoh_config.clone())
-                    .open()
-                    .await?;
+            let s = open_client(common.connect.as_deref(), common.zenoh_config.as_deref()).await?;
             let readiness = terrainmesh_runtime::http::Readiness::new(s.clone(), None);
             service_http(common, &metrics, &readiness, &shutdown).await?;
             let WorkerSettings {
@@ -1006,10 +1097,7 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
             merge,
             http_security,
         } => {
-            let s =
-                ZenohConfig::client_from(common.connect.as_deref(), common.zenoh_config.clone())
-                    .open()
-                    .await?;
+            let s = open_client(common.connect.as_deref(), common.zenoh_config.as_deref()).await?;
             let config = terrainmesh_merger::MergerConfig {
                 http_addr: *http,
                 state_dir: state.clone(),
@@ -1019,6 +1107,7 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
                 paper: merge.paper(),
                 origins: merge.origins(),
                 cors_allow_origin: merge.cors_allow_origin.clone(),
+                map_idle_after: merge.map_idle_after(),
                 http_tokens: http_security.tokens()?,
                 http_limits: http_security.limits()?,
                 // `/metrics` moves there (an internal interface for Prometheus); without
@@ -1081,7 +1170,10 @@ pub struct RouterArgs {
 /// `terrainmesh router`: a plain zenoh router (multicast scouting off) until Ctrl-C or
 /// SIGTERM.
 pub async fn router(a: &RouterArgs) -> Result<()> {
-    let config = ZenohConfig::router_from(a.listen.as_deref(), a.zenoh_config.clone());
+    let config = terrainmesh::deploy::router_config_as_found(ZenohConfig::router_from(
+        a.listen.as_deref(),
+        a.zenoh_config.clone(),
+    ))?;
     if a.zenoh_config.is_none() {
         for endpoint in &config.listen {
             warn_if_open(endpoint);

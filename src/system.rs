@@ -39,6 +39,8 @@ pub struct SystemConfig {
     pub tiles: terrainmesh_geometry::tiles::TileParams,
     /// `Access-Control-Allow-Origin` of the merger's HTTP API.
     pub cors_allow_origin: Option<String>,
+    /// A map with no keyframe for this long is `idle` (else `live`).
+    pub map_idle_after: std::time::Duration,
     /// Configured geodetic origins of maps (others take their first keyframe's).
     pub origins: std::collections::BTreeMap<String, terrainmesh_geometry::geodesy::GeodeticOrigin>,
     /// A folder written by `terrainmesh deploy acl`: the router uses its `router.json5`
@@ -75,6 +77,7 @@ impl Default for SystemConfig {
             origins: Default::default(),
             tiles: Default::default(),
             cors_allow_origin: None,
+            map_idle_after: terrainmesh_merger::DEFAULT_MAP_IDLE_AFTER,
             security: None,
             http_tokens: None,
             http_limits: Default::default(),
@@ -162,10 +165,13 @@ impl System {
             );
             Ok(Some(path))
         };
-        let router = ZenohConfig::router_from(Some(&endpoint), file("router")?)
-            .open()
-            .await
-            .context("starting the zenoh router")?;
+        let router = crate::deploy::router_config_as_found(ZenohConfig::router_from(
+            Some(&endpoint),
+            file("router")?,
+        ))?
+        .open()
+        .await
+        .context("starting the zenoh router")?;
         let (trigger, shutdown) = shutdown_pair();
         let mut tasks = Vec::new();
         let local = loopback_of(&endpoint);
@@ -185,6 +191,7 @@ impl System {
             origins: config.origins.clone(),
             tiles: config.tiles,
             cors_allow_origin: config.cors_allow_origin.clone(),
+            map_idle_after: config.map_idle_after,
             http_tokens: config.http_tokens.clone(),
             http_limits: config.http_limits,
             ..Default::default()

@@ -32,10 +32,21 @@ pub async fn http_get(
     path: &str,
     extra: &str,
 ) -> (u16, String, Vec<u8>) {
+    http_request(addr, "GET", path, extra).await
+}
+
+/// Minimal HTTP/1.1 request without a body, `extra` header lines: (status, head, body).
+pub async fn http_request(
+    addr: impl tokio::net::ToSocketAddrs,
+    method: &str,
+    path: &str,
+    extra: &str,
+) -> (u16, String, Vec<u8>) {
     let mut s = within("connect", tokio::net::TcpStream::connect(addr))
         .await
         .expect("connect");
-    let req = format!("GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n{extra}\r\n");
+    let req =
+        format!("{method} {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n{extra}\r\n");
     within("write", s.write_all(req.as_bytes()))
         .await
         .expect("write");
@@ -221,4 +232,28 @@ pub fn run(mut cmd: std::process::Command, limit: Duration) -> (bool, String) {
         }
         std::thread::sleep(Duration::from_millis(100));
     }
+}
+
+/// Starts `cmd` with its stdout piped; its lines arrive on the receiver (read on a thread).
+pub fn spawn_with_lines(
+    cmd: &mut std::process::Command,
+) -> (std::process::Child, std::sync::mpsc::Receiver<String>) {
+    use std::io::BufRead;
+    let mut child = cmd
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("start the process");
+    let stdout = child.stdout.take().expect("stdout");
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    (child, rx)
 }

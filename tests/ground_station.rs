@@ -319,7 +319,7 @@ async fn maps_are_georeferenced_and_served_as_3d_tiles() {
         use tokio::io::{AsyncReadExt, AsyncWriteExt};
         within(
             "write",
-            s.write_all(b"DELETE /maps/field HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"),
+            s.write_all(b"POST /maps/field HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"),
         )
         .await
         .expect("write");
@@ -329,7 +329,7 @@ async fn maps_are_georeferenced_and_served_as_3d_tiles() {
             .expect("read");
         let answer = String::from_utf8_lossy(&answer);
         assert!(answer.starts_with("HTTP/1.1 405"), "{answer}");
-        assert!(answer.contains("read-only"), "{answer}");
+        assert!(answer.contains("GET (and HEAD) only"), "{answer}");
     }
 
     // The event stream says the map's state at once.
@@ -393,20 +393,116 @@ fn num(d: &serde_json::Value, k: &str) -> u64 {
     d[k].as_str().and_then(|s| s.parse().ok()).unwrap_or(0)
 }
 
+/// Headless Chromium on a page, through `tests/viewer/watch.mjs`: the page's data
+/// attributes as they change, and commands (`click`, `fill`, `goto`, `screenshot`).
+struct Browser {
+    child: std::process::Child,
+    stdin: std::process::ChildStdin,
+    lines: std::sync::mpsc::Receiver<std::io::Result<String>>,
+}
+
+impl Browser {
+    /// The browser on `url`, or `None` (after saying why the test skips) without Debian's
+    /// chromium or playwright-core.
+    fn open(test: &str, url: &str) -> Option<Self> {
+        let chromium = std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let playwright = root.join(".ci/node_modules/playwright-core");
+        if !std::path::Path::new(&chromium).exists() || !playwright.exists() {
+            println!(
+                "SKIPPED {test}: needs {chromium} (Debian package chromium) and {} (`cd .ci && \
+                 npm ci`); .ci/run installs both",
+                playwright.display()
+            );
+            return None;
+        }
+        let mut child = std::process::Command::new("node")
+            .arg(root.join("tests/viewer/watch.mjs"))
+            .arg(url)
+            .env("CHROMIUM", &chromium)
+            .stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .expect("node runs the browser driver");
+        let stdout = child.stdout.take().expect("stdout");
+        let stdin = child.stdin.take().expect("stdin");
+        // The driver's output is read on a thread; the system keeps running on the runtime.
+        let (tx, lines) = std::sync::mpsc::channel::<std::io::Result<String>>();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stdout).lines() {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Some(Self {
+            child,
+            stdin,
+            lines,
+        })
+    }
+
+    /// The page's data attributes once `done` holds for them (panics after the timeout).
+    fn until(
+        &mut self,
+        what: &str,
+        done: impl FnMut(&serde_json::Value) -> bool,
+    ) -> serde_json::Value {
+        let rx = &self.lines;
+        let mut lines = std::iter::from_fn(|| rx.recv_timeout(common::TIMEOUT).ok());
+        tokio::task::block_in_place(|| read_until(&mut lines, what, done))
+    }
+
+    /// The page's data attributes for the next `n` reports (every 300 ms), each checked.
+    fn holds(&mut self, what: &str, n: usize, mut check: impl FnMut(&serde_json::Value) -> bool) {
+        let mut seen = 0;
+        self.until(what, |d| {
+            assert!(check(d), "{what}: {d}");
+            seen += 1;
+            seen >= n
+        });
+    }
+
+    /// Sends a command; waits for the driver's line naming it done (`reply` key).
+    fn command(&mut self, command: &str, reply: &str) {
+        writeln!(self.stdin, "{command}").expect("driver stdin");
+        let rx = &self.lines;
+        tokio::task::block_in_place(|| {
+            while let Ok(line) = rx.recv_timeout(common::TIMEOUT) {
+                if line.expect("line").contains(&format!("\"{reply}\"")) {
+                    return;
+                }
+            }
+            panic!("the driver never did {command}");
+        });
+    }
+
+    /// Quits the driver; panics unless it exits cleanly within 30 s.
+    fn quit(mut self) {
+        writeln!(self.stdin, "quit").expect("driver stdin");
+        let status = tokio::task::block_in_place(|| {
+            let deadline = std::time::Instant::now() + Duration::from_secs(30);
+            loop {
+                if let Some(s) = self.child.try_wait().expect("wait") {
+                    return Some(s);
+                }
+                if std::time::Instant::now() > deadline {
+                    self.child.kill().expect("kill the driver");
+                    return None;
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        });
+        assert!(
+            status.is_some_and(|s| s.success()),
+            "the driver exits cleanly"
+        );
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn the_viewer_shows_the_map_and_follows_it_live() {
-    let chromium = std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let driver = root.join("tests/viewer/watch.mjs");
-    let playwright = root.join(".ci/node_modules/playwright-core");
-    if !std::path::Path::new(&chromium).exists() || !playwright.exists() {
-        println!(
-            "SKIPPED the_viewer_shows_the_map_and_follows_it_live: needs {chromium} (Debian \
-             package chromium) and {} (`cd .ci && npm ci`); .ci/run installs both",
-            playwright.display()
-        );
-        return;
-    }
+    let test = "the_viewer_shows_the_map_and_follows_it_live";
     let sys = start(2_500).await;
     let kfs = flights(8);
     let (first, second): (Vec<_>, Vec<_>) =
@@ -416,44 +512,48 @@ async fn the_viewer_shows_the_map_and_follows_it_live() {
     let faces1 = m1["faces"].as_u64().expect("faces");
 
     let url = format!("http://{}/maps/field/view?lod=full", sys.http_addr);
-    let mut child = std::process::Command::new("node")
-        .arg(&driver)
-        .arg(&url)
-        .env("CHROMIUM", &chromium)
-        .stdin(std::process::Stdio::piped())
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .expect("node runs the browser driver");
-    let stdout = child.stdout.take().expect("stdout");
-    let mut stdin = child.stdin.take().expect("stdin");
-    // The driver's output is read on a thread; the system keeps running on the runtime.
-    let (tx, rx) = std::sync::mpsc::channel::<std::io::Result<String>>();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(stdout).lines() {
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
-    let mut lines = std::iter::from_fn(move || rx.recv_timeout(common::TIMEOUT).ok());
-    let d = tokio::task::block_in_place(|| {
-        read_until(&mut lines, "the first flight on screen", |d| {
-            num(d, "sceneFaces") == faces1 && num(d, "mapFaces") == faces1 && num(d, "frames") == 8
-        })
+    let Some(mut browser) = Browser::open(test, &url) else {
+        within("stop", sys.stop()).await;
+        return;
+    };
+    let d = browser.until("the first flight on screen", |d| {
+        num(d, "sceneFaces") == faces1 && num(d, "mapFaces") == faces1 && num(d, "frames") == 8
     });
     assert!(num(&d, "cameras") >= 2, "a trajectory and a frustum: {d}");
     assert_eq!(d["link"], "live", "updates come by server-sent events: {d}");
     assert!(num(&d, "tilesShown") >= 2, "the map is shown by tiles: {d}");
+    assert_eq!(d["colorPressed"], "rgb", "{d}");
+    assert_eq!(d["legend"], "", "no legend for the image colours: {d}");
+    // A scale bar of 1, 2 or 5 x 10^k metres, and a north arrow's angle.
+    let scale: f64 = d["scaleBarM"]
+        .as_str()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0);
+    let mantissa = scale / 10f64.powf(scale.log10().floor());
+    assert!(
+        scale > 0.0 && [1.0, 2.0, 5.0].iter().any(|m| (mantissa - m).abs() < 1e-9),
+        "{d}"
+    );
+    let north: f64 = d["northDeg"]
+        .as_str()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(f64::NAN);
+    assert!(north.abs() <= 180.0, "{d}");
 
-    // The second drone arrives: the page follows without a reload.
+    // Paused, the page keeps showing the first flight while the second arrives.
+    browser.command("click #pause", "clicked");
+    browser.until("paused", |d| d["paused"] == "true");
     send_all(&sys, &second).await;
     let m2 = wait_for_map(sys.http_addr, "field", 16).await;
     let faces2 = m2["faces"].as_u64().expect("faces");
     assert!(faces2 > faces1);
-    let d = tokio::task::block_in_place(|| {
-        read_until(&mut lines, "the second flight on screen", |d| {
-            num(d, "sceneFaces") == faces2 && num(d, "frames") == 16 && num(d, "drones") == 2
-        })
+    browser.holds("held while paused (3 s)", 10, |d| {
+        num(d, "mapKeyframes") == 8
+    });
+    // Resumed: the page follows without a reload.
+    browser.command("click #pause", "clicked");
+    let d = browser.until("the second flight on screen", |d| {
+        num(d, "sceneFaces") == faces2 && num(d, "frames") == 16 && num(d, "drones") == 2
     });
     assert_eq!(num(&d, "mapKeyframes"), 16);
     assert_eq!(
@@ -465,56 +565,39 @@ async fn the_viewer_shows_the_map_and_follows_it_live() {
         .map(std::path::PathBuf::from)
         .unwrap_or_else(std::env::temp_dir)
         .join("viewer.png");
-    writeln!(stdin, "screenshot {}", shot.display()).expect("driver stdin");
-    tokio::task::block_in_place(|| {
-        for line in lines.by_ref() {
-            if line.expect("line").contains("\"screenshot\"") {
-                break;
-            }
-        }
-    });
+    browser.command(&format!("screenshot {}", shot.display()), "screenshot");
     // The class colouring: every vertex on screen takes its class colour from the tiles'
     // `_FEATURE_ID_0` (the default workers run the segmenter, so every tile has classes).
-    writeln!(stdin, "click button[data-color=semantic]").expect("driver stdin");
-    let d = tokio::task::block_in_place(|| {
-        read_until(&mut lines, "the map in class colours", |d| {
-            d["color"] == "semantic"
-                && num(d, "sceneVertices") > 0
-                && num(d, "sceneClassedVertices") == num(d, "sceneVertices")
-        })
+    browser.command("click button[data-color=semantic]", "clicked");
+    let d = browser.until("the map in class colours", |d| {
+        d["color"] == "semantic"
+            && num(d, "sceneVertices") > 0
+            && num(d, "sceneClassedVertices") == num(d, "sceneVertices")
     });
+    assert_eq!(d["legend"], "classes", "{d}");
+    assert_eq!(
+        num(&d, "legendEntries"),
+        5,
+        "unknown and the four classes: {d}"
+    );
     assert_eq!(
         num(&d, "sceneFaces"),
         faces2,
         "the same map, recoloured: {d}"
     );
     let semantic_shot = shot.with_file_name("viewer-semantic.png");
-    writeln!(stdin, "screenshot {}", semantic_shot.display()).expect("driver stdin");
-    tokio::task::block_in_place(|| {
-        for line in lines.by_ref() {
-            if line.expect("line").contains("\"screenshot\"") {
-                break;
-            }
-        }
-    });
-    writeln!(stdin, "quit").expect("driver stdin");
-    let status = tokio::task::block_in_place(|| {
-        let deadline = std::time::Instant::now() + Duration::from_secs(30);
-        loop {
-            if let Some(s) = child.try_wait().expect("wait") {
-                return Some(s);
-            }
-            if std::time::Instant::now() > deadline {
-                child.kill().expect("kill the driver");
-                return None;
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    });
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "the driver exits cleanly"
+    browser.command(
+        &format!("screenshot {}", semantic_shot.display()),
+        "screenshot",
     );
+    // A colouring asked for in the address is the button shown pressed.
+    browser.command(&format!("goto {url}&color=elevation"), "went");
+    let d = browser.until("the elevation colouring from the URL", |d| {
+        d["color"] == "elevation" && num(d, "sceneFaces") == faces2
+    });
+    assert_eq!(d["colorPressed"], "elevation", "{d}");
+    assert_eq!(d["legend"], "elevation", "the ramp with its heights: {d}");
+    browser.quit();
     assert!(std::fs::metadata(&shot).expect("screenshot").len() > 10_000);
     assert!(std::fs::metadata(&semantic_shot).expect("screenshot").len() > 10_000);
     println!(
@@ -522,6 +605,74 @@ async fn the_viewer_shows_the_map_and_follows_it_live() {
         shot.display(),
         semantic_shot.display()
     );
+    within("stop", sys.stop()).await;
+}
+
+/// A map server with tokens, in the browser: without a token the map list says
+/// "unauthorized: ... #access_token=..." with a box, and a token pasted there opens it; the
+/// viewer with a token that does not grant its map says "forbidden" (not "reconnecting"),
+/// and with one that does it goes live.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_pages_ask_for_a_token_and_take_one() {
+    let test = "the_pages_ask_for_a_token_and_take_one";
+    let (ops, north) = (
+        "ops-token-0123456789abcdef0123456",
+        "north-token-0123456789abcdef01234",
+    );
+    let sys = within(
+        "start",
+        System::start(SystemConfig {
+            workers: 1,
+            http_tokens: Some(
+                terrainmesh_merger::auth::HttpTokens::parse(&format!(
+                    "ops {ops} *\nground-1 {north} north\n"
+                ))
+                .expect("tokens"),
+            ),
+            ..Default::default()
+        }),
+    )
+    .await
+    .expect("system");
+    wait_for_workers(&sys, 1).await;
+    send_all(&sys, &flights(2)[..2]).await;
+    common::wait_for_map_as(
+        sys.http_addr,
+        "field",
+        2,
+        &format!("Authorization: Bearer {ops}\r\n"),
+    )
+    .await;
+
+    let Some(mut browser) = Browser::open(test, &format!("http://{}/", sys.http_addr)) else {
+        within("stop", sys.stop()).await;
+        return;
+    };
+    let d = browser.until("the list asks for a token", |d| d["auth"] == "unauthorized");
+    let message = d["authMessage"].as_str().unwrap_or_default();
+    assert!(
+        message.starts_with("unauthorized") && message.contains("#access_token="),
+        "{d}"
+    );
+    browser.command(&format!("fill #auth-token {ops}"), "filled");
+    browser.command("click #auth button", "clicked");
+    let d = browser.until("the list with the pasted token", |d| num(d, "maps") == 1);
+    assert!(
+        d.get("auth").is_none(),
+        "the box is gone after the reload: {d}"
+    );
+
+    let view = format!("http://{}/maps/field/view", sys.http_addr);
+    browser.command(&format!("goto {view}#access_token={north}"), "went");
+    let d = browser.until("a token without this map", |d| d["link"] == "forbidden");
+    assert_eq!(d["auth"], "forbidden", "{d}");
+    // Another query string: a new document (a changed fragment alone would not reload).
+    browser.command(&format!("goto {view}?lod=full#access_token={ops}"), "went");
+    let d = browser.until("the map with its token", |d| {
+        d["link"] == "live" && num(d, "mapKeyframes") == 2
+    });
+    assert!(d.get("auth").is_none(), "{d}");
+    browser.quit();
     within("stop", sys.stop()).await;
 }
 

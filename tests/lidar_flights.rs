@@ -250,7 +250,6 @@ fn demo_las_places_the_map_where_the_lidar_is() {
     else {
         return;
     };
-    use std::io::BufRead;
     use std::time::Duration;
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let venv = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("exports-venv");
@@ -260,27 +259,14 @@ fn demo_las_places_the_map_where_the_lidar_is() {
         std::thread::spawn(move || common::run(cmd, Duration::from_secs(900)))
     };
     let laz = dir.join("autzen_trim.laz");
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_terrainmesh"))
-        .args(["demo", "--las"])
-        .arg(&laz)
-        .args(["--frames", "12", "--rate", "20"])
-        .args(["--http", "127.0.0.1:0", "--listen", "tcp/127.0.0.1:0"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("terrainmesh demo");
-    let stdout = child.stdout.take().expect("stdout");
-    let (tx, rx) = std::sync::mpsc::channel::<String>();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(stdout)
-            .lines()
-            .map_while(Result::ok)
-        {
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
+    let (mut child, rx) = common::spawn_with_lines(
+        std::process::Command::new(env!("CARGO_BIN_EXE_terrainmesh"))
+            .args(["demo", "--las"])
+            .arg(&laz)
+            .args(["--frames", "12", "--rate", "20"])
+            .args(["--http", "127.0.0.1:0", "--listen", "tcp/127.0.0.1:0"])
+            .stderr(std::process::Stdio::null()),
+    );
     let mut said = Vec::new();
     let addr = loop {
         let line = rx

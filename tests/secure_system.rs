@@ -114,10 +114,37 @@ async fn accepted(d: &Drone, k: &Keyframe) -> u64 {
     }
 }
 
+/// A drone of the fleet sent a keyframe its credentials do not grant: no reply, and the
+/// drone tells that from an outage (ingest's token is visible to it) and says which id and
+/// map; retried, it stops at the second refusal.
 async fn refused(d: &Drone, k: &Keyframe, what: &str) {
     match within("send", d.send(k)).await {
-        Err(terrainmesh_drone::DroneError::NoReply(_)) => {}
-        other => panic!("{what}: expected no reply (denied at the router), got {other:?}"),
+        Err(e @ terrainmesh_drone::DroneError::Refused { .. }) => {
+            let text = e.to_string();
+            assert!(text.contains("refused by access control"), "{what}: {text}");
+            assert!(
+                text.contains(&format!("`{}`", d.drone_id))
+                    && text.contains(&format!("`{}`", d.map_id)),
+                "{what}: {text}"
+            );
+        }
+        other => panic!("{what}: expected a refusal (denied at the router), got {other:?}"),
+    }
+    let policy = terrainmesh_drone::RetryPolicy {
+        initial_backoff: Duration::from_millis(10),
+        ..Default::default()
+    };
+    match within("send", d.send_with_retry(k, &policy)).await {
+        terrainmesh_drone::Delivery::Refused { attempts: 2, .. } => {}
+        other => panic!("{what}: expected a final refusal on the second attempt, got {other:?}"),
+    }
+}
+
+/// Credentials that may not even read ingest's token (a worker's) hear no ingest.
+async fn unheard(d: &Drone, k: &Keyframe, what: &str) {
+    match within("send", d.send(k)).await {
+        Err(terrainmesh_drone::DroneError::NoIngest(_)) => {}
+        other => panic!("{what}: expected no reply and no ingest in sight, got {other:?}"),
     }
 }
 
@@ -289,7 +316,7 @@ async fn secured_system_maps_its_fleet_and_refuses_everyone_else(mutual_tls: boo
     .await;
     let worker = session(&g, "worker").await;
     let as_worker = keyframes(1, "north", "drone-a", 20).remove(0);
-    refused(
+    unheard(
         &intruder(worker.clone(), "north", "drone-a"),
         &as_worker,
         "the worker as a drone",
@@ -508,4 +535,177 @@ async fn regenerating_keeps_the_authority_and_every_secret() {
     );
     assert!(!read("users.txt").contains("drone-b:"));
     within("close", router.close()).await.expect("close");
+}
+
+/// A `terrainmesh` process, killed when dropped (a failing test leaves nothing running).
+struct Running(std::process::Child);
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        if let Err(e) = self.0.kill() {
+            eprintln!("killing terrainmesh run: {e}");
+        }
+        if let Err(e) = self.0.wait() {
+            eprintln!("waiting for terrainmesh run: {e}");
+        }
+    }
+}
+
+/// `terrainmesh ARGS` as a separate process: (success, stdout, stderr).
+async fn cli(args: Vec<String>) -> (bool, String, String) {
+    let out = within(
+        &format!("terrainmesh {}", args.join(" ")),
+        tokio::task::spawn_blocking(move || {
+            std::process::Command::new(env!("CARGO_BIN_EXE_terrainmesh"))
+                .args(&args)
+                .output()
+                .expect("run terrainmesh")
+        }),
+    )
+    .await
+    .expect("join");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// The README's recipe with the real binary, each step a separate process: `deploy acl`
+/// on `deploy/fleet.toml` as shipped (its files name the password dictionary at
+/// `installed_at`, /etc/terrainmesh/secrets, and the router as `tls/router:7447`, the
+/// containers' names), then `run --secure DIR` from where the folder is. A drone's file
+/// alone says its router's name does not resolve here and what to pass; with `--connect`
+/// it delivers; a drone outside its maps hears that access control refused it, and stops.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_readme_security_recipe_runs_from_where_the_folder_is() {
+    let dir = temp_dir("secure-recipe");
+    let secrets = dir.join("secrets");
+    let s = |p: &std::path::Path| p.to_str().expect("utf-8 path").to_owned();
+    let fleet = concat!(env!("CARGO_MANIFEST_DIR"), "/deploy/fleet.toml");
+    let (ok, out, err) = cli(["deploy", "acl", "--fleet", fleet, "--out", &s(&secrets)]
+        .map(String::from)
+        .to_vec())
+    .await;
+    assert!(ok, "deploy acl: {out}{err}");
+    let router = std::fs::read_to_string(secrets.join("router.json5")).expect("router.json5");
+    assert!(
+        router.contains("/etc/terrainmesh/secrets/users.txt"),
+        "the fleet's installed_at is what the file names: {router}"
+    );
+    let (ok, out, err) = cli([
+        "dataset",
+        "render",
+        "--scene",
+        "procedural",
+        "--scene-size-m",
+        "120",
+        "--cell-m",
+        "0.5",
+        "--seed",
+        "5",
+        "--out",
+        &s(&dir.join("seq")),
+        "--frames",
+        "2",
+        "--points",
+        "200",
+    ]
+    .map(String::from)
+    .to_vec())
+    .await;
+    assert!(ok, "render: {out}{err}");
+
+    let port = terrainmesh_runtime::free_loopback_port().expect("port");
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_terrainmesh"))
+        .args([
+            "run",
+            "--secure",
+            &s(&secrets),
+            "--listen",
+            &endpoint,
+            "--http",
+            "127.0.0.1:0",
+            "--workers",
+            "1",
+            "--method",
+            "init",
+            "--segmenter",
+            "none",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("start terrainmesh run");
+    let stdout = child.stdout.take().expect("stdout");
+    let stderr = child.stderr.take().expect("stderr");
+    let running = Running(child);
+    // The first stdout line says it runs; the log (stderr) is kept for the failure message.
+    let log = std::thread::spawn(move || std::io::read_to_string(stderr).unwrap_or_default());
+    let first = within(
+        "terrainmesh run starts",
+        tokio::task::spawn_blocking(move || {
+            use std::io::BufRead;
+            let mut line = String::new();
+            std::io::BufReader::new(stdout)
+                .read_line(&mut line)
+                .map(|_| line)
+        }),
+    )
+    .await
+    .expect("join")
+    .expect("read stdout");
+    if !first.starts_with("terrainmesh running") {
+        drop(running);
+        panic!(
+            "run --secure did not start: {first}\n{}",
+            log.join().unwrap_or_default()
+        );
+    }
+
+    let replay = |drone: &str, map: &str, connect: Option<&str>| {
+        let mut args = vec![
+            "replay".to_owned(),
+            s(&dir.join("seq")),
+            "--map".into(),
+            map.into(),
+            "--drone".into(),
+            drone.into(),
+            "--rate".into(),
+            "0".into(),
+            "--points".into(),
+            "200".into(),
+            "--zenoh-config".into(),
+            s(&secrets.join(format!("{drone}.json5"))),
+        ];
+        if let Some(c) = connect {
+            args.extend(["--connect".to_owned(), c.to_owned()]);
+        }
+        cli(args)
+    };
+    // The drone's file as written: `router` is a container's name.
+    let (ok, out, err) = replay("drone-1", "deploy", None).await;
+    assert!(!ok, "{out}{err}");
+    assert!(
+        err.contains("tls/router:7447") && err.contains("--connect tls/127.0.0.1:7447"),
+        "names the endpoint and the fix: {err}"
+    );
+    // As the README says from the host: delivered.
+    let (ok, out, err) = replay("drone-1", "deploy", Some(&endpoint)).await;
+    assert!(ok, "{out}{err}");
+    assert!(
+        out.contains("2 keyframes accepted, 0 rejected, 0 not delivered"),
+        "{out}"
+    );
+    // drone-2 may only map `deploy`: refused, said so, and the replay stops.
+    let (ok, out, err) = replay("drone-2", "elsewhere", Some(&endpoint)).await;
+    assert!(!ok, "{out}{err}");
+    assert!(
+        err.contains("refused by access control") && err.contains("`elsewhere`"),
+        "{out}{err}"
+    );
+    assert!(!err.contains("no ingest reachable"), "{err}");
+    drop(running);
+    let _removed = std::fs::remove_dir_all(&dir);
 }

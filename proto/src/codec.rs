@@ -55,6 +55,7 @@ pub fn code_label(code: ErrorCode) -> &'static str {
         ErrorCode::BadGeodeticOrigin => "bad_geodetic_origin",
         ErrorCode::TooLarge => "too_large",
         ErrorCode::RateLimited => "rate_limited",
+        ErrorCode::MapDeleted => "map_deleted",
     }
 }
 
@@ -797,6 +798,24 @@ pub struct MapProgress {
     pub durable_seq: u64,
     /// Random id of the map's stored state (part of every ETag).
     pub incarnation: u64,
+    /// The map was deleted (its other fields are zero).
+    pub deleted: bool,
+}
+
+impl MapProgress {
+    /// What the merger says of a deleted map.
+    pub fn deleted(map_id: &str) -> Self {
+        Self {
+            map_id: map_id.to_owned(),
+            version: 0,
+            keyframes: 0,
+            vertices: 0,
+            faces: 0,
+            durable_seq: 0,
+            incarnation: 0,
+            deleted: true,
+        }
+    }
 }
 
 /// One map's share of ingest's queues (the `MapQueue` message).
@@ -885,6 +904,7 @@ pub fn encode_map_update(p: &MapProgress) -> Vec<u8> {
         faces: p.faces,
         durable_seq: p.durable_seq,
         incarnation: p.incarnation,
+        deleted: p.deleted,
     }
     .encode_to_vec()
 }
@@ -906,6 +926,7 @@ pub fn decode_map_update(bytes: &[u8]) -> Result<MapProgress, WireError> {
         faces: m.faces,
         durable_seq: m.durable_seq,
         incarnation: m.incarnation,
+        deleted: m.deleted,
     })
 }
 
@@ -973,10 +994,16 @@ mod tests {
             faces: 4,
             durable_seq: 5,
             incarnation: 0xdead_beef,
+            deleted: false,
         };
         assert_eq!(
             decode_map_update(&encode_map_update(&p)).expect("decode"),
             p
+        );
+        let gone = MapProgress::deleted("m");
+        assert_eq!(
+            decode_map_update(&encode_map_update(&gone)).expect("decode"),
+            gone
         );
         assert_eq!(
             decode_repair_request(&encode_repair_request("m", &[4, 9])).expect("decode"),

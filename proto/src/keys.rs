@@ -16,6 +16,12 @@ pub fn keyframe(map_id: &str, drone_id: &str) -> String {
 /// Ingest's queryable for every keyframe key (payloads as [`keyframe`]).
 pub const KEYFRAMES_ALL: &str = "terrainmesh/v1/keyframes/*/*";
 
+/// Liveliness token ingest holds while its keyframe queryable is declared (no payload).
+/// Drones may read it: a keyframe query that gets no answer while this token is visible
+/// was refused by the router's access control (or ingest is stalled), not lost to an
+/// outage.
+pub const INGEST_ALIVE: &str = "terrainmesh/v1/alive/ingest";
+
 /// Liveliness token a reconstruction worker holds while it is alive (no payload).
 pub fn worker_token(worker_id: &str) -> String {
     format!("{ROOT}/workers/{worker_id}")

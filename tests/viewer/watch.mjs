@@ -1,6 +1,7 @@
 // Drives Debian's chromium (headless, WebGL on SwiftShader) through playwright-core for
 // tests/ground_station.rs: opens the viewer URL, prints the page's data attributes as one
-// JSON line every 300 ms, and on stdin takes `click SELECTOR`, `screenshot PATH` and `quit`.
+// JSON line every 300 ms, and on stdin takes `click SELECTOR`, `fill SELECTOR TEXT`,
+// `goto URL`, `screenshot PATH` and `quit`.
 //
 //   node tests/viewer/watch.mjs URL
 import { createRequire } from 'node:module';
@@ -38,13 +39,20 @@ const timer = setInterval(async () => {
 }, 300);
 const rl = readline.createInterface({ input: process.stdin });
 for await (const line of rl) {
-  const [cmd, arg] = line.trim().split(/\s+/, 2);
-  if (cmd === 'screenshot') {
+  const [cmd, arg, ...rest] = line.trim().split(/\s+/);
+  if (cmd === 'goto') {
+    await page.goto(arg);
+    console.log(JSON.stringify({ went: arg }));
+  } else if (cmd === 'fill') {
+    await page.fill(arg, rest.join(' '));
+    console.log(JSON.stringify({ filled: arg }));
+  } else if (cmd === 'screenshot') {
     await page.screenshot({ path: arg });
     console.log(JSON.stringify({ screenshot: arg }));
   } else if (cmd === 'click') {
-    await page.click(arg);
-    console.log(JSON.stringify({ clicked: arg }));
+    const selector = [arg, ...rest].join(' ');
+    await page.click(selector);
+    console.log(JSON.stringify({ clicked: selector }));
   } else if (cmd === 'quit') {
     break;
   }

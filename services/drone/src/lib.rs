@@ -4,8 +4,10 @@
 //! The protocol (the README's "Plug in a drone"): a zenoh **query** (`get`) on
 //! `terrainmesh/v1/keyframes/{map}/{drone}` whose payload is one protobuf `Keyframe`; ingest
 //! answers every query it receives with exactly one reply, a `KeyframeReply` (a rejection is
-//! a normal reply with an `ErrorCode`). No reply within the timeout means no ingest reached
-//! the key (not running, not routed): the keyframe was not taken. ACCEPTED means it is
+//! a normal reply with an `ErrorCode`). No reply within the timeout means no ingest got the
+//! query: the keyframe was not taken; the client then says why (no router, no ingest, or,
+//! with ingest's liveliness token in sight, a refusal by the router's access control).
+//! ACCEPTED means it is
 //! journaled and queued for a worker; it will be in the map even if services crash. A retry
 //! with the same ids and bytes is recognised as such and answered with the same `map_seq`,
 //! so OVERLOADED, INTERNAL and timeouts are safe to retry.
@@ -32,9 +34,27 @@ use terrainmesh_proto::{ErrorCode, keys};
 pub enum DroneError {
     #[error("zenoh: {0}")]
     Zenoh(String),
-    /// Nobody answered: no ingest is running or routed for this key (nothing was taken).
-    #[error("no answer from ingest within {0:?}")]
-    NoReply(Duration),
+    /// No answer, and this session has no router: the endpoint is unreachable, or the
+    /// router refused the connection (nothing was taken).
+    #[error(
+        "no answer within {0:?}: not connected to any zenoh router (check the endpoint, TLS and credentials)"
+    )]
+    NoRouter(Duration),
+    /// No answer, and ingest's liveliness token is not visible: no ingest is running or
+    /// connected to this router (nothing was taken; retrying is safe).
+    #[error("no answer within {0:?}: no ingest reachable (the router is connected, ingest is not)")]
+    NoIngest(Duration),
+    /// No answer although ingest is up (its liveliness token is visible): the router's
+    /// access control dropped the query, because this drone's credentials do not grant its
+    /// id or this map; or ingest is stalled (nothing was taken).
+    #[error(
+        "no answer within {timeout:?} although ingest is up: refused by access control (this drone's id `{drone_id}` or map `{map_id}` is not allowed for its credentials), or ingest is stalled"
+    )]
+    Refused {
+        timeout: Duration,
+        map_id: String,
+        drone_id: String,
+    },
     /// Ingest answered with a query error instead of a reply.
     #[error("ingest error: {0}")]
     Ingest(String),
@@ -105,6 +125,11 @@ pub enum Delivery {
     Rejected(WireError),
     /// Still failing when the policy ran out: the last error.
     GaveUp { attempts: u32, last_error: String },
+    /// Refused by the router's access control on two attempts in a row
+    /// ([`DroneError::Refused`]): retrying cannot help; the fleet's files must grant this
+    /// drone its id and map. (One refusal is retried: a new ingest may just have replaced
+    /// one that died holding the query.)
+    Refused { attempts: u32, reason: String },
 }
 
 /// Whether a rejection is worth retrying.
@@ -114,6 +139,9 @@ pub fn retryable(code: ErrorCode) -> bool {
         ErrorCode::Overloaded | ErrorCode::Internal | ErrorCode::RateLimited
     )
 }
+
+/// How long a drone waits for ingest's liveliness token after a query got no reply.
+const LIVELINESS_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// A drone's connection to terrainmesh.
 #[derive(Debug, Clone)]
@@ -143,14 +171,46 @@ impl Drone {
             .timeout(self.timeout)
             .await
             .map_err(|e| DroneError::Zenoh(e.to_string()))?;
-        let reply = replies
-            .recv_async()
-            .await
-            .map_err(|_| DroneError::NoReply(self.timeout))?;
+        let reply = match replies.recv_async().await {
+            Ok(reply) => reply,
+            Err(_) => return Err(self.why_no_reply().await),
+        };
         let sample = reply.result().map_err(|e| {
             DroneError::Ingest(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned())
         })?;
         codec::decode_keyframe_reply(&sample.payload().to_bytes()).map_err(DroneError::BadReply)
+    }
+
+    /// Why a query got no reply: no router, no ingest, or (ingest's liveliness token is
+    /// visible) a refusal. A fleet whose files predate ingest's token cannot read it and
+    /// hears `NoIngest`.
+    async fn why_no_reply(&self) -> DroneError {
+        let timeout = self.timeout;
+        if self.session.info().routers_zid().await.next().is_none() {
+            return DroneError::NoRouter(timeout);
+        }
+        let ingest_up = match self
+            .session
+            .liveliness()
+            .get(keys::INGEST_ALIVE)
+            .timeout(LIVELINESS_TIMEOUT)
+            .await
+        {
+            Ok(replies) => matches!(replies.recv_async().await, Ok(r) if r.result().is_ok()),
+            Err(e) => {
+                tracing::debug!("asking for ingest's liveliness token: {e}");
+                false
+            }
+        };
+        if ingest_up {
+            DroneError::Refused {
+                timeout,
+                map_id: self.map_id.clone(),
+                drone_id: self.drone_id.clone(),
+            }
+        } else {
+            DroneError::NoIngest(timeout)
+        }
     }
 
     /// Sends one keyframe.
@@ -167,14 +227,22 @@ impl Drone {
         );
         let mut backoff = policy.initial_backoff;
         let mut attempts = 0;
+        let mut refusals = 0;
         loop {
             attempts += 1;
-            let last_error = match self.send_bytes(payload.clone()).await {
+            let (last_error, refused) = match self.send_bytes(payload.clone()).await {
                 Ok(Ok(map_seq)) => return Delivery::Accepted { map_seq, attempts },
                 Ok(Err(e)) if !retryable(e.code) => return Delivery::Rejected(e),
-                Ok(Err(e)) => e.to_string(),
-                Err(e) => e.to_string(),
+                Ok(Err(e)) => (e.to_string(), false),
+                Err(e) => (e.to_string(), matches!(e, DroneError::Refused { .. })),
             };
+            refusals = if refused { refusals + 1 } else { 0 };
+            if refusals >= 2 {
+                return Delivery::Refused {
+                    attempts,
+                    reason: last_error,
+                };
+            }
             if attempts >= policy.max_attempts || start.elapsed() >= policy.deadline {
                 return Delivery::GaveUp {
                     attempts,
@@ -210,13 +278,15 @@ mod tests {
             ErrorCode::BadGeodeticOrigin,
             ErrorCode::TooLarge,
             ErrorCode::ReconstructionFailed,
+            ErrorCode::MapDeleted,
         ] {
             assert!(!retryable(code), "{code:?}");
         }
     }
 
-    /// With a router but no ingest, a keyframe gets no reply: `NoReply`, and the retry
-    /// policy gives up after its attempts (nothing was taken, so nothing is lost).
+    /// With a router but no ingest, a keyframe gets no reply: `NoIngest`, and the retry
+    /// policy gives up after its attempts (nothing was taken, so nothing is lost); with
+    /// ingest's token visible and still no reply, `Refused`; without the router, `NoRouter`.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn no_ingest_means_no_reply_and_a_retried_give_up() {
         let port = std::net::TcpListener::bind("127.0.0.1:0")
@@ -264,7 +334,7 @@ mod tests {
         let r = tokio::time::timeout(within, drone.send(&kf))
             .await
             .expect("in time");
-        assert!(matches!(r, Err(DroneError::NoReply(_))), "{r:?}");
+        assert!(matches!(r, Err(DroneError::NoIngest(_))), "{r:?}");
         let policy = RetryPolicy {
             max_attempts: 3,
             initial_backoff: Duration::from_millis(10),
@@ -279,15 +349,74 @@ mod tests {
                 last_error,
             } => {
                 assert_eq!(attempts, 3);
-                assert!(last_error.contains("no answer"), "{last_error}");
+                assert!(last_error.contains("no ingest reachable"), "{last_error}");
             }
             other => panic!("{other:?}"),
         }
-        tokio::time::timeout(within, session.close())
+        // Ingest's token without an answer (what a router's access control refusing the
+        // query looks like from the drone): a refusal, final on the second attempt.
+        let ingest = tokio::time::timeout(within, connect(&endpoint))
+            .await
+            .expect("connect in time")
+            .expect("session");
+        let token = tokio::time::timeout(
+            within,
+            ingest.liveliness().declare_token(keys::INGEST_ALIVE),
+        )
+        .await
+        .expect("in time")
+        .expect("token");
+        let r = tokio::time::timeout(within, drone.send(&kf))
+            .await
+            .expect("in time");
+        match r {
+            Err(e @ DroneError::Refused { .. }) => {
+                let text = e.to_string();
+                assert!(text.contains("refused by access control"), "{text}");
+                assert!(text.contains("`d`") && text.contains("`m`"), "{text}");
+            }
+            other => panic!("{other:?}"),
+        }
+        let policy = RetryPolicy {
+            max_attempts: 10,
+            initial_backoff: Duration::from_millis(10),
+            ..Default::default()
+        };
+        match tokio::time::timeout(within, drone.send_with_retry(&kf, &policy))
+            .await
+            .expect("in time")
+        {
+            Delivery::Refused { attempts, reason } => {
+                assert_eq!(attempts, 2);
+                assert!(reason.contains("refused by access control"), "{reason}");
+            }
+            other => panic!("{other:?}"),
+        }
+        tokio::time::timeout(within, token.undeclare())
+            .await
+            .expect("in time")
+            .expect("undeclare");
+        tokio::time::timeout(within, ingest.close())
             .await
             .expect("in time")
             .expect("close");
         tokio::time::timeout(within, router.close())
+            .await
+            .expect("in time")
+            .expect("close");
+        // The router gone: the session notices the closed link, then `NoRouter`.
+        tokio::time::timeout(within, async {
+            while session.info().routers_zid().await.next().is_some() {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        })
+        .await
+        .expect("the session sees its router leave");
+        let r = tokio::time::timeout(within, drone.send(&kf))
+            .await
+            .expect("in time");
+        assert!(matches!(r, Err(DroneError::NoRouter(_))), "{r:?}");
+        tokio::time::timeout(within, session.close())
             .await
             .expect("in time")
             .expect("close");

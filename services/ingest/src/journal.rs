@@ -6,7 +6,8 @@
 //! Tables: `jobs` (map, map_seq) -> encoded `ReconstructRequest`; `seen` (map, drone,
 //! drone_session, drone_seq) -> (map_seq, sha256 of the keyframe bytes), bounded to each
 //! map's retry window; `forgotten` (map, drone, drone_session) -> (highest drone_seq that
-//! left the window, its map_seq); `next_seq` map -> the next sequence number.
+//! left the window, its map_seq); `next_seq` map -> the next sequence number; `deleted` map
+//! -> () for maps the ground station deleted (their ids are retired).
 
 use crate::scheduler::{DedupKey, Evictions, MapCounter};
 use redb::{ReadableTable, TableDefinition};
@@ -27,6 +28,7 @@ const NEXT_SEQ: TableDefinition<&str, u64> = TableDefinition::new("next_seq");
 /// (map, drone, drone_session) -> (highest forgotten drone_seq, its map_seq).
 const FORGOTTEN: TableDefinition<(&str, &str, &str), (u64, u64)> =
     TableDefinition::new("forgotten");
+const DELETED: TableDefinition<&str, ()> = TableDefinition::new("deleted");
 
 /// What the journal holds at start.
 #[derive(Debug, Default)]
@@ -36,6 +38,8 @@ pub struct Loaded {
     pub jobs: Vec<ReconstructJob>,
     /// Stored jobs that did not decode (left in place, reported).
     pub unreadable: usize,
+    /// Maps that were deleted.
+    pub deleted: std::collections::BTreeSet<String>,
 }
 
 /// The journal (module docs). Blocking: call from `spawn_blocking`.
@@ -132,11 +136,46 @@ impl Journal {
         })
     }
 
+    /// Forgets everything of a deleted map (its keyframes, retry table and counter) and
+    /// records the deletion, in one transaction.
+    pub fn delete_map(&self, map: &str) -> Result<(), StoreError> {
+        let s = &*self.store;
+        s.write(|t| {
+            t.open_table(JOBS)
+                .map_err(|e| fail(s, e))?
+                .retain_in((map, 0)..=(map, u64::MAX), |_, _| false)
+                .map_err(|e| fail(s, e))?;
+            t.open_table(SEEN)
+                .map_err(|e| fail(s, e))?
+                .retain(|k, _| k.0 != map)
+                .map_err(|e| fail(s, e))?;
+            t.open_table(FORGOTTEN)
+                .map_err(|e| fail(s, e))?
+                .retain(|k, _| k.0 != map)
+                .map_err(|e| fail(s, e))?;
+            t.open_table(NEXT_SEQ)
+                .map_err(|e| fail(s, e))?
+                .remove(map)
+                .map_err(|e| fail(s, e))?;
+            t.open_table(DELETED)
+                .map_err(|e| fail(s, e))?
+                .insert(map, ())
+                .map_err(|e| fail(s, e))?;
+            Ok(())
+        })
+    }
+
     /// Everything the journal holds.
     pub fn load(&self) -> Result<Loaded, StoreError> {
         let s = &*self.store;
         s.read(|t| {
             let mut out = Loaded::default();
+            if let Ok(deleted) = t.open_table(DELETED) {
+                for e in deleted.iter().map_err(|e| fail(s, e))? {
+                    let (k, _) = e.map_err(|e| fail(s, e))?;
+                    out.deleted.insert(k.value().to_string());
+                }
+            }
             // A table that was never written does not exist yet: nothing to load.
             let Ok(next) = t.open_table(NEXT_SEQ) else {
                 return Ok(out);

@@ -297,6 +297,42 @@ impl Shared {
         (id, Ok(map_seq))
     }
 
+    /// The merger says `map` was deleted: forget it durably (the journal first), then in
+    /// the scheduler, which refuses its keyframes from then on. A journal write that fails
+    /// changes nothing; the merger says it again within a second.
+    async fn map_deleted(self: &Arc<Self>, map: &str) {
+        if self.lock().is_deleted(map) {
+            return;
+        }
+        // No keyframe is between its admission and `admit` meanwhile.
+        let _admitting = self.admitting.lock().await;
+        if let Some(j) = &self.journal {
+            let (j, m) = (j.clone(), map.to_owned());
+            let stored = tokio::task::spawn_blocking(move || j.delete_map(&m))
+                .await
+                .map_err(|e| e.to_string())
+                .and_then(|r| r.map_err(|e| e.to_string()));
+            if let Err(e) = stored {
+                self.config.metrics.storage_error("ingest_delete");
+                error!(
+                    map,
+                    "recording the map's deletion failed (retried when the merger says it again): {e}"
+                );
+                return;
+            }
+        }
+        let forgot = {
+            let mut s = self.lock();
+            let n = s.delete_map(map);
+            self.publish_depths(&s);
+            n
+        };
+        info!(
+            map,
+            forgot, "map deleted by the ground station: its keyframes are forgotten and refused"
+        );
+    }
+
     /// The merger's watermark for a map: forget what it has durably applied.
     fn acknowledged(self: &Arc<Self>, map_id: &str, durable_seq: u64) {
         let seqs = {
@@ -539,6 +575,7 @@ pub async fn run_with(
                 }
             );
             scheduler.restore(loaded.maps, loaded.jobs);
+            scheduler.restore_deleted(loaded.deleted);
             Some(journal)
         }
         None => None,
@@ -563,11 +600,21 @@ pub async fn run_with(
     let mut answering = tokio::task::JoinSet::new();
     if shared.lock().retained_len() > 0 {
         for p in merger_watermarks(&session, shared.config.merger_state_wait).await {
-            shared.acknowledged(&p.map_id, p.durable_seq);
+            if p.deleted {
+                shared.map_deleted(&p.map_id).await;
+            } else {
+                shared.acknowledged(&p.map_id, p.durable_seq);
+            }
         }
     }
     let queryable = session
         .declare_queryable(keys::KEYFRAMES_ALL)
+        .await
+        .map_err(z)?;
+    // Declared after the queryable, so a drone that sees it knows its query was routable.
+    let alive = session
+        .liveliness()
+        .declare_token(keys::INGEST_ALIVE)
         .await
         .map_err(z)?;
     let workers = session
@@ -660,6 +707,7 @@ pub async fn run_with(
             sample = updates.recv_async() => {
                 let Ok(sample) = sample else { break };
                 match codec::decode_map_update(&sample.payload().to_bytes()) {
+                    Ok(p) if p.deleted => shared.map_deleted(&p.map_id).await,
                     Ok(p) => shared.acknowledged(&p.map_id, p.durable_seq),
                     Err(e) => warn!("ignoring an undecodable map update on {}: {e}", sample.key_expr()),
                 }
@@ -699,6 +747,10 @@ pub async fn run_with(
                 });
             }
         }
+    }
+    // Drones asking from now on hear that no ingest is up, not that they were refused.
+    if let Err(e) = alive.undeclare().await {
+        warn!("undeclaring ingest's liveliness token: {e}");
     }
     // Keyframes being checked or journaled get their answer before ingest stops.
     while let Some(done) = answering.join_next().await {

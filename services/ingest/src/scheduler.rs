@@ -235,6 +235,8 @@ pub struct Scheduler {
     retained: BTreeMap<(String, u64), Retained>,
     queue: VecDeque<(String, u64)>,
     workers: BTreeMap<String, Worker>,
+    /// Maps the ground station deleted: their keyframes are refused.
+    deleted: std::collections::BTreeSet<String>,
 }
 
 /// How a keyframe's ids relate to what was accepted before.
@@ -267,8 +269,40 @@ impl Scheduler {
         }
     }
 
+    /// Whether `map_id` was deleted.
+    pub fn is_deleted(&self, map_id: &str) -> bool {
+        self.deleted.contains(map_id)
+    }
+
+    /// Maps deleted before (from the journal).
+    pub fn restore_deleted(&mut self, deleted: std::collections::BTreeSet<String>) {
+        self.deleted = deleted;
+    }
+
+    /// The map was deleted: forgets its keyframes (queued, at workers, awaiting the
+    /// merge), its retry table and counter, and refuses its keyframes from now on. Returns
+    /// how many keyframes it forgot. A worker's late answer for one of them finds nothing.
+    pub fn delete_map(&mut self, map_id: &str) -> usize {
+        self.deleted.insert(map_id.to_owned());
+        self.maps.remove(map_id);
+        self.queue.retain(|(m, _)| m != map_id);
+        let before = self.retained.len();
+        self.retained.retain(|(m, _), _| m != map_id);
+        before - self.retained.len()
+    }
+
     /// Decides whether a keyframe is new, a retry, a conflicting duplicate, or must wait.
     pub fn admission(&self, key: &DedupKey, digest: &[u8; 32]) -> Result<Admission, WireError> {
+        if self.deleted.contains(&key.map_id) {
+            return Err(WireError::new(
+                ErrorCode::MapDeleted,
+                format!(
+                    "map `{}` was deleted by the ground station and its id is retired: send \
+                     to another map",
+                    key.map_id
+                ),
+            ));
+        }
         let counter = self.maps.get(&key.map_id);
         if let Some((seq, d)) = counter.and_then(|c| c.seen.get(key)) {
             if d == digest {

@@ -1,8 +1,9 @@
 //! Who may read the merger's HTTP API: optional bearer tokens (RFC 6750), each granting
 //! every map or a list of maps, and the request guards every answer passes first.
 //!
-//! Tokens come from a file of `ID TOKEN MAPS` lines (`MAPS`: `*` or a comma list; `#`
-//! comments), the format `terrainmesh deploy acl` writes. With tokens, `/maps` lists only
+//! Tokens come from a file of `ID TOKEN MAPS [admin]` lines (`MAPS`: `*` or a comma list;
+//! `admin`: the holder may also delete its maps; `#` comments), the format `terrainmesh
+//! deploy acl` writes. With tokens, `/maps` lists only
 //! the maps a token grants, `/maps/{map}/**` of another map is 403, `/metrics` needs a
 //! token for every map, and a missing or unknown token is 401 with `WWW-Authenticate:
 //! Bearer`. The token travels in `Authorization: Bearer TOKEN`, or, for browsers' event
@@ -54,6 +55,8 @@ struct Entry {
     id: String,
     token: Vec<u8>,
     access: Access,
+    /// May delete the maps it grants (`DELETE /maps/{map}`).
+    admin: bool,
 }
 
 /// The merger's bearer tokens.
@@ -87,8 +90,15 @@ impl HttpTokens {
                 reason,
             };
             let w: Vec<&str> = line.split_whitespace().collect();
-            let [id, token, maps] = w[..] else {
-                return Err(bad("expected ID TOKEN MAPS".into()));
+            let (id, token, maps, admin) = match w[..] {
+                [id, token, maps] => (id, token, maps, false),
+                [id, token, maps, "admin"] => (id, token, maps, true),
+                [_, _, _, other] => {
+                    return Err(bad(format!(
+                        "the fourth field may only be `admin`, not `{other}`"
+                    )));
+                }
+                _ => return Err(bad("expected ID TOKEN MAPS [admin]".into())),
             };
             if token.len() < MIN_TOKEN_CHARS || !token.bytes().all(|b| b.is_ascii_graphic()) {
                 return Err(bad(format!(
@@ -111,6 +121,7 @@ impl HttpTokens {
                 id: id.to_owned(),
                 token: token.as_bytes().to_vec(),
                 access,
+                admin,
             });
         }
         Ok(Self {
@@ -272,6 +283,17 @@ pub async fn require_token(State(s): State<AuthState>, mut req: Request, next: N
             &format!("the token of `{}` does not grant {what}", entry.id),
         );
     }
+    if req.method() == axum::http::Method::DELETE && !entry.admin {
+        s.metrics.http_refuse("not_admin");
+        return json_error(
+            StatusCode::FORBIDDEN,
+            &format!(
+                "the token of `{}` may not delete maps (it has no admin grant: `admin` after \
+                 its maps in the token file, `admin = true` in the fleet)",
+                entry.id
+            ),
+        );
+    }
     tracing::debug!(holder = %entry.id, %path, "authorized");
     req.extensions_mut().insert(entry.access.clone());
     next.run(req).await
@@ -296,6 +318,10 @@ mod tests {
         assert!(HttpTokens::parse(&format!("a {A} *\nb {A} *")).is_err());
         assert!(HttpTokens::parse(&format!("a {A} no/map")).is_err());
         assert!(HttpTokens::parse(&format!("a {A}")).is_err());
+        assert!(!gs.admin && !t.find(A.as_bytes()).expect("ops").admin);
+        let t = HttpTokens::parse(&format!("ops {A} * admin\n")).expect("admin");
+        assert!(t.find(A.as_bytes()).expect("ops").admin);
+        assert!(HttpTokens::parse(&format!("ops {A} * root")).is_err());
     }
 
     #[test]

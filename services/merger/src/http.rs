@@ -55,6 +55,12 @@ pub struct AppState {
     pub tokens: Option<crate::auth::HttpTokens>,
     /// Serve `/metrics` here (false: the merger serves it on its own metrics address).
     pub metrics_here: bool,
+    /// Deleted maps (their ids are retired), kept by the merger's loop.
+    pub deleted: crate::Deleted,
+    /// Deletions go to the merger's loop, which owns the store.
+    pub delete: tokio::sync::mpsc::Sender<crate::DeleteRequest>,
+    /// A map with no keyframe for this long is `idle`.
+    pub map_idle_after: std::time::Duration,
 }
 
 /// Ingest's latest `IngestStatus` and its arrival time, written by the merger's loop.
@@ -159,7 +165,7 @@ async fn no_route(uri: axum::http::Uri) -> Response {
 async fn read_only() -> Response {
     error(
         StatusCode::METHOD_NOT_ALLOWED,
-        "this API is read-only: GET (and HEAD) only".to_owned(),
+        "GET (and HEAD) only here; DELETE /maps/{map} removes a map".to_owned(),
     )
 }
 
@@ -188,11 +194,14 @@ fn glb_response_named(
 }
 
 /// What `/maps`, `/maps/{map}` and the event stream say of a map.
-fn summary(m: &crate::state::MapState) -> serde_json::Value {
+fn summary(m: &crate::state::MapState, idle_after: std::time::Duration) -> serde_json::Value {
     let progress = m.progress();
     let bounds = m.strategy.bounds();
+    let (state, age_s) = m.activity(idle_after);
     let mut j = json!({
         "id": m.id,
+        "state": state,
+        "last_keyframe_age_s": age_s,
         "version": m.version,
         "keyframes": m.keyframes(),
         "vertices": progress.vertices,
@@ -239,21 +248,78 @@ async fn list(
     let list: Vec<_> = maps
         .values()
         .filter(|m| access.as_ref().is_none_or(|a| a.allows(&m.id)))
-        .map(summary)
+        .map(|m| summary(m, s.map_idle_after))
         .collect();
     Json(json!(list)).into_response()
+}
+
+/// `DELETE /maps/{map}` (with tokens: an admin token, [`crate::auth`]): the merger's loop
+/// removes the map from memory and from its store in one transaction and retires the id;
+/// ingest hears it and forgets the map's keyframes. 200 with what was removed; 404 for a
+/// map that does not exist or is already deleted; 500 when the store could not record it
+/// (nothing was removed).
+async fn delete_map(State(s): State<AppState>, JsonPath(map): JsonPath<String>) -> Response {
+    let (reply, answer) = tokio::sync::oneshot::channel();
+    let asked = s
+        .delete
+        .send(crate::DeleteRequest {
+            map: map.clone(),
+            reply,
+        })
+        .await;
+    if asked.is_err() {
+        return error(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "the merger is stopping: try again".to_owned(),
+        );
+    }
+    match tokio::time::timeout(std::time::Duration::from_secs(60), answer).await {
+        Ok(Ok(Ok(d))) => (
+            StatusCode::OK,
+            Json(json!({
+                "deleted": map,
+                "keyframes": d.keyframes,
+                "version": d.version,
+            })),
+        )
+            .into_response(),
+        Ok(Ok(Err(crate::DeleteError::NotFound))) => {
+            error(StatusCode::NOT_FOUND, format!("no map `{map}`"))
+        }
+        Ok(Ok(Err(crate::DeleteError::AlreadyDeleted))) => error(
+            StatusCode::NOT_FOUND,
+            format!("map `{map}` was deleted already"),
+        ),
+        Ok(Ok(Err(crate::DeleteError::Storage(e)))) => error(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("the deletion of `{map}` could not be stored, nothing was removed: {e}"),
+        ),
+        Ok(Err(_)) | Err(_) => error(
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("the merger did not answer the deletion of `{map}`: ask again"),
+        ),
+    }
+}
+
+/// 404 for a map that is not there, saying so when it was deleted.
+async fn no_map(s: &AppState, map: &str) -> Response {
+    if s.deleted.read().await.contains_key(map) {
+        error(StatusCode::NOT_FOUND, format!("map `{map}` was deleted"))
+    } else {
+        error(StatusCode::NOT_FOUND, format!("no map `{map}`"))
+    }
 }
 
 async fn map_summary(State(s): State<AppState>, JsonPath(map): JsonPath<String>) -> Response {
     let (mut j, areas, version, snapshot) = match s.maps.read().await.get(&map) {
         Some(m) => {
-            let mut j = summary(m);
+            let mut j = summary(m, s.map_idle_after);
             j["ingest"] = ingest_json(&s.ingest, &map);
             let areas = m.cached_class_areas();
             let snapshot = areas.is_none().then(|| m.parts());
             (j, areas, m.version, snapshot)
         }
-        None => return error(StatusCode::NOT_FOUND, format!("no map `{map}`")),
+        None => return no_map(&s, &map).await,
     };
     // Computed once per version, off the async runtime and outside the map lock.
     let areas = match (areas, snapshot) {
@@ -303,14 +369,19 @@ async fn events(State(s): State<AppState>, JsonPath(map): JsonPath<String>) -> R
         s: AppState,
         map: String,
         first: bool,
+        ended: bool,
     }
     let stream = futures_util::stream::unfold(
         Stream {
             s,
             map,
             first: true,
+            ended: false,
         },
         |mut st| async move {
+            if st.ended {
+                return None;
+            }
             if !st.first {
                 let mut shutdown = st.s.shutdown.clone();
                 tokio::select! {
@@ -323,15 +394,21 @@ async fn events(State(s): State<AppState>, JsonPath(map): JsonPath<String>) -> R
                 }
             }
             st.first = false;
-            let data = match st.s.maps.read().await.get(&st.map) {
-                Some(m) => {
-                    let mut j = summary(m);
-                    j["ingest"] = ingest_json(&st.s.ingest, &st.map);
-                    j.to_string()
+            let data = st.s.maps.read().await.get(&st.map).map(|m| {
+                let mut j = summary(m, st.s.map_idle_after);
+                j["ingest"] = ingest_json(&st.s.ingest, &st.map);
+                j.to_string()
+            });
+            let event = match data {
+                Some(data) => Event::default().event("map").data(data),
+                // Deleted (or gone): say so once and end the stream.
+                None => {
+                    st.ended = true;
+                    Event::default()
+                        .event("deleted")
+                        .data(json!({ "deleted": st.map }).to_string())
                 }
-                None => json!({"error": format!("map `{}` is gone", st.map)}).to_string(),
             };
-            let event = Event::default().event("map").data(data);
             Some((Ok::<_, std::convert::Infallible>(event), st))
         },
     );
@@ -1002,7 +1079,7 @@ pub fn router(state: AppState) -> Router {
     let routes = Router::new()
         .route("/", get(index_page))
         .route("/maps", get(list))
-        .route("/maps/{map}", get(map_summary))
+        .route("/maps/{map}", get(map_summary).delete(delete_map))
         .route("/maps/{map}/view", get(view_page))
         .route("/maps/{map}/events", get(events))
         .route("/maps/{map}/tileset.json", get(tileset))

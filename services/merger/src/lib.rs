@@ -33,6 +33,7 @@ use terrainmesh_geometry::merge::{MergeKind, PaperMergeConfig};
 use terrainmesh_proto::codec::{self, MapProgress, MeshResult};
 use terrainmesh_proto::keys;
 use terrainmesh_runtime::metrics::{MapLabel, ReasonLabel};
+use terrainmesh_runtime::store::StoreError;
 use terrainmesh_runtime::{Metrics, Shutdown};
 use tokio::sync::{RwLock, oneshot};
 use tracing::{error, info, warn};
@@ -40,6 +41,93 @@ use zenoh::qos::CongestionControl;
 
 /// All maps, shared with the HTTP handlers.
 pub type Maps = Arc<RwLock<BTreeMap<String, MapState>>>;
+
+/// Deleted maps: id -> when (Unix seconds). Their ids are retired: results for them are
+/// ignored, and ingest refuses their keyframes.
+pub type Deleted = Arc<RwLock<BTreeMap<String, u64>>>;
+
+/// A deletion asked over HTTP, carried out by the merger's loop (the one writer of maps and
+/// store, so no result of the map can be applied or stored while it is deleted).
+#[derive(Debug)]
+pub struct DeleteRequest {
+    pub map: String,
+    pub reply: oneshot::Sender<Result<DeletedMap, DeleteError>>,
+}
+
+/// What a deletion removed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DeletedMap {
+    pub keyframes: u64,
+    pub version: u64,
+}
+
+/// Why a map was not deleted.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DeleteError {
+    #[error("no such map")]
+    NotFound,
+    #[error("deleted already")]
+    AlreadyDeleted,
+    /// The store could not record it; nothing was removed.
+    #[error("storage: {0}")]
+    Storage(String),
+}
+
+fn unix_seconds_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs())
+}
+
+/// Carries out one deletion (the merger's loop calls it between results).
+async fn delete(
+    store: Option<&MergerStore>,
+    maps: &Maps,
+    deleted: &Deleted,
+    config: &MergerConfig,
+    map: &str,
+) -> Result<DeletedMap, DeleteError> {
+    let removed = match maps.read().await.get(map) {
+        Some(m) => DeletedMap {
+            keyframes: m.keyframes() as u64,
+            version: m.version,
+        },
+        None if deleted.read().await.contains_key(map) => {
+            return Err(DeleteError::AlreadyDeleted);
+        }
+        None => return Err(DeleteError::NotFound),
+    };
+    let at = unix_seconds_now();
+    if let Some(store) = store {
+        let (s, m) = (store.clone(), map.to_owned());
+        let stored = tokio::task::spawn_blocking(move || s.delete_map(&m, at))
+            .await
+            .map_err(|e| e.to_string())
+            .and_then(|r| r.map_err(|e| e.to_string()));
+        if let Err(e) = stored {
+            config.metrics.storage_error("merger_delete");
+            error!(map, "storing the deletion failed; the map stays: {e}");
+            return Err(DeleteError::Storage(e));
+        }
+    }
+    maps.write().await.remove(map);
+    deleted.write().await.insert(map.to_owned(), at);
+    let label = MapLabel {
+        map: map.to_owned(),
+    };
+    config.metrics.map_version.remove(&label);
+    config.metrics.map_heap_bytes.remove(&label);
+    info!(
+        map,
+        keyframes = removed.keyframes,
+        version = removed.version,
+        "map deleted"
+    );
+    Ok(removed)
+}
+
+/// How long a map may go without keyframes and still be `live`.
+pub const DEFAULT_MAP_IDLE_AFTER: Duration = Duration::from_secs(120);
 
 /// Merger settings.
 #[derive(Debug, Clone)]
@@ -53,6 +141,8 @@ pub struct MergerConfig {
     pub repair_after: Duration,
     /// Period of the map-update heartbeat.
     pub heartbeat: Duration,
+    /// A map with no keyframe for this long is `idle` (else `live`) in `/maps`.
+    pub map_idle_after: Duration,
     /// Maps whose GLB would be larger get 413 (glTF's limit is 4 GiB).
     pub glb_limit_bytes: u64,
     /// With a store: every this many applied keyframes become one segment (snapshot) and
@@ -86,6 +176,7 @@ impl Default for MergerConfig {
             state_dir: None,
             repair_after: Duration::from_secs(1),
             heartbeat: Duration::from_secs(1),
+            map_idle_after: DEFAULT_MAP_IDLE_AFTER,
             glb_limit_bytes: state::GLB_LIMIT_BYTES,
             segment_keyframes: 256,
             merge: MergeKind::default(),
@@ -135,12 +226,14 @@ async fn publish_progress(session: &zenoh::Session, p: &MapProgress) {
     }
 }
 
-/// Applies one (stored) result; returns what happened and the map's progress.
+/// Applies one (stored) result; returns what happened and the map's progress. `live`: it
+/// came from a worker now (not from the store at start).
 async fn apply(
     maps: &Maps,
     config: &MergerConfig,
     r: MeshResult,
     incarnation: u64,
+    live: bool,
 ) -> (Received, MapProgress) {
     let metrics = &config.metrics;
     let map_id = r.map_id().to_string();
@@ -148,6 +241,9 @@ async fn apply(
     let m = maps
         .entry(map_id.clone())
         .or_insert_with(|| config.new_map(&map_id, incarnation, config.merge));
+    if live {
+        m.last_received = Some(Instant::now());
+    }
     let received = m.receive(r);
     let progress = m.progress();
     metrics
@@ -222,17 +318,20 @@ async fn compact_once(store: &MergerStore, maps: &Maps, config: &MergerConfig) -
     wrote
 }
 
-/// Loads the stored maps into `maps`.
+/// Loads the stored maps into `maps` and the deleted ones into `deleted`.
 async fn restore(
     store: &MergerStore,
     maps: &Maps,
+    deleted: &Deleted,
     config: &MergerConfig,
 ) -> Result<(), MergerError> {
     let t = Instant::now();
     let s = store.clone();
-    let stored = tokio::task::spawn_blocking(move || s.load())
-        .await
-        .map_err(|e| MergerError::Thread(e.to_string()))??;
+    let (stored, tombstones) =
+        tokio::task::spawn_blocking(move || Ok::<_, StoreError>((s.load()?, s.deleted()?)))
+            .await
+            .map_err(|e| MergerError::Thread(e.to_string()))??;
+    *deleted.write().await = tombstones;
     let (mut n, mut from_segments) = (0, 0);
     for (map, sm) in stored {
         // A map keeps its strategy: a stored state is the paper merge's, segments without
@@ -294,7 +393,7 @@ async fn restore(
         for (seq, bytes) in sm.results {
             match codec::decode_mesh_result(&bytes) {
                 Ok(r) => {
-                    apply(maps, config, r, sm.incarnation).await;
+                    apply(maps, config, r, sm.incarnation, false).await;
                     n += 1;
                 }
                 Err(e) => warn!(
@@ -321,6 +420,7 @@ pub async fn run_with(
     bound: Option<oneshot::Sender<SocketAddr>>,
 ) -> Result<(), MergerError> {
     let maps: Maps = Arc::new(RwLock::new(BTreeMap::new()));
+    let deleted: Deleted = Arc::new(RwLock::new(BTreeMap::new()));
     // The store must open before results are taken; one that fails (a full disk while a
     // crashed database is repaired) is retried until it opens or shutdown.
     let store = match &config.state_dir {
@@ -340,7 +440,7 @@ pub async fn run_with(
                     }
                 }
             };
-            match restore(&s, &maps, &config).await {
+            match restore(&s, &maps, &deleted, &config).await {
                 Ok(()) => break Some(s),
                 Err(e) => {
                     maps.write().await.clear();
@@ -355,6 +455,7 @@ pub async fn run_with(
         },
         None => None,
     };
+    let (delete_tx, mut delete_rx) = tokio::sync::mpsc::channel::<DeleteRequest>(16);
     let subscriber = session
         .declare_subscriber(keys::MESHES_ALL)
         .await
@@ -402,6 +503,9 @@ pub async fn run_with(
         ingest: ingest_seen.clone(),
         tokens: config.http_tokens.clone(),
         metrics_here: config.metrics_addr.is_none(),
+        deleted: deleted.clone(),
+        delete: delete_tx,
+        map_idle_after: config.map_idle_after,
         cors_allow_origin: match &config.cors_allow_origin {
             Some(o) => Some(
                 axum::http::HeaderValue::from_str(o)
@@ -445,6 +549,11 @@ pub async fn run_with(
                 for p in &progress {
                     publish_progress(&session, p).await;
                 }
+                // Deleted maps too, so an ingest that missed the deletion learns it.
+                let gone: Vec<String> = deleted.read().await.keys().cloned().collect();
+                for map in gone {
+                    publish_progress(&session, &MapProgress::deleted(&map)).await;
+                }
                 if let Some(store) = &store {
                     compact(store, &maps, &config).await;
                 }
@@ -462,7 +571,8 @@ pub async fn run_with(
             }
             query = states.recv_async() => {
                 let Ok(query) = query else { break };
-                let progress: Vec<MapProgress> = maps.read().await.values().map(|m| m.progress()).collect();
+                let mut progress: Vec<MapProgress> = maps.read().await.values().map(|m| m.progress()).collect();
+                progress.extend(deleted.read().await.keys().map(|m| MapProgress::deleted(m)));
                 for p in progress {
                     let key = keys::map_state(&p.map_id);
                     if query.key_expr().intersects(&zenoh::key_expr::KeyExpr::try_from(key.as_str()).map_err(|e| MergerError::Zenoh(e.to_string()))?)
@@ -470,6 +580,17 @@ pub async fn run_with(
                     {
                         warn!("answering a map state query: {e}");
                     }
+                }
+            }
+            Some(request) = delete_rx.recv() => {
+                let outcome = delete(store.as_ref(), &maps, &deleted, &config, &request.map).await;
+                if outcome.is_ok() {
+                    publish_progress(&session, &MapProgress::deleted(&request.map)).await;
+                    changes.send_modify(|c| *c += 1);
+                }
+                if request.reply.send(outcome).is_err() {
+                    // The HTTP request went away; the deletion stands either way.
+                    warn!(map = request.map, "nobody waits for the deletion's answer");
                 }
             }
             sample = ingest_status.recv_async() => {
@@ -492,6 +613,10 @@ pub async fn run_with(
                     }
                 };
                 let (map, seq) = (r.map_id().to_string(), r.map_seq());
+                if deleted.read().await.contains_key(&map) {
+                    config.metrics.merge_ignored.get_or_create(&ReasonLabel { reason: "deleted".into() }).inc();
+                    continue;
+                }
                 let (duplicate, incarnation) = {
                     let maps = maps.read().await;
                     match maps.get(&map) {
@@ -517,7 +642,7 @@ pub async fn run_with(
                         continue;
                     }
                 }
-                let (received, progress) = apply(&maps, &config, r, incarnation.unwrap_or(0)).await;
+                let (received, progress) = apply(&maps, &config, r, incarnation.unwrap_or(0), true).await;
                 if let Received::Applied(n) = received {
                     tracing::debug!(map, seq, applied = n, "mesh result");
                     if n > 0 {

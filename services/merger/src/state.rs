@@ -102,6 +102,8 @@ pub struct MapState {
     /// When the current gap (pending results behind a missing `next_seq`) was last asked
     /// for (or first seen).
     gap_asked: Option<Instant>,
+    /// When the last result arrived from a worker (not from the store at start).
+    pub last_received: Option<Instant>,
     /// The GLB of a version while any download of it is in flight (weak: shared by
     /// concurrent downloads, freed when the last one ends, never held between them).
     /// Per colour variant (rgb, semantic, elevation): the version and the bytes of the GLB
@@ -160,11 +162,21 @@ impl MapState {
             version: 0,
             compacted_to: 0,
             gap_asked: None,
+            last_received: None,
             glb_cache: Mutex::new([None, None, None]),
             class_area_cache: Mutex::new(None),
             tiles_cache: Mutex::new(None),
             tiles_build: Arc::new(tokio::sync::Mutex::new(())),
         }
+    }
+
+    /// `live` while keyframes arrive (one within `idle_after`, or results wait to be
+    /// applied), `idle` otherwise (also after a restart until the next one); and the age of
+    /// the last one in seconds, if one came since the start.
+    pub fn activity(&self, idle_after: Duration) -> (&'static str, Option<f64>) {
+        let age = self.last_received.map(|t| t.elapsed().as_secs_f64());
+        let live = !self.pending.is_empty() || age.is_some_and(|a| a < idle_after.as_secs_f64());
+        (if live { "live" } else { "idle" }, age)
     }
 
     /// Puts back one entry of a stored segment at `seq` (must be the next to apply).
@@ -357,6 +369,7 @@ impl MapState {
             faces: self.strategy.face_count() as u64,
             durable_seq: self.next_seq,
             incarnation: self.incarnation,
+            deleted: false,
         }
     }
 

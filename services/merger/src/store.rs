@@ -6,7 +6,9 @@
 //! first map_seq) -> a [`crate::segment`] snapshot of a run of applied keyframes, which
 //! replaces their results in one transaction; `states` map -> a u64 map_seq (little-endian)
 //! followed by the merge strategy's state after every keyframe below it (the paper merge's
-//! global mesh, written with each of its segments); `maps` map -> incarnation.
+//! global mesh, written with each of its segments); `maps` map -> incarnation; `deleted`
+//! map -> when it was deleted (Unix seconds): a deleted map's id is retired, its results
+//! are ignored and its data is gone.
 
 use redb::{ReadableTable, TableDefinition};
 use std::collections::BTreeMap;
@@ -18,6 +20,7 @@ const RESULTS: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("resul
 const MAPS: TableDefinition<&str, u64> = TableDefinition::new("maps");
 const SEGMENTS: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("segments");
 const STATES: TableDefinition<&str, &[u8]> = TableDefinition::new("states");
+const DELETED: TableDefinition<&str, u64> = TableDefinition::new("deleted");
 
 /// One stored map: its incarnation, its segments and its results, in sequence order.
 #[derive(Debug, Default)]
@@ -100,6 +103,48 @@ impl MergerStore {
                 results.remove((map, seq)).map_err(|e| fail(s, e))?;
             }
             Ok(())
+        })
+    }
+
+    /// Deletes everything stored of `map` and retires its id, in one transaction.
+    pub fn delete_map(&self, map: &str, deleted_at_unix_s: u64) -> Result<(), StoreError> {
+        let s = &*self.store;
+        s.write(|t| {
+            t.open_table(MAPS)
+                .map_err(|e| fail(s, e))?
+                .remove(map)
+                .map_err(|e| fail(s, e))?;
+            t.open_table(STATES)
+                .map_err(|e| fail(s, e))?
+                .remove(map)
+                .map_err(|e| fail(s, e))?;
+            for table in [RESULTS, SEGMENTS] {
+                t.open_table(table)
+                    .map_err(|e| fail(s, e))?
+                    .retain_in((map, 0)..=(map, u64::MAX), |_, _| false)
+                    .map_err(|e| fail(s, e))?;
+            }
+            t.open_table(DELETED)
+                .map_err(|e| fail(s, e))?
+                .insert(map, deleted_at_unix_s)
+                .map_err(|e| fail(s, e))?;
+            Ok(())
+        })
+    }
+
+    /// The deleted maps: id -> when (Unix seconds).
+    pub fn deleted(&self) -> Result<BTreeMap<String, u64>, StoreError> {
+        let s = &*self.store;
+        s.read(|t| {
+            let mut out = BTreeMap::new();
+            let Ok(deleted) = t.open_table(DELETED) else {
+                return Ok(out);
+            };
+            for e in deleted.iter().map_err(|e| fail(s, e))? {
+                let (k, v) = e.map_err(|e| fail(s, e))?;
+                out.insert(k.value().to_string(), v.value());
+            }
+            Ok(out)
         })
     }
 

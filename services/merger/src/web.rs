@@ -21,6 +21,7 @@ pub const VIEW_HTML: &str = include_str!("../web/view.html");
 pub fn asset(path: &str) -> Option<Asset> {
     let (content_type, bytes): (&str, &[u8]) = match path {
         "viewer.js" => (JS, include_bytes!("../web/viewer.js")),
+        "auth.js" => (JS, include_bytes!("../web/auth.js")),
         "three/build/three.module.min.js" => (
             JS,
             include_bytes!("../web/vendor/three/build/three.module.min.js"),
@@ -84,12 +85,16 @@ mod tests {
             }
         }
         let viewer = std::str::from_utf8(asset("viewer.js").expect("viewer").bytes).expect("utf-8");
-        for import in viewer.lines().filter(|l| l.starts_with("import ")) {
-            if let Some(path) = import.split("'/static/").nth(1) {
-                let path = path.split('\'').next().unwrap_or_default();
-                assert!(asset(path).is_some(), "{path}");
+        for script in [viewer, INDEX_HTML] {
+            for import in script.lines().filter(|l| l.starts_with("import ")) {
+                if let Some(path) = import.split("'/static/").nth(1) {
+                    let path = path.split('\'').next().unwrap_or_default();
+                    assert!(asset(path).is_some(), "{path}");
+                }
             }
         }
+        assert!(viewer.contains("from '/static/auth.js'"));
+        assert!(INDEX_HTML.contains("from '/static/auth.js'"));
         assert!(asset("../Cargo.toml").is_none());
     }
 }

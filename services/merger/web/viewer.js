@@ -8,23 +8,16 @@
 import * as THREE from 'three';
 import { GLTFLoader } from '/static/three/examples/jsm/loaders/GLTFLoader.js';
 import { OrbitControls } from '/static/three/examples/jsm/controls/OrbitControls.js';
+import { authed, showTokenBox } from '/static/auth.js';
 
-// A map server with bearer tokens: open the page as /maps/{map}/view#access_token=TOKEN
-// (a fragment never reaches the server or its logs); the token is kept for this tab and
-// sent as the `access_token` query parameter, which event streams and the glTF loader
-// can carry (they cannot set an Authorization header).
-const token = new URLSearchParams(location.hash.slice(1)).get('access_token')
-  || sessionStorage.getItem('terrainmesh_access_token');
-if (token) sessionStorage.setItem('terrainmesh_access_token', token);
-const authed = (url) => token ? `${url}${url.includes('?') ? '&' : '?'}access_token=${encodeURIComponent(token)}` : url;
-
+// Bearer tokens: the page's #access_token=TOKEN or the one kept for this tab (auth.js).
 const mapId = decodeURIComponent(location.pathname.split('/')[2] || '');
 const base = `/maps/${encodeURIComponent(mapId)}`;
 const params = new URLSearchParams(location.search);
 // Largest screen-space error, pixels, before a tile is refined into its children
 // (?lod=full: always the full-resolution leaves).
 const maxSse = params.get('lod') === 'full' ? 0 : Number(params.get('sse') || 16);
-let colorMode = params.get('color') || 'rgb';
+let colorMode = ['rgb', 'elevation', 'semantic'].includes(params.get('color')) ? params.get('color') : 'rgb';
 document.getElementById('title').textContent = mapId;
 document.title = `${mapId} - terrainmesh`;
 
@@ -293,16 +286,56 @@ function applyColor(mesh) {
   mesh.material.needsUpdate = true;
 }
 
+const classNames = ['unknown', 'ground', 'vegetation', 'building', 'road'];
+
+// What the colours mean: the class colours, or the elevation ramp with the map's lowest and
+// highest height (the map frame's z, metres).
+function renderLegend() {
+  const box = document.getElementById('legend');
+  box.replaceChildren();
+  if (colorMode === 'semantic') {
+    for (const [i, name] of classNames.entries()) {
+      const row = document.createElement('span');
+      row.style.marginRight = '8px';
+      row.innerHTML = `<span class="swatch" style="background:rgb(${classColors[i].join(',')})"></span>`;
+      row.append(name);
+      box.append(row);
+    }
+    setData('legend', 'classes');
+    setData('legendEntries', classNames.length);
+  } else if (colorMode === 'elevation') {
+    const bar = document.createElement('div');
+    bar.className = 'ramp';
+    bar.style.background = `linear-gradient(to right, ${ramp.map(([t, c]) => `rgb(${c.join(',')}) ${t * 100}%`).join(', ')})`;
+    const ends = document.createElement('div');
+    ends.className = 'ends';
+    const [z0, z1] = state.zRange;
+    for (const z of [z0, z1]) { const s = document.createElement('span'); s.textContent = `${z.toFixed(1)} m`; ends.append(s); }
+    box.append(bar, ends);
+    setData('legend', 'elevation');
+    setData('legendEntries', 2);
+  } else {
+    setData('legend', '');
+    setData('legendEntries', 0);
+  }
+}
+
 for (const b of document.querySelectorAll('button[data-color]')) {
+  // The colouring of ?color= is the one shown pressed.
+  b.classList.toggle('on', b.dataset.color === colorMode);
   b.addEventListener('click', () => {
     colorMode = b.dataset.color;
     for (const x of document.querySelectorAll('button[data-color]')) x.classList.toggle('on', x === b);
     tilesGroup.updateMatrixWorld(true);
     tilesGroup.traverse((o) => { if (o.isMesh) applyColor(o); });
     setData('color', colorMode);
+    setData('colorPressed', colorMode);
+    renderLegend();
   });
 }
+renderLegend();
 setData('color', colorMode);
+setData('colorPressed', [...document.querySelectorAll('button[data-color].on')].map((b) => b.dataset.color).join(','));
 
 // ---------- frames: trajectories, frusta, drones ----------
 
@@ -392,7 +425,20 @@ function drawFrames() {
 
 // ---------- map summary and updates ----------
 
+// Pause: the page keeps what it shows; the latest update waits and is shown on resume.
+let paused = false;
+let heldSummary = null;
+document.getElementById('pause').addEventListener('click', (e) => {
+  paused = !paused;
+  e.target.textContent = paused ? 'resume updates' : 'pause updates';
+  e.target.classList.toggle('on', paused);
+  setData('paused', paused);
+  if (!paused && heldSummary) { const s = heldSummary; heldSummary = null; onSummary(s); }
+});
+setData('paused', false);
+
 function onSummary(s) {
+  if (paused) { heldSummary = s; return; }
   const previous = state.summary;
   state.summary = s;
   const now = performance.now() / 1000;
@@ -401,6 +447,9 @@ function onSummary(s) {
   const [t0, k0] = state.samples[0];
   const rate = now - t0 > 0.5 ? (s.keyframes - k0) / (now - t0) : 0;
   document.getElementById('keyframes').textContent = s.keyframes;
+  const age = s.last_keyframe_age_s;
+  document.getElementById('mapState').textContent = `${s.state}${age == null ? '' : ` (last keyframe ${age < 90 ? `${age.toFixed(0)} s` : `${(age / 60).toFixed(0)} min`} ago)`}`;
+  setData('mapState', s.state);
   document.getElementById('rate').textContent = `${rate.toFixed(1)} /s`;
   const q = s.ingest;
   const stale = !q || q.stale;
@@ -415,7 +464,12 @@ function onSummary(s) {
   document.getElementById('size').textContent = `${s.vertices} / ${s.faces}`;
   const o = s.geodetic_origin;
   document.getElementById('origin').textContent = o ? `${o.latitude_deg.toFixed(6)}, ${o.longitude_deg.toFixed(6)}` : 'local only';
-  if (s.bounds) state.zRange = [s.bounds.min_m[2], s.bounds.max_m[2]];
+  if (s.bounds) {
+    const zRange = [s.bounds.min_m[2], s.bounds.max_m[2]];
+    const moved = zRange[0] !== state.zRange[0] || zRange[1] !== state.zRange[1];
+    state.zRange = zRange;
+    if (moved && colorMode === 'elevation') renderLegend();
+  }
   setData('mapVersion', s.version);
   setData('mapFaces', s.faces);
   setData('mapVertices', s.vertices);
@@ -441,8 +495,36 @@ function stopPolling() { if (pollTimer) { clearInterval(pollTimer); pollTimer = 
 const link = document.getElementById('link');
 const events = new EventSource(authed(`${base}/events`));
 events.addEventListener('map', (e) => { stopPolling(); onSummary(JSON.parse(e.data)); });
+events.addEventListener('deleted', () => {
+  events.close();
+  stopPolling();
+  link.textContent = 'map deleted';
+  link.className = 'status-down';
+  setData('link', 'deleted');
+});
 events.onopen = () => { link.textContent = 'live'; link.className = 'status-live'; setData('link', 'live'); };
-events.onerror = () => { link.textContent = 'reconnecting (polling)'; link.className = 'status-down'; setData('link', 'polling'); startPolling(); };
+// An event stream the server refuses looks like any other error to EventSource: ask the
+// map's entry what the server says, and stop (with the token box) on 401 or 403.
+async function refused() {
+  try {
+    const r = await fetch(authed(base));
+    if (r.status === 401 || r.status === 403) return r.status;
+  } catch (e) { /* the merger is down: not a refusal */ }
+  return 0;
+}
+events.onerror = async () => {
+  const status = await refused();
+  if (status) {
+    events.close();
+    stopPolling();
+    link.textContent = status === 401 ? 'unauthorized' : 'forbidden';
+    link.className = 'status-down';
+    setData('link', link.textContent);
+    showTokenBox(status, document.getElementById('panel'), `map ${mapId}`);
+    return;
+  }
+  link.textContent = 'reconnecting (polling)'; link.className = 'status-down'; setData('link', 'polling'); startPolling();
+};
 
 // ---------- render loop ----------
 
@@ -452,8 +534,29 @@ window.addEventListener('resize', () => {
   renderer.setSize(container.clientWidth, container.clientHeight);
 });
 let frameCount = 0;
+// Scale bar and north arrow: metres per pixel at the orbit target, and where the map's
+// north (ENU y, three.js -z) points on screen.
+const niceLengths = [1, 2, 5];
+function updateScaleAndNorth() {
+  const distance = camera.position.distanceTo(controls.target);
+  const metresPerPixel = (2 * distance * Math.tan(THREE.MathUtils.degToRad(camera.fov / 2))) / Math.max(container.clientHeight, 1);
+  const wanted = 100 * metresPerPixel;
+  const decade = Math.pow(10, Math.floor(Math.log10(Math.max(wanted, 1e-6))));
+  const length = niceLengths.map((n) => n * decade).filter((l) => l <= wanted).pop() || decade;
+  document.getElementById('scalebar-bar').style.width = `${(length / metresPerPixel).toFixed(0)}px`;
+  document.getElementById('scalebar-label').textContent = length >= 1000 ? `${length / 1000} km` : `${length} m`;
+  setData('scaleBarM', length);
+  const a = controls.target.clone().project(camera);
+  const b = controls.target.clone().add(enu(0, 1, 0)).project(camera);
+  // Screen y grows downwards; 0 degrees: north is up.
+  const deg = THREE.MathUtils.radToDeg(Math.atan2(b.x - a.x, (b.y - a.y) * container.clientHeight / Math.max(container.clientWidth, 1)));
+  document.getElementById('north-arrow').style.transform = `rotate(${deg.toFixed(1)}deg)`;
+  setData('northDeg', deg.toFixed(1));
+}
+
 function animate() {
   controls.update();
+  if (frameCount % 15 === 0) updateScaleAndNorth();
   if (frameCount++ % 15 === 0) { if (state.tileset) { dropStaleTiles(); selectTiles(); } }
   renderer.render(scene, camera);
   setData('renderedFrames', frameCount);

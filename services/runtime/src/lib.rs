@@ -43,6 +43,9 @@ pub struct ZenohConfig {
     /// control, ...) to start from; mode and the endpoints above override its own.
     #[serde(default)]
     pub file: Option<std::path::PathBuf>,
+    /// Settings applied last, as zenoh's `insert_json5` takes them: (key, JSON5 value).
+    #[serde(default)]
+    pub overrides: Vec<(String, String)>,
 }
 
 impl ZenohConfig {
@@ -53,6 +56,7 @@ impl ZenohConfig {
             listen: vec![endpoint.into()],
             connect: vec![],
             file: None,
+            overrides: Vec::new(),
         }
     }
 
@@ -63,12 +67,19 @@ impl ZenohConfig {
             listen: vec![],
             connect: vec![endpoint.into()],
             file: None,
+            overrides: Vec::new(),
         }
     }
 
     /// Starts from this zenoh configuration file (`None`: zenoh's defaults).
     pub fn with_file(mut self, file: Option<std::path::PathBuf>) -> Self {
         self.file = file;
+        self
+    }
+
+    /// Sets `key` to `json5_value` after everything else.
+    pub fn with_override(mut self, key: &str, json5_value: String) -> Self {
+        self.overrides.push((key.to_owned(), json5_value));
         self
     }
 
@@ -103,6 +114,10 @@ impl ZenohConfig {
         let default_timeout = zenoh::Config::default().get_json(timeout_key).ok();
         if self.file.is_none() || c.get_json(timeout_key).ok() == default_timeout {
             c.insert_json5(timeout_key, "-1").map_err(z)?;
+        }
+        for (key, value) in &self.overrides {
+            c.insert_json5(key, value)
+                .map_err(|e| RuntimeError::Zenoh(format!("setting {key} to {value}: {e}")))?;
         }
         Ok(c)
     }
