@@ -184,6 +184,11 @@ pub struct MergeArgs {
     /// `/maps`, the list of maps and the viewer).
     #[arg(long, default_value_t = terrainmesh_merger::DEFAULT_MAP_IDLE_AFTER.as_secs_f64())]
     pub map_idle_s: f64,
+    /// Seconds without a keyframe after which a map is finished (ingest refuses its
+    /// keyframes until `POST /maps/{map}/reopen`) [default: only by `POST
+    /// /maps/{map}/finish`].
+    #[arg(long)]
+    pub map_finish_s: Option<f64>,
 }
 
 /// `LAT,LON,HEIGHT` (WGS84 degrees, ellipsoidal metres).
@@ -215,6 +220,12 @@ impl MergeArgs {
     pub fn map_idle_after(&self) -> Duration {
         Duration::try_from_secs_f64(self.map_idle_s)
             .unwrap_or(terrainmesh_merger::DEFAULT_MAP_IDLE_AFTER)
+    }
+
+    /// `--map-finish-s` as a duration (a negative or non-finite value: never).
+    pub fn map_finish_after(&self) -> Option<Duration> {
+        self.map_finish_s
+            .and_then(|s| Duration::try_from_secs_f64(s).ok())
     }
 
     pub fn origins(
@@ -375,6 +386,7 @@ impl RunArgs {
             origins: self.merge.origins(),
             cors_allow_origin: self.merge.cors_allow_origin.clone(),
             map_idle_after: self.merge.map_idle_after(),
+            map_finish_after: self.merge.map_finish_after(),
             tiles: Default::default(),
             metrics,
         })
@@ -1108,6 +1120,7 @@ pub async fn service(c: &ServiceCommand) -> Result<()> {
                 origins: merge.origins(),
                 cors_allow_origin: merge.cors_allow_origin.clone(),
                 map_idle_after: merge.map_idle_after(),
+                map_finish_after: merge.map_finish_after(),
                 http_tokens: http_security.tokens()?,
                 http_limits: http_security.limits()?,
                 // `/metrics` moves there (an internal interface for Prometheus); without

@@ -41,6 +41,8 @@ pub struct SystemConfig {
     pub cors_allow_origin: Option<String>,
     /// A map with no keyframe for this long is `idle` (else `live`).
     pub map_idle_after: std::time::Duration,
+    /// A map with no keyframe for this long is finished (`None`: only when asked).
+    pub map_finish_after: Option<std::time::Duration>,
     /// Configured geodetic origins of maps (others take their first keyframe's).
     pub origins: std::collections::BTreeMap<String, terrainmesh_geometry::geodesy::GeodeticOrigin>,
     /// A folder written by `terrainmesh deploy acl`: the router uses its `router.json5`
@@ -78,6 +80,7 @@ impl Default for SystemConfig {
             tiles: Default::default(),
             cors_allow_origin: None,
             map_idle_after: terrainmesh_merger::DEFAULT_MAP_IDLE_AFTER,
+            map_finish_after: None,
             security: None,
             http_tokens: None,
             http_limits: Default::default(),
@@ -192,6 +195,7 @@ impl System {
             tiles: config.tiles,
             cors_allow_origin: config.cors_allow_origin.clone(),
             map_idle_after: config.map_idle_after,
+            map_finish_after: config.map_finish_after,
             http_tokens: config.http_tokens.clone(),
             http_limits: config.http_limits,
             ..Default::default()

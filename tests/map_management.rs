@@ -3,7 +3,8 @@
 //! ingest forgets its keyframes and refuses new ones (`MAP_DELETED`), a late mesh result
 //! does not bring it back, and after a restart of every service from the same folder it is
 //! still gone while the other map is intact. A map is `live` while keyframes arrive and
-//! `idle` after a restart until the next one.
+//! `idle` after a restart until the next one; a finished map (asked, or idle for the
+//! finish time) refuses new keyframes, also after a restart, until it is reopened.
 
 mod common;
 
@@ -257,6 +258,96 @@ async fn a_deleted_map_is_gone_for_good_and_its_keyframes_are_refused() {
     common::wait_for_map_as(sys.http_addr, "keep", 3, &bearer(ADMIN)).await;
     let (_, keep) = json(&sys, "/maps/keep").await;
     assert_eq!(keep["state"], "live", "{keep}");
+
+    // Finished: only by an admin; new keyframes are refused, a retry of an accepted one
+    // still gets its map_seq; it stays finished through a restart; reopened, it takes
+    // keyframes again.
+    let (status, _, _) =
+        http_request(sys.http_addr, "POST", "/maps/keep/finish", &bearer(READER)).await;
+    assert_eq!(status, 403);
+    let (status, _, body) =
+        http_request(sys.http_addr, "POST", "/maps/keep/finish", &bearer(ADMIN)).await;
+    assert_eq!(status, 200, "{}", String::from_utf8_lossy(&body));
+    let (_, keep) = json(&sys, "/maps/keep").await;
+    assert_eq!(keep["state"], "finished", "{keep}");
+    assert!(keep["finished_at_unix_s"].as_u64().is_some(), "{keep}");
+    let next = keyframes("keep", 4, 0).remove(3);
+    let mut extra = refused_with(&sys, &next, ErrorCode::MapFinished, 100).await;
+    let again = keyframes("keep", 3, 0).remove(2);
+    assert_eq!(send(&sys, &again).await.map_err(|e| e.reason), Ok(2));
+    within("stop", sys.stop()).await;
+    let sys = within("restart", System::start(config(&dir)))
+        .await
+        .expect("system");
+    common::wait_for_workers(&sys, 1).await;
+    let (_, keep) = json(&sys, "/maps/keep").await;
+    assert_eq!(keep["state"], "finished", "{keep}");
+    extra += refused_with(&sys, &next, ErrorCode::MapFinished, 200).await;
+    let (status, _, body) =
+        http_request(sys.http_addr, "POST", "/maps/keep/reopen", &bearer(ADMIN)).await;
+    assert_eq!(status, 200, "{}", String::from_utf8_lossy(&body));
+    within("ingest takes the reopened map", async {
+        while send(&sys, &next).await.is_err() {
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    })
+    .await;
+    // Keyframes taken before ingest heard of the finish (if any) are in the map too.
+    common::wait_for_map_as(sys.http_addr, "keep", 4 + extra, &bearer(ADMIN)).await;
+    let (_, keep) = json(&sys, "/maps/keep").await;
+    assert_eq!(keep["state"], "live", "{keep}");
+    within("stop", sys.stop()).await;
+    let _removed = std::fs::remove_dir_all(&dir);
+}
+
+/// Ingest refuses `k` with `code`, at once or once the merger's update reaches it; each
+/// attempt is a new keyframe (`drone_seq` from `first_seq` on: a retry of an accepted one
+/// would get its map_seq back). Returns how many were accepted before the refusal.
+async fn refused_with(sys: &System, k: &Keyframe, code: ErrorCode, first_seq: u64) -> u64 {
+    within("ingest refuses it", async {
+        for accepted in 0.. {
+            let mut attempt = k.clone();
+            attempt.id.drone_seq = first_seq + accepted;
+            match send(sys, &attempt).await {
+                Err(e) if e.code == code => return accepted,
+                Ok(_) => {}
+                Err(e) => panic!("refused otherwise: {e:?}"),
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+        unreachable!("the loop returns")
+    })
+    .await
+}
+
+/// With `--map-finish-s`, a map that gets no keyframe for that long is finished.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_idle_map_is_finished_after_its_time() {
+    let dir = common::temp_dir("map-finish");
+    let sys = within(
+        "start",
+        System::start(SystemConfig {
+            map_finish_after: Some(Duration::from_secs(2)),
+            ..config(&dir)
+        }),
+    )
+    .await
+    .expect("system");
+    common::wait_for_workers(&sys, 1).await;
+    let kfs = keyframes("mission", 2, 0);
+    send(&sys, &kfs[0]).await.expect("accepted");
+    common::wait_for_map_as(sys.http_addr, "mission", 1, &bearer(ADMIN)).await;
+    within("finished after 2 s without keyframes", async {
+        while json(&sys, "/maps/mission").await.1["state"] != "finished" {
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    })
+    .await;
+    let extra = refused_with(&sys, &kfs[1], ErrorCode::MapFinished, 100).await;
+    assert_eq!(
+        extra, 0,
+        "the finish reached ingest before the next keyframe"
+    );
     within("stop", sys.stop()).await;
     let _removed = std::fs::remove_dir_all(&dir);
 }

@@ -56,6 +56,7 @@ pub fn code_label(code: ErrorCode) -> &'static str {
         ErrorCode::TooLarge => "too_large",
         ErrorCode::RateLimited => "rate_limited",
         ErrorCode::MapDeleted => "map_deleted",
+        ErrorCode::MapFinished => "map_finished",
     }
 }
 
@@ -800,6 +801,8 @@ pub struct MapProgress {
     pub incarnation: u64,
     /// The map was deleted (its other fields are zero).
     pub deleted: bool,
+    /// The map is finished: no keyframes until it is reopened.
+    pub finished: bool,
 }
 
 impl MapProgress {
@@ -814,6 +817,7 @@ impl MapProgress {
             durable_seq: 0,
             incarnation: 0,
             deleted: true,
+            finished: false,
         }
     }
 }
@@ -905,6 +909,7 @@ pub fn encode_map_update(p: &MapProgress) -> Vec<u8> {
         durable_seq: p.durable_seq,
         incarnation: p.incarnation,
         deleted: p.deleted,
+        finished: p.finished,
     }
     .encode_to_vec()
 }
@@ -927,6 +932,7 @@ pub fn decode_map_update(bytes: &[u8]) -> Result<MapProgress, WireError> {
         durable_seq: m.durable_seq,
         incarnation: m.incarnation,
         deleted: m.deleted,
+        finished: m.finished,
     })
 }
 
@@ -995,6 +1001,7 @@ mod tests {
             durable_seq: 5,
             incarnation: 0xdead_beef,
             deleted: false,
+            finished: true,
         };
         assert_eq!(
             decode_map_update(&encode_map_update(&p)).expect("decode"),

@@ -279,6 +279,7 @@ mod tests {
             ErrorCode::TooLarge,
             ErrorCode::ReconstructionFailed,
             ErrorCode::MapDeleted,
+            ErrorCode::MapFinished,
         ] {
             assert!(!retryable(code), "{code:?}");
         }

@@ -603,6 +603,7 @@ pub async fn run_with(
             if p.deleted {
                 shared.map_deleted(&p.map_id).await;
             } else {
+                shared.lock().set_finished(&p.map_id, p.finished);
                 shared.acknowledged(&p.map_id, p.durable_seq);
             }
         }
@@ -708,7 +709,10 @@ pub async fn run_with(
                 let Ok(sample) = sample else { break };
                 match codec::decode_map_update(&sample.payload().to_bytes()) {
                     Ok(p) if p.deleted => shared.map_deleted(&p.map_id).await,
-                    Ok(p) => shared.acknowledged(&p.map_id, p.durable_seq),
+                    Ok(p) => {
+                        shared.lock().set_finished(&p.map_id, p.finished);
+                        shared.acknowledged(&p.map_id, p.durable_seq);
+                    }
                     Err(e) => warn!("ignoring an undecodable map update on {}: {e}", sample.key_expr()),
                 }
             }

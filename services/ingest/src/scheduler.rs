@@ -237,6 +237,9 @@ pub struct Scheduler {
     workers: BTreeMap<String, Worker>,
     /// Maps the ground station deleted: their keyframes are refused.
     deleted: std::collections::BTreeSet<String>,
+    /// Maps the merger says are finished: refused until reopened (learned from the
+    /// merger's updates, not journaled: the merger keeps it).
+    finished: std::collections::BTreeSet<String>,
 }
 
 /// How a keyframe's ids relate to what was accepted before.
@@ -274,6 +277,17 @@ impl Scheduler {
         self.deleted.contains(map_id)
     }
 
+    /// What the merger says of whether `map_id` is finished.
+    pub fn set_finished(&mut self, map_id: &str, finished: bool) {
+        if finished {
+            if !self.finished.contains(map_id) {
+                self.finished.insert(map_id.to_owned());
+            }
+        } else {
+            self.finished.remove(map_id);
+        }
+    }
+
     /// Maps deleted before (from the journal).
     pub fn restore_deleted(&mut self, deleted: std::collections::BTreeSet<String>) {
         self.deleted = deleted;
@@ -305,6 +319,7 @@ impl Scheduler {
         }
         let counter = self.maps.get(&key.map_id);
         if let Some((seq, d)) = counter.and_then(|c| c.seen.get(key)) {
+            // A retry of an accepted keyframe gets its answer even once the map is finished.
             if d == digest {
                 return Ok(Admission::Retry { map_seq: *seq });
             }
@@ -315,6 +330,16 @@ impl Scheduler {
                      with other content: a drone that restarts its counter must send a new \
                      `drone_session`",
                     key.drone_id, key.drone_seq, key.drone_session
+                ),
+            ));
+        }
+        if self.finished.contains(&key.map_id) {
+            return Err(WireError::new(
+                ErrorCode::MapFinished,
+                format!(
+                    "map `{}` is finished (the ground station closed it): it takes keyframes \
+                     again once reopened (POST /maps/{}/reopen)",
+                    key.map_id, key.map_id
                 ),
             ));
         }

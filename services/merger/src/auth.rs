@@ -2,7 +2,7 @@
 //! every map or a list of maps, and the request guards every answer passes first.
 //!
 //! Tokens come from a file of `ID TOKEN MAPS [admin]` lines (`MAPS`: `*` or a comma list;
-//! `admin`: the holder may also delete its maps; `#` comments), the format `terrainmesh
+//! `admin`: the holder may also delete, finish and reopen its maps; `#` comments), the format `terrainmesh
 //! deploy acl` writes. With tokens, `/maps` lists only
 //! the maps a token grants, `/maps/{map}/**` of another map is 403, `/metrics` needs a
 //! token for every map, and a missing or unknown token is 401 with `WWW-Authenticate:
@@ -283,13 +283,17 @@ pub async fn require_token(State(s): State<AuthState>, mut req: Request, next: N
             &format!("the token of `{}` does not grant {what}", entry.id),
         );
     }
-    if req.method() == axum::http::Method::DELETE && !entry.admin {
+    let changes = matches!(
+        *req.method(),
+        axum::http::Method::DELETE | axum::http::Method::POST
+    );
+    if changes && !entry.admin {
         s.metrics.http_refuse("not_admin");
         return json_error(
             StatusCode::FORBIDDEN,
             &format!(
-                "the token of `{}` may not delete maps (it has no admin grant: `admin` after \
-                 its maps in the token file, `admin = true` in the fleet)",
+                "the token of `{}` may not delete, finish or reopen maps (it has no admin \
+                 grant: `admin` after its maps in the token file, `admin = true` in the fleet)",
                 entry.id
             ),
         );

@@ -10,6 +10,8 @@
 //! | `GET /maps/{map}/frames` | JSON list of applied keyframes: map_seq, drone, drone_seq, worker, method, refinement model id, segmenter id, what the merge did (`merge`: stacked, merged, duplicate or rejected; `duplicate`; `coverage`; `added_faces`), part sizes (stacking), or the failure |
 //! | `GET /maps/{map}/frames/{seq}/mesh.glb` | one keyframe's world-frame local mesh (stacking maps only: the paper merge keeps one global mesh) |
 //! | `GET /maps/{map}` | one map's summary (as in `/maps`), with its geodetic origin, `ecef_from_enu` and geographic bounds when georeferenced, and `class_area_m2` (surface area per class, each face counted for the class of its vertices' mean scores; `null` unless every keyframe has class scores) |
+//! | `DELETE /maps/{map}` | removes the map for good (the merger's loop, one store transaction, a tombstone); ingest forgets and refuses it (admin tokens) |
+//! | `POST /maps/{map}/finish`, `POST /maps/{map}/reopen` | finished maps are refused by ingest until reopened (stored; admin tokens) |
 //! | `GET /maps/{map}/events` | server-sent events: `map` events with the summary, on every change (at most 5 a second) and every 2 s |
 //! | `GET /maps/{map}/tileset.json` | 3D Tiles 1.1 tileset of the map (quadtree, levels of detail, ENU-to-ECEF root transform when georeferenced); `ETag` as the GLB's |
 //! | `GET /maps/{map}/tiles/{level}/{x}/{y}.glb` | one tile's GLB (the tileset names them with `?v=` its content hash) |
@@ -57,8 +59,8 @@ pub struct AppState {
     pub metrics_here: bool,
     /// Deleted maps (their ids are retired), kept by the merger's loop.
     pub deleted: crate::Deleted,
-    /// Deletions go to the merger's loop, which owns the store.
-    pub delete: tokio::sync::mpsc::Sender<crate::DeleteRequest>,
+    /// Deletions, finishes and reopens go to the merger's loop, which owns the store.
+    pub requests: tokio::sync::mpsc::Sender<crate::MapRequest>,
     /// A map with no keyframe for this long is `idle`.
     pub map_idle_after: std::time::Duration,
 }
@@ -165,7 +167,7 @@ async fn no_route(uri: axum::http::Uri) -> Response {
 async fn read_only() -> Response {
     error(
         StatusCode::METHOD_NOT_ALLOWED,
-        "GET (and HEAD) only here; DELETE /maps/{map} removes a map".to_owned(),
+        "GET (and HEAD) only here; DELETE /maps/{map} removes a map, POST /maps/{map}/finish and /reopen close and reopen it".to_owned(),
     )
 }
 
@@ -202,6 +204,7 @@ fn summary(m: &crate::state::MapState, idle_after: std::time::Duration) -> serde
         "id": m.id,
         "state": state,
         "last_keyframe_age_s": age_s,
+        "finished_at_unix_s": m.finished_at,
         "version": m.version,
         "keyframes": m.keyframes(),
         "vertices": progress.vertices,
@@ -259,11 +262,29 @@ async fn list(
 /// map that does not exist or is already deleted; 500 when the store could not record it
 /// (nothing was removed).
 async fn delete_map(State(s): State<AppState>, JsonPath(map): JsonPath<String>) -> Response {
+    map_request(&s, map, crate::MapAction::Delete).await
+}
+
+/// `POST /maps/{map}/finish` (admin): the map is finished (stored); ingest refuses its
+/// keyframes (`MAP_FINISHED`) from its next update on. Keyframes accepted before still go
+/// into the map.
+async fn finish_map(State(s): State<AppState>, JsonPath(map): JsonPath<String>) -> Response {
+    map_request(&s, map, crate::MapAction::Finish).await
+}
+
+/// `POST /maps/{map}/reopen` (admin): a finished map takes keyframes again.
+async fn reopen_map(State(s): State<AppState>, JsonPath(map): JsonPath<String>) -> Response {
+    map_request(&s, map, crate::MapAction::Reopen).await
+}
+
+/// Hands `action` to the merger's loop and says how it went.
+async fn map_request(s: &AppState, map: String, action: crate::MapAction) -> Response {
     let (reply, answer) = tokio::sync::oneshot::channel();
     let asked = s
-        .delete
-        .send(crate::DeleteRequest {
+        .requests
+        .send(crate::MapRequest {
             map: map.clone(),
+            action,
             reply,
         })
         .await;
@@ -273,30 +294,35 @@ async fn delete_map(State(s): State<AppState>, JsonPath(map): JsonPath<String>) 
             "the merger is stopping: try again".to_owned(),
         );
     }
+    let done = match action {
+        crate::MapAction::Delete => "deleted",
+        crate::MapAction::Finish => "finished",
+        crate::MapAction::Reopen => "reopened",
+    };
     match tokio::time::timeout(std::time::Duration::from_secs(60), answer).await {
         Ok(Ok(Ok(d))) => (
             StatusCode::OK,
             Json(json!({
-                "deleted": map,
+                done: map,
                 "keyframes": d.keyframes,
                 "version": d.version,
             })),
         )
             .into_response(),
-        Ok(Ok(Err(crate::DeleteError::NotFound))) => {
+        Ok(Ok(Err(crate::MapRequestError::NotFound))) => {
             error(StatusCode::NOT_FOUND, format!("no map `{map}`"))
         }
-        Ok(Ok(Err(crate::DeleteError::AlreadyDeleted))) => error(
+        Ok(Ok(Err(crate::MapRequestError::AlreadyDeleted))) => error(
             StatusCode::NOT_FOUND,
             format!("map `{map}` was deleted already"),
         ),
-        Ok(Ok(Err(crate::DeleteError::Storage(e)))) => error(
+        Ok(Ok(Err(crate::MapRequestError::Storage(e)))) => error(
             StatusCode::INTERNAL_SERVER_ERROR,
-            format!("the deletion of `{map}` could not be stored, nothing was removed: {e}"),
+            format!("map `{map}` could not be {done} (storing it failed; nothing changed): {e}"),
         ),
         Ok(Err(_)) | Err(_) => error(
             StatusCode::SERVICE_UNAVAILABLE,
-            format!("the merger did not answer the deletion of `{map}`: ask again"),
+            format!("the merger did not answer (map `{map}` {done}?): ask again"),
         ),
     }
 }
@@ -1080,6 +1106,8 @@ pub fn router(state: AppState) -> Router {
         .route("/", get(index_page))
         .route("/maps", get(list))
         .route("/maps/{map}", get(map_summary).delete(delete_map))
+        .route("/maps/{map}/finish", axum::routing::post(finish_map))
+        .route("/maps/{map}/reopen", axum::routing::post(reopen_map))
         .route("/maps/{map}/view", get(view_page))
         .route("/maps/{map}/events", get(events))
         .route("/maps/{map}/tileset.json", get(tileset))

@@ -46,29 +46,41 @@ pub type Maps = Arc<RwLock<BTreeMap<String, MapState>>>;
 /// ignored, and ingest refuses their keyframes.
 pub type Deleted = Arc<RwLock<BTreeMap<String, u64>>>;
 
-/// A deletion asked over HTTP, carried out by the merger's loop (the one writer of maps and
-/// store, so no result of the map can be applied or stored while it is deleted).
-#[derive(Debug)]
-pub struct DeleteRequest {
-    pub map: String,
-    pub reply: oneshot::Sender<Result<DeletedMap, DeleteError>>,
+/// What the ground station asks of a map over HTTP.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MapAction {
+    /// Remove it for good and retire its id.
+    Delete,
+    /// Mark it finished: ingest refuses its keyframes until it is reopened.
+    Finish,
+    /// Take keyframes again.
+    Reopen,
 }
 
-/// What a deletion removed.
+/// A [`MapAction`] asked over HTTP, carried out by the merger's loop (the one writer of
+/// maps and store, so no result of the map is applied or stored meanwhile).
+#[derive(Debug)]
+pub struct MapRequest {
+    pub map: String,
+    pub action: MapAction,
+    pub reply: oneshot::Sender<Result<MapAnswer, MapRequestError>>,
+}
+
+/// The map as the action found it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct DeletedMap {
+pub struct MapAnswer {
     pub keyframes: u64,
     pub version: u64,
 }
 
-/// Why a map was not deleted.
+/// Why an action was not carried out.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum DeleteError {
+pub enum MapRequestError {
     #[error("no such map")]
     NotFound,
     #[error("deleted already")]
     AlreadyDeleted,
-    /// The store could not record it; nothing was removed.
+    /// The store could not record it; nothing changed.
     #[error("storage: {0}")]
     Storage(String),
 }
@@ -79,51 +91,82 @@ fn unix_seconds_now() -> u64 {
         .map_or(0, |d| d.as_secs())
 }
 
-/// Carries out one deletion (the merger's loop calls it between results).
-async fn delete(
+/// Carries out one request (the merger's loop calls it between results).
+async fn carry_out(
     store: Option<&MergerStore>,
     maps: &Maps,
     deleted: &Deleted,
     config: &MergerConfig,
     map: &str,
-) -> Result<DeletedMap, DeleteError> {
-    let removed = match maps.read().await.get(map) {
-        Some(m) => DeletedMap {
+    action: MapAction,
+) -> Result<MapAnswer, MapRequestError> {
+    let found = match maps.read().await.get(map) {
+        Some(m) => MapAnswer {
             keyframes: m.keyframes() as u64,
             version: m.version,
         },
         None if deleted.read().await.contains_key(map) => {
-            return Err(DeleteError::AlreadyDeleted);
+            return Err(MapRequestError::AlreadyDeleted);
         }
-        None => return Err(DeleteError::NotFound),
+        None => return Err(MapRequestError::NotFound),
     };
     let at = unix_seconds_now();
+    let finished_at = (action == MapAction::Finish).then_some(at);
     if let Some(store) = store {
         let (s, m) = (store.clone(), map.to_owned());
-        let stored = tokio::task::spawn_blocking(move || s.delete_map(&m, at))
-            .await
-            .map_err(|e| e.to_string())
-            .and_then(|r| r.map_err(|e| e.to_string()));
+        let stored = tokio::task::spawn_blocking(move || match action {
+            MapAction::Delete => s.delete_map(&m, at),
+            MapAction::Finish | MapAction::Reopen => s.set_finished(&m, finished_at),
+        })
+        .await
+        .map_err(|e| e.to_string())
+        .and_then(|r| r.map_err(|e| e.to_string()));
         if let Err(e) = stored {
-            config.metrics.storage_error("merger_delete");
-            error!(map, "storing the deletion failed; the map stays: {e}");
-            return Err(DeleteError::Storage(e));
+            config.metrics.storage_error("merger_map_action");
+            error!(
+                map,
+                ?action,
+                "storing the change failed; the map is as it was: {e}"
+            );
+            return Err(MapRequestError::Storage(e));
         }
     }
-    maps.write().await.remove(map);
-    deleted.write().await.insert(map.to_owned(), at);
-    let label = MapLabel {
-        map: map.to_owned(),
-    };
-    config.metrics.map_version.remove(&label);
-    config.metrics.map_heap_bytes.remove(&label);
+    match action {
+        MapAction::Delete => {
+            maps.write().await.remove(map);
+            deleted.write().await.insert(map.to_owned(), at);
+            let label = MapLabel {
+                map: map.to_owned(),
+            };
+            config.metrics.map_version.remove(&label);
+            config.metrics.map_heap_bytes.remove(&label);
+        }
+        MapAction::Finish | MapAction::Reopen => {
+            if let Some(m) = maps.write().await.get_mut(map) {
+                m.finished_at = finished_at;
+            }
+        }
+    }
     info!(
         map,
-        keyframes = removed.keyframes,
-        version = removed.version,
-        "map deleted"
+        ?action,
+        keyframes = found.keyframes,
+        version = found.version,
+        "map request carried out"
     );
-    Ok(removed)
+    Ok(found)
+}
+
+/// Maps idle for `after` (no keyframe since, or since the merger started) that are not
+/// finished yet.
+async fn idle_unfinished(maps: &Maps, after: Duration, started: Instant) -> Vec<String> {
+    maps.read()
+        .await
+        .values()
+        .filter(|m| m.finished_at.is_none() && m.pending.is_empty())
+        .filter(|m| m.last_received.unwrap_or(started).elapsed() >= after)
+        .map(|m| m.id.clone())
+        .collect()
 }
 
 /// How long a map may go without keyframes and still be `live`.
@@ -143,6 +186,8 @@ pub struct MergerConfig {
     pub heartbeat: Duration,
     /// A map with no keyframe for this long is `idle` (else `live`) in `/maps`.
     pub map_idle_after: Duration,
+    /// A map with no keyframe for this long is finished (`None`: only by a request).
+    pub map_finish_after: Option<Duration>,
     /// Maps whose GLB would be larger get 413 (glTF's limit is 4 GiB).
     pub glb_limit_bytes: u64,
     /// With a store: every this many applied keyframes become one segment (snapshot) and
@@ -177,6 +222,7 @@ impl Default for MergerConfig {
             repair_after: Duration::from_secs(1),
             heartbeat: Duration::from_secs(1),
             map_idle_after: DEFAULT_MAP_IDLE_AFTER,
+            map_finish_after: None,
             glb_limit_bytes: state::GLB_LIMIT_BYTES,
             segment_keyframes: 256,
             merge: MergeKind::default(),
@@ -342,6 +388,7 @@ async fn restore(
             (None, true) => config.merge,
         };
         let mut m = config.new_map(&map, sm.incarnation, kind);
+        m.finished_at = sm.finished_at;
         if let Some((at, bytes)) = &sm.state
             && let Err(e) = m.strategy.restore_state(bytes)
         {
@@ -455,7 +502,8 @@ pub async fn run_with(
         },
         None => None,
     };
-    let (delete_tx, mut delete_rx) = tokio::sync::mpsc::channel::<DeleteRequest>(16);
+    let (requests_tx, mut requests) = tokio::sync::mpsc::channel::<MapRequest>(16);
+    let started = Instant::now();
     let subscriber = session
         .declare_subscriber(keys::MESHES_ALL)
         .await
@@ -504,7 +552,7 @@ pub async fn run_with(
         tokens: config.http_tokens.clone(),
         metrics_here: config.metrics_addr.is_none(),
         deleted: deleted.clone(),
-        delete: delete_tx,
+        requests: requests_tx,
         map_idle_after: config.map_idle_after,
         cors_allow_origin: match &config.cors_allow_origin {
             Some(o) => Some(
@@ -557,6 +605,18 @@ pub async fn run_with(
                 if let Some(store) = &store {
                     compact(store, &maps, &config).await;
                 }
+                if let Some(after) = config.map_finish_after {
+                    for map in idle_unfinished(&maps, after, started).await {
+                        if carry_out(store.as_ref(), &maps, &deleted, &config, &map, MapAction::Finish).await.is_ok() {
+                            info!(map, after_s = after.as_secs_f64(), "finished after its idle time");
+                            let progress = maps.read().await.get(&map).map(|m| m.progress());
+                            if let Some(p) = progress {
+                                publish_progress(&session, &p).await;
+                            }
+                            changes.send_modify(|c| *c += 1);
+                        }
+                    }
+                }
                 for (map, seqs) in repairs {
                     config.metrics.repairs_requested.inc_by(seqs.len() as u64);
                     info!(map, first = seqs[0], n = seqs.len(), "asking ingest for missing keyframes");
@@ -582,15 +642,21 @@ pub async fn run_with(
                     }
                 }
             }
-            Some(request) = delete_rx.recv() => {
-                let outcome = delete(store.as_ref(), &maps, &deleted, &config, &request.map).await;
+            Some(request) = requests.recv() => {
+                let outcome = carry_out(store.as_ref(), &maps, &deleted, &config, &request.map, request.action).await;
                 if outcome.is_ok() {
-                    publish_progress(&session, &MapProgress::deleted(&request.map)).await;
+                    let progress = match request.action {
+                        MapAction::Delete => Some(MapProgress::deleted(&request.map)),
+                        _ => maps.read().await.get(&request.map).map(|m| m.progress()),
+                    };
+                    if let Some(p) = progress {
+                        publish_progress(&session, &p).await;
+                    }
                     changes.send_modify(|c| *c += 1);
                 }
                 if request.reply.send(outcome).is_err() {
-                    // The HTTP request went away; the deletion stands either way.
-                    warn!(map = request.map, "nobody waits for the deletion's answer");
+                    // The HTTP request went away; the change stands either way.
+                    warn!(map = request.map, "nobody waits for the answer to its request");
                 }
             }
             sample = ingest_status.recv_async() => {

@@ -104,6 +104,9 @@ pub struct MapState {
     gap_asked: Option<Instant>,
     /// When the last result arrived from a worker (not from the store at start).
     pub last_received: Option<Instant>,
+    /// Finished (Unix seconds) by the ground station or after its idle time: ingest
+    /// refuses its keyframes until it is reopened.
+    pub finished_at: Option<u64>,
     /// The GLB of a version while any download of it is in flight (weak: shared by
     /// concurrent downloads, freed when the last one ends, never held between them).
     /// Per colour variant (rgb, semantic, elevation): the version and the bytes of the GLB
@@ -163,6 +166,7 @@ impl MapState {
             compacted_to: 0,
             gap_asked: None,
             last_received: None,
+            finished_at: None,
             glb_cache: Mutex::new([None, None, None]),
             class_area_cache: Mutex::new(None),
             tiles_cache: Mutex::new(None),
@@ -170,13 +174,19 @@ impl MapState {
         }
     }
 
-    /// `live` while keyframes arrive (one within `idle_after`, or results wait to be
-    /// applied), `idle` otherwise (also after a restart until the next one); and the age of
-    /// the last one in seconds, if one came since the start.
+    /// `finished` when it is; else `live` while keyframes arrive (one within
+    /// `idle_after`, or results wait to be applied), `idle` otherwise (also after a restart
+    /// until the next one); and the age of the last one in seconds, if one came since the
+    /// start.
     pub fn activity(&self, idle_after: Duration) -> (&'static str, Option<f64>) {
         let age = self.last_received.map(|t| t.elapsed().as_secs_f64());
         let live = !self.pending.is_empty() || age.is_some_and(|a| a < idle_after.as_secs_f64());
-        (if live { "live" } else { "idle" }, age)
+        let state = match (self.finished_at, live) {
+            (Some(_), _) => "finished",
+            (None, true) => "live",
+            (None, false) => "idle",
+        };
+        (state, age)
     }
 
     /// Puts back one entry of a stored segment at `seq` (must be the next to apply).
@@ -370,6 +380,7 @@ impl MapState {
             durable_seq: self.next_seq,
             incarnation: self.incarnation,
             deleted: false,
+            finished: self.finished_at.is_some(),
         }
     }
 

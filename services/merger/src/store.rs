@@ -8,7 +8,7 @@
 //! followed by the merge strategy's state after every keyframe below it (the paper merge's
 //! global mesh, written with each of its segments); `maps` map -> incarnation; `deleted`
 //! map -> when it was deleted (Unix seconds): a deleted map's id is retired, its results
-//! are ignored and its data is gone.
+//! are ignored and its data is gone; `finished` map -> when it was finished (Unix seconds).
 
 use redb::{ReadableTable, TableDefinition};
 use std::collections::BTreeMap;
@@ -21,6 +21,7 @@ const MAPS: TableDefinition<&str, u64> = TableDefinition::new("maps");
 const SEGMENTS: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("segments");
 const STATES: TableDefinition<&str, &[u8]> = TableDefinition::new("states");
 const DELETED: TableDefinition<&str, u64> = TableDefinition::new("deleted");
+const FINISHED: TableDefinition<&str, u64> = TableDefinition::new("finished");
 
 /// One stored map: its incarnation, its segments and its results, in sequence order.
 #[derive(Debug, Default)]
@@ -30,6 +31,8 @@ pub struct StoredMap {
     pub results: Vec<(u64, Vec<u8>)>,
     /// The strategy's state and the map_seq it is at (every seq below is in it).
     pub state: Option<(u64, Vec<u8>)>,
+    /// When the map was finished (Unix seconds), if it is.
+    pub finished_at: Option<u64>,
 }
 
 /// The merger's store (module docs). Blocking: call from `spawn_blocking`.
@@ -124,10 +127,31 @@ impl MergerStore {
                     .retain_in((map, 0)..=(map, u64::MAX), |_, _| false)
                     .map_err(|e| fail(s, e))?;
             }
+            t.open_table(FINISHED)
+                .map_err(|e| fail(s, e))?
+                .remove(map)
+                .map_err(|e| fail(s, e))?;
             t.open_table(DELETED)
                 .map_err(|e| fail(s, e))?
                 .insert(map, deleted_at_unix_s)
                 .map_err(|e| fail(s, e))?;
+            Ok(())
+        })
+    }
+
+    /// Marks `map` finished at this time (Unix seconds), or reopened (`None`).
+    pub fn set_finished(
+        &self,
+        map: &str,
+        finished_at_unix_s: Option<u64>,
+    ) -> Result<(), StoreError> {
+        let s = &*self.store;
+        s.write(|t| {
+            let mut finished = t.open_table(FINISHED).map_err(|e| fail(s, e))?;
+            match finished_at_unix_s {
+                Some(at) => finished.insert(map, at).map_err(|e| fail(s, e))?,
+                None => finished.remove(map).map_err(|e| fail(s, e))?,
+            };
             Ok(())
         })
     }
@@ -169,6 +193,14 @@ impl MergerStore {
                         .or_default()
                         .segments
                         .push((first, v.value().to_vec()));
+                }
+            }
+            if let Ok(finished) = t.open_table(FINISHED) {
+                for e in finished.iter().map_err(|e| fail(s, e))? {
+                    let (k, v) = e.map_err(|e| fail(s, e))?;
+                    if let Some(m) = out.get_mut(k.value()) {
+                        m.finished_at = Some(v.value());
+                    }
                 }
             }
             if let Ok(states) = t.open_table(STATES) {
