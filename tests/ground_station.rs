@@ -561,6 +561,21 @@ async fn the_viewer_shows_the_map_and_follows_it_live() {
         2,
         "ingest's status on the page: {d}"
     );
+    // Per drone: its link (drone-b's keyframes arrived seconds ago) and the duplicates the
+    // merge skipped, as /frames says.
+    let links = d["droneLinks"].as_str().unwrap_or_default();
+    assert!(
+        links.contains("drone-b:live") && links.contains("drone-a:"),
+        "{d}"
+    );
+    let frames = get_json(sys.http_addr, "/maps/field/frames").await;
+    let duplicates = frames
+        .as_array()
+        .expect("frames")
+        .iter()
+        .filter(|f| f["merge"] == "duplicate")
+        .count() as u64;
+    assert_eq!(num(&d, "droneDuplicates"), duplicates, "{d}");
     let shot = std::env::var_os("TERRAINMESH_GLB_OUT")
         .map(std::path::PathBuf::from)
         .unwrap_or_else(std::env::temp_dir)

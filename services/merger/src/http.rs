@@ -774,6 +774,7 @@ async fn frames(
                     "vertices": r.part.as_ref().map_or(0, |p| p.positions_m.len()),
                     "faces": r.part.as_ref().map_or(0, |p| p.faces.len()),
                     "camera": r.camera.as_ref().map(|c| camera_json(c, m.origin.as_ref())),
+                    "received_age_s": r.received_at.map(|t| t.elapsed().as_secs_f64()),
                 })
             }
             crate::state::Applied::Failed { reason } => json!({"map_seq": seq, "failed": reason}),

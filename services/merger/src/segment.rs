@@ -397,6 +397,7 @@ pub fn decode(bytes: &[u8]) -> Result<Segment, SegmentError> {
                         part: None,
                         outcome,
                         camera,
+                        received_at: None,
                     }),
                     part,
                 }

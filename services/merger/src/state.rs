@@ -32,6 +32,9 @@ pub struct FrameRecord {
     /// Where the camera was, in the map's frame (None for keyframes restored from
     /// segments written before version 3, which did not keep it).
     pub camera: Option<Box<FrameCamera>>,
+    /// When its result reached this merger from a worker (not kept: `None` for keyframes
+    /// restored at start).
+    pub received_at: Option<Instant>,
 }
 
 /// A keyframe's camera as the map saw it: pose in the map's ENU frame (after moving it
@@ -285,6 +288,8 @@ impl MapState {
                             intrinsics: m.intrinsics,
                             capture_time_ns: m.capture_time_ns,
                         })),
+                        // Set by live results only (the store's at start leave it `None`).
+                        received_at: self.last_received,
                     })
                 }
                 MeshResult::Failure { reason, .. } => Applied::Failed { reason },

@@ -354,7 +354,9 @@ async function refreshFrames() {
     const r = await fetch(authed(`${base}/frames?since=${state.nextFrame}`));
     if (r.ok) {
       const list = await r.json();
+      const fetchedAt = performance.now() / 1000;
       for (const f of list) {
+        f.fetchedAt = fetchedAt;
         state.frames.push(f);
         state.nextFrame = Math.max(state.nextFrame, f.map_seq + 1);
       }
@@ -367,6 +369,41 @@ async function refreshFrames() {
     if (state.framesDirty) setTimeout(refreshFrames, 200);
   }
 }
+
+// A drone whose last keyframe reached the merger this long ago is shown as lost.
+const LINK_LOST_S = 30;
+const ageText = (s) => (s < 90 ? `${s.toFixed(0)} s` : s < 5400 ? `${(s / 60).toFixed(0)} min` : `${(s / 3600).toFixed(1)} h`);
+
+// One row per drone: keyframes and what the merge did with them, and its link: live while
+// keyframes keep arriving, lost after LINK_LOST_S without one (re-evaluated every 2 s).
+function renderDroneRows() {
+  const table = document.getElementById('drones');
+  table.replaceChildren();
+  const now = performance.now() / 1000;
+  const links = [];
+  for (const r of state.droneRows || []) {
+    const tr = document.createElement('tr');
+    tr.innerHTML = `<td><span class="swatch" style="background:#${r.color.toString(16).padStart(6, '0')}"></span></td><td></td><td class="n"></td><td class="n"></td>`;
+    tr.children[1].textContent = r.drone;
+    tr.children[2].textContent = `${r.n} kf: ${r.merged} added, ${r.duplicates} already covered${r.rejected ? `, ${r.rejected} unusable` : ''}`;
+    tr.children[2].title = 'already covered: the map held most of that view, so nothing of it was added';
+    let link = 'none since restart';
+    if (r.lastReceived) {
+      const age = r.lastReceived.received_age_s + (now - r.lastReceived.fetchedAt);
+      link = age < LINK_LOST_S ? 'live' : 'lost';
+      tr.children[3].textContent = `${link}, #${r.lastSeq} ${ageText(age)} ago`;
+    } else {
+      tr.children[3].textContent = `last #${r.lastSeq} (before restart)`;
+    }
+    tr.children[3].classList.toggle('status-live', link === 'live');
+    tr.children[3].classList.toggle('status-down', link === 'lost');
+    links.push(`${r.drone}:${link}`);
+    table.append(tr);
+  }
+  setData('droneLinks', links.join(','));
+  setData('droneDuplicates', (state.droneRows || []).reduce((a, r) => a + r.duplicates, 0));
+}
+setInterval(renderDroneRows, 2000);
 
 function frustumLines(cam, depth, color) {
   const k = cam.intrinsics;
@@ -403,19 +440,19 @@ function drawFrames() {
       tracksGroup.add(frustumLines(last, Math.max(5, 0.35 * height), color));
     }
     const last = frames[frames.length - 1];
-    const merged = frames.filter((f) => f.merge === 'merged' || f.merge === 'stacked').length;
-    rows.push({ drone, color, n: frames.length, merged, lastSeq: last.drone_seq });
+    const count = (kind) => frames.filter((f) => f.merge === kind).length;
+    const merged = count('merged') + count('stacked');
+    // When the merger got this drone's latest keyframe (its age when fetched, plus the
+    // time since); none for keyframes from before the merger's last start.
+    const received = frames.filter((f) => f.received_age_s != null);
+    const lastReceived = received.length > 0 ? received[received.length - 1] : null;
+    rows.push({
+      drone, color, n: frames.length, merged, duplicates: count('duplicate'), rejected: count('rejected'),
+      lastSeq: last.drone_seq, lastReceived,
+    });
   }
-  const table = document.getElementById('drones');
-  table.replaceChildren();
-  for (const r of rows) {
-    const tr = document.createElement('tr');
-    tr.innerHTML = `<td><span class="swatch" style="background:#${r.color.toString(16).padStart(6, '0')}"></span></td><td></td><td class="n"></td><td class="n"></td>`;
-    tr.children[1].textContent = r.drone;
-    tr.children[2].textContent = `${r.n} kf (${r.merged} added)`;
-    tr.children[3].textContent = `last #${r.lastSeq}`;
-    table.append(tr);
-  }
+  state.droneRows = rows;
+  renderDroneRows();
   const box = document.getElementById('failures');
   box.replaceChildren(...failed.slice(-5).map((f) => { const d = document.createElement('div'); d.textContent = `#${f.map_seq}: ${f.failed}`; return d; }));
   setData('frames', state.frames.length);
