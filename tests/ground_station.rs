@@ -576,6 +576,26 @@ async fn the_viewer_shows_the_map_and_follows_it_live() {
         .filter(|f| f["merge"] == "duplicate")
         .count() as u64;
     assert_eq!(num(&d, "droneDuplicates"), duplicates, "{d}");
+    // The covered area the page shows is the merger's for that version (asked every 3 s).
+    let m = get_json(sys.http_addr, "/maps/field").await;
+    let covered = m["covered_area_m2"].as_f64().expect("covered area");
+    let version = m["version"].as_u64().expect("version");
+    let d = browser.until("the covered area of the grown map", |d| {
+        num(d, "coveredVersion") == version
+    });
+    let shown: f64 = d["coveredM2"]
+        .as_str()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0);
+    assert_eq!(shown, covered, "{d}");
+    // Within the map's x-y bounds, and most of them (two crossing strips of views).
+    let (lo, hi) = (&m["bounds"]["min_m"], &m["bounds"]["max_m"]);
+    let extent = |i: usize| hi[i].as_f64().unwrap_or(0.0) - lo[i].as_f64().unwrap_or(0.0);
+    let box_m2 = extent(0) * extent(1);
+    assert!(
+        covered <= box_m2 && covered > 0.3 * box_m2,
+        "{covered} m² in a {box_m2} m² box"
+    );
     let shot = std::env::var_os("TERRAINMESH_GLB_OUT")
         .map(std::path::PathBuf::from)
         .unwrap_or_else(std::env::temp_dir)

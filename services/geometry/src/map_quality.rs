@@ -148,6 +148,28 @@ pub fn top_down_coverage(mesh: &TriMesh, grid: &TopDownGrid) -> Vec<bool> {
     covered
 }
 
+/// The cells a covered-area count uses at most (the cell grows for larger maps).
+pub const COVERED_AREA_MAX_CELLS: f64 = 4_000_000.0;
+
+/// The area the map covers seen from above, m²: the cells of a top-down grid whose centre
+/// some face covers, times the cell area (layers over the same ground count once). The
+/// cell is `min_cell_m`, or larger so the grid stays within [`COVERED_AREA_MAX_CELLS`];
+/// returns the area and the cell size used. `None` for a mesh without faces.
+pub fn covered_area_m2(mesh: &TriMesh, min_cell_m: f64) -> Option<(f64, f64)> {
+    if mesh.faces.is_empty() {
+        return None;
+    }
+    let (lo, hi) = mesh.bounds()?;
+    let box_m2 = (hi.x - lo.x).max(0.0) * (hi.y - lo.y).max(0.0);
+    let cell_m = min_cell_m.max((box_m2 / COVERED_AREA_MAX_CELLS).sqrt());
+    let grid = TopDownGrid::over([lo.x, lo.y], [hi.x, hi.y], cell_m).ok()?;
+    let covered = top_down_coverage(mesh, &grid)
+        .iter()
+        .filter(|c| **c)
+        .count();
+    Some((covered as f64 * grid.cell_area_m2(), cell_m))
+}
+
 /// Calls `visit` with the index of every cell of `grid` whose centre lies inside the x-y
 /// projection of face `f` of `mesh` (on its edges included: faces sharing an edge leave
 /// no gap).
@@ -581,6 +603,36 @@ mod tests {
             }
         }
         TriMesh::new(v, f)
+    }
+
+    #[test]
+    fn the_covered_area_counts_ground_once_whatever_the_layers() {
+        let one = flat_grid(10, 0.0, &[(4, 4), (4, 5)]);
+        let (area, cell) = covered_area_m2(&one, 0.1).expect("area");
+        assert_eq!(cell, 0.1);
+        assert!((area - 98.0).abs() < 1e-6, "{area}");
+        // The same ground twice (a second layer 3 m up): still 98 m².
+        let mut two = one.clone();
+        let n = two.vertices.len() as u32;
+        two.vertices
+            .extend(one.vertices.iter().map(|v| v + Vector3::new(0.0, 0.0, 3.0)));
+        two.faces
+            .extend(one.faces.iter().map(|f| [f[0] + n, f[1] + n, f[2] + n]));
+        let (area2, _) = covered_area_m2(&two, 0.1).expect("area");
+        assert_eq!(area2, area);
+        // A wide map takes a coarser cell, within the cell budget.
+        let wide = TriMesh::new(
+            vec![
+                Vector3::new(0.0, 0.0, 0.0),
+                Vector3::new(10_000.0, 0.0, 0.0),
+                Vector3::new(0.0, 10_000.0, 0.0),
+            ],
+            vec![[0, 1, 2]],
+        );
+        let (area, cell) = covered_area_m2(&wide, 0.1).expect("area");
+        assert!((cell - 5.0).abs() < 1e-9, "{cell}");
+        assert!((area / 5.0e7 - 1.0).abs() < 0.01, "{area}");
+        assert!(covered_area_m2(&TriMesh::new(vec![], vec![]), 0.1).is_none());
     }
 
     #[test]

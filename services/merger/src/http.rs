@@ -341,7 +341,7 @@ async fn map_summary(State(s): State<AppState>, JsonPath(map): JsonPath<String>)
         Some(m) => {
             let mut j = summary(m, s.map_idle_after);
             j["ingest"] = ingest_json(&s.ingest, &map);
-            let areas = m.cached_class_areas();
+            let areas = m.cached_areas();
             let snapshot = areas.is_none().then(|| m.parts());
             (j, areas, m.version, snapshot)
         }
@@ -351,28 +351,37 @@ async fn map_summary(State(s): State<AppState>, JsonPath(map): JsonPath<String>)
     let areas = match (areas, snapshot) {
         (Some(a), _) => a,
         (None, Some(parts)) => {
-            match tokio::task::spawn_blocking(move || {
-                terrainmesh_geometry::semantics::class_areas_m2(&parts)
+            match tokio::task::spawn_blocking(move || crate::state::AreaStats {
+                class_m2: terrainmesh_geometry::semantics::class_areas_m2(&parts),
+                covered_m2: terrainmesh_geometry::map_quality::covered_area_m2(
+                    &terrainmesh_geometry::merge::concat_parts(&parts),
+                    crate::state::COVERED_AREA_CELL_M,
+                ),
             })
             .await
             {
                 Ok(a) => {
                     if let Some(m) = s.maps.read().await.get(&map) {
-                        m.cache_class_areas(version, a);
+                        m.cache_areas(version, a);
                     }
                     a
                 }
                 Err(e) => {
                     return error(
                         StatusCode::INTERNAL_SERVER_ERROR,
-                        format!("class areas: {e}"),
+                        format!("the map's areas: {e}"),
                     );
                 }
             }
         }
-        (None, None) => None,
+        (None, None) => crate::state::AreaStats {
+            class_m2: None,
+            covered_m2: None,
+        },
     };
-    j["class_area_m2"] = match areas {
+    j["covered_area_m2"] = json!(areas.covered_m2.map(|(a, _)| a));
+    j["covered_area_cell_m"] = json!(areas.covered_m2.map(|(_, c)| c));
+    j["class_area_m2"] = match areas.class_m2 {
         Some(a) => json!(
             terrainmesh_geometry::classes::NAMES
                 .iter()

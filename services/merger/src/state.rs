@@ -80,6 +80,21 @@ pub enum Applied {
 /// The largest GLB a map may have (glTF's binary chunk lengths are u32).
 pub const GLB_LIMIT_BYTES: u64 = u32::MAX as u64;
 
+/// Areas of one version of a map (computed once per version, off the async runtime).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AreaStats {
+    /// Surface area per class (`None` unless every keyframe has class scores).
+    pub class_m2: Option<[f64; terrainmesh_geometry::classes::COUNT]>,
+    /// The ground the map covers seen from above ([`covered_area_m2`]) and the cell size
+    /// counted with (`None` for a map without faces).
+    ///
+    /// [`covered_area_m2`]: terrainmesh_geometry::map_quality::covered_area_m2
+    pub covered_m2: Option<(f64, f64)>,
+}
+
+/// Top-down cell of the covered area, metres (coarser for very large maps).
+pub const COVERED_AREA_CELL_M: f64 = 0.25;
+
 /// One map.
 #[derive(Debug)]
 pub struct MapState {
@@ -116,7 +131,7 @@ pub struct MapState {
     /// downloads of it in flight share.
     glb_cache: Mutex<[GlbSlot; 3]>,
     /// Area per class of one version (`None` inside when the map has no class scores).
-    class_area_cache: Mutex<Option<(u64, Option<[f64; terrainmesh_geometry::classes::COUNT]>)>>,
+    area_cache: Mutex<Option<(u64, AreaStats)>>,
     /// The tile tree of the latest version anyone asked for (held: a viewer asks for its
     /// tiles one by one after the tileset; about one more copy of the map's mesh).
     tiles_cache: Mutex<Option<TilesCache>>,
@@ -171,7 +186,7 @@ impl MapState {
             last_received: None,
             finished_at: None,
             glb_cache: Mutex::new([None, None, None]),
-            class_area_cache: Mutex::new(None),
+            area_cache: Mutex::new(None),
             tiles_cache: Mutex::new(None),
             tiles_build: Arc::new(tokio::sync::Mutex::new(())),
         }
@@ -438,29 +453,17 @@ impl MapState {
             .and_then(|(_, b)| b.upgrade())
     }
 
-    /// The area per class of `version`, if computed ([`MapState::cache_class_areas`]).
-    pub fn cached_class_areas(
-        &self,
-    ) -> Option<Option<[f64; terrainmesh_geometry::classes::COUNT]>> {
-        let c = self
-            .class_area_cache
-            .lock()
-            .unwrap_or_else(|p| p.into_inner());
+    /// The areas of the current version, if computed.
+    pub fn cached_areas(&self) -> Option<AreaStats> {
+        let c = self.area_cache.lock().unwrap_or_else(|p| p.into_inner());
         c.as_ref()
             .filter(|(v, _)| *v == self.version)
             .map(|(_, a)| *a)
     }
 
-    /// Keeps the area per class computed for `version`.
-    pub fn cache_class_areas(
-        &self,
-        version: u64,
-        areas: Option<[f64; terrainmesh_geometry::classes::COUNT]>,
-    ) {
-        let mut c = self
-            .class_area_cache
-            .lock()
-            .unwrap_or_else(|p| p.into_inner());
+    /// Keeps the areas computed for `version`.
+    pub fn cache_areas(&self, version: u64, areas: AreaStats) {
+        let mut c = self.area_cache.lock().unwrap_or_else(|p| p.into_inner());
         if c.as_ref().is_none_or(|(v, _)| *v <= version) {
             *c = Some((version, areas));
         }

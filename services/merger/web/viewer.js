@@ -520,6 +520,30 @@ function onSummary(s) {
   if (state.frames.length > 0 && state.nextFrame < s.next_seq) refreshFrames();
 }
 
+// The covered area (computed by the merger once per version, `/maps/{map}`): asked again
+// at most every 3 s while the version moves.
+let areasVersion = null;
+let areasBusy = false;
+async function refreshAreas() {
+  const s = state.summary;
+  if (!s || areasBusy || paused || s.version === areasVersion) return;
+  areasBusy = true;
+  try {
+    const r = await fetch(authed(base));
+    if (r.ok) {
+      const m = await r.json();
+      areasVersion = m.version;
+      const a = m.covered_area_m2;
+      document.getElementById('covered').textContent = a == null ? '-'
+        : a >= 1e6 ? `${(a / 1e6).toFixed(2)} km²` : a >= 1e4 ? `${(a / 1e4).toFixed(2)} ha (${a.toFixed(0)} m²)` : `${a.toFixed(0)} m²`;
+      setData('coveredM2', a == null ? '' : a);
+      setData('coveredVersion', m.version);
+    }
+  } catch (e) { /* the merger is down: asked again on the next tick */ }
+  finally { areasBusy = false; }
+}
+setInterval(refreshAreas, 3000);
+
 let pollTimer = null;
 function startPolling() {
   if (pollTimer) return;
