@@ -297,6 +297,17 @@ impl Shared {
         (id, Ok(map_seq))
     }
 
+    /// What the merger says of a map (its update or its state): deleted, or finished or
+    /// not, and its durable watermark.
+    async fn map_update(self: &Arc<Self>, p: &codec::MapProgress) {
+        if p.deleted {
+            self.map_deleted(&p.map_id).await;
+        } else {
+            self.lock().set_finished(&p.map_id, p.finished);
+            self.acknowledged(&p.map_id, p.durable_seq);
+        }
+    }
+
     /// The merger says `map` was deleted: forget it durably (the journal first), then in
     /// the scheduler, which refuses its keyframes from then on. A journal write that fails
     /// changes nothing; the merger says it again within a second.
@@ -600,12 +611,7 @@ pub async fn run_with(
     let mut answering = tokio::task::JoinSet::new();
     if shared.lock().retained_len() > 0 {
         for p in merger_watermarks(&session, shared.config.merger_state_wait).await {
-            if p.deleted {
-                shared.map_deleted(&p.map_id).await;
-            } else {
-                shared.lock().set_finished(&p.map_id, p.finished);
-                shared.acknowledged(&p.map_id, p.durable_seq);
-            }
+            shared.map_update(&p).await;
         }
     }
     let queryable = session
@@ -708,11 +714,7 @@ pub async fn run_with(
             sample = updates.recv_async() => {
                 let Ok(sample) = sample else { break };
                 match codec::decode_map_update(&sample.payload().to_bytes()) {
-                    Ok(p) if p.deleted => shared.map_deleted(&p.map_id).await,
-                    Ok(p) => {
-                        shared.lock().set_finished(&p.map_id, p.finished);
-                        shared.acknowledged(&p.map_id, p.durable_seq);
-                    }
+                    Ok(p) => shared.map_update(&p).await,
                     Err(e) => warn!("ignoring an undecodable map update on {}: {e}", sample.key_expr()),
                 }
             }

@@ -329,7 +329,7 @@ async fn map_request(s: &AppState, map: String, action: crate::MapAction) -> Res
 
 /// 404 for a map that is not there, saying so when it was deleted.
 async fn no_map(s: &AppState, map: &str) -> Response {
-    if s.deleted.read().await.contains_key(map) {
+    if s.deleted.read().await.contains(map) {
         error(StatusCode::NOT_FOUND, format!("map `{map}` was deleted"))
     } else {
         error(StatusCode::NOT_FOUND, format!("no map `{map}`"))

@@ -22,7 +22,7 @@ pub mod web;
 
 use segment::Segment;
 use state::{MapState, Received};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -42,9 +42,9 @@ use zenoh::qos::CongestionControl;
 /// All maps, shared with the HTTP handlers.
 pub type Maps = Arc<RwLock<BTreeMap<String, MapState>>>;
 
-/// Deleted maps: id -> when (Unix seconds). Their ids are retired: results for them are
+/// Deleted maps (when, the store keeps). Their ids are retired: results for them are
 /// ignored, and ingest refuses their keyframes.
-pub type Deleted = Arc<RwLock<BTreeMap<String, u64>>>;
+pub type Deleted = Arc<RwLock<BTreeSet<String>>>;
 
 /// What the ground station asks of a map over HTTP.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -105,7 +105,7 @@ async fn carry_out(
             keyframes: m.keyframes() as u64,
             version: m.version,
         },
-        None if deleted.read().await.contains_key(map) => {
+        None if deleted.read().await.contains(map) => {
             return Err(MapRequestError::AlreadyDeleted);
         }
         None => return Err(MapRequestError::NotFound),
@@ -134,7 +134,7 @@ async fn carry_out(
     match action {
         MapAction::Delete => {
             maps.write().await.remove(map);
-            deleted.write().await.insert(map.to_owned(), at);
+            deleted.write().await.insert(map.to_owned());
             let label = MapLabel {
                 map: map.to_owned(),
             };
@@ -155,6 +155,24 @@ async fn carry_out(
         "map request carried out"
     );
     Ok(found)
+}
+
+/// Tells ingest (the map's update) and the event streams that `action` changed `map`.
+async fn announce(
+    session: &zenoh::Session,
+    maps: &Maps,
+    changes: &tokio::sync::watch::Sender<u64>,
+    map: &str,
+    action: MapAction,
+) {
+    let progress = match action {
+        MapAction::Delete => Some(MapProgress::deleted(map)),
+        MapAction::Finish | MapAction::Reopen => maps.read().await.get(map).map(|m| m.progress()),
+    };
+    if let Some(p) = progress {
+        publish_progress(session, &p).await;
+    }
+    changes.send_modify(|c| *c += 1);
 }
 
 /// Maps idle for `after` (no keyframe since, or since the merger started) that are not
@@ -377,7 +395,7 @@ async fn restore(
         tokio::task::spawn_blocking(move || Ok::<_, StoreError>((s.load()?, s.deleted()?)))
             .await
             .map_err(|e| MergerError::Thread(e.to_string()))??;
-    *deleted.write().await = tombstones;
+    *deleted.write().await = tombstones.into_keys().collect();
     let (mut n, mut from_segments) = (0, 0);
     for (map, sm) in stored {
         // A map keeps its strategy: a stored state is the paper merge's, segments without
@@ -467,7 +485,7 @@ pub async fn run_with(
     bound: Option<oneshot::Sender<SocketAddr>>,
 ) -> Result<(), MergerError> {
     let maps: Maps = Arc::new(RwLock::new(BTreeMap::new()));
-    let deleted: Deleted = Arc::new(RwLock::new(BTreeMap::new()));
+    let deleted: Deleted = Arc::new(RwLock::new(BTreeSet::new()));
     // The store must open before results are taken; one that fails (a full disk while a
     // crashed database is repaired) is retried until it opens or shutdown.
     let store = match &config.state_dir {
@@ -598,7 +616,7 @@ pub async fn run_with(
                     publish_progress(&session, p).await;
                 }
                 // Deleted maps too, so an ingest that missed the deletion learns it.
-                let gone: Vec<String> = deleted.read().await.keys().cloned().collect();
+                let gone: Vec<String> = deleted.read().await.iter().cloned().collect();
                 for map in gone {
                     publish_progress(&session, &MapProgress::deleted(&map)).await;
                 }
@@ -609,11 +627,7 @@ pub async fn run_with(
                     for map in idle_unfinished(&maps, after, started).await {
                         if carry_out(store.as_ref(), &maps, &deleted, &config, &map, MapAction::Finish).await.is_ok() {
                             info!(map, after_s = after.as_secs_f64(), "finished after its idle time");
-                            let progress = maps.read().await.get(&map).map(|m| m.progress());
-                            if let Some(p) = progress {
-                                publish_progress(&session, &p).await;
-                            }
-                            changes.send_modify(|c| *c += 1);
+                            announce(&session, &maps, &changes, &map, MapAction::Finish).await;
                         }
                     }
                 }
@@ -632,7 +646,7 @@ pub async fn run_with(
             query = states.recv_async() => {
                 let Ok(query) = query else { break };
                 let mut progress: Vec<MapProgress> = maps.read().await.values().map(|m| m.progress()).collect();
-                progress.extend(deleted.read().await.keys().map(|m| MapProgress::deleted(m)));
+                progress.extend(deleted.read().await.iter().map(|m| MapProgress::deleted(m)));
                 for p in progress {
                     let key = keys::map_state(&p.map_id);
                     if query.key_expr().intersects(&zenoh::key_expr::KeyExpr::try_from(key.as_str()).map_err(|e| MergerError::Zenoh(e.to_string()))?)
@@ -645,14 +659,7 @@ pub async fn run_with(
             Some(request) = requests.recv() => {
                 let outcome = carry_out(store.as_ref(), &maps, &deleted, &config, &request.map, request.action).await;
                 if outcome.is_ok() {
-                    let progress = match request.action {
-                        MapAction::Delete => Some(MapProgress::deleted(&request.map)),
-                        _ => maps.read().await.get(&request.map).map(|m| m.progress()),
-                    };
-                    if let Some(p) = progress {
-                        publish_progress(&session, &p).await;
-                    }
-                    changes.send_modify(|c| *c += 1);
+                    announce(&session, &maps, &changes, &request.map, request.action).await;
                 }
                 if request.reply.send(outcome).is_err() {
                     // The HTTP request went away; the change stands either way.
@@ -679,7 +686,7 @@ pub async fn run_with(
                     }
                 };
                 let (map, seq) = (r.map_id().to_string(), r.map_seq());
-                if deleted.read().await.contains_key(&map) {
+                if deleted.read().await.contains(&map) {
                     config.metrics.merge_ignored.get_or_create(&ReasonLabel { reason: "deleted".into() }).inc();
                     continue;
                 }
